@@ -1,0 +1,58 @@
+"""`mpx`: the command-line tool. Each module in mobileposer_export/commands adds its commands."""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+import sys
+
+import typer
+
+from reference_runtime.errors import InputError
+
+from . import commands
+
+app = typer.Typer(
+    name="mpx",
+    help=(
+        "MobilePoser export toolkit: replay, export, compare and benchmark pose-from-IMU models.\n\n"
+        "Common workflows:\n\n"
+        "  mpx demo                                   run the bundled model on a built-in sequence\n\n"
+        "  mpx replay IN.npz --checkpoint CKPT --out OUT.npz   float reference outputs\n\n"
+        "Exit codes: 0 ok, 1 budget or comparison failure, 2 bad input."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+
+@app.callback()
+def _root() -> None:
+    """MobilePoser export toolkit."""
+
+
+for _info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+    importlib.import_module(f"{commands.__name__}.{_info.name}").register(app)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: bad input becomes one clear line on stderr and exit code 2, never a traceback."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except InputError as exc:
+        typer.secho(f"error: {exc}", err=True, fg="red")
+        sys.exit(2)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except typer.Abort:
+        typer.secho("aborted", err=True)
+        sys.exit(130)
+    except Exception as exc:  # click usage errors carry their own exit code
+        import click
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(2 if exc.exit_code == 2 else exc.exit_code)
+        raise
+    sys.exit(0)

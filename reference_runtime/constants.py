@@ -1,0 +1,66 @@
+"""Facts of the MobilePoser model shared by the torch side and the runtime (one copy)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+N_JOINTS = 24
+SMPL_PARENTS: tuple[int, ...] = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
+JOINT_NAMES: tuple[str, ...] = (
+    "pelvis", "l_hip", "r_hip", "spine1", "l_knee", "r_knee", "spine2", "l_ankle", "r_ankle", "spine3",
+    "l_foot", "r_foot", "neck", "l_collar", "r_collar", "head", "l_shoulder", "r_shoulder", "l_elbow",
+    "r_elbow", "l_wrist", "r_wrist", "l_hand", "r_hand",
+)
+REDUCED_JOINTS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 9, 12, 13, 14, 15, 16, 17, 18, 19)
+IGNORED_JOINTS: tuple[int, ...] = (0, 7, 8, 10, 11, 20, 21, 22, 23)
+LEFT_FOOT, RIGHT_FOOT = 10, 11
+
+# Sensor sites, in the order of the 60-float input vector.
+SITES: tuple[str, ...] = ("left_wrist", "right_wrist", "left_thigh", "right_thigh", "head")
+N_SITES = len(SITES)
+SITE_JOINTS: tuple[int, ...] = (18, 19, 1, 2, 15)  # bones whose orientation each site reports
+PELVIS_JOINT = 0
+IMU_DIM = 12 * N_SITES  # 15 acc values, then 45 orientation values
+
+COMBOS: dict[str, tuple[int, ...]] = {
+    "lw_rp_h": (0, 3, 4), "rw_rp_h": (1, 3, 4), "lw_lp_h": (0, 2, 4), "rw_lp_h": (1, 2, 4),
+    "lw_lp": (0, 2), "lw_rp": (0, 3), "rw_lp": (1, 2), "rw_rp": (1, 3),
+    "lp_h": (2, 4), "rp_h": (3, 4), "lp": (2,), "rp": (3,),
+}
+
+FPS = 30
+ACC_SCALE = 30.0
+VEL_SCALE = 2.0
+VEL_TO_METRES_PER_FRAME = FPS / VEL_SCALE  # velocity net output is metres/frame times this
+PAST_FRAMES = 40
+FUTURE_FRAMES = 5
+WINDOW = PAST_FRAMES + FUTURE_FRAMES
+OUTPUT_INDEX = PAST_FRAMES  # results are read at this window index: output lags input by 5 frames
+GRAVITY_VELOCITY = np.array([0.0, -0.018, 0.0], dtype=np.float32)
+CONTACT_PROB_RANGE = (0.5, 0.9)  # fusion weight ramps from 0 to 1 over this range
+CONTACT_LABEL_THRESHOLD_M = 0.008
+
+MODES = ("stream", "compat", "offline")
+ONLINE_MODES = ("stream", "compat")
+
+
+def site_mask(sites) -> np.ndarray:
+    """Boolean mask over the 60 input floats that keeps the given site indices."""
+    mask = np.zeros((N_SITES, 12), dtype=bool)
+    mask[list(sites)] = True
+    acc = mask[:, :3].reshape(-1)
+    ori = np.repeat(mask[:, 0], 9)
+    return np.concatenate([acc, ori])
+
+
+def combo_sites(name: str) -> tuple[int, ...]:
+    try:
+        return COMBOS[name]
+    except KeyError:
+        raise ValueError(f"unknown device combination {name!r}; expected one of {', '.join(COMBOS)}") from None
+
+
+def fusion_weight(m):
+    """Weight of the contact velocity in the translation fusion, from a contact score m."""
+    lo, hi = CONTACT_PROB_RANGE
+    return (np.clip(m, lo, hi) - lo) / (hi - lo)

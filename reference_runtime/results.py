@@ -1,0 +1,36 @@
+"""Per-frame results and sequence outputs, the same for every backend."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+OUTPUT_KEYS = ("pose", "joints", "tran", "contact_logits", "frame_index")
+
+
+@dataclass
+class FrameResult:
+    pose: np.ndarray            # (24, 3, 3) local rotations, root = global root rotation
+    joints: np.ndarray          # (24, 3) joint network output at the output frame (root at origin)
+    tran: np.ndarray            # (3,) running root translation
+    contact_logits: np.ndarray  # (2,) left, right foot
+    joint_velocity: np.ndarray  # (24, 3) velocity network output at the output frame
+    frame_index: int            # which input frame this result describes
+    flags: list[str] = field(default_factory=list)
+
+
+def stack_results(results: list[FrameResult]) -> dict[str, np.ndarray]:
+    return {
+        "pose": np.stack([r.pose for r in results]).astype(np.float32),
+        "joints": np.stack([r.joints for r in results]).astype(np.float32),
+        "tran": np.stack([r.tran for r in results]).astype(np.float32),
+        "contact_logits": np.stack([r.contact_logits for r in results]).astype(np.float32),
+        "frame_index": np.array([r.frame_index for r in results], dtype=np.int64),
+    }
+
+
+def online_frame_index(call_index: int) -> int:
+    """Input frame that call `call_index` (fed that frame) describes: the window lags by 5 frames."""
+    from .constants import FUTURE_FRAMES
+    return max(0, call_index - FUTURE_FRAMES)

@@ -1,0 +1,54 @@
+"""Shared fixtures. Tests that need ../shared skip with a clear reason when it is absent."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED = REPO.parent / "shared"
+RELEASE_DIR = SHARED / "fixtures" / "release_layout"
+
+
+def _need_shared():
+    if not RELEASE_DIR.is_dir():
+        pytest.skip(f"needs the release-layout fixture at {RELEASE_DIR} (../shared is absent)")
+
+
+@pytest.fixture(scope="session")
+def release_dir() -> Path:
+    _need_shared()
+    return RELEASE_DIR
+
+
+@pytest.fixture(scope="session")
+def release_checkpoint(release_dir):
+    from mobileposer_export.checkpoints import load_checkpoint
+    return load_checkpoint(release_dir / "release_layout_seed1234.pt")
+
+
+@pytest.fixture(scope="session")
+def release_skeleton(release_dir):
+    from reference_runtime.skeleton import load_skeleton
+    return load_skeleton(release_dir / "rest_joints.json")
+
+
+@pytest.fixture(scope="session")
+def release_outputs(release_dir):
+    with np.load(release_dir / "release_outputs_lw_rp_h.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
+@pytest.fixture(scope="session")
+def seeded_checkpoint():
+    """A release-layout model that needs nothing from ../shared."""
+    from mobileposer_export.checkpoints import Checkpoint, seeded_model
+    return Checkpoint(seeded_model(7).state_dict(), "seeded")
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_thread():
+    import torch
+    torch.set_num_threads(1)
