@@ -127,7 +127,11 @@ def forward_kinematics(r_local: np.ndarray, rest_joints: np.ndarray, parents=SMP
 
 
 def angle_between(r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
-    """Geodesic angle in radians between rotation matrices."""
-    rel = np.swapaxes(r1, -1, -2) @ r2
-    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.arccos(np.clip(cos, -1.0, 1.0))
+    """Geodesic angle in radians between rotation matrices.
+
+    atan2 of the skew and symmetric parts stays accurate near zero, where arccos of the trace
+    turns float rounding into hundredths of a degree.
+    """
+    rel = np.swapaxes(np.asarray(r1, np.float64), -1, -2) @ np.asarray(r2, np.float64)
+    skew = np.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0], rel[..., 1, 0] - rel[..., 0, 1]], -1)
+    return np.arctan2(np.linalg.norm(skew, axis=-1), np.trace(rel, axis1=-2, axis2=-1) - 1.0)

@@ -1,0 +1,75 @@
+"""Budgets in golden/budgets.toml: `<metric>_max` / `<metric>_min` keys in named sections."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+from reference_runtime.errors import InputError
+
+
+@dataclass
+class BudgetCheck:
+    metric: str
+    limit: float
+    kind: str  # "max" or "min"
+    measured: float | None
+
+    @property
+    def passed(self) -> bool:
+        if self.measured is None:
+            return False
+        return self.measured <= self.limit if self.kind == "max" else self.measured >= self.limit
+
+    def to_dict(self) -> dict:
+        return {"metric": self.metric, "limit": self.limit, "kind": self.kind, "measured": self.measured,
+                "passed": self.passed}
+
+
+def load_budgets(path) -> dict:
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read budget file ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, None, f"not valid TOML ({exc})") from None
+
+
+def budget_section(budgets: dict, dotted: str, source) -> dict[str, float]:
+    node = budgets
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            raise InputError(source, dotted, f"no such budget section; sections: {', '.join(_sections(budgets))}")
+        node = node[part]
+    limits = {k: v for k, v in node.items() if not isinstance(v, dict)}
+    for key, value in limits.items():
+        if not (key.endswith("_max") or key.endswith("_min")) or not isinstance(value, (int, float)):
+            raise InputError(source, f"{dotted}.{key}", "expected a number under a name ending in _max or _min")
+    return limits
+
+
+def _sections(node: dict, prefix: str = "") -> list[str]:
+    out = []
+    for key, value in node.items():
+        if isinstance(value, dict):
+            name = f"{prefix}{key}"
+            if any(not isinstance(v, dict) for v in value.values()):
+                out.append(name)
+            out.extend(_sections(value, name + "."))
+    return out
+
+
+def check_budgets(limits: dict[str, float], measured: dict[str, float]) -> list[BudgetCheck]:
+    checks = []
+    for key, limit in limits.items():
+        metric, kind = key.rsplit("_", 1)
+        checks.append(BudgetCheck(metric, float(limit), kind, measured.get(metric)))
+    return checks
