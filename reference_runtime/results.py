@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 OUTPUT_KEYS = ("pose", "joints", "tran", "contact_logits", "frame_index")
+FLAG_SEPARATOR = ","
 
 
 @dataclass
@@ -18,6 +19,10 @@ class FrameResult:
     joint_velocity: np.ndarray  # (24, 3) velocity network output at the output frame
     frame_index: int            # which input frame this result describes
     flags: list[str] = field(default_factory=list)
+    # Filled by the onnxruntime Runner; None where a backend does not compute them.
+    global_joints: np.ndarray | None = None   # (24, 3) forward kinematics of pose on the skeleton, at tran
+    contact_prob: np.ndarray | None = None    # (2,) sigmoid of contact_logits
+    timings: dict[str, float] | None = None   # seconds per stage: frontend, network, translation, physics, total
 
 
 def stack_results(results: list[FrameResult]) -> dict[str, np.ndarray]:
@@ -28,6 +33,18 @@ def stack_results(results: list[FrameResult]) -> dict[str, np.ndarray]:
         "contact_logits": np.stack([r.contact_logits for r in results]).astype(np.float32),
         "frame_index": np.array([r.frame_index for r in results], dtype=np.int64),
     }
+
+
+def stack_flags(results: list[FrameResult]) -> np.ndarray:
+    """(T,) unicode strings, each the frame's flags joined by commas ('' when clean); NPZ-safe without pickle."""
+    joined = [FLAG_SEPARATOR.join(r.flags) for r in results]
+    width = max([1] + [len(s) for s in joined])
+    return np.array(joined, dtype=f"<U{width}")
+
+
+def split_flags(flags: np.ndarray) -> list[list[str]]:
+    """Inverse of stack_flags."""
+    return [[f for f in str(s).split(FLAG_SEPARATOR) if f] for s in np.asarray(flags).reshape(-1)]
 
 
 def online_frame_index(call_index: int) -> int:

@@ -1,0 +1,184 @@
+"""Torch-free command line of the runtime: numpy + onnxruntime only.
+
+  python -m reference_runtime replay IN.npz --artifact DIR_OR_ONNX [--mode stream|compat] --out OUT.npz
+  python -m reference_runtime replay --recording REC.npz|REC.csv --artifact DIR --out OUT.npz \\
+      [--calib-reference DEV:START:END --calib-tpose START:END | --calibration CALIB.json] \\
+      [--placement DEV=SITE ...] [--save-calibration CALIB.json] [--save-input IMU.npz]
+  python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat]
+
+IN.npz holds `imu` (T, 60) float32 (normalised, masked model input; NaN/Inf frames are handled by
+the runtime's fault rules and flagged, not rejected) and optionally `timestamps` (T,) seconds,
+which enables gap handling. A recording (format in frontend.py) goes through the device front end
+first; calibration periods come from the options or from the recording itself.
+OUT.npz: pose, joints, tran, contact_logits, frame_index (as `mpx replay`) plus `flags` (T,) strings,
+each frame's flags joined by commas. Exit codes: 0 ok, 2 bad input (one line naming file and field).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from .constants import IMU_DIM, ONLINE_MODES
+from .errors import InputError
+from .io import load_npz, require_array, save_npz
+
+PROGRESS_EVERY = 300
+
+
+def _window_arg(text: str, option: str, with_device: bool):
+    parts = text.split(":")
+    if len(parts) != (3 if with_device else 2):
+        raise InputError(None, option, f"expected {'DEVICE:' if with_device else ''}START:END seconds, got {text!r}")
+    try:
+        window = (float(parts[-2]), float(parts[-1]))
+    except ValueError:
+        raise InputError(None, option, f"expected numbers for START and END, got {text!r}") from None
+    if not window[1] > window[0]:
+        raise InputError(None, option, f"expected END > START, got {text!r}")
+    return (parts[0], window) if with_device else window
+
+
+def _placement_arg(items) -> dict[str, str]:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise InputError(None, "--placement", f"expected DEVICE=SITE, got {item!r}")
+        name, site = item.split("=", 1)
+        out[name] = site
+    return out
+
+
+def _load_imu_input(path: Path):
+    """imu (T, 60) float32 allowing NaN/Inf (the runtime flags them), and optional timestamps."""
+    data = load_npz(path)
+    imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2, finite=False)
+    if imu.shape[0] == 0:
+        raise InputError(path, "imu", "expected at least one frame, got 0")
+    timestamps = None
+    if "timestamps" in data:
+        timestamps = require_array(data, "timestamps", path, ndim=1).astype(np.float64)
+        if timestamps.shape[0] != imu.shape[0]:
+            raise InputError(path, "timestamps", f"expected {imu.shape[0]} values (one per frame), got {timestamps.shape[0]}")
+    return imu.astype(np.float32), timestamps
+
+
+def _frontend_input(args):
+    from .frontend import calibrate, load_calibration, load_recording, to_model_input
+
+    recording = load_recording(args.recording, _placement_arg(args.placement))
+    if args.calibration is not None:
+        calibration = load_calibration(args.calibration)
+    else:
+        device, window = (_window_arg(args.calib_reference, "--calib-reference", True)
+                          if args.calib_reference else (None, None))
+        tpose = _window_arg(args.calib_tpose, "--calib-tpose", False) if args.calib_tpose else None
+        calibration = calibrate(recording, device, window, tpose)
+    if args.save_calibration is not None:
+        calibration.save(args.save_calibration)
+    frontend = to_model_input(recording, calibration)
+    if args.save_input is not None:
+        save_npz(args.save_input, {"imu": frontend.imu, "timestamps": frontend.times, "present": frontend.present})
+    return frontend.imu, None, frontend.flags
+
+
+def _progress(i: int, total: int, label: str) -> None:
+    if sys.stderr.isatty() and (i % PROGRESS_EVERY == 0 or i == total):
+        sys.stderr.write(f"\r{label}: {i}/{total} frames")
+        if i == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def replay(args) -> dict:
+    from .results import stack_flags, stack_results
+    from .runner import STAGES, Runner
+
+    if (args.input is None) == (args.recording is None):
+        raise InputError(None, "IN.npz", "give exactly one input: IN.npz (model input) or --recording REC")
+    runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics)
+    if args.recording is not None:
+        imu, timestamps, input_flags = _frontend_input(args)
+    else:
+        imu, timestamps = _load_imu_input(args.input)
+        input_flags = [[] for _ in range(len(imu))]
+    runner.reset()
+    results = []
+    for i, frame in enumerate(imu):
+        result = runner.step(frame, None if timestamps is None else timestamps[i])
+        result.flags = input_flags[i] + result.flags
+        results.append(result)
+        _progress(i + 1, len(imu), f"replay {runner.mode}")
+    outputs = stack_results(results)
+    outputs["flags"] = stack_flags(results)
+    save_npz(args.out, outputs)
+    counts = Counter(flag.split(":")[0] for r in results for flag in r.flags)
+    return {"out": str(args.out), "frames": len(imu), "mode": runner.mode, "artifact": str(runner.ref.path),
+            "threads": args.threads, "physics": bool(args.physics),
+            "ms_per_frame": {s: round(runner.stage_seconds[s] / len(imu) * 1000, 4) for s in STAGES},
+            "flag_counts": dict(sorted(counts.items()))}
+
+
+def info(args) -> dict:
+    from .runner import Runner
+
+    runner = Runner(args.artifact, mode=args.mode, warmup_frames=0)
+    card = runner.card.raw
+    return {"artifact": str(runner.ref.path), "mode": card["mode"], "precision": card.get("precision"),
+            "skeleton": card["skeleton"].get("name"), "floor_y": card["floor_y"],
+            "states": [{"name": s.name, "shape": list(s.shape)} for s in runner.card.states],
+            "source_checkpoint_sha256": card.get("source_checkpoint_sha256"),
+            "exporter_versions": card.get("exporter_versions")}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m reference_runtime",
+                                     description="Torch-free MobilePoser runtime (numpy + onnxruntime).")
+    commands = parser.add_subparsers(dest="command", required=True)
+    rp = commands.add_parser("replay", help="run an exported step graph over an IMU sequence or a recording")
+    rp.add_argument("input", nargs="?", type=Path, help="IN.npz with `imu` (T, 60) [and `timestamps` (T,)]")
+    rp.add_argument("--artifact", required=True, type=Path, help="an .onnx/.ort step graph or an export directory")
+    rp.add_argument("--mode", choices=ONLINE_MODES, default=None,
+                    help="which graph of an export directory (default stream); checked against a file's card")
+    rp.add_argument("--out", required=True, type=Path, help="OUT.npz")
+    rp.add_argument("--physics", action=argparse.BooleanOptionalAction, default=False, help="physics refinement")
+    rp.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    rp.add_argument("--recording", type=Path, help="raw device recording, REC.npz or REC.csv (see frontend.py)")
+    rp.add_argument("--placement", action="append", metavar="DEV=SITE", help="override a device's body site")
+    rp.add_argument("--calibration", type=Path, help="calibration JSON (instead of the calibration periods)")
+    rp.add_argument("--calib-reference", metavar="DEV:START:END",
+                    help="device held aligned with the body frame, and when (common-clock seconds)")
+    rp.add_argument("--calib-tpose", metavar="START:END", help="T-pose period (common-clock seconds)")
+    rp.add_argument("--save-calibration", type=Path, help="write the calibration used to this JSON file")
+    rp.add_argument("--save-input", type=Path, help="write the front end's model input (imu, timestamps, present)")
+    rp.add_argument("--json", action="store_true", help="print a JSON summary (flag counts, ms per frame)")
+    rp.set_defaults(handler=replay)
+    ip = commands.add_parser("info", help="print an artifact's model card summary (JSON)")
+    ip.add_argument("artifact", type=Path)
+    ip.add_argument("--mode", choices=ONLINE_MODES, default=None)
+    ip.set_defaults(handler=info, json=True)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "threads", 1) < 1:
+        print("error: --threads: expected at least 1", file=sys.stderr)
+        sys.exit(2)
+    try:
+        summary = args.handler(args)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        flags = ", ".join(f"{k} {v}" for k, v in summary["flag_counts"].items()) or "none"
+        print(f"wrote {summary['out']} ({summary['frames']} frames, mode {summary['mode']}, "
+              f"{summary['ms_per_frame']['total']:.2f} ms/frame; flags: {flags})")
+    sys.exit(0)
