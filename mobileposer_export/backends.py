@@ -2,19 +2,55 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from reference_runtime.errors import InputError
+from reference_runtime.skeleton import Skeleton, skeleton_from_dict
 
 from .checkpoints import Checkpoint
 from .reference import TorchReference
-from reference_runtime.skeleton import Skeleton
 
-BACKENDS = ("torch",)
+BACKENDS = ("torch", "onnx", "coreml")
 
 
-def make_backend(backend: str, mode: str, checkpoint: Checkpoint | None = None, skeleton: Skeleton | None = None,
-                 artifact=None):
+def backend_for_artifact(artifact) -> str:
+    """The backend that runs an exported artifact, from its form: .onnx/.ort -> onnx, .mlpackage -> coreml."""
+    suffix = Path(artifact).suffix.lower()
+    if suffix in (".onnx", ".ort"):
+        return "onnx"
+    if suffix == ".mlpackage":
+        return "coreml"
+    raise InputError(artifact, None, "unknown artifact type; expected a .onnx, .ort or .mlpackage")
+
+
+def make_backend(backend: str, mode: str | None, checkpoint: Checkpoint | None = None,
+                 skeleton: Skeleton | None = None, artifact=None):
+    """mode None: the torch backend's default (stream) or the artifact's own mode.
+
+    With an artifact, `skeleton` (when given) must be the one baked into the artifact.
+    """
     if backend == "torch":
         if checkpoint is None:
             raise InputError(None, "--checkpoint", "the torch backend needs a checkpoint")
-        return TorchReference(checkpoint.build_model(), skeleton, mode)
-    raise InputError(None, "--backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+        return TorchReference(checkpoint.build_model(), skeleton, mode or "stream")
+    if backend not in BACKENDS:
+        raise InputError(None, "--backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if artifact is None:
+        raise InputError(None, "--artifact", f"the {backend} backend runs an exported artifact; pass --artifact PATH")
+    if backend_for_artifact(artifact) != backend:
+        raise InputError(artifact, None, f"the {backend} backend cannot run this artifact type")
+    if backend == "onnx":
+        from .onnx_backend import OnnxBackend
+        runner = OnnxBackend(artifact)
+    else:
+        from .coreml_mil import CoreMLBackend
+        runner = CoreMLBackend(artifact)
+    if mode is not None and mode != runner.mode:
+        raise InputError(artifact, "model_card.mode", f"the artifact is a {runner.mode} step graph; --mode asked for {mode}")
+    if skeleton is not None:
+        baked = skeleton_from_dict(runner.card.get("skeleton"), f"{artifact}: model_card.skeleton")
+        if not skeleton.same_as(baked):
+            raise InputError(artifact, "model_card.skeleton",
+                             f"--skeleton {skeleton.name!r} differs from the skeleton baked into the artifact "
+                             f"({baked.name!r}); re-export with that skeleton instead")
+    return runner

@@ -10,8 +10,10 @@ import typer
 from reference_runtime.constants import MODES
 from reference_runtime.errors import InputError
 from reference_runtime.io import load_imu_sequence, save_npz
+from reference_runtime.results import stack_results
+from reference_runtime.skeleton import load_skeleton
 
-from ..backends import make_backend
+from ..backends import backend_for_artifact, make_backend
 from ..defaults import resolve_checkpoint, resolve_skeleton_for
 from ..progress import frame_progress
 
@@ -20,29 +22,43 @@ def replay(
     input_npz: Path = typer.Argument(..., help="IN.npz with key `imu`: (T, 60) float32, normalised and masked."),
     out: Path = typer.Option(..., "--out", help="OUT.npz: pose, joints, tran, contact_logits, frame_index."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint (release, Lightning or ours); default: the bundled demo."),
-    skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON with `parents` and 24 `rest_joints`."),
-    mode: str = typer.Option("stream", "--mode", help="stream (default), compat (the release's online code) or offline."),
-    backend: str = typer.Option("torch", "--backend", help="Which engine runs the model."),
+    skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON with `parents` and 24 `rest_joints` (with --artifact: must match the baked-in one)."),
+    mode: Optional[str] = typer.Option(None, "--mode", help="stream (default), compat (the release's online code) or offline; an artifact has its own mode."),
+    backend: Optional[str] = typer.Option(None, "--backend", help="torch (default), onnx or coreml (these two run --artifact)."),
+    artifact: Optional[Path] = typer.Option(None, "--artifact", help="Exported step graph: .onnx, .ort or .mlpackage (from mpx export)."),
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Physics refinement of pose and translation."),
 ):
     """Replay an IMU sequence through the model.
 
-    Example: mpx replay walk.npz --checkpoint golden/checkpoints/demo.pt --mode compat --out walk_out.npz
+    Examples:
+      mpx replay walk.npz --checkpoint golden/checkpoints/demo.pt --mode compat --out walk_out.npz
+      mpx replay walk.npz --artifact exports/demo/compat_fp32.onnx --out walk_onnx.npz
     """
-    if mode not in MODES:
+    if mode is not None and mode not in MODES:
         raise InputError(None, "--mode", f"expected one of {', '.join(MODES)}, got {mode!r}")
     if physics:
         raise InputError(None, "--physics", "physics refinement is not available yet in this build")
     imu = load_imu_sequence(input_npz)
-    ckpt = resolve_checkpoint(checkpoint)
-    runner = make_backend(backend, mode, checkpoint=ckpt, skeleton=resolve_skeleton_for(ckpt, skeleton))
+    if artifact is not None:
+        backend = backend or backend_for_artifact(artifact)
+        if backend == "torch":
+            raise InputError(None, "--backend", "the torch backend runs a checkpoint, not --artifact; use onnx or coreml")
+        if mode == "offline":
+            raise InputError(None, "--mode", "exported step graphs are online (stream or compat); offline has no step graph")
+        runner = make_backend(backend, mode, skeleton=load_skeleton(skeleton) if skeleton is not None else None,
+                              artifact=artifact)
+    else:
+        backend = backend or "torch"
+        if backend != "torch":
+            raise InputError(None, "--artifact", f"the {backend} backend needs --artifact PATH (an exported step graph)")
+        ckpt = resolve_checkpoint(checkpoint)
+        runner = make_backend(backend, mode or "stream", checkpoint=ckpt, skeleton=resolve_skeleton_for(ckpt, skeleton))
+    mode = runner.mode
     if mode == "offline":
         outputs = runner.run(imu)
     else:
         runner.reset()
-        results = [runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")]
-        from reference_runtime.results import stack_results
-        outputs = stack_results(results)
+        outputs = stack_results([runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")])
     save_npz(out, outputs)
     typer.echo(f"wrote {out} ({len(imu)} frames, mode {mode}, backend {backend})")
 

@@ -1,0 +1,51 @@
+"""`mpx export`: ONNX (+ .ort) and Core ML step graphs of a checkpoint, with a manifest."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..defaults import resolve_checkpoint, resolve_skeleton_for
+
+
+def export(
+    checkpoint: Optional[Path] = typer.Argument(None, help="Checkpoint (release, Lightning or ours); default: the bundled demo."),
+    out: Path = typer.Option(..., "--out", help="Export directory DIR (written atomically; holds manifest.json)."),
+    skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON baked into the graphs (rest feet, floor)."),
+    mode: str = typer.Option("stream,compat", "--mode", help="Comma-separated online modes: stream, compat."),
+    fmt: str = typer.Option("onnx,coreml", "--format", help="Comma-separated formats: onnx (also writes .ort), coreml."),
+    precision: str = typer.Option("fp32", "--precision", help="Comma-separated precisions: fp32, fp16 (Core ML)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the manifest as JSON instead of a table."),
+):
+    """Export the online step graphs of a checkpoint.
+
+    Example: mpx export golden/checkpoints/demo.pt --out exports/demo --format onnx,coreml --precision fp32,fp16
+    """
+    import torch
+
+    from reference_runtime.constants import ONLINE_MODES
+
+    from ..export.pipeline import FORMATS, PRECISIONS, export_artifacts, parse_list
+
+    torch.set_num_threads(1)
+    modes = parse_list(mode, ONLINE_MODES, "--mode")
+    formats = parse_list(fmt, FORMATS, "--format")
+    precisions = parse_list(precision, PRECISIONS, "--precision")
+    ckpt = resolve_checkpoint(checkpoint)
+    skel = resolve_skeleton_for(ckpt, skeleton)
+    report = export_artifacts(ckpt, skel, out, modes, formats, precisions, progress=not as_json)
+    if as_json:
+        typer.echo(json.dumps({"out": str(out), "seconds": round(report.total_seconds, 2), **report.manifest}))
+        return
+    typer.echo(f"{'artifact':36} {'state':9} {'MB':>8} {'s':>6}  sha256")
+    for entry in report.manifest["artifacts"]:
+        seconds = report.seconds.get(entry["path"], 0.0)
+        typer.echo(f"{entry['path']:36} {entry['state']:9} {entry['bytes'] / 1e6:8.2f} {seconds:6.1f}  {entry['sha256'][:16]}")
+    typer.echo(f"wrote {out}/manifest.json ({len(report.manifest['artifacts'])} artifacts, {report.total_seconds:.1f} s)")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(export)

@@ -1,0 +1,121 @@
+"""Core ML (mlprogram) conversion of the step graphs: iOS17 with explicit states, iOS18 with MLState."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .card import CARD_KEY, card_json
+from .step_graph import (
+    INPUT_NAMES, OUTPUT_NAMES, RESULT_OUTPUTS, STATE_SPECS, StatefulStepGraph, StepGraph, stateful_states_entry,
+)
+
+TARGETS = ("ios17", "ios18")
+AUTHOR = "mobileposer-export"
+
+
+@contextlib.contextmanager
+def _quiet():
+    """coremltools warns about the untested torch version and prints progress bars; neither helps a user here."""
+    logger = logging.getLogger("coremltools")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def _ct():
+    with _quiet():
+        import coremltools as ct
+    _register_fixes()
+    return ct
+
+
+_FIXES_REGISTERED = False
+
+
+def _register_fixes() -> None:
+    """Converters coremltools 9 lacks or gets wrong for these graphs.
+
+    - aten::Int after size(): coremltools calls int() on a one-element array, which numpy 2.4 refuses.
+    - aten::linalg_cross: not implemented.
+    """
+    global _FIXES_REGISTERED
+    if _FIXES_REGISTERED:
+        return
+    from coremltools.converters.mil import Builder as mb
+    from coremltools.converters.mil.frontend.torch.ops import _get_inputs
+    from coremltools.converters.mil.frontend.torch.torch_op_registry import register_torch_op
+
+    @register_torch_op(torch_alias=["int"], override=True)
+    def _int(context, node):
+        x = _get_inputs(context, node, expected=1)[0]
+        if x.can_be_folded_to_const():
+            res = mb.const(val=np.int32(np.asarray(x.val).item()), name=node.name)
+        else:
+            source = mb.squeeze(x=x, name=node.name + "_item") if len(x.shape) > 0 else x
+            res = mb.cast(x=source, dtype="int32", name=node.name)
+        context.add(res, node.name)
+
+    @register_torch_op(override=True)
+    def linalg_cross(context, node):
+        # not in coremltools 9; the cyclic form a[i+1] b[i+2] - a[i+2] b[i+1] along `dim`
+        a, b, dim = _get_inputs(context, node, expected=3)
+        axis = int(dim.val)
+        def roll(x, order, tag):
+            return mb.gather(x=x, indices=np.array(order, dtype=np.int32), axis=axis, name=f"{node.name}_{tag}")
+        left = mb.mul(x=roll(a, [1, 2, 0], "a1"), y=roll(b, [2, 0, 1], "b2"), name=node.name + "_left")
+        right = mb.mul(x=roll(a, [2, 0, 1], "a2"), y=roll(b, [1, 2, 0], "b1"), name=node.name + "_right")
+        context.add(mb.sub(x=left, y=right, name=node.name), node.name)
+
+    _FIXES_REGISTERED = True
+
+
+def _example_inputs(initial: dict) -> tuple[torch.Tensor, ...]:
+    return (torch.zeros(1, 60),) + tuple(torch.from_numpy(initial[s.name].copy()) for s in STATE_SPECS)
+
+
+def convert_coreml(step: StepGraph, initial: dict, skeleton, path: Path, card: dict, target: str, precision: str):
+    """Convert and save one .mlpackage. precision: fp32 or fp16 (compute precision; I/O stay fp32)."""
+    if target not in TARGETS:
+        raise ValueError(f"unknown Core ML target {target!r}; expected one of {TARGETS}")
+    ct = _ct()
+    compute_precision = {"fp32": ct.precision.FLOAT32, "fp16": ct.precision.FLOAT16}[precision]
+    example = _example_inputs(initial)
+    with _quiet(), torch.no_grad():
+        if target == "ios17":
+            traced = torch.jit.trace(step.eval(), example)
+            inputs = [ct.TensorType(name=n, shape=tuple(a.shape), dtype=np.float32) for n, a in zip(INPUT_NAMES, example)]
+            outputs = [ct.TensorType(name=n, dtype=np.float32) for n in OUTPUT_NAMES]
+            model = ct.convert(traced, inputs=inputs, outputs=outputs, states=None, convert_to="mlprogram",
+                               minimum_deployment_target=ct.target.iOS17, compute_precision=compute_precision)
+        else:
+            stateful = StatefulStepGraph(step, skeleton).eval()
+            traced = torch.jit.trace(stateful, example[:1])
+            # Core ML states are float16 only; StatefulStepGraph stores each as two float16 parts
+            states = [ct.StateType(wrapped_type=ct.TensorType(shape=tuple(buf.shape), dtype=np.float16), name=name)
+                      for name, buf in stateful.named_buffers() if "." not in name]
+            inputs = [ct.TensorType(name="imu", shape=(1, 60), dtype=np.float32)]
+            outputs = [ct.TensorType(name=n, dtype=np.float32) for n in RESULT_OUTPUTS]
+            model = ct.convert(traced, inputs=inputs, outputs=outputs, states=states, convert_to="mlprogram",
+                               minimum_deployment_target=ct.target.iOS18, compute_precision=compute_precision)
+    model.author = AUTHOR
+    model.version = str(card["format_version"])
+    model.short_description = (f"MobilePoser {card['mode']} step graph, {precision}, "
+                               f"{'explicit state tensors' if target == 'ios17' else 'native MLState'}: one call per IMU frame")
+    if target == "ios18":
+        card = {**card, "mlstate": stateful_states_entry()}
+    model.user_defined_metadata[CARD_KEY] = card_json(card)
+    with _quiet():
+        model.save(str(path))
+    return Path(path)

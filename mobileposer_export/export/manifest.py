@@ -1,0 +1,78 @@
+"""DIR/manifest.json: the artifacts of one export, each with its hash and size, and the model card."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from reference_runtime.errors import InputError
+
+MANIFEST_NAME = "manifest.json"
+
+
+def artifact_digest(path) -> tuple[str, int]:
+    """(sha256, bytes) of a file, or of a directory artifact (.mlpackage).
+
+    For a directory the hash covers every file's relative path and contents, in sorted order:
+    sha256 over lines "<relative path>\\0<sha256 of file>\\n".
+    """
+    path = Path(path)
+    if path.is_file():
+        digest = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(chunk)
+        return digest.hexdigest(), path.stat().st_size
+    if not path.is_dir():
+        raise InputError(path, None, "artifact not found")
+    digest = hashlib.sha256()
+    total = 0
+    for file in sorted(p for p in path.rglob("*") if p.is_file()):
+        file_sha, size = artifact_digest(file)
+        digest.update(f"{file.relative_to(path).as_posix()}\0{file_sha}\n".encode())
+        total += size
+    return digest.hexdigest(), total
+
+
+def artifact_entry(root: Path, path: Path, fmt: str, precision: str, mode: str, state: str, **extra) -> dict:
+    sha, size = artifact_digest(path)
+    entry = {"path": path.relative_to(root).as_posix(), "format": fmt, "precision": precision, "mode": mode,
+             "state": state, "sha256": sha, "bytes": size}
+    for key, value in extra.items():
+        if isinstance(value, Path):  # a companion file (the ORT required-operators config)
+            value_sha, value_size = artifact_digest(value)
+            entry[key] = {"path": value.relative_to(root).as_posix(), "sha256": value_sha, "bytes": value_size}
+        else:
+            entry[key] = value
+    return entry
+
+
+def load_manifest(export_dir) -> dict:
+    path = Path(export_dir) / MANIFEST_NAME
+    if not path.is_file():
+        raise InputError(path, None, "manifest not found; not an mpx export directory")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("artifacts"), list):
+        raise InputError(path, "artifacts", "expected a list of artifacts")
+    return manifest
+
+
+def verify_manifest(export_dir) -> list[str]:
+    """Problems found: missing artifacts, or hashes and sizes that do not match the files."""
+    export_dir = Path(export_dir)
+    problems = []
+    for entry in load_manifest(export_dir)["artifacts"]:
+        items = [entry] + [v for v in entry.values() if isinstance(v, dict) and "sha256" in v]
+        for item in items:
+            target = export_dir / item["path"]
+            if not target.exists():
+                problems.append(f"{item['path']}: missing")
+                continue
+            sha, size = artifact_digest(target)
+            if sha != item["sha256"] or size != item["bytes"]:
+                problems.append(f"{item['path']}: sha256/bytes do not match the manifest")
+    return problems
