@@ -344,3 +344,39 @@ def test_cli_bad_input_is_one_line_and_exit_2(export_dir, tmp_path):
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and name in lines[0] and text in lines[0], lines
     assert not (tmp_path / "o.npz").exists()
+
+
+def test_cli_replays_a_recording_through_the_front_end(export_dir, runners, tmp_path, capsys):
+    from reference_runtime.cli import main
+    from reference_runtime.frontend import load_calibration, save_recording_csv
+
+    from test_runtime_support import REFERENCE, TPOSE, synthetic_session
+
+    session = synthetic_session(12.0, seed=12, outages={"earbuds": (8.0, 9.0)})
+    rec = save_recording_csv(tmp_path / "rec.csv", session.streams, session.placement, "m/s2",
+                             clock_offset=session.clock_offset)
+    out, model_input, calib = tmp_path / "out.npz", tmp_path / "input.npz", tmp_path / "calib.json"
+    args = ["replay", "--recording", str(rec), "--artifact", str(export_dir), "--mode", "stream", "--out", str(out),
+            "--calib-reference", f"{REFERENCE[0]}:{REFERENCE[1]}:{REFERENCE[2]}", "--calib-tpose",
+            f"{TPOSE[0]}:{TPOSE[1]}", "--save-input", str(model_input), "--save-calibration", str(calib), "--json"]
+    with pytest.raises(SystemExit) as exit_info:
+        main(args)
+    assert exit_info.value.code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["flag_counts"]["device_left"] >= 1 and summary["flag_counts"]["device_gap"] > 0
+    with np.load(out) as data, np.load(model_input) as given:
+        assert len(data["pose"]) == len(given["imu"]) == summary["frames"]
+        direct = runners["stream"].run(given["imu"])
+        np.testing.assert_array_equal(data["tran"], direct["tran"])
+        assert any("device_left:earbuds" in f for f in data["flags"])
+    assert set(load_calibration(calib).device2bone) == set(session.streams)
+    # the same replay with the saved calibration instead of the periods
+    with pytest.raises(SystemExit):
+        main(["replay", "--recording", str(rec), "--artifact", str(export_dir), "--out", str(tmp_path / "again.npz"),
+              "--calibration", str(calib), "--json"])
+    capsys.readouterr()
+    with np.load(out) as first, np.load(tmp_path / "again.npz") as again:
+        np.testing.assert_array_equal(first["tran"], again["tran"])
+    with pytest.raises(SystemExit) as exit_info:
+        main(["replay", "--recording", str(rec), "--artifact", str(export_dir), "--out", str(tmp_path / "x.npz")])
+    assert exit_info.value.code == 2 and "calib_reference" in capsys.readouterr().err
