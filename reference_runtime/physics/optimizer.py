@@ -1,0 +1,368 @@
+"""Physics refinement of a kinematic pose stream: one OSQP quadratic program per frame (PIP's formulation).
+
+Per frame the QP finds x = [qddot (75), beta (16 per contact-candidate joint), tau (75)] minimising
+    sum_rot |qddot_i - (kp_a log(R_i^T R_ref_i) - kd_a xi_i)|^2          joint-angle PD (root rotation too)
+  + w_v sum_j |J_j qddot + Jdot_j qdot - (kp_v dt_v v_j - kd_v v_cur_j)|^2   joint-velocity tracking
+  + sum_c (w_c max(y_c - floor, 0.005))^2 |lambda_c|^2                   contact forces, by height
+  + w_virtual^2 |tau_root|^2 + w_tau^2 |tau_joints|^2                    virtual root wrench, torques
+subject to
+    M qddot + h = sum_c J_c^T lambda_c + tau                            equation of motion (75 rows)
+    lambda_c = E beta_c, beta_c >= 0 (0 when c is not in contact)       friction pyramid, mu = 0.6
+    v_next = v + dt (J qddot + Jdot qdot) within bounds per guard joint  no sliding / no sinking
+then integrates semi-implicitly: qdot += dt qddot, q += dt qdot.
+
+Facts taken from PIP's optimiser (Yi et al. 2022, read, not copied) and kept here:
+  kp_a 2400, kd_a 60; kp_v 3600, kd_v 60, weight 1, target a_des = kp_v (v_ref dt_v) - kd_v v_cur with
+  dt_v = 1/60 s; 20 tracked joints (0..21 without the feet); contact-force weight 10 x height above
+  the floor (at least 0.005 m); virtual root force/torque weight 0.1 on the 6 root coordinates, 0.01
+  on joint torques; four contact points on a 0.2 m square around a touching joint; a foot touches when
+  its contact probability > 0.5 and it is within 0.03 m of the floor, any candidate joint touches when
+  at or below the floor; a foot may slide at most th = -ln(min(p, 0.84999) / 0.85) m/s; its next
+  height may not go below the floor; a non-foot candidate below the floor may slide at most 0.1 m/s.
+Where we differ, and why:
+  * every candidate joint (not only those already under the floor) gets the no-sinking bound on its
+    next height, so "no body point below the floor" holds before penetration, not after;
+  * point velocity prediction includes Jdot qdot (PIP drops it), which is exact for the step;
+  * the velocity targets: MobilePoser's velocity network gives, for joints j >= 1, velocities of the
+    root-relative joints (world axes) and for joint 0 the root's velocity. The release hands these to
+    PIP's optimiser unchanged, where they are compared with WORLD joint velocities, so every joint is
+    pulled towards standing still relative to the world. We add the root velocity back
+    (velocity_frame="root_relative", default); velocity_frame="world" reproduces the release.
+  * the release steps PIP with dt = 1/60 s while feeding it 30 fps frames (and discards its
+    translation); here dt = 1/fps.
+  * rotations are integrated on SO(3) (local exponential map) instead of Euler angles.
+The QP has a fixed maximal sparsity: OSQP is set up once and only updated (q, l, u, Px, Ax) and
+warm-started each frame. If OSQP fails or runs past its time limit, the frame falls back to the
+kinematic result and the physics state is re-synchronised to it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from ..body import DEFAULT_BODY_MASS_KG, segment_inertia
+from ..constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
+from ..errors import InputError
+from ..skeleton import Skeleton
+from .dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, log_so3
+from .sparse import BlockPattern
+
+# PIP's contact candidates (test_contact_joints), as SMPL indices; the feet come last.
+PIP_CONTACT_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 16, 17, 15, 18, 19, 22, 23, LEFT_FOOT, RIGHT_FOOT)
+FEET: tuple[int, ...] = (LEFT_FOOT, RIGHT_FOOT)
+TRACKED_VELOCITY_JOINTS: tuple[int, ...] = tuple(j for j in range(22) if j not in FEET)
+VELOCITY_TARGET_HORIZON_S = 1.0 / 60.0
+VELOCITY_FRAMES = ("root_relative", "world")
+_SOLVED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
+
+
+@dataclass(frozen=True)
+class PhysicsSettings:
+    kp_angle: float = 2400.0
+    kd_angle: float = 60.0
+    kp_velocity: float = 3600.0
+    kd_velocity: float = 60.0
+    velocity_weight: float = 1.0
+    contact_force_weight: float = 10.0
+    min_contact_height_m: float = 0.005
+    virtual_root_weight: float = 0.1
+    torque_weight: float = 0.01
+    friction_mu: float = 0.6
+    contact_square_m: float = 0.2
+    foot_contact_margin_m: float = 0.03
+    contact_probability_threshold: float = 0.5
+    stable_probability: float = 0.85       # at and above this a foot may not slide at all
+    guard_slide_speed: float = 0.1         # m/s a non-foot joint under the floor may slide
+    body_mass_kg: float = DEFAULT_BODY_MASS_KG
+    # joints that may receive contact forces; each costs 16 variables and 16 bound rows in the QP
+    force_joints: tuple[int, ...] = FEET
+    # joints whose next position may not sink below the floor (3 rows each)
+    guard_joints: tuple[int, ...] = PIP_CONTACT_JOINTS
+    # PD damping towards the reference's own angular velocity (its backward difference) instead of
+    # towards rest; PIP damps towards zero, which makes the joints lag the reference by kd / kp
+    reference_velocity_feedforward: bool = False
+    # OSQP: a frame that needs longer than time_limit_s (or max_iter iterations) falls back
+    time_limit_s: float = 0.005
+    max_iter: int = 400
+    eps_abs: float = 1e-2   # accelerations in rad/s^2 and m/s^2, forces in body weight / 16
+    eps_rel: float = 1e-2
+    rho: float = 10.0       # fewest iterations on the walking benchmark among 0.1 .. 30
+    adaptive_rho_interval: int = 25
+    scaling: int = 10
+
+
+@dataclass
+class PhysicsResult:
+    pose: np.ndarray      # (24, 3, 3) local rotations, root = global root rotation
+    tran: np.ndarray      # (3,) root position
+    fell_back: bool       # True when this frame is the kinematic pose (QP failed or timed out)
+    solve_ms: float       # wall time of this frame's OSQP update + solve, ms
+    status: str           # OSQP status, or "initialised" on the first frame
+    contacts: tuple[int, ...] = field(default_factory=tuple)  # joints that received contact forces
+
+
+def _check(name: str, value, shape) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != shape:
+        raise InputError(None, name, f"expected shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(None, name, "contains NaN or Inf")
+    return arr
+
+
+class PhysicsOptimizer:
+    """Per-frame physics refinement with reset(), step(...) -> PhysicsResult, and counters frames / fallbacks.
+
+    step(pose_local (24, 3, 3), joint_velocity (24, 3) m/s (velocity network output x VEL_SCALE),
+    contact_prob (2,) sigmoid probabilities, tran_hint (3,) or None). tran_hint places the body on
+    the first frame (after a reset); later frames integrate their own root. floor_y is in the frame
+    of the translation (default: the skeleton's floor, for a translation that starts at 0).
+    """
+
+    def __init__(self, skeleton: Skeleton, fps: float = 60.0, floor_y: float | None = None,
+                 settings: PhysicsSettings | None = None, velocity_frame: str = "root_relative"):
+        if velocity_frame not in VELOCITY_FRAMES:
+            raise ValueError(f"velocity_frame must be one of {VELOCITY_FRAMES}, got {velocity_frame!r}")
+        if not fps > 0:
+            raise ValueError(f"fps must be positive, got {fps}")
+        self.skeleton = skeleton
+        self.settings = settings or PhysicsSettings()
+        self.dt = 1.0 / float(fps)
+        self.floor_y = skeleton.floor_y if floor_y is None else float(floor_y)
+        self.velocity_frame = velocity_frame
+        self.body = ArticulatedBody(skeleton, segment_inertia(skeleton, self.settings.body_mass_kg))
+        self._build_problem()
+        self.reset()
+
+    # -- problem structure (once) -----------------------------------------------------------
+    def _build_problem(self) -> None:
+        s = self.settings
+        parents = self.skeleton.parents
+        self.force_joints = tuple(s.force_joints)
+        self.guard_joints = tuple(s.guard_joints)
+        n_force = len(self.force_joints)
+        self.n_beta = 16 * n_force
+        self.n_var = N_DOF + self.n_beta
+        n_guard_rows = 3 * len(self.guard_joints)
+        self.n_con = self.n_beta + n_guard_rows
+
+        # friction pyramid edges: |fx|, |fz| <= mu fy / sqrt(2) is the cone spanned by these 4 rays
+        c = s.friction_mu / np.sqrt(2.0)
+        self._edges = np.array([[c, 1, c], [c, 1, -c], [-c, 1, c], [-c, 1, -c]]).T          # (3, 4)
+        half = s.contact_square_m / 2.0
+        self._square = np.array([[-half, 0, -half], [half, 0, -half], [-half, 0, half], [half, 0, half]])
+        # wrench about the joint from the 16 (point, edge) generators: [force; moment]
+        # beta is measured in units of a sixteenth of body weight so that it is of the same order as
+        # the accelerations; badly scaled variables cost ADMM many iterations
+        self._force_unit = self.body.inertia.total_mass * 9.81 / 16.0
+        generators = [np.concatenate([e, np.cross(d, e)]) for d in self._square for e in self._edges.T]
+        self._wrench_generators = self._force_unit * np.array(generators).T                 # (6, 16)
+        self._beta_gram = self._force_unit ** 2 * np.kron(np.eye(4), self._edges.T @ self._edges)  # (16, 16)
+        self._force_chains = [chain_dofs(parents, j) for j in self.force_joints]
+        self._tau_weights = np.full(N_DOF, s.torque_weight ** 2)
+        self._tau_weights[:6] = s.virtual_root_weight ** 2
+
+        # tau = M qddot + h - B beta is substituted into its cost, so the equation of motion needs no
+        # rows of its own; that leaves a dense (qddot, beta) cost block and a few bound rows, which
+        # OSQP solves in far fewer iterations than the badly scaled equality-constrained form.
+        P = BlockPattern((self.n_var, self.n_var), upper_triangular=True)
+        self._p_all = P.add(np.arange(self.n_var), np.arange(self.n_var))
+        A = BlockPattern((self.n_con, self.n_var))
+        self._a_beta = A.add_entries(np.arange(self.n_beta), N_DOF + np.arange(self.n_beta))
+        self._guard_chains = [chain_dofs(parents, j) for j in self.guard_joints]
+        guard_row0 = self.n_beta
+        self._a_guard = [A.add(guard_row0 + 3 * i + np.arange(3), chain) for i, chain in enumerate(self._guard_chains)]
+        self._guard_rows = slice(guard_row0, guard_row0 + n_guard_rows)
+        self._beta_rows = slice(0, self.n_beta)
+        self._P, self._A = P, A
+        self._P_matrix, self._A_matrix = P.build(), A.build()
+        A.set(self._a_beta, np.ones(self.n_beta))
+        self._point_joints = np.array(sorted(set(self.guard_joints) | set(TRACKED_VELOCITY_JOINTS) | set(self.force_joints)))
+        self._point_index = {j: i for i, j in enumerate(self._point_joints)}
+        self._rot_dofs = np.arange(3, N_DOF)
+        self.solver: osqp.OSQP | None = None
+
+    @property
+    def problem_size(self) -> dict:
+        """Variables, constraints and non-zeros of the fixed QP pattern (for reports)."""
+        return {"variables": self.n_var, "constraints": self.n_con,
+                "P_nnz": int(self._P_matrix.nnz), "A_nnz": int(self._A_matrix.nnz),
+                "force_joints": list(self.force_joints), "guard_joints": list(self.guard_joints)}
+
+    def _new_solver(self) -> osqp.OSQP:
+        s = self.settings
+        solver = osqp.OSQP()
+        P = self._P_matrix.copy()
+        A = self._A_matrix.copy()
+        P.data = self._P.data()
+        A.data = self._A.data()
+        n = self.n_con
+        solver.setup(P, np.zeros(self.n_var), A, -np.ones(n), np.ones(n), verbose=False, polishing=False,
+                     warm_starting=True, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
+                     time_limit=s.time_limit_s, check_termination=5, rho=s.rho,
+                     adaptive_rho_interval=s.adaptive_rho_interval, scaling=s.scaling)
+        return solver
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the body's state; the next step starts from its kinematic input."""
+        self.rotations: np.ndarray | None = None
+        self.root = np.zeros(3)
+        self.qdot = np.zeros(N_DOF)
+        self.frames = 0
+        self.fallbacks = 0
+        self.solve_times_ms: list[float] = []
+        self.statuses: dict[str, int] = {}
+        self.iterations: list[int] = []
+        self.solve_cpu_times_ms: list[float] = []  # the same, as this thread's CPU time (immune to other load)
+        self._last_reference: np.ndarray | None = None
+
+    def _sync_to(self, pose, root, root_velocity) -> None:
+        """Take the kinematic state, lifted out of the floor (starting inside it would make the first
+        frames fling the body up to satisfy the no-sinking bounds)."""
+        self.rotations = pose.copy()
+        self.root = np.asarray(root, dtype=np.float64).copy()
+        self.qdot[:3] = root_velocity
+        state = self.body.state(self.rotations, self.root, np.zeros(N_DOF))
+        lowest = state.position[list(self.guard_joints), 1].min() if self.guard_joints else self.floor_y
+        self.root[1] += max(0.0, self.floor_y - lowest)
+
+    # -- one frame --------------------------------------------------------------------------
+    def step(self, pose_local, joint_velocity, contact_prob, tran_hint=None) -> PhysicsResult:
+        pose_ref = _check("pose_local", pose_local, (N_JOINTS, 3, 3))
+        velocity_ref = _check("joint_velocity", joint_velocity, (N_JOINTS, 3))
+        contact = _check("contact_prob", contact_prob, (2,))
+        if np.any((contact < 0) | (contact > 1)):
+            raise InputError(None, "contact_prob", "expected probabilities in [0, 1] (apply the sigmoid to logits)")
+        hint = None if tran_hint is None else _check("tran_hint", tran_hint, (3,))
+        self.frames += 1
+
+        if self.rotations is None:
+            self._sync_to(pose_ref, np.zeros(3) if hint is None else hint, velocity_ref[0])
+            self.qdot[3:] = 0.0
+            self._last_reference = pose_ref
+            return PhysicsResult(pose_ref.copy(), self.root.copy(), False, 0.0, "initialised")
+
+        targets = velocity_ref.copy()
+        if self.velocity_frame == "root_relative":
+            targets[1:] += velocity_ref[0]
+        x, status, solve_ms, contacts = self._solve(pose_ref, targets, contact)
+        self._last_reference = pose_ref
+        self.solve_times_ms.append(solve_ms)
+        self.statuses[status] = self.statuses.get(status, 0) + 1
+        if x is None:
+            # the kinematic pose; the root carries on from the physics root with the kinematic root
+            # velocity rather than jumping to tran_hint, which may have drifted from it
+            self.fallbacks += 1
+            self._sync_to(pose_ref, self.root + self.dt * velocity_ref[0], velocity_ref[0])
+            return PhysicsResult(pose_ref.copy(), self.root.copy(), True, solve_ms, status)
+        self.qdot = self.qdot + self.dt * x[:N_DOF]
+        self.rotations, self.root = integrate(self.rotations, self.root, self.qdot, self.dt)
+        return PhysicsResult(self.rotations.copy(), self.root.copy(), False, solve_ms, status, contacts)
+
+    def _solve(self, pose_ref, velocity_targets, contact):
+        s = self.settings
+        dt = self.dt
+        state = self.body.state(self.rotations, self.root, self.qdot)
+        mass, bias = self.body.mass_matrix_and_bias(state)
+        joints = self._point_joints
+        velocity, point_bias, jac = self.body.points(state, state.position[joints], joints)
+        idx = self._point_index
+        floor = self.floor_y
+
+        # joint-angle PD (all 24 rotations)
+        angle_error = log_so3(np.swapaxes(self.rotations, 1, 2) @ pose_ref).reshape(-1)
+        damping = self.qdot[3:]
+        if s.reference_velocity_feedforward and self._last_reference is not None:
+            damping = damping - log_so3(np.swapaxes(self._last_reference, 1, 2) @ pose_ref).reshape(-1) / dt
+        pd_target = s.kp_angle * angle_error - s.kd_angle * damping
+        hessian = np.zeros((self.n_var, self.n_var))
+        hessian[self._rot_dofs, self._rot_dofs] = 1.0
+        gradient = np.zeros(self.n_var)
+        gradient[self._rot_dofs] = -pd_target
+
+        # joint-velocity tracking through point Jacobians
+        tracked = [idx[j] for j in TRACKED_VELOCITY_JOINTS]
+        j_track = jac[tracked].reshape(-1, N_DOF)
+        desired = (s.kp_velocity * VELOCITY_TARGET_HORIZON_S * velocity_targets[list(TRACKED_VELOCITY_JOINTS)]
+                   - s.kd_velocity * velocity[tracked])
+        b_track = (desired - point_bias[tracked]).reshape(-1)
+        w2 = s.velocity_weight ** 2
+        hessian[:N_DOF, :N_DOF] += w2 * (j_track.T @ j_track)
+        gradient[:N_DOF] -= w2 * (j_track.T @ b_track)
+
+        # contacts: which candidate joints touch, their force weights, and B (generalised force per beta)
+        lower = np.empty(self.n_con)
+        upper = np.empty(self.n_con)
+        beta_upper = np.zeros(self.n_beta)
+        contacts = []
+        force_map = np.zeros((N_DOF, self.n_beta))
+        if self.force_joints:
+            ang = self.body.angular_jacobian(state, np.array(self.force_joints))
+        for i, joint in enumerate(self.force_joints):
+            y = state.position[joint, 1]
+            touching = y <= floor
+            if joint in FEET:
+                side = FEET.index(joint)
+                touching |= (contact[side] > s.contact_probability_threshold) and (y <= floor + s.foot_contact_margin_m)
+            cols = slice(N_DOF + 16 * i, N_DOF + 16 * i + 16)
+            if touching:
+                beta_upper[16 * i:16 * i + 16] = np.inf
+                contacts.append(joint)
+            weight = (s.contact_force_weight * max(y - floor, s.min_contact_height_m)) ** 2
+            hessian[cols, cols] += weight * self._beta_gram
+            wrench_jac = np.concatenate([jac[idx[joint]], ang[i]], axis=0)                # (6, 75)
+            force_map[:, 16 * i:16 * i + 16] = wrench_jac.T @ self._wrench_generators
+        lower[self._beta_rows] = 0.0
+        upper[self._beta_rows] = beta_upper
+
+        # torques and virtual root wrench: tau = M qddot - B beta + h, weighted
+        dynamics = np.concatenate([mass, -force_map], axis=1)                                 # (75, n_var)
+        weighted = dynamics * self._tau_weights[:, None]
+        hessian += dynamics.T @ weighted
+        gradient += weighted.T @ bias
+        self._P.set(self._p_all, hessian)
+
+        # guard joints: bounds on the next velocity
+        guard_lower = np.empty((len(self.guard_joints), 3))
+        guard_upper = np.empty((len(self.guard_joints), 3))
+        for i, joint in enumerate(self.guard_joints):
+            k = idx[joint]
+            y = state.position[joint, 1]
+            rise = (floor - y) / dt   # next height >= floor
+            if joint in FEET:
+                p = contact[FEET.index(joint)]
+                slide = -np.log(max(min(p, s.stable_probability - 1e-5), 1e-12) / s.stable_probability)
+                guard_lower[i] = (-slide, rise, -slide)
+                guard_upper[i] = (slide, max(slide, rise) + 1e-6, slide)
+            elif y <= floor:
+                g = s.guard_slide_speed
+                guard_lower[i] = (-g, rise, -g)
+                guard_upper[i] = (g, np.inf, g)
+            else:
+                guard_lower[i] = (-np.inf, rise, -np.inf)
+                guard_upper[i] = np.inf
+            self._A.set(self._a_guard[i], dt * jac[k][:, self._guard_chains[i]])
+            predicted = velocity[k] + dt * point_bias[k]
+            guard_lower[i] -= predicted
+            guard_upper[i] -= predicted
+        lower[self._guard_rows] = guard_lower.reshape(-1)
+        upper[self._guard_rows] = guard_upper.reshape(-1)
+
+        if self.solver is None:  # set up once, on the first real frame, with that frame's values
+            self.solver = self._new_solver()
+        start, start_cpu = time.perf_counter(), time.thread_time()
+        self.solver.update(q=gradient, l=lower, u=upper, Px=self._P.data(), Ax=self._A.data())
+        result = self.solver.solve(raise_error=False)
+        solve_ms = (time.perf_counter() - start) * 1e3
+        self.solve_cpu_times_ms.append((time.thread_time() - start_cpu) * 1e3)
+        status = result.info.status
+        self.iterations.append(int(result.info.iter))
+        x = result.x
+        ok = result.info.status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))
+        return (x if ok else None), status, solve_ms, tuple(contacts)

@@ -1,0 +1,148 @@
+"""The physics step: its effect on a noisy walk, physical sanity cases, fallback and input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reference_runtime import metrics
+from reference_runtime.errors import InputError
+from reference_runtime.physics.bench import evaluate, run_benchmark, run_physics
+from reference_runtime.physics.gait import global_joints, noisy_estimate, walking_sequence
+from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
+from reference_runtime.skeleton import default_skeleton
+
+# a generous time cap: what is tested here is the physics, not this shared machine's speed
+UNTIMED = PhysicsSettings(time_limit_s=1.0, max_iter=4000)
+
+
+@pytest.fixture(scope="module")
+def skeleton():
+    return default_skeleton()
+
+
+@pytest.fixture(scope="module")
+def walk(skeleton):
+    truth = walking_sequence(skeleton, seconds=3.0)
+    estimate = noisy_estimate(truth, skeleton, seed=0)
+    pose, tran, optimizer, _ = run_physics(estimate, skeleton, UNTIMED)
+    return truth, estimate, pose, tran, optimizer
+
+
+def test_ground_truth_walk_is_clean(skeleton, walk):
+    truth = walk[0]
+    _, joints = global_joints(truth.pose, truth.tran, skeleton)
+    assert metrics.floor_penetration(joints, skeleton.floor_y) < 1e-6
+    assert metrics.foot_skating(joints, truth.contact) < 1e-6
+    speed = (truth.tran[-1, 2] - truth.tran[0, 2]) / 3.0
+    assert 1.1 < speed < 1.3
+    assert truth.contact.any(axis=1).all()  # always a planted foot
+
+
+def test_physics_improves_the_noisy_walk(skeleton, walk):
+    truth, estimate, pose, tran, optimizer = walk
+    before = evaluate(estimate.pose, estimate.tran, truth, skeleton)
+    after = evaluate(pose, tran, truth, skeleton)
+    print("\nwithout physics", before, "\nwith physics", after,
+          f"\nfallbacks {optimizer.fallbacks} of {optimizer.frames}")
+    assert after["jitter_m_s3"] <= 0.75 * before["jitter_m_s3"]
+    assert after["floor_penetration_cm"] <= 0.2 * before["floor_penetration_cm"]
+    assert after["mpjpe_cm"] <= 1.02 * before["mpjpe_cm"]
+    assert after["foot_skating_cm_per_frame"] < before["foot_skating_cm_per_frame"]
+    assert optimizer.fallbacks == 0
+
+
+def test_qp_is_set_up_once_with_a_fixed_pattern(skeleton, walk):
+    optimizer = walk[4]
+    solver = optimizer.solver
+    size = optimizer.problem_size
+    estimate = walk[1]
+    optimizer.step(estimate.pose[5], estimate.joint_velocity[5], estimate.contact_prob[5])
+    assert optimizer.solver is solver
+    assert optimizer.problem_size == size
+    assert size["variables"] == 75 + 16 * len(size["force_joints"])
+
+
+def test_standing_still_settles_on_planted_feet(skeleton):
+    # PIP's support squares are centred on the SMPL foot joints (the balls of the feet), a little in
+    # front of the centre of mass, so the body settles back by about a centimetre and stays there
+    optimizer = PhysicsOptimizer(skeleton, settings=UNTIMED)
+    rest = np.broadcast_to(np.eye(3), (24, 3, 3))
+    still = np.zeros((24, 3))
+    planted = np.array([0.95, 0.95])
+    results = [optimizer.step(rest, still, planted, np.zeros(3)) for _ in range(60)]
+    trans = np.array([r.tran for r in results])
+    _, joints = global_joints(np.array([r.pose for r in results]), trans, skeleton)
+    feet = joints[:, [10, 11]]
+    assert np.abs(feet - feet[0]).max() < 1e-3                 # planted feet neither slide nor sink
+    assert np.abs(trans).max() < 0.02
+    assert np.linalg.norm(trans[-1] - trans[-2]) * 60 < 0.02   # at rest by the end
+    assert all(set(r.contacts) == {10, 11} for r in results[1:])
+    angles = [np.degrees(np.arccos(np.clip((np.trace(r.pose, axis1=1, axis2=2) - 1) / 2, -1, 1))).max()
+              for r in results]
+    assert max(angles) < 1.0
+
+
+def test_without_support_the_body_falls_at_g(skeleton):
+    # no velocity tracking and no contact: only the (penalised) virtual root force could hold the
+    # body up, so it falls freely; semi-implicit Euler gives y_n = y_0 - g dt^2 n (n + 1) / 2
+    settings = PhysicsSettings(velocity_weight=0.0, time_limit_s=1.0, max_iter=4000, eps_abs=1e-6, eps_rel=1e-6)
+    optimizer = PhysicsOptimizer(skeleton, fps=60, settings=settings)
+    rest = np.broadcast_to(np.eye(3), (24, 3, 3))
+    start = np.array([0.0, 1.0, 0.0])
+    optimizer.step(rest, np.zeros((24, 3)), np.zeros(2), start)
+    n = 10
+    for _ in range(n):
+        result = optimizer.step(rest, np.zeros((24, 3)), np.zeros(2))
+    dt = 1 / 60
+    assert result.tran[1] == pytest.approx(1.0 - 9.81 * dt ** 2 * n * (n + 1) / 2, abs=1e-4)
+    assert result.contacts == ()
+
+
+def test_first_frame_is_the_input_lifted_out_of_the_floor(skeleton):
+    optimizer = PhysicsOptimizer(skeleton, settings=UNTIMED)
+    rest = np.broadcast_to(np.eye(3), (24, 3, 3))
+    result = optimizer.step(rest, np.zeros((24, 3)), np.array([0.9, 0.9]), np.array([0.5, -0.03, 2.0]))
+    assert result.status == "initialised" and not result.fell_back
+    assert result.tran == pytest.approx([0.5, 0.0, 2.0], abs=1e-6)  # the rest feet touch the floor at root height 0
+    np.testing.assert_array_equal(result.pose, rest)
+    optimizer.step(rest, np.zeros((24, 3)), np.array([0.9, 0.9]))
+    optimizer.reset()
+    assert optimizer.frames == 0 and optimizer.fallbacks == 0
+    again = optimizer.step(rest, np.zeros((24, 3)), np.array([0.9, 0.9]), np.array([1.0, 0.2, 0.0]))
+    assert again.tran == pytest.approx([1.0, 0.2, 0.0])
+
+
+def test_a_frame_over_the_time_cap_falls_back_to_the_kinematic_pose(skeleton, walk):
+    estimate = walk[1]
+    optimizer = PhysicsOptimizer(skeleton, settings=PhysicsSettings(time_limit_s=1e-9))
+    for i in range(6):
+        result = optimizer.step(estimate.pose[i], estimate.joint_velocity[i], estimate.contact_prob[i],
+                                estimate.tran[i])
+    assert optimizer.fallbacks == 5 and optimizer.frames == 6
+    assert result.fell_back and result.status == "run time limit reached"
+    np.testing.assert_allclose(result.pose, estimate.pose[5])
+
+
+def test_bad_inputs_name_the_field(skeleton):
+    optimizer = PhysicsOptimizer(skeleton)
+    rest = np.broadcast_to(np.eye(3), (24, 3, 3))
+    with pytest.raises(InputError, match="pose_local"):
+        optimizer.step(rest[:23], np.zeros((24, 3)), np.zeros(2))
+    bad_velocity = np.zeros((24, 3))
+    bad_velocity[3, 1] = np.nan
+    with pytest.raises(InputError, match="joint_velocity"):
+        optimizer.step(rest, bad_velocity, np.zeros(2))
+    with pytest.raises(InputError, match="contact_prob"):
+        optimizer.step(rest, np.zeros((24, 3)), np.array([3.0, -2.0]))  # logits, not probabilities
+    with pytest.raises(ValueError):
+        PhysicsOptimizer(skeleton, velocity_frame="body")
+
+
+def test_benchmark_reports_its_numbers(skeleton):
+    report = run_benchmark(seconds=1.5, compare_release_velocity=False)
+    assert report["sequence"]["frames"] == 90
+    qp = report["qp"]
+    assert qp["frames"] == 90 and len(qp["wall_ms"]) == 4
+    assert qp["wall_ms"]["p50"] > 0 and qp["cpu_ms"]["p99"] >= qp["cpu_ms"]["p50"]
+    assert set(report["with_physics"]) == set(report["without_physics"])
