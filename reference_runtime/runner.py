@@ -196,14 +196,12 @@ class _LevelFK:
 
 
 def _load_physics(card: ModelCard):
+    """The physics helper's per-frame optimizer at the model rate, on the card's skeleton and floor."""
     try:
-        from . import physics
+        from .physics.optimizer import PhysicsOptimizer
     except ImportError:
         raise InputError(None, "--physics", "physics not available in this build") from None
-    factory = getattr(physics, "for_runtime", None)
-    if factory is None:
-        raise InputError(None, "--physics", "physics not available: reference_runtime.physics has no for_runtime()")
-    return factory(card.skeleton)
+    return PhysicsOptimizer(card.skeleton, fps=FPS, floor_y=card.floor_y)
 
 
 class Runner:
@@ -341,8 +339,8 @@ class Runner:
             flags.append("output_nonfinite")
             result = self._repeat_last(flags)
         translation_done = time.perf_counter()
-        if self.physics is not None:
-            result = self.physics.refine(result)
+        if self.physics is not None and ok:
+            self._refine(result)
         end = time.perf_counter()
         timings = {"frontend": frontend_done - start, "network": network_done - frontend_done,
                    "translation": translation_done - network_done, "physics": end - translation_done,
@@ -388,6 +386,15 @@ class Runner:
             joint_velocity=outputs["joint_velocity"].copy(), frame_index=online_frame_index(self.calls),
             flags=flags, global_joints=self._fk.positions(pose, tran),
             contact_prob=(1.0 / (1.0 + np.exp(-logits))).astype(np.float32))
+
+    def _refine(self, result: FrameResult) -> None:
+        """Physics on the network's pose: the velocity output x VEL_SCALE is m/s, tran places the body."""
+        refined = self.physics.step(result.pose, result.joint_velocity * VEL_SCALE, result.contact_prob, result.tran)
+        result.pose = refined.pose.astype(np.float32)
+        result.tran = refined.tran.astype(np.float32)
+        result.global_joints = self._fk.positions(result.pose, result.tran)
+        if refined.fell_back:
+            result.flags.append("physics_fallback")
 
     def _repeat_last(self, flags: list[str]) -> FrameResult:
         last = self._last_result

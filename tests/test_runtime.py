@@ -380,3 +380,21 @@ def test_cli_replays_a_recording_through_the_front_end(export_dir, runners, tmp_
     with pytest.raises(SystemExit) as exit_info:
         main(["replay", "--recording", str(rec), "--artifact", str(export_dir), "--out", str(tmp_path / "x.npz")])
     assert exit_info.value.code == 2 and "calib_reference" in capsys.readouterr().err
+
+
+def test_physics_refines_the_network_output(export_dir, runners):
+    """--physics runs the physics helper's optimizer on each frame; a fallback frame keeps the network pose."""
+    imu = motion_sequence(30, seed=13)
+    plain = runners["stream"].run(imu)
+    refined = Runner(export_dir, mode="stream", physics=True).run(imu)
+    for key in ("pose", "tran", "global_joints"):
+        assert np.isfinite(refined[key]).all()
+    fallback = np.array(["physics_fallback" in f for f in split_flags(refined["flags"])])
+    np.testing.assert_array_equal(refined["pose"][fallback], plain["pose"][fallback])
+    solved = ~fallback
+    solved[0] = False  # the first frame initialises the body from the network pose
+    assert solved.any()
+    assert np.abs(refined["pose"][solved] - plain["pose"][solved]).max() > 1e-4
+    _, positions = forward_kinematics(refined["pose"].astype(np.float64), runners["stream"].skeleton.rest_joints,
+                                      root_position=refined["tran"].astype(np.float64))
+    np.testing.assert_allclose(refined["global_joints"], positions, atol=1e-4)
