@@ -5,6 +5,7 @@
       [--calib-reference DEV:START:END --calib-tpose START:END | --calibration CALIB.json] \\
       [--placement DEV=SITE ...] [--save-calibration CALIB.json] [--save-input IMU.npz]
   python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat]
+  python -m reference_runtime bench --artifact DIR_OR_ONNX [--mode] [--frames 600] [--threads 1] [--physics]
 
 IN.npz holds `imu` (T, 60) float32 (normalised, masked model input; NaN/Inf frames are handled by
 the runtime's fault rules and flagged, not rejected) and optionally `timestamps` (T,) seconds,
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -136,6 +138,42 @@ def info(args) -> dict:
             "exporter_versions": card.get("exporter_versions")}
 
 
+def bench_sequence(frames: int) -> np.ndarray:
+    """Model input of a smooth swinging motion on all five sites (timing only; not a pose test)."""
+    from .rotations import axis_angle_to_matrix
+
+    t = np.arange(frames)[:, None] / 30.0
+    phase = np.arange(5)[None, :]
+    angles = 0.6 * np.sin(2 * np.pi * (0.5 + 0.2 * phase) * t + phase)
+    axes = np.stack([angles, 0.5 * angles, np.zeros_like(angles)], axis=-1)
+    acc = 0.05 * np.stack([np.sin(2 * np.pi * t + phase), np.cos(2 * np.pi * t + phase), np.zeros_like(angles)], -1)
+    return np.concatenate([acc.reshape(frames, 15), axis_angle_to_matrix(axes).reshape(frames, 45)], 1).astype(np.float32)
+
+
+def bench(args) -> dict:
+    """Per-stage milliseconds per frame of the runner (mean and percentiles), after warm-up."""
+    from .runner import STAGES, Runner
+
+    if args.frames < 1:
+        raise InputError(None, "--frames", f"expected at least 1, got {args.frames}")
+    runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics)
+    imu = bench_sequence(args.frames)
+    runner.reset()
+    per_stage = {s: np.zeros(args.frames) for s in STAGES}
+    cpu_start = time.process_time()
+    for i, frame in enumerate(imu):
+        timings = runner.step(frame).timings
+        for s in STAGES:
+            per_stage[s][i] = timings[s] * 1000
+        _progress(i + 1, args.frames, f"bench {runner.mode}")
+    cpu_ms = (time.process_time() - cpu_start) / args.frames * 1000
+    return {"artifact": str(runner.ref.path), "mode": runner.mode, "frames": args.frames, "threads": args.threads,
+            "physics": bool(args.physics), "cpu_ms_per_frame": round(cpu_ms, 3),
+            "ms_per_frame": {s: {"mean": round(float(v.mean()), 3), "p50": round(float(np.percentile(v, 50)), 3),
+                                 "p95": round(float(np.percentile(v, 95)), 3),
+                                 "p99": round(float(np.percentile(v, 99)), 3)} for s, v in per_stage.items()}}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m reference_runtime",
                                      description="Torch-free MobilePoser runtime (numpy + onnxruntime).")
@@ -158,6 +196,13 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--save-input", type=Path, help="write the front end's model input (imu, timestamps, present)")
     rp.add_argument("--json", action="store_true", help="print a JSON summary (flag counts, ms per frame)")
     rp.set_defaults(handler=replay)
+    bp = commands.add_parser("bench", help="time the runner per stage on a built-in motion (JSON)")
+    bp.add_argument("--artifact", required=True, type=Path)
+    bp.add_argument("--mode", choices=ONLINE_MODES, default=None)
+    bp.add_argument("--frames", type=int, default=600)
+    bp.add_argument("--threads", type=int, default=1)
+    bp.add_argument("--physics", action=argparse.BooleanOptionalAction, default=False)
+    bp.set_defaults(handler=bench, json=True)
     ip = commands.add_parser("info", help="print an artifact's model card summary (JSON)")
     ip.add_argument("artifact", type=Path)
     ip.add_argument("--mode", choices=ONLINE_MODES, default=None)

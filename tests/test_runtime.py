@@ -398,3 +398,20 @@ def test_physics_refines_the_network_output(export_dir, runners):
     _, positions = forward_kinematics(refined["pose"].astype(np.float64), runners["stream"].skeleton.rest_joints,
                                       root_position=refined["tran"].astype(np.float64))
     np.testing.assert_allclose(refined["global_joints"], positions, atol=1e-4)
+
+
+def test_cli_bench_and_info_report_json(export_dir, capsys):
+    from reference_runtime.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["bench", "--artifact", str(export_dir), "--mode", "compat", "--frames", "5"])
+    assert exit_info.value.code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["mode"] == "compat" and report["frames"] == 5
+    stages = report["ms_per_frame"]
+    assert set(stages) == {"frontend", "network", "translation", "physics", "total"}
+    assert stages["total"]["mean"] >= stages["network"]["mean"] > 0
+    with pytest.raises(SystemExit):
+        main(["info", str(export_dir / "stream_fp32.onnx")])
+    card = json.loads(capsys.readouterr().out)
+    assert card["mode"] == "stream" and [s["name"] for s in card["states"]][0] == "window"
