@@ -60,7 +60,9 @@ def test_qp_is_set_up_once_with_a_fixed_pattern(skeleton, walk):
     optimizer.step(estimate.pose[5], estimate.joint_velocity[5], estimate.contact_prob[5])
     assert optimizer.solver is solver
     assert optimizer.problem_size == size
-    assert size["variables"] == 75 + 16 * len(size["force_joints"])
+    leaf_dofs = 3 * len(optimizer.settings.kinematic_leaves)
+    assert size["variables"] == 75 - leaf_dofs + 16 * len(size["force_joints"])
+    assert size["constraints"] == 16 * len(size["force_joints"]) + 3 * len(size["guard_joints"])
 
 
 def test_standing_still_settles_on_planted_feet(skeleton):
@@ -146,3 +148,36 @@ def test_benchmark_reports_its_numbers(skeleton):
     assert qp["frames"] == 90 and len(qp["wall_ms"]) == 4
     assert qp["wall_ms"]["p50"] > 0 and qp["cpu_ms"]["p99"] >= qp["cpu_ms"]["p50"]
     assert set(report["with_physics"]) == set(report["without_physics"])
+
+
+def test_timing_repeats_leave_the_results_unchanged(skeleton, walk):
+    estimate = walk[1]
+    runs = []
+    for repeats in (1, 3):
+        optimizer = PhysicsOptimizer(skeleton, settings=UNTIMED, timing_repeats=repeats)
+        runs.append([optimizer.step(estimate.pose[i], estimate.joint_velocity[i], estimate.contact_prob[i],
+                                    estimate.tran[i]) for i in range(12)])
+        assert len(optimizer.solve_fastest_ms) == 11
+    for once, thrice in zip(*runs):  # the same solves, to rounding
+        np.testing.assert_allclose(once.pose, thrice.pose, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(once.tran, thrice.tran, rtol=0, atol=1e-12)
+
+
+def test_pip_contact_candidates_and_leaf_choice(skeleton):
+    from reference_runtime.physics.optimizer import PIP_CONTACT_JOINTS
+    settings = PhysicsSettings(force_joints=PIP_CONTACT_JOINTS, time_limit_s=1.0, max_iter=4000)
+    optimizer = PhysicsOptimizer(skeleton, settings=settings)
+    assert optimizer.problem_size["variables"] == 63 + 16 * 16
+    rest = np.broadcast_to(np.eye(3), (24, 3, 3))
+    # kneeling: thighs down, shanks and feet back along the floor, the knees on it
+    from reference_runtime.physics.dynamics import exp_so3
+    kneeling = rest.copy()
+    kneeling[4] = kneeling[5] = kneeling[7] = kneeling[8] = exp_so3(np.array([np.pi / 2, 0.0, 0.0]))
+    drop = skeleton.rest_joints[4, 1] - skeleton.floor_y
+    results = [optimizer.step(kneeling, np.zeros((24, 3)), np.array([0.0, 0.0]), np.array([0.0, -drop, 0.0]))
+               for _ in range(5)]
+    assert {4, 5} <= set(results[-1].contacts)
+    _, joints = global_joints(results[-1].pose[None], results[-1].tran[None], skeleton)
+    assert joints[0, [4, 5], 1].min() > skeleton.floor_y - 1e-3  # held by contact forces, not sinking
+    with pytest.raises(ValueError, match="kinematic_leaves"):
+        PhysicsOptimizer(skeleton, settings=PhysicsSettings(kinematic_leaves=(4,)))

@@ -44,8 +44,9 @@ def evaluate(pose, tran, truth, skeleton: Skeleton) -> dict:
 
 
 def run_physics(estimate, skeleton: Skeleton, settings: PhysicsSettings | None = None,
-                velocity_frame: str = "root_relative", progress=None):
-    optimizer = PhysicsOptimizer(skeleton, fps=estimate.fps, settings=settings, velocity_frame=velocity_frame)
+                velocity_frame: str = "root_relative", progress=None, timing_repeats: int = 1):
+    optimizer = PhysicsOptimizer(skeleton, fps=estimate.fps, settings=settings, velocity_frame=velocity_frame,
+                                 timing_repeats=timing_repeats)
     poses, trans = [], []
     n = len(estimate.pose)
     start = time.perf_counter()
@@ -71,12 +72,17 @@ def _change(before: float, after: float) -> float | None:
 
 def run_benchmark(seconds: float = 6.0, seed: int = 0, skeleton: Skeleton | None = None,
                   settings: PhysicsSettings | None = None, compare_release_velocity: bool = True,
-                  progress=None) -> dict:
-    """Everything the report needs, as a dict of plain numbers."""
+                  progress=None, timing_repeats: int = 5) -> dict:
+    """Everything the report needs, as a dict of plain numbers.
+
+    qp.wall_ms / cpu_ms time each frame's first (real) update + solve; qp.fastest_ms the fastest of
+    timing_repeats identical solves of that frame, the latency without other processes' load.
+    """
     skeleton = skeleton or default_skeleton()
     truth = walking_sequence(skeleton, seconds=seconds)
     estimate = noisy_estimate(truth, skeleton, seed=seed)
-    pose, tran, optimizer, frame_ms = run_physics(estimate, skeleton, settings, progress=progress)
+    pose, tran, optimizer, frame_ms = run_physics(estimate, skeleton, settings, progress=progress,
+                                                  timing_repeats=timing_repeats)
     without = evaluate(estimate.pose, estimate.tran, truth, skeleton)
     with_physics = evaluate(pose, tran, truth, skeleton)
     report = {
@@ -89,13 +95,15 @@ def run_benchmark(seconds: float = 6.0, seed: int = 0, skeleton: Skeleton | None
             **optimizer.problem_size,
             "wall_ms": _percentiles(optimizer.solve_times_ms),
             "cpu_ms": _percentiles(optimizer.solve_cpu_times_ms),
+            "fastest_ms": _percentiles(optimizer.solve_fastest_ms),
+            "timing_repeats": timing_repeats,
             "iterations": _percentiles(optimizer.iterations),
             "statuses": dict(optimizer.statuses),
             "frames": optimizer.frames,
             "fallbacks": optimizer.fallbacks,
             "fallback_rate": optimizer.fallbacks / max(optimizer.frames - 1, 1),
         },
-        "step_wall_ms_mean": frame_ms,
+        "step_wall_ms_mean": frame_ms,  # includes the timing repeats
     }
     if compare_release_velocity:
         # what the release does: root-relative velocities taken as world velocities
@@ -110,13 +118,17 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument("--no-release-comparison", action="store_true")
+    parser.add_argument("--repeats", type=int, default=5, help="identical solves per frame for the fastest time")
+    parser.add_argument("--time-limit-ms", type=float, default=None, help="OSQP time cap (default: the settings')")
     args = parser.parse_args(argv)
 
     def progress(done, total):
         print(f"\rphysics {done}/{total} frames", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    report = run_benchmark(args.seconds, args.seed, compare_release_velocity=not args.no_release_comparison,
-                           progress=progress)
+    settings = None if args.time_limit_ms is None else PhysicsSettings(time_limit_s=args.time_limit_ms / 1e3)
+    report = run_benchmark(args.seconds, args.seed, settings=settings,
+                           compare_release_velocity=not args.no_release_comparison, progress=progress,
+                           timing_repeats=args.repeats)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -133,11 +145,12 @@ def main(argv=None) -> int:
               + ", ".join(f"{k} {v:.3f}" for k, v in rel.items()))
     qp = report["qp"]
     print(f"QP: {qp['variables']} variables, {qp['constraints']} constraints, nnz P {qp['P_nnz']} A {qp['A_nnz']}")
-    print("QP wall ms " + " ".join(f"{k} {v:.3f}" for k, v in qp["wall_ms"].items())
-          + " | cpu ms " + " ".join(f"{k} {v:.3f}" for k, v in qp["cpu_ms"].items()))
+    for name in ("wall_ms", "cpu_ms", "fastest_ms"):
+        print(f"QP {name:10s} " + " ".join(f"{k} {v:.3f}" for k, v in qp[name].items()))
     print("iterations " + " ".join(f"{k} {v:.0f}" for k, v in qp["iterations"].items())
           + f" | fallbacks {qp['fallbacks']} of {qp['frames']} frames | statuses {qp['statuses']}")
-    print(f"whole physics step (dynamics + QP), mean wall ms: {report['step_wall_ms_mean']:.3f}")
+    print(f"whole physics step (dynamics + QP x {qp['timing_repeats']} repeats), mean wall ms: "
+          f"{report['step_wall_ms_mean']:.3f}")
     return 0
 
 

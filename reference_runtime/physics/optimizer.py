@@ -1,15 +1,28 @@
 """Physics refinement of a kinematic pose stream: one OSQP quadratic program per frame (PIP's formulation).
 
-Per frame the QP finds x = [qddot (75), beta (16 per contact-candidate joint), tau (75)] minimising
-    sum_rot |qddot_i - (kp_a log(R_i^T R_ref_i) - kd_a xi_i)|^2          joint-angle PD (root rotation too)
-  + w_v sum_j |J_j qddot + Jdot_j qdot - (kp_v dt_v v_j - kd_v v_cur_j)|^2   joint-velocity tracking
-  + sum_c (w_c max(y_c - floor, 0.005))^2 |lambda_c|^2                   contact forces, by height
-  + w_virtual^2 |tau_root|^2 + w_tau^2 |tau_joints|^2                    virtual root wrench, torques
-subject to
-    M qddot + h = sum_c J_c^T lambda_c + tau                            equation of motion (75 rows)
-    lambda_c = E beta_c, beta_c >= 0 (0 when c is not in contact)       friction pyramid, mu = 0.6
-    v_next = v + dt (J qddot + Jdot qdot) within bounds per guard joint  no sliding / no sinking
-then integrates semi-implicitly: qdot += dt qddot, q += dt qdot.
+The physics problem per frame, over joint accelerations qddot (75), contact forces lambda and
+generalised forces tau (75):
+    minimise  sum_rot |qddot_i - (kp_a log(R_i^T R_ref_i) - kd_a xi_i)|^2        joint-angle PD (root rotation too)
+            + w_v sum_j |J_j qddot + Jdot_j qdot - (kp_v dt_v v_j - kd_v v_cur_j)|^2   joint-velocity tracking
+            + sum_c (w_c max(y_c - floor, 0.005))^2 |lambda_c|^2                 contact forces, by height
+            + w_virtual^2 |tau_root|^2 + w_tau^2 |tau_joints|^2                  virtual root wrench, torques
+    subject to M qddot + h = sum_c J_c^T lambda_c + tau                          equation of motion
+               lambda_c in the friction pyramid (mu 0.6), 0 when c does not touch
+               v_next = v + dt (J qddot + Jdot qdot) within bounds per guard joint   no sliding / no sinking
+then integrate semi-implicitly: qdot += dt qddot, q += dt qdot.
+
+How the QP handed to OSQP is built (sizes for the defaults: 95 variables, 80 constraints):
+  * tau is substituted (tau = M qddot + h - J^T lambda) into its cost, so the equation of motion needs
+    no rows; the equality-constrained form with tau as variables took OSQP hundreds of iterations;
+  * each touching joint's four points x four pyramid edges give 16 generator wrenches about the joint;
+    lambda = E beta with beta >= 0 (beta in units of body weight / 16, for scaling), so the friction
+    cone is 16 bound rows per force joint; a joint not touching has its beta bounded to 0;
+  * the four lightest leaf bodies (toes, fingertips) follow their PD law outside the QP with free
+    torques (63 of the 75 accelerations stay in the QP);
+  * 3 rows per guard joint bound its next velocity (infinite bounds when inactive).
+  The pattern is the largest the problem can need, fixed: OSQP is set up once and each frame only
+  updated (q, l, u, Px, Ax) and warm-started from the last frame's solution. If OSQP fails or runs
+  past its time limit, the frame falls back to the kinematic pose and the physics state takes it.
 
 Facts taken from PIP's optimiser (Yi et al. 2022, read, not copied) and kept here:
   kp_a 2400, kd_a 60; kp_v 3600, kd_v 60, weight 1, target a_des = kp_v (v_ref dt_v) - kd_v v_cur with
@@ -21,7 +34,11 @@ Facts taken from PIP's optimiser (Yi et al. 2022, read, not copied) and kept her
   height may not go below the floor; a non-foot candidate below the floor may slide at most 0.1 m/s.
 Where we differ, and why:
   * every candidate joint (not only those already under the floor) gets the no-sinking bound on its
-    next height, so "no body point below the floor" holds before penetration, not after;
+    next height, so "no body point below the floor" holds before penetration, not after; a joint
+    within 2 mm of the floor counts as touching it (the bound holds it there only to OSQP's tolerance);
+  * contact forces go to the feet only by default (PIP: any of its 16 candidates under the floor);
+    the other 14 candidates keep their no-sinking bounds; force_joints=PIP_CONTACT_JOINTS restores PIP
+    at 16 x 16 more variables;
   * point velocity prediction includes Jdot qdot (PIP drops it), which is exact for the step;
   * the velocity targets: MobilePoser's velocity network gives, for joints j >= 1, velocities of the
     root-relative joints (world axes) and for joint 0 the root's velocity. The release hands these to
@@ -31,9 +48,6 @@ Where we differ, and why:
   * the release steps PIP with dt = 1/60 s while feeding it 30 fps frames (and discards its
     translation); here dt = 1/fps.
   * rotations are integrated on SO(3) (local exponential map) instead of Euler angles.
-The QP has a fixed maximal sparsity: OSQP is set up once and only updated (q, l, u, Px, Ax) and
-warm-started each frame. If OSQP fails or runs past its time limit, the frame falls back to the
-kinematic result and the physics state is re-synchronised to it.
 """
 
 from __future__ import annotations
@@ -49,7 +63,7 @@ from ..body import DEFAULT_BODY_MASS_KG, segment_inertia
 from ..constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
 from ..errors import InputError
 from ..skeleton import Skeleton
-from .dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, log_so3
+from .dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, joint_dofs, log_so3
 from .sparse import BlockPattern
 
 # PIP's contact candidates (test_contact_joints), as SMPL indices; the feet come last.
@@ -75,6 +89,7 @@ class PhysicsSettings:
     friction_mu: float = 0.6
     contact_square_m: float = 0.2
     foot_contact_margin_m: float = 0.03
+    contact_tolerance_m: float = 0.002     # "at or below the floor", allowing for the solver's tolerance
     contact_probability_threshold: float = 0.5
     stable_probability: float = 0.85       # at and above this a foot may not slide at all
     guard_slide_speed: float = 0.1         # m/s a non-foot joint under the floor may slide
@@ -83,6 +98,9 @@ class PhysicsSettings:
     force_joints: tuple[int, ...] = FEET
     # joints whose next position may not sink below the floor (3 rows each)
     guard_joints: tuple[int, ...] = PIP_CONTACT_JOINTS
+    # leaf bodies so light (toes 0.13 kg, fingertips 0.08 kg of 75 kg) that they follow their PD law
+    # outside the QP with free torques; this takes 12 of the 75 accelerations out of the dense QP
+    kinematic_leaves: tuple[int, ...] = (10, 11, 22, 23)
     # PD damping towards the reference's own angular velocity (its backward difference) instead of
     # towards rest; PIP damps towards zero, which makes the joints lag the reference by kd / kp
     reference_velocity_feedforward: bool = False
@@ -93,7 +111,9 @@ class PhysicsSettings:
     eps_rel: float = 1e-2
     rho: float = 10.0       # fewest iterations on the walking benchmark among 0.1 .. 30
     adaptive_rho_interval: int = 25
-    scaling: int = 10
+    scaling: int = 2        # Ruiz passes; re-run on every matrix update, and 2 also converge fastest here
+    check_termination: int = 5
+    alpha: float = 1.6
 
 
 @dataclass
@@ -125,7 +145,8 @@ class PhysicsOptimizer:
     """
 
     def __init__(self, skeleton: Skeleton, fps: float = 60.0, floor_y: float | None = None,
-                 settings: PhysicsSettings | None = None, velocity_frame: str = "root_relative"):
+                 settings: PhysicsSettings | None = None, velocity_frame: str = "root_relative",
+                 timing_repeats: int = 1):
         if velocity_frame not in VELOCITY_FRAMES:
             raise ValueError(f"velocity_frame must be one of {VELOCITY_FRAMES}, got {velocity_frame!r}")
         if not fps > 0:
@@ -135,6 +156,9 @@ class PhysicsOptimizer:
         self.dt = 1.0 / float(fps)
         self.floor_y = skeleton.floor_y if floor_y is None else float(floor_y)
         self.velocity_frame = velocity_frame
+        # benchmarking on a shared machine: solve each frame this many times from the same warm start
+        # and also record the fastest (the others' load only ever adds time); results are unchanged
+        self.timing_repeats = max(1, int(timing_repeats))
         self.body = ArticulatedBody(skeleton, segment_inertia(skeleton, self.settings.body_mass_kg))
         self._build_problem()
         self.reset()
@@ -145,9 +169,17 @@ class PhysicsOptimizer:
         parents = self.skeleton.parents
         self.force_joints = tuple(s.force_joints)
         self.guard_joints = tuple(s.guard_joints)
+        for joint in s.kinematic_leaves:
+            if joint in parents:
+                raise ValueError(f"kinematic_leaves: joint {joint} has children; only leaf bodies can leave the QP")
+        self._leaf_dofs = np.array(sorted(d for j in s.kinematic_leaves for d in joint_dofs(j)), dtype=np.int64)
+        self._qp_dofs = np.setdiff1d(np.arange(N_DOF), self._leaf_dofs)
+        self._qp_column = np.full(N_DOF, -1)
+        self._qp_column[self._qp_dofs] = np.arange(self._qp_dofs.size)
+        self.n_acc = self._qp_dofs.size
         n_force = len(self.force_joints)
         self.n_beta = 16 * n_force
-        self.n_var = N_DOF + self.n_beta
+        self.n_var = self.n_acc + self.n_beta
         n_guard_rows = 3 * len(self.guard_joints)
         self.n_con = self.n_beta + n_guard_rows
 
@@ -156,16 +188,16 @@ class PhysicsOptimizer:
         self._edges = np.array([[c, 1, c], [c, 1, -c], [-c, 1, c], [-c, 1, -c]]).T          # (3, 4)
         half = s.contact_square_m / 2.0
         self._square = np.array([[-half, 0, -half], [half, 0, -half], [-half, 0, half], [half, 0, half]])
-        # wrench about the joint from the 16 (point, edge) generators: [force; moment]
+        # wrench about the joint from the 16 (point, edge) generators: [force; moment].
         # beta is measured in units of a sixteenth of body weight so that it is of the same order as
         # the accelerations; badly scaled variables cost ADMM many iterations
         self._force_unit = self.body.inertia.total_mass * 9.81 / 16.0
         generators = [np.concatenate([e, np.cross(d, e)]) for d in self._square for e in self._edges.T]
         self._wrench_generators = self._force_unit * np.array(generators).T                 # (6, 16)
         self._beta_gram = self._force_unit ** 2 * np.kron(np.eye(4), self._edges.T @ self._edges)  # (16, 16)
-        self._force_chains = [chain_dofs(parents, j) for j in self.force_joints]
-        self._tau_weights = np.full(N_DOF, s.torque_weight ** 2)
-        self._tau_weights[:6] = s.virtual_root_weight ** 2
+        tau_weights = np.full(N_DOF, s.torque_weight ** 2)
+        tau_weights[:6] = s.virtual_root_weight ** 2
+        self._tau_weights = tau_weights[self._qp_dofs]
 
         # tau = M qddot + h - B beta is substituted into its cost, so the equation of motion needs no
         # rows of its own; that leaves a dense (qddot, beta) cost block and a few bound rows, which
@@ -173,8 +205,9 @@ class PhysicsOptimizer:
         P = BlockPattern((self.n_var, self.n_var), upper_triangular=True)
         self._p_all = P.add(np.arange(self.n_var), np.arange(self.n_var))
         A = BlockPattern((self.n_con, self.n_var))
-        self._a_beta = A.add_entries(np.arange(self.n_beta), N_DOF + np.arange(self.n_beta))
-        self._guard_chains = [chain_dofs(parents, j) for j in self.guard_joints]
+        self._a_beta = A.add_entries(np.arange(self.n_beta), self.n_acc + np.arange(self.n_beta))
+        # a joint's position moves with the root translation and its ancestors' rotations only
+        self._guard_chains = [self._qp_column[chain_dofs(parents, parents[j])] for j in self.guard_joints]
         guard_row0 = self.n_beta
         self._a_guard = [A.add(guard_row0 + 3 * i + np.arange(3), chain) for i, chain in enumerate(self._guard_chains)]
         self._guard_rows = slice(guard_row0, guard_row0 + n_guard_rows)
@@ -184,7 +217,7 @@ class PhysicsOptimizer:
         A.set(self._a_beta, np.ones(self.n_beta))
         self._point_joints = np.array(sorted(set(self.guard_joints) | set(TRACKED_VELOCITY_JOINTS) | set(self.force_joints)))
         self._point_index = {j: i for i, j in enumerate(self._point_joints)}
-        self._rot_dofs = np.arange(3, N_DOF)
+        self._qp_rot = self._qp_column[np.setdiff1d(np.arange(3, N_DOF), self._leaf_dofs)]
         self.solver: osqp.OSQP | None = None
 
     @property
@@ -204,7 +237,7 @@ class PhysicsOptimizer:
         n = self.n_con
         solver.setup(P, np.zeros(self.n_var), A, -np.ones(n), np.ones(n), verbose=False, polishing=False,
                      warm_starting=True, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
-                     time_limit=s.time_limit_s, check_termination=5, rho=s.rho,
+                     time_limit=s.time_limit_s, check_termination=s.check_termination, rho=s.rho, alpha=s.alpha,
                      adaptive_rho_interval=s.adaptive_rho_interval, scaling=s.scaling)
         return solver
 
@@ -220,6 +253,9 @@ class PhysicsOptimizer:
         self.statuses: dict[str, int] = {}
         self.iterations: list[int] = []
         self.solve_cpu_times_ms: list[float] = []  # the same, as this thread's CPU time (immune to other load)
+        self.solve_fastest_ms: list[float] = []    # fastest of timing_repeats identical solves
+        self._warm_x: np.ndarray | None = None
+        self._warm_y: np.ndarray | None = None
         self._last_reference: np.ndarray | None = None
 
     def _sync_to(self, pose, root, root_velocity) -> None:
@@ -256,16 +292,18 @@ class PhysicsOptimizer:
         self.solve_times_ms.append(solve_ms)
         self.statuses[status] = self.statuses.get(status, 0) + 1
         if x is None:
-            # the kinematic pose; the root carries on from the physics root with the kinematic root
-            # velocity rather than jumping to tran_hint, which may have drifted from it
+            # the kinematic pose, and the body takes it as its state (coasting on instead and
+            # snapping back next frame doubles the jump: twice the jitter on the walking benchmark).
+            # The root carries on from the physics root, since tran_hint may have drifted from it.
             self.fallbacks += 1
             self._sync_to(pose_ref, self.root + self.dt * velocity_ref[0], velocity_ref[0])
             return PhysicsResult(pose_ref.copy(), self.root.copy(), True, solve_ms, status)
-        self.qdot = self.qdot + self.dt * x[:N_DOF]
+        self.qdot = self.qdot + self.dt * x
         self.rotations, self.root = integrate(self.rotations, self.root, self.qdot, self.dt)
         return PhysicsResult(self.rotations.copy(), self.root.copy(), False, solve_ms, status, contacts)
 
     def _solve(self, pose_ref, velocity_targets, contact):
+        """Build this frame's QP values, solve; returns (qddot (75,) or None, status, wall ms, contacts)."""
         s = self.settings
         dt = self.dt
         state = self.body.state(self.rotations, self.root, self.qdot)
@@ -274,27 +312,32 @@ class PhysicsOptimizer:
         velocity, point_bias, jac = self.body.points(state, state.position[joints], joints)
         idx = self._point_index
         floor = self.floor_y
+        qp, leaf = self._qp_dofs, self._leaf_dofs
 
-        # joint-angle PD (all 24 rotations)
+        # joint-angle PD (all 24 rotations); the kinematic leaves take their PD acceleration directly
         angle_error = log_so3(np.swapaxes(self.rotations, 1, 2) @ pose_ref).reshape(-1)
         damping = self.qdot[3:]
         if s.reference_velocity_feedforward and self._last_reference is not None:
             damping = damping - log_so3(np.swapaxes(self._last_reference, 1, 2) @ pose_ref).reshape(-1) / dt
-        pd_target = s.kp_angle * angle_error - s.kd_angle * damping
+        pd_target = np.concatenate([np.zeros(3), s.kp_angle * angle_error - s.kd_angle * damping])
+        qddot = np.zeros(N_DOF)
+        qddot[leaf] = pd_target[leaf]
         hessian = np.zeros((self.n_var, self.n_var))
-        hessian[self._rot_dofs, self._rot_dofs] = 1.0
+        hessian[self._qp_rot, self._qp_rot] = 1.0
         gradient = np.zeros(self.n_var)
-        gradient[self._rot_dofs] = -pd_target
+        gradient[:self.n_acc] = -pd_target[qp]
+        gradient[:3] = 0.0
 
         # joint-velocity tracking through point Jacobians
         tracked = [idx[j] for j in TRACKED_VELOCITY_JOINTS]
         j_track = jac[tracked].reshape(-1, N_DOF)
         desired = (s.kp_velocity * VELOCITY_TARGET_HORIZON_S * velocity_targets[list(TRACKED_VELOCITY_JOINTS)]
                    - s.kd_velocity * velocity[tracked])
-        b_track = (desired - point_bias[tracked]).reshape(-1)
+        b_track = (desired - point_bias[tracked]).reshape(-1) - j_track[:, leaf] @ qddot[leaf]
+        j_track = j_track[:, qp]
         w2 = s.velocity_weight ** 2
-        hessian[:N_DOF, :N_DOF] += w2 * (j_track.T @ j_track)
-        gradient[:N_DOF] -= w2 * (j_track.T @ b_track)
+        hessian[:self.n_acc, :self.n_acc] += w2 * (j_track.T @ j_track)
+        gradient[:self.n_acc] -= w2 * (j_track.T @ b_track)
 
         # contacts: which candidate joints touch, their force weights, and B (generalised force per beta)
         lower = np.empty(self.n_con)
@@ -306,11 +349,11 @@ class PhysicsOptimizer:
             ang = self.body.angular_jacobian(state, np.array(self.force_joints))
         for i, joint in enumerate(self.force_joints):
             y = state.position[joint, 1]
-            touching = y <= floor
+            touching = y <= floor + s.contact_tolerance_m
             if joint in FEET:
                 side = FEET.index(joint)
                 touching |= (contact[side] > s.contact_probability_threshold) and (y <= floor + s.foot_contact_margin_m)
-            cols = slice(N_DOF + 16 * i, N_DOF + 16 * i + 16)
+            cols = slice(self.n_acc + 16 * i, self.n_acc + 16 * i + 16)
             if touching:
                 beta_upper[16 * i:16 * i + 16] = np.inf
                 contacts.append(joint)
@@ -321,11 +364,13 @@ class PhysicsOptimizer:
         lower[self._beta_rows] = 0.0
         upper[self._beta_rows] = beta_upper
 
-        # torques and virtual root wrench: tau = M qddot - B beta + h, weighted
-        dynamics = np.concatenate([mass, -force_map], axis=1)                                 # (75, n_var)
+        # torques and virtual root wrench: tau = M qddot - B beta + h, weighted (the kinematic
+        # leaves' own torques are free: they carry a negligible inertia and nothing else)
+        dynamics = np.concatenate([mass[np.ix_(qp, qp)], -force_map[qp]], axis=1)              # (n_acc, n_var)
+        tau_offset = bias[qp] + mass[np.ix_(qp, leaf)] @ qddot[leaf]
         weighted = dynamics * self._tau_weights[:, None]
         hessian += dynamics.T @ weighted
-        gradient += weighted.T @ bias
+        gradient += weighted.T @ tau_offset
         self._P.set(self._p_all, hessian)
 
         # guard joints: bounds on the next velocity
@@ -347,7 +392,7 @@ class PhysicsOptimizer:
             else:
                 guard_lower[i] = (-np.inf, rise, -np.inf)
                 guard_upper[i] = np.inf
-            self._A.set(self._a_guard[i], dt * jac[k][:, self._guard_chains[i]])
+            self._A.set(self._a_guard[i], dt * jac[k][:, qp[self._guard_chains[i]]])
             predicted = velocity[k] + dt * point_bias[k]
             guard_lower[i] -= predicted
             guard_upper[i] -= predicted
@@ -356,13 +401,30 @@ class PhysicsOptimizer:
 
         if self.solver is None:  # set up once, on the first real frame, with that frame's values
             self.solver = self._new_solver()
-        start, start_cpu = time.perf_counter(), time.thread_time()
-        self.solver.update(q=gradient, l=lower, u=upper, Px=self._P.data(), Ax=self._A.data())
-        result = self.solver.solve(raise_error=False)
-        solve_ms = (time.perf_counter() - start) * 1e3
-        self.solve_cpu_times_ms.append((time.thread_time() - start_cpu) * 1e3)
-        status = result.info.status
-        self.iterations.append(int(result.info.iter))
-        x = result.x
-        ok = result.info.status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))
-        return (x if ok else None), status, solve_ms, tuple(contacts)
+        values = dict(q=gradient, l=lower, u=upper, Px=self._P.data(), Ax=self._A.data())
+        fastest = np.inf
+        for repeat in range(self.timing_repeats):
+            start, start_cpu = time.perf_counter(), time.thread_time()
+            self.solver.update(**values)
+            # always from the last frame's solution (zeros after a reset), so repeats are identical
+            if self._warm_x is None:
+                self.solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
+            else:
+                self.solver.warm_start(x=self._warm_x, y=self._warm_y)
+            run = self.solver.solve(raise_error=False)
+            elapsed_ms = (time.perf_counter() - start) * 1e3
+            fastest = min(fastest, elapsed_ms)
+            if repeat == 0:
+                solve_ms, cpu_ms = elapsed_ms, (time.thread_time() - start_cpu) * 1e3
+                status, status_val, iterations = run.info.status, run.info.status_val, int(run.info.iter)
+                x = None if run.x is None else run.x.copy()
+                y = None if run.y is None else run.y.copy()
+        self.solve_cpu_times_ms.append(cpu_ms)
+        self.solve_fastest_ms.append(fastest)
+        self.iterations.append(iterations)
+        ok = status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))
+        if not ok:
+            return None, status, solve_ms, tuple(contacts)
+        self._warm_x, self._warm_y = x, y
+        qddot[qp] = x[:self.n_acc]
+        return qddot, status, solve_ms, tuple(contacts)
