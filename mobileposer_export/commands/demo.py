@@ -8,24 +8,27 @@ import numpy as np
 import torch
 import typer
 
-from reference_runtime.constants import COMBOS, MODES, site_mask
-from reference_runtime.rotations import axis_angle_to_matrix
+from reference_runtime.constants import COMBOS, FPS, MODES, site_mask
+from reference_runtime.skeleton import default_skeleton
 
 from ..checkpoints import Checkpoint, seeded_model
 from ..defaults import DEMO_CHECKPOINT, resolve_checkpoint, resolve_skeleton_for
 from ..reference import TorchReference
+from ..synth.imu import synthesize
+from ..synth.motion import generate
 
 
-def builtin_sequence(frames: int = 150, combo: str = "lw_rp_h") -> np.ndarray:
-    """A short gait-like IMU sequence: thighs and wrists swing at 1 Hz in antiphase, head steady."""
-    t = np.arange(frames) / 30.0
-    swing = 0.5 * np.sin(2 * np.pi * 1.0 * t)
-    angles = np.stack([-0.6 * swing, 0.6 * swing, swing, -swing, 0.05 * swing], axis=1)  # lw, rw, lt, rt, head
-    ori = axis_angle_to_matrix(np.stack([angles, np.zeros_like(angles), np.zeros_like(angles)], -1))
-    acc = np.zeros((frames, 5, 3))
-    acc[:, :, 2] = 0.3 * np.cos(2 * np.pi * t)[:, None]  # forward sway, m/s^2
-    x = np.concatenate([(acc / 30.0).reshape(frames, 15), ori.reshape(frames, 45)], axis=1)
-    return (x * site_mask(COMBOS[combo])).astype(np.float32)
+DEMO_MOTION_SEED = 3  # not a training seed: those are data_seed * 1_000_003 + i with data_seed >= 1
+
+
+def builtin_sequence(frames: int = 150, combo: str = "lw_rp_h") -> tuple[np.ndarray, np.ndarray]:
+    """A procedural walk on the default skeleton through the virtual-IMU synthesis.
+
+    Returns the (frames, 60) model input for the device combination and the true translation.
+    """
+    motion = generate("walk", frames / FPS, DEMO_MOTION_SEED, skeleton=default_skeleton())
+    synth = synthesize(motion.pose[:frames], motion.tran[:frames], motion.skeleton)
+    return (synth["imu"] * site_mask(COMBOS[combo])).astype(np.float32), synth["tran"]
 
 
 def demo(frames: int = typer.Option(150, help="Length of the built-in sequence (30 fps).")):
@@ -41,9 +44,11 @@ def demo(frames: int = typer.Option(150, help="Length of the built-in sequence (
         ckpt = Checkpoint(seeded_model(1234).state_dict(), "seeded")
         source = "seeded model (seed 1234, release layout; no trained demo checkpoint bundled yet)"
     skeleton = resolve_skeleton_for(ckpt)
-    imu = builtin_sequence(frames)
+    imu, true_tran = builtin_sequence(frames)
     typer.echo(f"checkpoint: {source}")
-    typer.echo(f"skeleton:   {skeleton.name}; sequence: {frames} frames, devices lw_rp_h (left wrist, right pocket, head)")
+    true_distance = float(np.linalg.norm(np.diff(true_tran[:, [0, 2]], axis=0), axis=1).sum())
+    typer.echo(f"skeleton:   {skeleton.name}; sequence: {frames} frames of a procedural walk "
+               f"({true_distance:.2f} m travelled), devices lw_rp_h (left wrist, right pocket, head)")
     model = ckpt.build_model()
     header = f"{'mode':8} {'ms/frame':>9} {'distance m':>11} {'final tran (x, y, z) m':>26} {'left contact %':>15}"
     typer.echo(header)

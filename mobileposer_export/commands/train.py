@@ -1,0 +1,105 @@
+"""`mpx train`: train or fine-tune the four networks on the procedural motion library."""
+
+from __future__ import annotations
+
+import json
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import torch
+import typer
+
+from reference_runtime.errors import InputError
+from reference_runtime.io import atomic_write
+
+from ..checkpoints import file_sha256, save_checkpoint
+from ..models import parameter_count
+from ..progress import frame_progress
+from ..training import MODULES, TrainConfig, checkpoint_metadata, train as run_training
+
+FINETUNE_LR, FINETUNE_BATCH = 5e-5, 32
+FINETUNE_MODULES = ("joints", "pose")  # the release does not fine-tune the translation modules
+
+
+def _parse_modules(text: str) -> tuple[str, ...]:
+    names = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in names if m not in MODULES]
+    if bad or not names:
+        raise InputError(None, "--modules", f"expected a comma-separated subset of {','.join(MODULES)}, got {text!r}")
+    return names
+
+
+def train(
+    out: Path = typer.Option(..., "--out", help="Checkpoint to write (release key layout + metadata)."),
+    steps: int = typer.Option(1000, min=1, help="Optimiser steps (fixed count: the run is reproducible)."),
+    batch_size: int = typer.Option(32, min=1, help="Windows per step (the release uses 256 on a GPU)."),
+    lr: float = typer.Option(None, help="Learning rate (default 1e-3; 5e-5 with --finetune)."),
+    data_seed: int = typer.Option(1, min=1, help="Seed of the procedural training sequences (>= 1: seeds below 1_000_003 stay held out)."),
+    seed: int = typer.Option(0, help="Seed of initial weights, batches, noise and dropout."),
+    sequences: int = typer.Option(140, min=1, help="Number of procedural training sequences."),
+    seconds: float = typer.Option(45.0, min=5.0, help="Length of each training sequence (s)."),
+    modules: str = typer.Option(",".join(MODULES), help="Modules to train."),
+    noise: float = typer.Option(0.0, min=0.0, max=1.0, help="Probability a window gets consumer-IMU noise."),
+    threads: int = typer.Option(1, min=1, help="torch CPU threads."),
+    device: str = typer.Option("auto", help="auto (GPU when present), cpu or cuda."),
+    init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights."),
+    finetune: bool = typer.Option(False, help="Fine-tune as released: lr 5e-5, batch 32, joints + pose only."),
+    state: Path = typer.Option(None, help="Resumable training state (default: OUT.state)."),
+    resume: bool = typer.Option(False, help="Continue from --state if it exists."),
+    checkpoint_every: int = typer.Option(100, min=1, help="Save the resumable state every N steps."),
+    half: bool = typer.Option(False, help="Store the final weights as fp16 (loading restores fp32)."),
+    manifest: Path = typer.Option(None, help="Also write a JSON manifest (seeds, steps, losses, time, command)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the final summary as JSON."),
+):
+    """Train MobilePoser's networks with the release's losses on synthesised IMU data.
+
+    Example: mpx train --out model.pt --steps 900 --data-seed 0 --seed 0
+    """
+    if finetune and init is None:
+        raise InputError(None, "--finetune", "needs --init CHECKPOINT to fine-tune from")
+    chosen = _parse_modules(modules)
+    if finetune:
+        chosen = tuple(m for m in chosen if m in FINETUNE_MODULES)
+    config = TrainConfig(steps=steps, batch_size=FINETUNE_BATCH if finetune and batch_size == 32 else batch_size,
+                         lr=lr if lr is not None else (FINETUNE_LR if finetune else 1e-3), data_seed=data_seed,
+                         seed=seed, sequences=sequences, seconds=seconds, modules=chosen, threads=threads,
+                         checkpoint_every=checkpoint_every, noise=noise, finetune=finetune,
+                         init_from=str(init) if init else None)
+    state_path = state or out.with_name(out.name + ".state")
+
+    def log(entry):
+        text = " ".join(f"{k}={v}" for k, v in entry.items())
+        typer.echo(f"[train] {text}", err=True)
+        sys.stderr.flush()
+
+    started = time.time()
+    result = run_training(config, state_path, device=device, resume=resume, progress=frame_progress, log=log)
+    meta = checkpoint_metadata(config, result.step, result.history, result.seconds)
+    save_checkpoint(out, result.model, meta, half=half)
+    summary = {"checkpoint": str(out), "sha256": file_sha256(out), "steps": result.step,
+               "train_seconds": round(result.seconds, 1), "final_losses": result.history[-1] if result.history else {},
+               "parameters": parameter_count(result.model), "state": str(state_path)}
+    if manifest is not None:
+        record = {
+            **summary,
+            "config": config.to_dict(),
+            "command": "mpx train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else "mpx train",
+            "fp16_storage": half,
+            "loss_history": result.history,
+            "wall_seconds_this_invocation": round(time.time() - started, 1),
+            "environment": {"torch": torch.__version__, "python": platform.python_version(),
+                            "machine": platform.machine(), "threads": threads, "device": device},
+        }
+        atomic_write(manifest, lambda tmp: tmp.write_text(json.dumps(record, indent=2) + "\n"))
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2))
+    else:
+        losses = ", ".join(f"{k} {v:.4f}" for k, v in summary["final_losses"].items() if k not in ("step", "seconds"))
+        typer.echo(f"wrote {out} after {result.step} steps in {result.seconds:.0f} s ({losses})")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(train)

@@ -1,0 +1,140 @@
+"""Training losses, sampling, determinism/resume, the train command, and the evaluation metrics."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mobileposer_export.checkpoints import load_checkpoint, seeded_model
+from mobileposer_export.evaluation import score_sequence, standing_pose, translation_error_cm
+from mobileposer_export.training import (
+    TrainConfig, WindowSampler, forward_kinematics_torch, make_sequence, module_losses, train, velocity_loss,
+)
+from reference_runtime.constants import COMBOS, site_mask
+from reference_runtime.rotations import forward_kinematics
+from reference_runtime.skeleton import default_skeleton
+
+WINDOW = 40  # short windows keep these tests fast; the release's 125 is the default
+
+
+@pytest.fixture(scope="module")
+def tiny_data():
+    return [make_sequence(kind, 6.0, 100 + i) for i, kind in enumerate(["walk", "squat", "run"])]
+
+
+def test_velocity_loss_is_the_releases_chunked_mse():
+    rng = torch.Generator().manual_seed(0)
+    pred, target = torch.randn(125, 3, 72, generator=rng), torch.randn(125, 3, 72, generator=rng)
+    mse = torch.nn.MSELoss()
+    want = 0.0
+    for n in (1, 3, 9):  # the release's loop over consecutive chunks, batch-first
+        p, g = pred.transpose(0, 1), target.transpose(0, 1)
+        for m in range(0, 125 // n):
+            end = min(n * m + n, 125)
+            want += mse(p[:, m * n:end], g[:, m * n:end])
+    assert velocity_loss(pred, target).item() == pytest.approx(float(want), rel=1e-5)
+
+
+def test_torch_forward_kinematics_matches_numpy():
+    rng = np.random.default_rng(0)
+    from reference_runtime.rotations import axis_angle_to_matrix
+    local = axis_angle_to_matrix(rng.normal(0, 0.5, (4, 24, 3)))
+    rest = default_skeleton().rest_joints
+    _, want = forward_kinematics(local, rest)
+    got = forward_kinematics_torch(torch.from_numpy(local), torch.from_numpy(np.tile(rest, (4, 1, 1))).double())
+    np.testing.assert_allclose(got.numpy(), want, atol=1e-9)
+
+
+def test_sampled_windows_are_masked_by_a_device_combination(tiny_data):
+    sampler = WindowSampler(tiny_data, WINDOW)
+    batch = sampler.batch(np.random.default_rng(0), 24)
+    assert batch["imu"].shape == (WINDOW, 24, 60) and batch["joints"].shape == (WINDOW, 24, 72)
+    masks = [site_mask(c) for c in COMBOS.values()]
+    for b in range(24):
+        nonzero = (batch["imu"][:, b].abs().sum(0) > 0).numpy()
+        # a present site's rotation is never all zero (single entries and accelerations may be)
+        present = nonzero[15:].reshape(5, 9).any(axis=1)
+        matching = [m for m in masks if np.array_equal(present, m[15:].reshape(5, 9).all(axis=1))]
+        assert len(matching) == 1 and not np.any(nonzero & ~matching[0])
+
+
+def test_each_module_loss_only_reaches_its_own_network(tiny_data):
+    model = seeded_model(3).train()
+    batch = WindowSampler(tiny_data, WINDOW).batch(np.random.default_rng(1), 4)
+    losses = module_losses(model, batch, ("contact",), torch.Generator().manual_seed(0))
+    losses["contact"].backward()
+    assert all(p.grad is None for p in model.pose_net.parameters())
+    assert all(p.grad is not None for p in model.contact_net.parameters())
+
+
+def test_training_is_deterministic_and_resumes_exactly(tiny_data, tmp_path):
+    cfg = dict(batch_size=2, window=WINDOW, sequences=3, seconds=6.0, checkpoint_every=1)
+    state = tmp_path / "run.state"
+    train(TrainConfig(steps=2, **cfg), state, data=tiny_data)
+    resumed = train(TrainConfig(steps=3, **cfg), state, resume=True, data=tiny_data)
+    straight = train(TrainConfig(steps=3, **cfg), tmp_path / "other.state", data=tiny_data)
+    for (k, a), b in zip(resumed.model.state_dict().items(), straight.model.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert resumed.history[-1] == {**straight.history[-1], "seconds": resumed.history[-1]["seconds"]}
+
+
+def test_losses_fall_on_a_fixed_batch(tiny_data):
+    torch.manual_seed(0)
+    model = seeded_model(5).train()
+    batch = WindowSampler(tiny_data, WINDOW).batch(np.random.default_rng(2), 4)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    first = None
+    for _ in range(8):
+        losses = module_losses(model, batch, ("joints", "pose", "contact", "velocity"), torch.Generator().manual_seed(0))
+        if first is None:
+            first = {k: v.item() for k, v in losses.items()}
+        opt.zero_grad()
+        sum(losses.values()).backward()
+        opt.step()
+    for k, v in losses.items():
+        assert v.item() < first[k], k
+
+
+def test_train_command_writes_fp16_checkpoint_and_manifest(tmp_path):
+    from mobileposer_export.cli import main
+    out, manifest = tmp_path / "m.pt", tmp_path / "m.json"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--out", str(out), "--steps", "1", "--batch-size", "1", "--sequences", "2", "--seconds", "6",
+              "--half", "--manifest", str(manifest), "--json"])
+    assert exit_info.value.code == 0
+    ckpt = load_checkpoint(out)
+    assert all(v.dtype == torch.float32 for v in ckpt.state_dict.values())
+    assert ckpt.metadata["training"]["step"] == 1 and ckpt.skeleton().same_as(default_skeleton())
+    record = json.loads(manifest.read_text())
+    assert record["config"]["data_seed"] == 1 and record["steps"] == 1 and record["sha256"] == ckpt.sha256
+    assert "mpx train" in record["command"] and record["fp16_storage"] is True
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--out", str(out), "--modules", "joints,legs"])
+    assert exit_info.value.code == 2
+
+
+def test_translation_metric_and_zero_velocity_baseline():
+    t = np.arange(90) / 30.0
+    true = np.stack([t, np.zeros(90), np.zeros(90)], 1)  # 1 m/s along x
+    err, base = translation_error_cm(true.copy(), true)
+    assert err == pytest.approx(0.0) and base == pytest.approx(100.0)
+    err, _ = translation_error_cm(np.zeros_like(true), true)
+    assert err == pytest.approx(base)
+
+
+def test_standing_baseline_keeps_the_true_root_rotation():
+    from reference_runtime.rotations import axis_angle_to_matrix
+    root = axis_angle_to_matrix(np.array([[0.0, 1.0, 0.0]]))
+    pose = standing_pose(root)
+    np.testing.assert_allclose(pose[0, 0], root[0])
+    np.testing.assert_allclose(pose[0, 1], np.eye(3))  # legs straight
+
+
+def test_score_sequence_runs_the_reference_and_matches_frames():
+    model = seeded_model(2)
+    score = score_sequence(model, "walk", 900_000_001, 4.0, "lw_rp_h", "offline")
+    assert score.frames > 100 and score.mpjpe > 0 and score.mpjpe_baseline > 0
+    assert 0 <= score.contact <= 100
