@@ -40,6 +40,9 @@ Processing
    stream, `device_left:<dev>` / `device_joined:<dev>` where presence changes.
 4. Per frame: glb_acc = smpl2imu a - acc_offset, glb_ori = smpl2imu R device2bone; model input =
    [glb_acc / ACC_SCALE for the 5 sites (15), glb_ori row-major (45)], absent sites zero.
+
+`to_model_input` does this for a whole recording; `StreamingFrontend` does the same live, sample
+by sample (push / frames), and gives the same frames on the same samples.
 """
 
 from __future__ import annotations
@@ -480,3 +483,136 @@ def to_model_input(recording: Recording, calibration: Calibration, times: np.nda
                 flags[f].append(f"{label}:{s.name}")
     return FrontendOutput(imu, times, present, flags)
 
+
+
+# ----- live (streaming) front end -----
+
+class StreamingFrontend:
+    """The live form of to_model_input: push samples as they arrive, take 30 fps frames when decided.
+
+    Same rules as the batch path (and the same numbers on the same samples): a frame at grid time
+    g is emitted once every placed device has delivered a sample after g, or the newest sample of
+    any device is more than max_gap_s past g (a device that has not delivered by then is absent).
+    So frames wait for the slowest device (earbuds: up to 40 ms) and, while a device is gone, by
+    max_gap_s. Samples of one device must come in time order (ones that do not are dropped).
+    Timestamps are device-clock seconds; clock_offset[dev] is subtracted, as in the file formats.
+    """
+
+    def __init__(self, calibration: Calibration, placement: dict[str, str], acc_unit: str = "m/s2",
+                 acc_frame: str = "world", clock_offset: dict[str, float] | None = None,
+                 max_gap_s: float = DEFAULT_MAX_GAP_S, start_time: float | None = None, fps: int = FPS):
+        if acc_unit not in ACC_UNITS:
+            raise InputError(None, "acc_unit", f"expected one of {', '.join(ACC_UNITS)}, got {acc_unit!r}")
+        if acc_frame not in ACC_FRAMES:
+            raise InputError(None, "acc_frame", f"expected one of {', '.join(ACC_FRAMES)}, got {acc_frame!r}")
+        self.sites, used = {}, {}
+        for name, place in placement.items():
+            site = site_index(place, None, "placement")
+            if site in used:
+                raise InputError(None, "placement", f"devices {used[site]!r} and {name!r} are both at {SITES[site]}")
+            if name not in calibration.device2bone or name not in calibration.acc_offset:
+                raise InputError(None, "devices", f"the calibration has no entry for device {name!r}")
+            used[site] = name
+            self.sites[name] = site
+        self.calibration = calibration
+        self.acc_scale = ACC_UNITS[acc_unit]
+        self.sensor_frame = acc_frame == "sensor"
+        self.offsets = dict(clock_offset or {})
+        self.max_gap_s = max_gap_s
+        self.period = 1.0 / fps
+        self.start = start_time
+        self.emitted = 0
+        self.newest = -np.inf
+        # per device: the two latest samples (t, acc, quat), the time of the first, bad-sample times
+        self.samples: dict[str, list] = {name: [] for name in self.sites}
+        self.first: dict[str, float | None] = dict.fromkeys(self.sites)
+        self.dropped: dict[str, list[float]] = {name: [] for name in self.sites}
+        self.was_present: dict[str, bool | None] = dict.fromkeys(self.sites)
+
+    def push(self, device: str, t: float, acc, quat) -> None:
+        """One raw sample of a placed device (device clock, acc in the configured unit, xyzw quaternion)."""
+        if device not in self.sites:
+            raise InputError(None, "device", f"unknown device {device!r}; placed: {sorted(self.sites)}")
+        t = float(t) - self.offsets.get(device, 0.0)
+        acc = np.asarray(acc, dtype=np.float64).reshape(3) * self.acc_scale
+        quat = np.asarray(quat, dtype=np.float64).reshape(4)
+        norm = float(np.linalg.norm(quat))
+        history = self.samples[device]
+        if not np.isfinite(t) or (history and t <= history[-1][0]):
+            return
+        if (not np.isfinite(acc).all() or not np.isfinite(norm) or abs(norm - 1.0) > QUAT_NORM_TOLERANCE
+                or np.linalg.norm(acc) > ACC_LIMIT_MS2):
+            self.dropped[device].append(t)
+            return
+        quat = quat / norm
+        if self.sensor_frame:
+            acc = quaternion_to_matrix(quat) @ acc
+        if self.start is None:
+            self.start = t
+        if self.first[device] is None:
+            self.first[device] = t
+        history.append((t, acc, quat))
+        self.newest = max(self.newest, t)
+
+    def frames(self, flush: bool = False) -> list[tuple[float, np.ndarray, list[str]]]:
+        """Every frame decided so far, in order: (common-clock time, (60,) float32 model input, flags).
+
+        flush=True decides the rest up to the newest sample (end of stream)."""
+        out = []
+        while self.start is not None:
+            g = self.start + self.emitted * self.period
+            if g > self.newest + 1e-12:
+                break
+            decided = flush or self.newest - g > self.max_gap_s or all(
+                h and h[-1][0] > g for h in self.samples.values())
+            if not decided:
+                break
+            out.append(self._frame(g, at_end=flush))
+            self.emitted += 1
+            self._forget(g)
+        return out
+
+    def _frame(self, g: float, at_end: bool):
+        frame = np.zeros(IMU_DIM, dtype=np.float32)
+        flags: list[str] = []
+        for name, site in self.sites.items():
+            pair = self._bracket(name, g, at_end)
+            present = pair is not None and pair[1][0] - pair[0][0] <= self.max_gap_s
+            if present:
+                (t0, a0, q0), (t1, a1, q1) = pair
+                w = min(max((g - t0) / (t1 - t0), 0.0), 1.0)
+                acc = (1 - w) * a0 + w * a1
+                rot = quaternion_to_matrix(slerp(q0, q1, w))
+                cal = self.calibration
+                glb_acc = cal.smpl2imu @ acc - cal.acc_offset[name]
+                glb_ori = cal.smpl2imu @ rot @ cal.device2bone[name]
+                frame[SITE_SLOTS[site]] = np.concatenate([glb_acc / ACC_SCALE, glb_ori.reshape(9)])
+                if any(t0 < d < t1 for d in self.dropped[name]):
+                    flags.append(f"bad_samples:{name}")
+            elif self.first[name] is not None and self.first[name] <= g:
+                flags.append(f"device_gap:{name}")
+            before = self.was_present[name]
+            if before is not None and before != present:
+                flags.append(f"device_{'joined' if present else 'left'}:{name}")
+            self.was_present[name] = present
+        return g, frame, flags
+
+    def _bracket(self, name: str, g: float, at_end: bool):
+        """The samples around g: the latest at or before g and the next one (None when there is none)."""
+        history = self.samples[name]
+        if not history or history[0][0] > g:
+            return None
+        for i in range(len(history) - 1):
+            if history[i][0] <= g < history[i + 1][0]:
+                return history[i], history[i + 1]
+        if at_end and len(history) >= 2 and history[-1][0] == g:
+            return history[-2], history[-1]
+        return None
+
+    def _forget(self, g: float) -> None:
+        """Drop samples no later frame needs: keep the latest one at or before the next grid time."""
+        following = g + self.period
+        for name, history in self.samples.items():
+            while len(history) >= 2 and history[1][0] <= following:
+                history.pop(0)
+            self.dropped[name] = [d for d in self.dropped[name] if d > (history[0][0] if history else following)]

@@ -15,8 +15,8 @@ from reference_runtime.constants import ACC_SCALE, N_SITES, SITES
 from reference_runtime.errors import InputError
 from reference_runtime.faults import SITE_SLOTS
 from reference_runtime.frontend import (
-    Calibration, calibrate, load_calibration, load_recording, save_recording_csv, save_recording_npz,
-    to_model_input,
+    DEFAULT_MAX_GAP_S, Calibration, StreamingFrontend, calibrate, load_calibration, load_recording,
+    save_recording_csv, save_recording_npz, to_model_input,
 )
 from reference_runtime.rotations import angle_between
 
@@ -173,3 +173,41 @@ def test_bad_recordings_name_file_and_field(tmp_path):
     with pytest.raises(InputError) as info:
         calibrate(recording, tpose_window=(100.0, 101.0))
     assert info.value.field == "calib_tpose"
+
+
+def test_streaming_front_end_matches_the_batch_one(tmp_path):
+    """Samples pushed one by one in arrival order give the batch path's frames, promptly."""
+    session = synthetic_session(16.0, seed=8, outages={"watch": (9.0, 11.0)})
+    session.streams["earbuds"]["quat"][200] = np.nan
+    recording = load_recording(_write(tmp_path, session))
+    calibration = calibrate(recording)
+    batch = to_model_input(recording, calibration)
+    live = StreamingFrontend(calibration, session.placement, clock_offset=session.clock_offset)
+    arrivals = sorted((s["t"][i] - session.clock_offset[d], d, i) for d, s in session.streams.items()
+                      for i in range(len(s["t"])))
+    frames, lag = [], []
+    for arrival, device, i in arrivals:
+        s = session.streams[device]
+        live.push(device, s["t"][i], s["acc"][i], s["quat"][i])
+        for frame in live.frames():
+            frames.append(frame)
+            lag.append(arrival - frame[0])
+    frames += live.frames(flush=True)
+    assert len(frames) == len(batch.times)
+    np.testing.assert_allclose([f[0] for f in frames], batch.times, atol=1e-9)
+    np.testing.assert_allclose(np.stack([f[1] for f in frames]), batch.imu, atol=1e-6)
+    for (_, _, flags), want in zip(frames[:-1], batch.flags[:-1]):  # the batch knows where streams end
+        assert sorted(flags) == sorted(want)
+    lag = np.array(lag)
+    times = np.array([f[0] for f in frames[:len(lag)]])
+    watch_gone = (times > 9.0) & (times < 11.0 + DEFAULT_MAX_GAP_S)
+    # a frame interpolated across the dropped earbud sample waits one earbud period longer
+    across_drop = np.array(["bad_samples:earbuds" in f[2] for f in frames[:len(lag)]])
+    assert across_drop.sum() >= 1
+    normal = ~watch_gone & ~across_drop
+    assert lag[normal].max() <= 0.045               # all devices there: wait for the 25 Hz earbuds only
+    assert lag[across_drop].max() <= 0.085
+    assert lag[watch_gone].max() <= DEFAULT_MAX_GAP_S + 0.045
+    with pytest.raises(InputError) as info:
+        live.push("tablet", 1.0, [0, 0, 0], [0, 0, 0, 1])
+    assert info.value.field == "device"

@@ -47,7 +47,7 @@ class SoakPlan:
 
 def make_plan(frames: int, tmp_dir: Path, seed: int = 0) -> SoakPlan:
     """Synthetic recording (watch leaves at 40% and rejoins at 45%) -> front end -> injected faults."""
-    duration = frames / FPS + 2.0
+    duration = frames / FPS + 10.0  # spare frames for those the gaps drop
     outage = (0.40 * duration, 0.45 * duration)
     session = synthetic_session(duration, seed=seed, outages={"watch": outage})
     path = save_recording_npz(tmp_dir / "soak_recording.npz", session.streams, session.placement,
@@ -76,6 +76,7 @@ def make_plan(frames: int, tmp_dir: Path, seed: int = 0) -> SoakPlan:
     long_start = (3 * len(imu)) // 4
     drop[long_start:long_start + MAX_FILL_FRAMES + 20] = True
     keep = np.flatnonzero(~drop)[:frames]
+    assert len(keep) == frames
     flags = [frontend.flags[i] for i in keep]
     bad = bad[keep]
     return SoakPlan(imu[keep], frontend.times[keep], flags, int(bad.sum()), _masked_frames(bad),
@@ -142,7 +143,6 @@ def check(report: SoakReport, plan: SoakPlan, rss_limit: int) -> None:
 def test_soak_with_faults(tmp_path_factory, release_dir):
     export_dir = exported_artifacts(tmp_path_factory.getbasetemp())
     plan = make_plan(SUITE_FRAMES, tmp_path_factory.mktemp("soak"))
-    assert len(plan.imu) == SUITE_FRAMES
     report = soak(Runner(export_dir, mode="stream"), plan)
     check(report, plan, SUITE_RSS_LIMIT)
 
