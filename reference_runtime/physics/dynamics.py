@@ -66,8 +66,23 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
 
 
 def log_so3(r: np.ndarray) -> np.ndarray:
-    """Rotation vector of rotation matrices (inverse of exp_so3), batched; stable near 0 and pi."""
-    return matrix_to_axis_angle(r)
+    """Rotation vector of rotation matrices (inverse of exp_so3), batched; stable near 0 and pi.
+
+    From the skew part where that is well conditioned; rotations within 0.01 rad of a half turn go
+    through the quaternion route of reference_runtime.rotations.
+    """
+    r = np.asarray(r, dtype=np.float64)
+    vee = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
+    cos = np.clip((r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2] - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    sin = np.sqrt(np.maximum(1.0 - cos * cos, 0.0))
+    small = theta < 1e-4
+    scale = np.where(small, 0.5 + theta * theta / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
+    out = vee * scale[..., None]
+    near_pi = theta > np.pi - 1e-2
+    if np.any(near_pi):
+        out[near_pi] = matrix_to_axis_angle(r[near_pi])
+    return out
 
 
 def ancestor_mask(parents) -> np.ndarray:
@@ -107,6 +122,10 @@ class BodyState:
     alpha0: np.ndarray            # (24, 3) body angular accelerations at qddot = 0
     joint_velocity: np.ndarray    # (24, 3) velocities of the joint positions
     root_velocity: np.ndarray     # (3,)
+    w_cross_p: np.ndarray         # (24, 3) w_k x p_k, per-joint terms of the chain sums
+    wdot_cross_p: np.ndarray      # (24, 3) wdot_k x p_k
+    w_cross_v: np.ndarray         # (24, 3) w_k x v_k
+    offset_columns: np.ndarray    # (3, 72) [p_k]x R_k laid out as Jacobian columns (k, c)
 
 
 class ArticulatedBody:
@@ -121,53 +140,67 @@ class ArticulatedBody:
         self._parent_index = np.array([max(p, 0) for p in self.parents])
         self._is_root = np.array([p < 0 for p in self.parents])
         self._all_bodies = np.arange(N_JOINTS)
+        depth = np.zeros(N_JOINTS, dtype=int)
+        for i, p in enumerate(self.parents):
+            depth[i] = 0 if p < 0 else depth[p] + 1
+        self._levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
+        # body inertia I = V diag(l) V^T = (V sqrt(l)) (V sqrt(l))^T, so a world inertia is (R V sqrt(l)) (...)^T
+        eigval, eigvec = np.linalg.eigh(inertia.inertia)
+        self._inertia_root = eigvec * np.sqrt(np.maximum(eigval, 0.0))[:, None, :]
+        self._sqrt_mass = np.sqrt(inertia.mass)
 
     # -- kinematics -----------------------------------------------------------------------
     def state(self, local_rotations: np.ndarray, root_position: np.ndarray, qdot: np.ndarray) -> BodyState:
         rotation = np.empty((N_JOINTS, 3, 3))
         position = np.empty((N_JOINTS, 3))
-        for i, p in enumerate(self.parents):  # SMPL's order lists every parent before its children
-            if p < 0:
-                rotation[i] = local_rotations[i]
-                position[i] = root_position
-            else:
-                rotation[i] = rotation[p] @ local_rotations[i]
-                position[i] = position[p] + rotation[p] @ self.offsets[i]
+        rotation[0] = local_rotations[0]
+        position[0] = root_position
+        for level in self._levels:  # all joints of one tree depth at once, parents before children
+            parent = self._parent_index[level]
+            rotation[level] = rotation[parent] @ local_rotations[level]
+            position[level] = position[parent] + (rotation[parent] @ self.offsets[level][:, :, None])[:, :, 0]
         xi = qdot[3:].reshape(N_JOINTS, 3)
-        w_rel = np.einsum("kab,kb->ka", rotation, xi)
+        w_rel = (rotation @ xi[:, :, None])[:, :, 0]
         omega = self._ancestor_f @ w_rel
         omega_parent = np.where(self._is_root[:, None], 0.0, omega[self._parent_index])
         w_rel_dot = cross(omega_parent, w_rel)
         alpha0 = self._ancestor_f @ w_rel_dot
         root_velocity = qdot[:3].copy()
-        # velocity of each joint position: only strict ancestors' rotations move it
-        diff = position[:, None, :] - position[None, :, :]
-        joint_velocity = root_velocity + np.einsum("bk,bka->ba", self._ancestor_f, cross(w_rel[None], diff))
-        return BodyState(rotation, position, w_rel, w_rel_dot, omega, alpha0, joint_velocity, root_velocity)
+        # v_b = v_root + sum over b's chain of w_k x (p_b - p_k) = v_root + omega_b x p_b - sum_k (w_k x p_k)
+        w_cross_p = cross(w_rel, position)
+        joint_velocity = root_velocity + cross(omega, position) - self._ancestor_f @ w_cross_p
+        offset_columns = (skew(position) @ rotation).transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)
+        return BodyState(rotation, position, w_rel, w_rel_dot, omega, alpha0, joint_velocity, root_velocity,
+                         w_cross_p, cross(w_rel_dot, position), cross(w_rel, joint_velocity), offset_columns)
 
     def points(self, state: BodyState, points: np.ndarray, bodies: np.ndarray):
-        """Velocity, bias acceleration (Jdot qdot) and Jacobian (n, 3, 75) of world points fixed to bodies."""
-        points = np.asarray(points, dtype=np.float64)
-        mask = self._ancestor_f[bodies]                        # (n, 24)
-        diff = points[:, None, :] - state.position[None]       # (n, 24, 3)
-        velocity = state.root_velocity + np.einsum("nk,nka->na", mask, cross(state.relative_omega[None], diff))
-        relative_velocity = velocity[:, None, :] - state.joint_velocity[None]
-        bias = np.einsum("nk,nka->na", mask, cross(state.relative_omega_dot[None], diff)
-                         + cross(state.relative_omega[None], relative_velocity))
-        jac = np.zeros((len(points), 3, N_DOF))
+        """Velocity, bias acceleration (Jdot qdot) and Jacobian (n, 3, 75) of world points fixed to bodies.
+
+        Sums over a point's chain k of w_k x (x - p_k) and its derivative are written as chain sums
+        (mask @ ...) of per-joint terms, so nothing of size n x 24 x 3 is formed except the Jacobian.
+        """
+        x = np.asarray(points, dtype=np.float64)
+        mask = self._ancestor_f[bodies]                                   # (n, 24)
+        chain_omega = mask @ state.relative_omega                          # = the body's angular velocity
+        velocity = state.root_velocity + cross(chain_omega, x) - mask @ state.w_cross_p
+        chain_omega_dot = mask @ state.relative_omega_dot
+        bias = (cross(chain_omega_dot, x) - mask @ state.wdot_cross_p
+                + cross(chain_omega, velocity) - mask @ state.w_cross_v)
+        n = len(x)
+        jac = np.empty((n, 3, N_DOF))
         jac[:, :, :3] = np.eye(3)
-        # column block of joint k: w = R_k e_a for each axis a, point velocity w x (x - p_k) = -[diff] R_k e_a
-        block = -skew(diff) @ state.rotation[None]             # (n, 24, 3, 3)
-        block *= mask[:, :, None, None]
-        jac[:, :, 3:] = block.transpose(0, 2, 1, 3).reshape(len(points), 3, 3 * N_JOINTS)
+        # column (k, c): (R_k e_c) x (x - p_k) = [p_k]x R_k e_c - [x]x R_k e_c, zero off the chain
+        rot_flat = state.rotation.transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)     # [a, (k, c)]
+        moved = (skew(x).reshape(3 * n, 3) @ rot_flat).reshape(n, 3, 3 * N_JOINTS)
+        jac[:, :, 3:] = (state.offset_columns[None] - moved) * np.repeat(mask, 3, axis=1)[:, None, :]
         return velocity, bias, jac
 
     def angular_jacobian(self, state: BodyState, bodies: np.ndarray) -> np.ndarray:
         """(n, 3, 75) map from qdot to the world angular velocity of each body."""
         mask = self._ancestor_f[bodies]
-        block = state.rotation[None] * mask[:, :, None, None]  # (n, 24, 3, 3)
         jac = np.zeros((len(bodies), 3, N_DOF))
-        jac[:, :, 3:] = block.transpose(0, 2, 1, 3).reshape(len(bodies), 3, 3 * N_JOINTS)
+        rot_flat = state.rotation.transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)
+        jac[:, :, 3:] = rot_flat[None] * np.repeat(mask, 3, axis=1)[:, None, :]
         return jac
 
     def centres_of_mass(self, state: BodyState) -> np.ndarray:
@@ -175,32 +208,26 @@ class ArticulatedBody:
 
     # -- dynamics -------------------------------------------------------------------------
     def mass_matrix_and_bias(self, state: BodyState):
-        """M (75, 75) and h (75,) with M qddot + h = generalised forces (gravity is in h)."""
+        """M (75, 75) and h (75,) with M qddot + h = generalised forces (gravity is in h).
+
+        M = G^T G with G stacking sqrt(m_b) Jc_b and S_b^T Jw_b, where S_b S_b^T is body b's world
+        inertia, so one symmetric product builds it.
+        """
         bodies = self._all_bodies
         com = self.centres_of_mass(state)
         _, com_bias, jc = self.points(state, com, bodies)
         jw = self.angular_jacobian(state, bodies)
-        world_inertia = state.rotation @ self.inertia.inertia @ state.rotation.transpose(0, 2, 1)
         m = self.inertia.mass
-        jc_flat = jc.reshape(-1, N_DOF)
-        jw_flat = jw.reshape(-1, N_DOF)
-        weighted_jc = (jc * m[:, None, None]).reshape(-1, N_DOF)
-        inertia_jw = (world_inertia @ jw).reshape(-1, N_DOF)
-        mass_matrix = jc_flat.T @ weighted_jc + jw_flat.T @ inertia_jw
+        root = state.rotation @ self._inertia_root                         # (24, 3, 3): S_b
+        stacked = np.concatenate([jc * self._sqrt_mass[:, None, None],
+                                  root.transpose(0, 2, 1) @ jw]).reshape(-1, N_DOF)
+        mass_matrix = stacked.T @ stacked
+        world_inertia = root @ root.transpose(0, 2, 1)
         spin = (world_inertia @ state.omega[:, :, None])[:, :, 0]
         force = m[:, None] * (com_bias - GRAVITY)
         torque = (world_inertia @ state.alpha0[:, :, None])[:, :, 0] + cross(state.omega, spin)
-        bias = jc_flat.T @ force.reshape(-1) + jw_flat.T @ torque.reshape(-1)
+        bias = jc.reshape(-1, N_DOF).T @ force.reshape(-1) + jw.reshape(-1, N_DOF).T @ torque.reshape(-1)
         return mass_matrix, bias
-
-    def kinetic_energy(self, state: BodyState) -> float:
-        """Sum of 1/2 m v^2 + 1/2 w^T I w over the bodies, from point velocities (independent of M)."""
-        com = self.centres_of_mass(state)
-        velocity, _, _ = self.points(state, com, self._all_bodies)
-        world_inertia = state.rotation @ self.inertia.inertia @ state.rotation.transpose(0, 2, 1)
-        linear = 0.5 * np.sum(self.inertia.mass * np.sum(velocity ** 2, axis=1))
-        angular = 0.5 * np.einsum("ba,bac,bc->", state.omega, world_inertia, state.omega)
-        return float(linear + angular)
 
 
 def integrate(local_rotations: np.ndarray, root_position: np.ndarray, qdot: np.ndarray, dt: float):

@@ -197,7 +197,7 @@ class PhysicsOptimizer:
         self._beta_gram = self._force_unit ** 2 * np.kron(np.eye(4), self._edges.T @ self._edges)  # (16, 16)
         tau_weights = np.full(N_DOF, s.torque_weight ** 2)
         tau_weights[:6] = s.virtual_root_weight ** 2
-        self._tau_weights = tau_weights[self._qp_dofs]
+        self._tau_sqrt_weights = np.sqrt(tau_weights[self._qp_dofs])
 
         # tau = M qddot + h - B beta is substituted into its cost, so the equation of motion needs no
         # rows of its own; that leaves a dense (qddot, beta) cost block and a few bound rows, which
@@ -206,10 +206,20 @@ class PhysicsOptimizer:
         self._p_all = P.add(np.arange(self.n_var), np.arange(self.n_var))
         A = BlockPattern((self.n_con, self.n_var))
         self._a_beta = A.add_entries(np.arange(self.n_beta), self.n_acc + np.arange(self.n_beta))
+        # one entry list for all guard rows, with the (guard, axis, dof) each value is gathered from;
         # a joint's position moves with the root translation and its ancestors' rotations only
-        self._guard_chains = [self._qp_column[chain_dofs(parents, parents[j])] for j in self.guard_joints]
         guard_row0 = self.n_beta
-        self._a_guard = [A.add(guard_row0 + 3 * i + np.arange(3), chain) for i, chain in enumerate(self._guard_chains)]
+        rows, cols, gather = [], [], []
+        for i, joint in enumerate(self.guard_joints):
+            chain = chain_dofs(parents, parents[joint])
+            for axis in range(3):
+                rows.append(np.full(chain.size, guard_row0 + 3 * i + axis))
+                cols.append(self._qp_column[chain])
+                gather.append(np.stack([np.full(chain.size, i), np.full(chain.size, axis), chain]))
+        self._a_guard = A.add_entries(np.concatenate(rows), np.concatenate(cols))
+        self._guard_gather = tuple(np.concatenate(gather, axis=1))
+        self._guard_is_foot = np.array([j in FEET for j in self.guard_joints])
+        self._guard_foot_side = np.array([FEET.index(j) if j in FEET else 0 for j in self.guard_joints])
         self._guard_rows = slice(guard_row0, guard_row0 + n_guard_rows)
         self._beta_rows = slice(0, self.n_beta)
         self._P, self._A = P, A
@@ -368,36 +378,27 @@ class PhysicsOptimizer:
         # leaves' own torques are free: they carry a negligible inertia and nothing else)
         dynamics = np.concatenate([mass[np.ix_(qp, qp)], -force_map[qp]], axis=1)              # (n_acc, n_var)
         tau_offset = bias[qp] + mass[np.ix_(qp, leaf)] @ qddot[leaf]
-        weighted = dynamics * self._tau_weights[:, None]
-        hessian += dynamics.T @ weighted
-        gradient += weighted.T @ tau_offset
+        scaled = dynamics * self._tau_sqrt_weights[:, None]
+        hessian += scaled.T @ scaled
+        gradient += scaled.T @ (tau_offset * self._tau_sqrt_weights)
         self._P.set(self._p_all, hessian)
 
-        # guard joints: bounds on the next velocity
-        guard_lower = np.empty((len(self.guard_joints), 3))
-        guard_upper = np.empty((len(self.guard_joints), 3))
-        for i, joint in enumerate(self.guard_joints):
-            k = idx[joint]
-            y = state.position[joint, 1]
-            rise = (floor - y) / dt   # next height >= floor
-            if joint in FEET:
-                p = contact[FEET.index(joint)]
-                slide = -np.log(max(min(p, s.stable_probability - 1e-5), 1e-12) / s.stable_probability)
-                guard_lower[i] = (-slide, rise, -slide)
-                guard_upper[i] = (slide, max(slide, rise) + 1e-6, slide)
-            elif y <= floor:
-                g = s.guard_slide_speed
-                guard_lower[i] = (-g, rise, -g)
-                guard_upper[i] = (g, np.inf, g)
-            else:
-                guard_lower[i] = (-np.inf, rise, -np.inf)
-                guard_upper[i] = np.inf
-            self._A.set(self._a_guard[i], dt * jac[k][:, qp[self._guard_chains[i]]])
-            predicted = velocity[k] + dt * point_bias[k]
-            guard_lower[i] -= predicted
-            guard_upper[i] -= predicted
-        lower[self._guard_rows] = guard_lower.reshape(-1)
-        upper[self._guard_rows] = guard_upper.reshape(-1)
+        # guard joints: bounds on the next velocity v + dt (J qddot + Jdot qdot)
+        guard_index = [idx[j] for j in self.guard_joints]
+        height = state.position[list(self.guard_joints), 1]
+        rise = (floor - height) / dt                                  # next height >= floor
+        below = height <= floor
+        side = np.where(self._guard_is_foot, np.maximum(np.minimum(contact[self._guard_foot_side],
+                                                                   s.stable_probability - 1e-5), 1e-12), 1.0)
+        foot_slide = -np.log(side / s.stable_probability)
+        slide = np.where(self._guard_is_foot, foot_slide, np.where(below, s.guard_slide_speed, np.inf))
+        rise_cap = np.where(self._guard_is_foot, np.maximum(foot_slide, rise) + 1e-6, np.inf)
+        guard_lower = np.stack([-slide, rise, -slide], axis=1)
+        guard_upper = np.stack([slide, rise_cap, slide], axis=1)
+        predicted = velocity[guard_index] + dt * point_bias[guard_index]
+        lower[self._guard_rows] = (guard_lower - predicted).reshape(-1)
+        upper[self._guard_rows] = (guard_upper - predicted).reshape(-1)
+        self._A.set(self._a_guard, dt * jac[guard_index][self._guard_gather])
 
         if self.solver is None:  # set up once, on the first real frame, with that frame's values
             self.solver = self._new_solver()
