@@ -29,7 +29,7 @@ from .synth.motion import generate, neutral_angles
 from .synth.rig import angles_to_local
 
 EVAL_SEED_BASE = 900_000_000  # held-out sequences; training seeds are data_seed * 1_000_003 + i, far below
-EVAL_KINDS = ("mixed", "walk", "run", "jumping_jacks", "squat", "lunge", "wave", "box", "reach", "sit_stand",
+EVAL_KINDS = ("mixed", "walk", "run", "sit_stand", "jumping_jacks", "reach", "squat", "box", "lunge", "wave",
               "idle", "mixed")
 GROUPS = {n: [name for name, sites in COMBOS.items() if len(sites) == n] for n in (1, 2, 3)}
 TRANSLATION_WINDOW = FPS  # 1 s

@@ -233,6 +233,7 @@ class TrainResult:
     step: int
     history: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    resumed_from: int = 0  # step the run continued from (0: from scratch)
 
 
 def checkpoint_metadata(config: TrainConfig, step: int, history: list[dict], seconds: float) -> dict:
@@ -304,4 +305,4 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
             save_training_state(state_path, model, optimizers, done, config, history,
                                 seconds_before + time.perf_counter() - began)
     model.eval()
-    return TrainResult(model.cpu(), config.steps, history, seconds_before + time.perf_counter() - began)
+    return TrainResult(model.cpu(), config.steps, history, seconds_before + time.perf_counter() - began, start)

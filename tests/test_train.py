@@ -138,3 +138,34 @@ def test_score_sequence_runs_the_reference_and_matches_frames():
     score = score_sequence(model, "walk", 900_000_001, 4.0, "lw_rp_h", "offline")
     assert score.frames > 100 and score.mpjpe > 0 and score.mpjpe_baseline > 0
     assert 0 <= score.contact <= 100
+
+
+def test_evaluate_command_reports_every_device_group(tmp_path):
+    from mobileposer_export.checkpoints import save_checkpoint
+    from mobileposer_export.cli import main
+    ckpt, out = tmp_path / "seeded.pt", tmp_path / "eval.json"
+    save_checkpoint(ckpt, seeded_model(4))
+    with pytest.raises(SystemExit) as exit_info:
+        main(["evaluate", "--checkpoint", str(ckpt), "--modes", "offline", "--sequences", "1", "--seconds", "3",
+              "--out", str(out), "--check"])
+    assert exit_info.value.code == 1  # an untrained model misses the targets
+    result = json.loads(out.read_text())
+    groups = result["modes"]["offline"]
+    assert sorted(groups) == ["1", "2", "3"] and not any(g["passes"] for g in groups.values())
+    assert all(g["mpjpe_ratio"] > 0.5 for g in groups.values())
+
+
+def test_finetune_changes_only_joints_and_pose(tmp_path):
+    from mobileposer_export.checkpoints import save_checkpoint
+    from mobileposer_export.cli import main
+    base, out = tmp_path / "base.pt", tmp_path / "tuned.pt"
+    save_checkpoint(base, seeded_model(6))
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--out", str(out), "--init", str(base), "--finetune", "--steps", "1", "--batch-size", "1",
+              "--sequences", "2", "--seconds", "6"])
+    assert exit_info.value.code == 0
+    before, after = load_checkpoint(base).state_dict, load_checkpoint(out)
+    assert after.metadata["training"]["config"]["lr"] == 5e-5
+    changed = {k for k, v in after.state_dict.items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith(("joints.", "pose.")) for k in changed)
+    assert any(k.startswith("joints.") for k in changed) and any(k.startswith("pose.") for k in changed)

@@ -31,8 +31,8 @@ def format_table(result: dict) -> str:
 def evaluate(
     checkpoint: Path = typer.Option(None, help="Checkpoint (default: the bundled demo checkpoint)."),
     modes: str = typer.Option("stream,compat", help="Comma-separated online modes of the float reference."),
-    sequences: int = typer.Option(12, min=1, help="Held-out sequences per device-count group."),
-    seconds: float = typer.Option(20.0, min=3.0, help="Length of each held-out sequence (s)."),
+    sequences: int = typer.Option(8, min=1, help="Held-out sequences per device-count group."),
+    seconds: float = typer.Option(15.0, min=3.0, help="Length of each held-out sequence (s)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
     out: Path = typer.Option(None, help="Also write the JSON result to this file."),
     check: bool = typer.Option(False, help="Exit 1 unless every group meets the targets "

@@ -88,6 +88,8 @@ def train(
             "config": config.to_dict(),
             "command": "mpx train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else "mpx train",
             "fp16_storage": half,
+            # a resumed run equals an uninterrupted one: step k depends only on (seed, k)
+            "resumed_from_step": result.resumed_from,
             "loss_history": result.history,
             "wall_seconds_this_invocation": round(time.time() - started, 1),
             "environment": {"torch": torch.__version__, "python": platform.python_version(),
