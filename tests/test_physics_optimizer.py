@@ -181,3 +181,18 @@ def test_pip_contact_candidates_and_leaf_choice(skeleton):
     assert joints[0, [4, 5], 1].min() > skeleton.floor_y - 1e-3  # held by contact forces, not sinking
     with pytest.raises(ValueError, match="kinematic_leaves"):
         PhysicsOptimizer(skeleton, settings=PhysicsSettings(kinematic_leaves=(4,)))
+
+
+def test_a_30_fps_stream_takes_two_stable_steps_per_frame(skeleton):
+    truth = walking_sequence(skeleton, seconds=2.0, fps=30.0)
+    estimate = noisy_estimate(truth, skeleton, seed=1)
+    pose, tran, optimizer, _ = run_physics(estimate, skeleton, UNTIMED)
+    assert optimizer.substeps == 2 and optimizer.dt == pytest.approx(1 / 60)
+    assert len(optimizer.iterations) == 2 * (len(truth.pose) - 1)
+    before = evaluate(estimate.pose, estimate.tran, truth, skeleton)
+    after = evaluate(pose, tran, truth, skeleton)
+    assert optimizer.fallbacks == 0
+    assert after["jitter_m_s3"] < 0.75 * before["jitter_m_s3"]
+    assert after["floor_penetration_cm"] < 0.2 * before["floor_penetration_cm"]
+    # the body keeps up with the walk in real time (the release's 1/60 s steps at 30 fps would halve it)
+    assert (tran[-1, 2] - tran[0, 2]) == pytest.approx(truth.tran[-1, 2] - truth.tran[0, 2], rel=0.15)

@@ -100,6 +100,7 @@ def run_benchmark(seconds: float = 6.0, seed: int = 0, skeleton: Skeleton | None
             "iterations": _percentiles(optimizer.iterations),
             "statuses": dict(optimizer.statuses),
             "frames": optimizer.frames,
+            "qp_per_frame": optimizer.substeps,
             "fallbacks": optimizer.fallbacks,
             "fallback_rate": optimizer.fallbacks / max(optimizer.frames - 1, 1),
         },

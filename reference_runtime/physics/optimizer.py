@@ -45,8 +45,10 @@ Where we differ, and why:
     PIP's optimiser unchanged, where they are compared with WORLD joint velocities, so every joint is
     pulled towards standing still relative to the world. We add the root velocity back
     (velocity_frame="root_relative", default); velocity_frame="world" reproduces the release.
-  * the release steps PIP with dt = 1/60 s while feeding it 30 fps frames (and discards its
-    translation); here dt = 1/fps.
+  * the release steps PIP with dt = 1/60 s while feeding it 30 fps frames (so its body moves at half
+    speed; it discards the physics translation); here each frame takes ceil(fps^-1 * 60) steps of
+    1 / (fps * steps), so time is right and the step never exceeds 1/60 s (at 1/30 s PIP's gains
+    make semi-implicit Euler diverge);
   * rotations are integrated on SO(3) (local exponential map) instead of Euler angles.
 """
 
@@ -71,6 +73,7 @@ PIP_CONTACT_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 16, 17, 15, 18, 19, 
 FEET: tuple[int, ...] = (LEFT_FOOT, RIGHT_FOOT)
 TRACKED_VELOCITY_JOINTS: tuple[int, ...] = tuple(j for j in range(22) if j not in FEET)
 VELOCITY_TARGET_HORIZON_S = 1.0 / 60.0
+MAX_STEP_HZ = 60.0  # the physics never steps longer than 1 / MAX_STEP_HZ
 VELOCITY_FRAMES = ("root_relative", "world")
 _SOLVED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
 
@@ -101,9 +104,6 @@ class PhysicsSettings:
     # leaf bodies so light (toes 0.13 kg, fingertips 0.08 kg of 75 kg) that they follow their PD law
     # outside the QP with free torques; this takes 12 of the 75 accelerations out of the dense QP
     kinematic_leaves: tuple[int, ...] = (10, 11, 22, 23)
-    # PD damping towards the reference's own angular velocity (its backward difference) instead of
-    # towards rest; PIP damps towards zero, which makes the joints lag the reference by kd / kp
-    reference_velocity_feedforward: bool = False
     # OSQP: a frame that needs longer than time_limit_s (or max_iter iterations) falls back
     time_limit_s: float = 0.005
     max_iter: int = 400
@@ -121,7 +121,7 @@ class PhysicsResult:
     pose: np.ndarray      # (24, 3, 3) local rotations, root = global root rotation
     tran: np.ndarray      # (3,) root position
     fell_back: bool       # True when this frame is the kinematic pose (QP failed or timed out)
-    solve_ms: float       # wall time of this frame's OSQP update + solve, ms
+    solve_ms: float       # wall time of this frame's OSQP update + solve (all its substeps), ms
     status: str           # OSQP status, or "initialised" on the first frame
     contacts: tuple[int, ...] = field(default_factory=tuple)  # joints that received contact forces
 
@@ -153,7 +153,10 @@ class PhysicsOptimizer:
             raise ValueError(f"fps must be positive, got {fps}")
         self.skeleton = skeleton
         self.settings = settings or PhysicsSettings()
-        self.dt = 1.0 / float(fps)
+        # PIP's gains (kp 2400, kd 60) are stable under semi-implicit Euler only for steps up to
+        # about 1/40 s, so slower streams take several 1/60 s (or shorter) steps per frame
+        self.substeps = int(np.ceil(float(fps) ** -1 * MAX_STEP_HZ - 1e-9))
+        self.dt = 1.0 / (float(fps) * self.substeps)
         self.floor_y = skeleton.floor_y if floor_y is None else float(floor_y)
         self.velocity_frame = velocity_frame
         # benchmarking on a shared machine: solve each frame this many times from the same warm start
@@ -266,7 +269,6 @@ class PhysicsOptimizer:
         self.solve_fastest_ms: list[float] = []    # fastest of timing_repeats identical solves
         self._warm_x: np.ndarray | None = None
         self._warm_y: np.ndarray | None = None
-        self._last_reference: np.ndarray | None = None
 
     def _sync_to(self, pose, root, root_velocity) -> None:
         """Take the kinematic state, lifted out of the floor (starting inside it would make the first
@@ -291,26 +293,27 @@ class PhysicsOptimizer:
         if self.rotations is None:
             self._sync_to(pose_ref, np.zeros(3) if hint is None else hint, velocity_ref[0])
             self.qdot[3:] = 0.0
-            self._last_reference = pose_ref
             return PhysicsResult(pose_ref.copy(), self.root.copy(), False, 0.0, "initialised")
 
         targets = velocity_ref.copy()
         if self.velocity_frame == "root_relative":
             targets[1:] += velocity_ref[0]
-        x, status, solve_ms, contacts = self._solve(pose_ref, targets, contact)
-        self._last_reference = pose_ref
-        self.solve_times_ms.append(solve_ms)
-        self.statuses[status] = self.statuses.get(status, 0) + 1
-        if x is None:
-            # the kinematic pose, and the body takes it as its state (coasting on instead and
-            # snapping back next frame doubles the jump: twice the jitter on the walking benchmark).
-            # The root carries on from the physics root, since tran_hint may have drifted from it.
-            self.fallbacks += 1
-            self._sync_to(pose_ref, self.root + self.dt * velocity_ref[0], velocity_ref[0])
-            return PhysicsResult(pose_ref.copy(), self.root.copy(), True, solve_ms, status)
-        self.qdot = self.qdot + self.dt * x
-        self.rotations, self.root = integrate(self.rotations, self.root, self.qdot, self.dt)
-        return PhysicsResult(self.rotations.copy(), self.root.copy(), False, solve_ms, status, contacts)
+        frame_ms = 0.0
+        for _ in range(self.substeps):
+            x, status, solve_ms, contacts = self._solve(pose_ref, targets, contact)
+            frame_ms += solve_ms
+            self.solve_times_ms.append(solve_ms)
+            self.statuses[status] = self.statuses.get(status, 0) + 1
+            if x is None:
+                # the kinematic pose, and the body takes it as its state (coasting on instead and
+                # snapping back next frame doubles the jump: twice the jitter on the walking
+                # benchmark). The root carries on from the physics root: tran_hint may have drifted.
+                self.fallbacks += 1
+                self._sync_to(pose_ref, self.root + self.dt * self.substeps * velocity_ref[0], velocity_ref[0])
+                return PhysicsResult(pose_ref.copy(), self.root.copy(), True, frame_ms, status)
+            self.qdot = self.qdot + self.dt * x
+            self.rotations, self.root = integrate(self.rotations, self.root, self.qdot, self.dt)
+        return PhysicsResult(self.rotations.copy(), self.root.copy(), False, frame_ms, status, contacts)
 
     def _solve(self, pose_ref, velocity_targets, contact):
         """Build this frame's QP values, solve; returns (qddot (75,) or None, status, wall ms, contacts)."""
@@ -326,10 +329,7 @@ class PhysicsOptimizer:
 
         # joint-angle PD (all 24 rotations); the kinematic leaves take their PD acceleration directly
         angle_error = log_so3(np.swapaxes(self.rotations, 1, 2) @ pose_ref).reshape(-1)
-        damping = self.qdot[3:]
-        if s.reference_velocity_feedforward and self._last_reference is not None:
-            damping = damping - log_so3(np.swapaxes(self._last_reference, 1, 2) @ pose_ref).reshape(-1) / dt
-        pd_target = np.concatenate([np.zeros(3), s.kp_angle * angle_error - s.kd_angle * damping])
+        pd_target = np.concatenate([np.zeros(3), s.kp_angle * angle_error - s.kd_angle * self.qdot[3:]])
         qddot = np.zeros(N_DOF)
         qddot[leaf] = pd_target[leaf]
         hessian = np.zeros((self.n_var, self.n_var))
