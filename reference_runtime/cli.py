@@ -3,7 +3,7 @@
   python -m reference_runtime replay IN.npz --artifact DIR_OR_ONNX [--mode stream|compat] --out OUT.npz
   python -m reference_runtime replay --recording REC.npz|REC.csv --artifact DIR --out OUT.npz \\
       [--calib-reference DEV:START:END --calib-tpose START:END | --calibration CALIB.json] \\
-      [--placement DEV=SITE ...] [--save-calibration CALIB.json] [--save-input IMU.npz]
+      [--placement DEV=SITE ...] [--sync START:END] [--save-calibration CALIB.json] [--save-input IMU.npz]
   python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat]
   python -m reference_runtime bench --artifact DIR_OR_ONNX [--mode] [--frames 600] [--threads 1] [--physics]
 
@@ -71,9 +71,15 @@ def _load_imu_input(path: Path):
 
 
 def _frontend_input(args):
-    from .frontend import calibrate, load_calibration, load_recording, to_model_input
+    from .frontend import (
+        calibrate, estimate_clock_offsets, load_calibration, load_recording, shift_clocks, to_model_input,
+    )
 
     recording = load_recording(args.recording, _placement_arg(args.placement))
+    offsets = {}
+    if args.sync:
+        offsets = estimate_clock_offsets(recording, _window_arg(args.sync, "--sync", False), args.sync_reference)
+        recording = shift_clocks(recording, offsets)
     if args.calibration is not None:
         calibration = load_calibration(args.calibration)
     else:
@@ -86,7 +92,7 @@ def _frontend_input(args):
     frontend = to_model_input(recording, calibration)
     if args.save_input is not None:
         save_npz(args.save_input, {"imu": frontend.imu, "timestamps": frontend.times, "present": frontend.present})
-    return frontend.imu, None, frontend.flags
+    return frontend.imu, None, frontend.flags, {k: round(v, 6) for k, v in offsets.items()}
 
 
 def _progress(i: int, total: int, label: str) -> None:
@@ -105,8 +111,9 @@ def replay(args) -> dict:
         raise InputError(None, "IN.npz", "give exactly one input: IN.npz (model input) or --recording REC")
     runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics)
     if args.recording is not None:
-        imu, timestamps, input_flags = _frontend_input(args)
+        imu, timestamps, input_flags, clock_offsets = _frontend_input(args)
     else:
+        clock_offsets = {}
         imu, timestamps = _load_imu_input(args.input)
         input_flags = [[] for _ in range(len(imu))]
     runner.reset()
@@ -123,7 +130,7 @@ def replay(args) -> dict:
     return {"out": str(args.out), "frames": len(imu), "mode": runner.mode, "artifact": str(runner.ref.path),
             "threads": args.threads, "physics": bool(args.physics),
             "ms_per_frame": {s: round(runner.stage_seconds[s] / len(imu) * 1000, 4) for s in STAGES},
-            "flag_counts": dict(sorted(counts.items()))}
+            "flag_counts": dict(sorted(counts.items())), "estimated_clock_offsets_s": clock_offsets}
 
 
 def info(args) -> dict:
@@ -192,6 +199,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--calib-reference", metavar="DEV:START:END",
                     help="device held aligned with the body frame, and when (common-clock seconds)")
     rp.add_argument("--calib-tpose", metavar="START:END", help="T-pose period (common-clock seconds)")
+    rp.add_argument("--sync", metavar="START:END",
+                    help="estimate the devices' clock offsets from one jump in this period (added to the file's)")
+    rp.add_argument("--sync-reference", metavar="DEV", help="clock the --sync offsets are relative to "
+                                                             "(default: the calibration reference device)")
     rp.add_argument("--save-calibration", type=Path, help="write the calibration used to this JSON file")
     rp.add_argument("--save-input", type=Path, help="write the front end's model input (imu, timestamps, present)")
     rp.add_argument("--json", action="store_true", help="print a JSON summary (flag counts, ms per frame)")

@@ -41,7 +41,8 @@ Processing
 4. Per frame: glb_acc = smpl2imu a - acc_offset, glb_ori = smpl2imu R device2bone; model input =
    [glb_acc / ACC_SCALE for the 5 sites (15), glb_ori row-major (45)], absent sites zero.
 
-`to_model_input` does this for a whole recording; `StreamingFrontend` does the same live, sample
+Clock offsets come from the file, or are estimated from a jump all devices feel
+(`estimate_clock_offsets`, then `shift_clocks`). `to_model_input` does this for a whole recording; `StreamingFrontend` does the same live, sample
 by sample (push / frames), and gives the same frames on the same samples.
 """
 
@@ -418,6 +419,66 @@ def load_calibration(path) -> Calibration:
     return Calibration(matrix(data["smpl2imu"], "smpl2imu", (3, 3)),
                        {k: matrix(v, f"device2bone.{k}", (3, 3)) for k, v in data["device2bone"].items()},
                        {k: matrix(v, f"acc_offset.{k}", (3,)) for k, v in data["acc_offset"].items()})
+
+
+# ----- clock alignment from a shared motion -----
+
+SYNC_RATE_HZ = 500.0
+
+
+def _acc_norm_on(stream: DeviceStream, grid: np.ndarray) -> np.ndarray:
+    """|acceleration| on a fine grid, mean removed: the same for every device during a jump or a stomp."""
+    values = np.interp(grid, stream.t, np.linalg.norm(stream.acc, axis=1))
+    return values - values.mean()
+
+
+def estimate_clock_offsets(recording: Recording, window: tuple[float, float], reference_device: str | None = None,
+                           max_offset_s: float = 0.5) -> dict[str, float]:
+    """Each device's clock offset from the reference device's, from a motion all of them feel at once.
+
+    The subject jumps (or stomps) once inside `window` (seconds on the recording's clock); the
+    norm of each device's acceleration, which does not depend on how it is worn, is
+    cross-correlated with the reference device's over lags up to max_offset_s, and the peak is
+    refined by a parabola through its neighbours. Returns offsets to subtract (reference: 0).
+    """
+    source = recording.source
+    reference_device = reference_device or recording.calib_reference_device or recording.streams[0].name
+    reference = recording.stream(reference_device)
+    start, end = window
+    grid = np.arange(start, end, 1.0 / SYNC_RATE_HZ)
+    if len(grid) < 10 or not ((reference.t[0] <= start) and (reference.t[-1] >= end)):
+        raise InputError(source, "sync window", f"device {reference_device!r} does not cover [{start}, {end}] s")
+    ref_signal = _acc_norm_on(reference, grid)
+    if not np.any(ref_signal):
+        raise InputError(source, "sync window", "no motion in the sync window to align clocks on")
+    lags = int(round(max_offset_s * SYNC_RATE_HZ))
+    wide = start - lags / SYNC_RATE_HZ + np.arange(len(grid) + 2 * lags) / SYNC_RATE_HZ
+    offsets = {}
+    for stream in recording.streams:
+        if stream.name == reference_device:
+            offsets[stream.name] = 0.0
+            continue
+        inside = (wide >= stream.t[0]) & (wide <= stream.t[-1]) if len(stream.t) >= 2 else np.zeros(0, bool)
+        if len(stream.t) < 2 or not inside.all():
+            raise InputError(source, "sync window", f"device {stream.name!r} does not cover the sync window "
+                                                    f"+- {max_offset_s} s")
+        signal = np.interp(wide, stream.t, np.linalg.norm(stream.acc, axis=1))
+        score = np.correlate(signal - signal.mean(), ref_signal, mode="valid")  # score[k]: lag (k - lags) samples
+        k = int(np.argmax(score))
+        shift = 0.0
+        if 0 < k < len(score) - 1:
+            denom = score[k - 1] - 2 * score[k] + score[k + 1]
+            shift = 0.5 * (score[k - 1] - score[k + 1]) / denom if denom != 0 else 0.0
+        offsets[stream.name] = (k - lags + shift) / SYNC_RATE_HZ
+    return offsets
+
+
+def shift_clocks(recording: Recording, offsets: dict[str, float]) -> Recording:
+    """The recording with offsets[dev] subtracted from each device's times (calibration periods stay)."""
+    streams = [DeviceStream(s.name, s.site, s.t - offsets.get(s.name, 0.0), s.acc, s.quat,
+                            s.dropped_t - offsets.get(s.name, 0.0)) for s in recording.streams]
+    return Recording(streams, recording.source, recording.calib_reference_device, recording.calib_reference,
+                     recording.calib_tpose)
 
 
 # ----- resampling and model input -----

@@ -15,8 +15,8 @@ from reference_runtime.constants import ACC_SCALE, N_SITES, SITES
 from reference_runtime.errors import InputError
 from reference_runtime.faults import SITE_SLOTS
 from reference_runtime.frontend import (
-    DEFAULT_MAX_GAP_S, Calibration, StreamingFrontend, calibrate, load_calibration, load_recording,
-    save_recording_csv, save_recording_npz, to_model_input,
+    DEFAULT_MAX_GAP_S, Calibration, StreamingFrontend, calibrate, estimate_clock_offsets, load_calibration,
+    load_recording, save_recording_csv, save_recording_npz, shift_clocks, to_model_input,
 )
 from reference_runtime.rotations import angle_between
 
@@ -76,6 +76,22 @@ def test_ignoring_clock_offsets_breaks_the_alignment(tmp_path):
     frames = (frontend.times >= MOTION_FROM) & frontend.present[:, SITES.index("left_wrist")]
     ori_err, _ = _site_errors(frontend, "left_wrist", frames)
     assert ori_err.max() > ORI_MAX_DEG
+
+
+def test_clock_offsets_estimated_from_a_jump(tmp_path):
+    """Clocks unknown: one jump while standing still, before the T-pose, aligns them to within 2 ms."""
+    session = synthetic_session(16.0, seed=9, jump_at=2.75)
+    true_offsets = dict(session.clock_offset)
+    session.clock_offset = {k: 0.0 for k in session.clock_offset}   # the file does not know them
+    recording = load_recording(_write(tmp_path, session))
+    offsets = estimate_clock_offsets(recording, (2.5, 3.0), reference_device="phone")
+    for name, offset in true_offsets.items():
+        assert abs(offsets[name] - offset) <= 0.002, (name, offsets[name], offset)
+    aligned = shift_clocks(recording, offsets)
+    _assert_round_trip(to_model_input(aligned, calibrate(aligned)))
+    with pytest.raises(InputError) as info:
+        estimate_clock_offsets(recording, (15.9, 16.5))
+    assert info.value.field == "sync window"
 
 
 def test_csv_and_npz_give_the_same_model_input(tmp_path):

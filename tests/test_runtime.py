@@ -382,6 +382,24 @@ def test_cli_replays_a_recording_through_the_front_end(export_dir, runners, tmp_
     assert exit_info.value.code == 2 and "calib_reference" in capsys.readouterr().err
 
 
+def test_cli_estimates_clock_offsets_with_sync(export_dir, tmp_path, capsys):
+    from reference_runtime.cli import main
+    from reference_runtime.frontend import save_recording_npz
+
+    from test_runtime_support import REFERENCE, TPOSE, synthetic_session
+
+    session = synthetic_session(8.0, seed=14, jump_at=2.75)
+    rec = save_recording_npz(tmp_path / "rec.npz", session.streams, session.placement, calib_reference=REFERENCE,
+                             calib_tpose=TPOSE)  # clock offsets unknown to the file
+    with pytest.raises(SystemExit) as exit_info:
+        main(["replay", "--recording", str(rec), "--artifact", str(export_dir), "--out", str(tmp_path / "o.npz"),
+              "--sync", "2.5:3.0", "--json"])
+    assert exit_info.value.code == 0
+    offsets = json.loads(capsys.readouterr().out)["estimated_clock_offsets_s"]
+    for name, offset in session.clock_offset.items():
+        assert abs(offsets[name] - offset) <= 0.002
+
+
 def test_physics_refines_the_network_output(export_dir, runners):
     """--physics runs the physics helper's optimizer on each frame; a fallback frame keeps the network pose."""
     imu = motion_sequence(30, seed=13)

@@ -51,6 +51,7 @@ PHONE_MOUNTED_AT = 2.5
 TPOSE = (3.0, 5.0)
 MOTION_RAMP = (5.0, 6.0)          # motion fades in over this period
 MOTION_FROM = 6.5                 # compare only where the motion is fully on
+JUMP_PEAK_MS2, JUMP_WIDTH_S = 15.0, 0.05
 
 
 def _envelope(t):
@@ -90,12 +91,14 @@ def _noise_rotation(rng, n, sigma_deg):
 
 def synthetic_session(duration: float = 20.0, seed: int = 0, acc_unit: str = "m/s2", acc_frame: str = "world",
                       acc_noise: float = 0.05, ori_noise_deg: float = 0.2, jitter_s: float = 0.002,
-                      outages: dict[str, tuple[float, float]] | None = None) -> SyntheticSession:
+                      outages: dict[str, tuple[float, float]] | None = None,
+                      jump_at: float | None = None) -> SyntheticSession:
     """Raw streams of the three devices over `duration` s of the known motion.
 
     Samples come at each device's rate with timing jitter (true sample times are recorded),
     stamped on a clock offset from the common one; acc and orientation carry Gaussian noise.
     `outages[dev] = (start, end)` drops that device's samples in that common-clock period.
+    `jump_at`: a landing impact (upward pulse, 100 ms wide) every device feels at that time.
     """
     rng = np.random.default_rng(seed)
     streams = {}
@@ -113,6 +116,8 @@ def synthetic_session(duration: float = 20.0, seed: int = 0, acc_unit: str = "m/
             ori = np.where((t < PHONE_MOUNTED_AT)[:, None, None], WORLD_FROM_BODY, ori)
         ori = ori @ _noise_rotation(rng, len(t), ori_noise_deg)
         specific_force = body_acceleration(site, t) + GRAVITY_BODY
+        if jump_at is not None:
+            specific_force[:, 1] += JUMP_PEAK_MS2 * np.exp(-0.5 * ((t - jump_at) / JUMP_WIDTH_S) ** 2)
         acc_world = (WORLD_FROM_BODY @ specific_force[:, :, None])[:, :, 0] + rng.normal(0.0, acc_noise, (len(t), 3))
         acc = acc_world if acc_frame == "world" else (np.swapaxes(ori, 1, 2) @ acc_world[:, :, None])[:, :, 0]
         if acc_unit == "g":
