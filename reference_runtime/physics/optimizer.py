@@ -59,7 +59,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
-import scipy.sparse as sp
 
 from ..body import DEFAULT_BODY_MASS_KG, segment_inertia
 from ..constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
@@ -153,14 +152,15 @@ class PhysicsOptimizer:
             raise ValueError(f"fps must be positive, got {fps}")
         self.skeleton = skeleton
         self.settings = settings or PhysicsSettings()
-        # PIP's gains (kp 2400, kd 60) are stable under semi-implicit Euler only for steps up to
-        # about 1/40 s, so slower streams take several 1/60 s (or shorter) steps per frame
+        # PIP's gains (kp 2400, kd 60) keep semi-implicit Euler stable only for steps below about
+        # 1/44 s (kp dt^2 < 4 - 2 kd dt), so slower streams take several steps of at most 1/60 s
         self.substeps = int(np.ceil(float(fps) ** -1 * MAX_STEP_HZ - 1e-9))
         self.dt = 1.0 / (float(fps) * self.substeps)
         self.floor_y = skeleton.floor_y if floor_y is None else float(floor_y)
         self.velocity_frame = velocity_frame
         # benchmarking on a shared machine: solve each frame this many times from the same warm start
         # and also record the fastest (the others' load only ever adds time); results are unchanged
+        # to rounding
         self.timing_repeats = max(1, int(timing_repeats))
         self.body = ArticulatedBody(skeleton, segment_inertia(skeleton, self.settings.body_mass_kg))
         self._build_problem()
