@@ -196,3 +196,18 @@ def test_a_30_fps_stream_takes_two_stable_steps_per_frame(skeleton):
     assert after["floor_penetration_cm"] < 0.2 * before["floor_penetration_cm"]
     # the body keeps up with the walk in real time (the release's 1/60 s steps at 30 fps would halve it)
     assert (tran[-1, 2] - tran[0, 2]) == pytest.approx(truth.tran[-1, 2] - truth.tran[0, 2], rel=0.15)
+
+
+def test_nonsense_input_falls_back_and_physics_recovers(skeleton):
+    from reference_runtime.physics.dynamics import exp_so3
+    rng = np.random.default_rng(0)
+    optimizer = PhysicsOptimizer(skeleton, settings=UNTIMED)
+    for _ in range(15):  # a new random body every frame: no physical motion can follow it
+        result = optimizer.step(exp_so3(rng.normal(0, 1.5, (24, 3))), rng.normal(0, 3, (24, 3)),
+                                rng.uniform(0, 1, 2), rng.normal(0, 1, 3))
+        assert np.all(np.isfinite(result.pose)) and np.all(np.isfinite(result.tran))
+    assert optimizer.fallbacks >= 10
+    assert np.abs(result.tran).max() < 5.0
+    rest = np.broadcast_to(np.eye(3), (24, 3, 3))
+    results = [optimizer.step(rest, np.zeros((24, 3)), np.array([0.95, 0.95])) for _ in range(40)]
+    assert not any(r.fell_back for r in results[5:])

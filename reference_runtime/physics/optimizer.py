@@ -73,6 +73,11 @@ FEET: tuple[int, ...] = (LEFT_FOOT, RIGHT_FOOT)
 TRACKED_VELOCITY_JOINTS: tuple[int, ...] = tuple(j for j in range(22) if j not in FEET)
 VELOCITY_TARGET_HORIZON_S = 1.0 / 60.0
 MAX_STEP_HZ = 60.0  # the physics never steps longer than 1 / MAX_STEP_HZ
+MAX_ROOT_SPEED = 15.0   # m/s; a faster body state counts as a failed frame
+MAX_JOINT_SPEED = 60.0  # rad/s per axis (about 3400 deg/s)
+# statuses after which the solver may be left unusable: it is set up afresh on the next frame
+_RECOVERABLE = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+                osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED}
 VELOCITY_FRAMES = ("root_relative", "world")
 _SOLVED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
 
@@ -123,6 +128,13 @@ class PhysicsResult:
     solve_ms: float       # wall time of this frame's OSQP update + solve (all its substeps), ms
     status: str           # OSQP status, or "initialised" on the first frame
     contacts: tuple[int, ...] = field(default_factory=tuple)  # joints that received contact forces
+
+
+def _plausible(qdot: np.ndarray) -> bool:
+    """A body state a person can have: finite, the root slower than MAX_ROOT_SPEED and every joint
+    turning slower than MAX_JOINT_SPEED."""
+    return bool(np.all(np.isfinite(qdot)) and np.linalg.norm(qdot[:3]) < MAX_ROOT_SPEED
+                and np.abs(qdot[3:]).max() < MAX_JOINT_SPEED)
 
 
 def _check(name: str, value, shape) -> np.ndarray:
@@ -302,16 +314,22 @@ class PhysicsOptimizer:
         for _ in range(self.substeps):
             x, status, solve_ms, contacts = self._solve(pose_ref, targets, contact)
             frame_ms += solve_ms
+            if x is not None:
+                qdot = self.qdot + self.dt * x
+                if not _plausible(qdot):  # e.g. wildly inconsistent input frames
+                    x, status = None, "diverged"
             self.solve_times_ms.append(solve_ms)
             self.statuses[status] = self.statuses.get(status, 0) + 1
             if x is None:
-                # the kinematic pose, and the body takes it as its state (coasting on instead and
-                # snapping back next frame doubles the jump: twice the jitter on the walking
-                # benchmark). The root carries on from the physics root: tran_hint may have drifted.
+                # the kinematic pose, and the body takes it as its state, at rest in its joints
+                # (coasting on instead and snapping back next frame doubles the jump: twice the
+                # jitter on the walking benchmark). The root carries on from the physics root:
+                # tran_hint may have drifted from it.
                 self.fallbacks += 1
                 self._sync_to(pose_ref, self.root + self.dt * self.substeps * velocity_ref[0], velocity_ref[0])
+                self.qdot[3:] = 0.0
                 return PhysicsResult(pose_ref.copy(), self.root.copy(), True, frame_ms, status)
-            self.qdot = self.qdot + self.dt * x
+            self.qdot = qdot
             self.rotations, self.root = integrate(self.rotations, self.root, self.qdot, self.dt)
         return PhysicsResult(self.rotations.copy(), self.root.copy(), False, frame_ms, status, contacts)
 
@@ -403,6 +421,9 @@ class PhysicsOptimizer:
         if self.solver is None:  # set up once, on the first real frame, with that frame's values
             self.solver = self._new_solver()
         values = dict(q=gradient, l=lower, u=upper, Px=self._P.data(), Ax=self._A.data())
+        if not (np.isfinite(values["q"]).all() and np.isfinite(values["Px"]).all() and np.isfinite(values["Ax"]).all()
+                and not np.isnan(lower).any() and not np.isnan(upper).any()):
+            return None, "invalid problem data", 0.0, tuple(contacts)
         fastest = np.inf
         for repeat in range(self.timing_repeats):
             start, start_cpu = time.perf_counter(), time.thread_time()
@@ -423,6 +444,8 @@ class PhysicsOptimizer:
         self.solve_cpu_times_ms.append(cpu_ms)
         self.solve_fastest_ms.append(fastest)
         self.iterations.append(iterations)
+        if status_val not in {int(v) for v in _RECOVERABLE}:
+            self.solver, self._warm_x, self._warm_y = None, None, None
         ok = status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))
         if not ok:
             return None, status, solve_ms, tuple(contacts)
