@@ -10,15 +10,17 @@ the release is used. Metrics, each beside a trivial baseline computed on the sam
   baseline: zero velocity (no displacement);
 - foot-contact accuracy (%): logit > 0 against the synthesis labels; baseline: always "in contact".
 Online outputs lag the input by 5 frames; they are matched to the frame they describe.
+MPJPE and the translation error are reference_runtime.metrics' definitions.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
+from reference_runtime import metrics
 from reference_runtime.constants import COMBOS, FPS, SMPL_PARENTS, site_mask
 from reference_runtime.rotations import forward_kinematics
 
@@ -32,7 +34,7 @@ EVAL_SEED_BASE = 900_000_000  # held-out sequences; training seeds are data_seed
 EVAL_KINDS = ("mixed", "walk", "run", "sit_stand", "jumping_jacks", "reach", "squat", "box", "lunge", "wave",
               "idle", "mixed")
 GROUPS = {n: [name for name, sites in COMBOS.items() if len(sites) == n] for n in (1, 2, 3)}
-TRANSLATION_WINDOW = FPS  # 1 s
+TRANSLATION_WINDOW_S = 1.0
 
 
 def eval_seed(index: int) -> int:
@@ -46,19 +48,17 @@ def standing_pose(root_rotation: np.ndarray) -> np.ndarray:
     return local
 
 
-def mpjpe_cm(pose: np.ndarray, true_joints_root: np.ndarray, rest: np.ndarray) -> float:
+def mpjpe_cm(pose: np.ndarray, true_joints: np.ndarray, rest: np.ndarray) -> float:
+    """Root-aligned MPJPE (cm) of the forward kinematics of `pose` on `rest` against true joint positions."""
     _, joints = forward_kinematics(pose, rest, SMPL_PARENTS)
-    return float(np.linalg.norm(joints - true_joints_root, axis=-1).mean() * 100)
+    return metrics.mpjpe(joints, true_joints)
 
 
-def translation_error_cm(pred_tran: np.ndarray, true_tran: np.ndarray, window: int = TRANSLATION_WINDOW):
-    """Mean |predicted - true| displacement over all windows, and the zero-velocity baseline (cm)."""
-    if len(true_tran) <= window:
-        return float("nan"), float("nan")
-    d_pred = pred_tran[window:] - pred_tran[:-window]
-    d_true = true_tran[window:] - true_tran[:-window]
-    return (float(np.linalg.norm(d_pred - d_true, axis=-1).mean() * 100),
-            float(np.linalg.norm(d_true, axis=-1).mean() * 100))
+def translation_error_cm(pred_tran: np.ndarray, true_tran: np.ndarray, window_s: float = TRANSLATION_WINDOW_S):
+    """1 s root translation error (cm) of a prediction, and of the zero-velocity baseline."""
+    error = metrics.root_translation_error(pred_tran, true_tran, FPS, window_s)
+    standing_still = np.broadcast_to(true_tran[:1], true_tran.shape)
+    return error, metrics.root_translation_error(standing_still, true_tran, FPS, window_s)
 
 
 @dataclass
@@ -120,5 +120,7 @@ def evaluate(model: MobilePoserNetworks, modes=("stream", "compat"), sequences: 
             avg["tran_ratio"] = avg["tran"] / avg["tran_baseline"]
             avg["passes"] = bool(avg["mpjpe_ratio"] <= 0.5 and avg["tran_ratio"] <= 0.5 and avg["contact"] >= 85.0)
             avg["combos"] = sorted({s.combo for s in items})
+            avg["sequences"] = [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in asdict(s).items()}
+                                for s in items]
             result["modes"][mode][str(n)] = avg
     return result
