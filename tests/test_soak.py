@@ -56,6 +56,9 @@ def make_plan(frames: int, tmp_dir: Path, seed: int = 0) -> SoakPlan:
     frontend = to_model_input(recording, calibrate(recording))
     imu = frontend.imu.copy()
     rng = np.random.default_rng(seed)
+    # every device gone for a moment (longer than the reset threshold); before the NaNs, which may land in it
+    empty_start = len(imu) // 2 + 37
+    imu[empty_start:empty_start + RESET_AFTER_EMPTY_FRAMES + 5] = 0.0
     bad = np.zeros((len(imu), N_SITES), dtype=bool)   # (frame, site) blocks made non-finite
     # isolated non-finite site values, about one every 5 s, and one burst longer than the hold limit
     for f in np.arange(200, len(imu) - 200, 150):
@@ -65,9 +68,6 @@ def make_plan(frames: int, tmp_dir: Path, seed: int = 0) -> SoakPlan:
     burst_start, burst = len(imu) // 3, HOLD_LIMIT_FRAMES + 10
     imu[burst_start:burst_start + burst, SITE_SLOTS[2, 5]] = np.nan
     bad[burst_start:burst_start + burst, 2] = True
-    # every device gone for a moment (longer than the reset threshold)
-    empty_start = len(imu) // 2 + 37
-    imu[empty_start:empty_start + RESET_AFTER_EMPTY_FRAMES + 5] = 0.0
     # timestamp gaps: drop frames (short gaps are filled, long ones reset)
     drop = np.zeros(len(imu), dtype=bool)
     short_starts = np.arange(450, len(imu) - 100, 600)
