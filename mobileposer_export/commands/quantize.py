@@ -1,0 +1,100 @@
+"""`mpx quantize`: quantize an fp32 step graph, or find the cheapest per-layer plan within a budget."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from reference_runtime.errors import InputError
+from reference_runtime.io import atomic_write
+
+from ..budgets import budget_section, load_budgets
+from ..defaults import GOLDEN_DIR
+from ..progress import frame_progress
+
+ONNX_PRECISIONS = ("fp16", "int8", "int8-static", "mixed")
+COREML_PRECISIONS = ("coreml-w8", "coreml-p6", "coreml-p4")
+
+
+def quantize_command(
+    source: Path = typer.Argument(..., help="An fp32 artifact: stream_fp32.onnx (ONNX precisions, --auto) or an .mlpackage (coreml-*)."),
+    out: Path = typer.Option(..., "--out", help="The quantized artifact, or with --auto the plan JSON."),
+    precision: Optional[str] = typer.Option(None, "--precision", help=f"One of {', '.join(ONNX_PRECISIONS + COREML_PRECISIONS)}."),
+    plan: Optional[Path] = typer.Option(None, "--plan", help="PLAN.json from --auto, for --precision mixed."),
+    auto: bool = typer.Option(False, "--auto", help="Measure per-layer sensitivity and write the cheapest plan within --budget."),
+    budget: Path = typer.Option(GOLDEN_DIR / "budgets.toml", "--budget", help="Budget file for --auto."),
+    budget_section_name: str = typer.Option("accuracy.mixed", "--budget-section", help="Section of the budget file for --auto."),
+    sequences: Optional[List[Path]] = typer.Option(None, "--sequences", help="Calibration .npz files (default: procedural calibration motions)."),
+):
+    """Quantize an exported fp32 step graph, judged in pose space.
+
+    Examples:
+      mpx quantize out/stream_fp32.onnx --auto --budget golden/budgets.toml --out plan.json
+      mpx quantize out/stream_fp32.onnx --precision mixed --plan plan.json --out out/stream_mixed.onnx
+      mpx quantize out/stream_fp32_ios18.mlpackage --precision coreml-p6 --out out/stream_p6_ios18.mlpackage
+    """
+    from ..quantize.calibration import sequences_from
+
+    if not source.exists():
+        raise InputError(source, None, "artifact not found")
+    if auto:
+        from ..quantize.auto_plan import build_auto_plan
+
+        if source.suffix != ".onnx":
+            raise InputError(source, None, "--auto works on an fp32 .onnx step graph")
+        limits = budget_section(load_budgets(budget), budget_section_name, budget)
+        calibration = sequences_from(sequences)
+        result = build_auto_plan(source, calibration, limits, progress=lambda items, label: frame_progress(items, label))
+        atomic_write(out, lambda tmp: tmp.write_text(json.dumps(result, indent=1) + "\n"))
+        m = result["measured"]
+        n_int8 = sum(1 for p in result["nodes"].values() if p == "int8")
+        typer.echo(f"plan: {n_int8}/{len(result['nodes'])} layers int8; mean angle drift {m['mean_angle_deg']:.3f}°, "
+                   f"p99 {m['p99_angle_deg']:.3f}°, translation drift {m['tran_drift_cm_per_10s']:.2f} cm/10 s, "
+                   f"contact agreement {m['contact_agreement'] * 100:.2f} %; network {m['network_p50_ms']:.2f} ms "
+                   f"(fp32 {m['fp32_network_p50_ms']:.2f} ms), {m['bytes'] / 1e6:.1f} MB (fp32 {m['fp32_bytes'] / 1e6:.1f} MB)")
+        typer.echo(f"wrote {out}")
+        return
+    if precision is None:
+        raise InputError(None, "--precision", "give --precision (or --auto)")
+    quantize_artifact(source, out, precision, plan_path=plan, sequence_paths=sequences)
+    typer.echo(f"wrote {out} ({precision})")
+
+
+def quantize_artifact(source: Path, out: Path, precision: str, plan_path=None, sequence_paths=None) -> Path:
+    """One quantized artifact from an fp32 one; shared by `mpx quantize` and `mpx export`."""
+    if precision in COREML_PRECISIONS:
+        from ..quantize.coreml_quant import compress_mlpackage
+
+        if source.suffix != ".mlpackage":
+            raise InputError(source, None, f"{precision} needs an fp32 .mlpackage")
+        return compress_mlpackage(source, out, precision)
+    if precision not in ONNX_PRECISIONS:
+        raise InputError(None, "--precision", f"expected one of {', '.join(ONNX_PRECISIONS + COREML_PRECISIONS)}, got {precision!r}")
+    if source.suffix != ".onnx":
+        raise InputError(source, None, f"{precision} needs an fp32 .onnx step graph")
+    from ..quantize import onnx_quant
+
+    with tempfile.TemporaryDirectory(dir=Path(out).resolve().parent) as tmp:
+        staged = Path(tmp) / Path(out).name
+        if precision == "fp16":
+            onnx_quant.convert_fp16(source, staged)
+        elif precision == "int8":
+            onnx_quant.quantize_int8_dynamic(source, staged)
+        elif precision == "int8-static":
+            from ..quantize.calibration import sequences_from
+            onnx_quant.quantize_int8_static(source, staged, sequences_from(sequence_paths))
+        else:
+            if plan_path is None:
+                raise InputError(None, "--plan", "--precision mixed needs --plan PLAN.json (write one with --auto)")
+            from ..quantize.auto_plan import load_plan
+            onnx_quant.apply_plan(source, staged, load_plan(plan_path))
+        staged.replace(out)
+    return Path(out)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("quantize")(quantize_command)

@@ -1,0 +1,1 @@
+"""Quantization of exported step graphs, judged in pose space (degrees, centimetres)."""

@@ -1,0 +1,117 @@
+"""The automatic precision plan: per-layer sensitivity in pose metrics, then the cheapest plan in budget.
+
+1. Sensitivity: quantize ONE weight-bearing node to int8, run the calibration sequences, measure the
+   pose-space drift against fp32 (mean joint angle, translation drift, contact agreement).
+2. Order the nodes from least to most sensitive; the candidate with the k least sensitive nodes in
+   int8 grows cheaper with k. Binary-search the largest k whose plan meets every budget (each
+   candidate is built and measured for real), then keep the fastest passing candidate measured.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from reference_runtime.comparison import pose_differences, summarize
+from reference_runtime.runner import Runner
+
+from ..budgets import check_budgets
+from ..checkpoints import file_sha256
+from .onnx_quant import apply_plan, quantizable_nodes
+
+PLAN_FORMAT = "mpx-precision-plan"
+PLAN_FORMAT_VERSION = 1
+
+
+def _evaluate(path: Path, sequences, baselines) -> dict:
+    """Pose drift of the artifact at `path` against the fp32 outputs, and its median network time."""
+    runner = Runner(path, threads=1)
+    diffs, network = [], []
+    for seq, base in zip(sequences, baselines):
+        runner.reset()
+        results = [runner.step(frame) for frame in seq.imu]
+        network.extend(r.timings["network"] for r in results[5:])
+        from reference_runtime.runner import stack_runtime_results
+        diffs.append(pose_differences(base, stack_runtime_results(results), runner.skeleton))
+    summary = summarize(diffs)
+    summary["network_p50_ms"] = float(np.median(network) * 1e3)
+    summary["bytes"] = path.stat().st_size
+    return summary
+
+
+def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lambda items, label: items) -> dict:
+    """Measure sensitivities, search the plan, and return it (JSON-ready, re-applied by apply_plan)."""
+    fp32_path = Path(fp32_path)
+    nodes = quantizable_nodes(onnx.load(str(fp32_path), load_external_data=False))
+    base_runner = Runner(fp32_path, threads=1)
+    baselines = [base_runner.run(seq.imu) for seq in sequences]
+    fp32 = _evaluate(fp32_path, sequences, baselines)
+    with tempfile.TemporaryDirectory() as tmp:
+        def measure(int8_nodes) -> dict:
+            path = Path(tmp) / f"candidate{len(list(Path(tmp).iterdir()))}.onnx"
+            apply_plan(fp32_path, path, {"nodes": {n: "int8" for n in int8_nodes}})
+            return _evaluate(path, sequences, baselines)
+
+        sensitivity = {}
+        for node in progress(nodes, "layer sensitivity"):
+            s = measure([node])
+            sensitivity[node] = {"mean_angle_deg": s["mean_angle_deg"], "p99_angle_deg": s["p99_angle_deg"],
+                                 "tran_drift_cm_per_10s": s["tran_drift_cm_per_10s"],
+                                 "contact_agreement": s["contact_agreement"]}
+        order = sorted(nodes, key=lambda n: (sensitivity[n]["mean_angle_deg"], sensitivity[n]["tran_drift_cm_per_10s"]))
+        evaluated: dict[int, dict] = {0: fp32}
+        lo, hi = 0, len(order)  # invariant: k = lo passes (fp32 itself)
+        steps = list(range(int(np.ceil(np.log2(len(order) + 1))) + 1))
+        for _ in progress(steps, "plan search"):
+            if lo >= hi:
+                break
+            k = (lo + hi + 1) // 2
+            evaluated[k] = measure(order[:k])
+            if all(c.passed for c in check_budgets(limits, evaluated[k])):
+                lo = k
+            else:
+                hi = k - 1
+    passing = {k: s for k, s in evaluated.items() if all(c.passed for c in check_budgets(limits, s))}
+    best = min(passing, key=lambda k: (passing[k]["network_p50_ms"], passing[k]["bytes"]))
+    chosen = passing[best]
+    return {
+        "format": PLAN_FORMAT, "format_version": PLAN_FORMAT_VERSION,
+        "source_sha256": file_sha256(fp32_path),
+        "budget": limits,
+        "nodes": {n: ("int8" if n in order[:best] else "fp32") for n in nodes},
+        "measured": {
+            "mean_angle_deg": chosen["mean_angle_deg"], "p99_angle_deg": chosen["p99_angle_deg"],
+            "tran_drift_cm_per_10s": chosen["tran_drift_cm_per_10s"], "contact_agreement": chosen["contact_agreement"],
+            "network_p50_ms": chosen["network_p50_ms"], "fp32_network_p50_ms": fp32["network_p50_ms"],
+            "bytes": chosen["bytes"], "fp32_bytes": fp32["bytes"],
+            "sequences": [s.name for s in sequences], "frames": chosen["frames"],
+        },
+        "sensitivity": sensitivity,
+        "search": {str(k): {"int8_nodes": k, "mean_angle_deg": s["mean_angle_deg"],
+                            "tran_drift_cm_per_10s": s["tran_drift_cm_per_10s"],
+                            "contact_agreement": s["contact_agreement"], "network_p50_ms": s["network_p50_ms"],
+                            "passed": k in passing}
+                   for k, s in sorted(evaluated.items())},
+    }
+
+
+def load_plan(path) -> dict:
+    from reference_runtime.errors import InputError
+
+    path = Path(path)
+    try:
+        plan = json.loads(path.read_text())
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read plan ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(plan, dict) or plan.get("format") != PLAN_FORMAT:
+        raise InputError(path, "format", f"expected {PLAN_FORMAT!r}: a plan written by mpx quantize --auto")
+    if plan.get("format_version") != PLAN_FORMAT_VERSION:
+        raise InputError(path, "format_version", f"expected {PLAN_FORMAT_VERSION}, got {plan.get('format_version')!r}")
+    plan["_source"] = str(path)
+    return plan

@@ -1,0 +1,191 @@
+"""ONNX precisions through the libraries that implement them.
+
+- fp16: onnxruntime.transformers.float16 (its copy of onnxconverter-common's converter handles the
+  typed state outputs of these graphs; onnxconverter-common's own inserts mistyped casts here),
+  graph inputs/outputs kept fp32, optional node block list.
+- int8 dynamic: onnxruntime.quantization.quantize_dynamic (LSTM -> DynamicQuantizeLSTM).
+- int8 static QDQ: quantize_static, per-channel, calibrated by a CalibrationDataReader that streams
+  sequences through the fp32 step graph carrying its state.
+- mixed: a per-node plan: fp32 / int8 or fp32 / fp16 per node (see apply_plan for why not all three).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from reference_runtime.errors import InputError
+from reference_runtime.runner import CARD_KEY
+
+QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")
+PRECISIONS = ("fp32", "fp16", "int8", "int8-static", "mixed")
+
+
+def quantizable_nodes(model: onnx.ModelProto) -> list[str]:
+    """Names of the weight-bearing nodes (LSTM, and MatMul/Gemm with a constant weight): the plan's units."""
+    initializers = {i.name for i in model.graph.initializer}
+    return [n.name for n in model.graph.node
+            if n.op_type == "LSTM" or (n.op_type in ("MatMul", "Gemm") and len(n.input) > 1 and n.input[1] in initializers)]
+
+
+def _card(model: onnx.ModelProto) -> dict:
+    for prop in model.metadata_props:
+        if prop.key == CARD_KEY:
+            return json.loads(prop.value)
+    raise InputError(None, CARD_KEY, "the ONNX model carries no model card; export it with mpx export")
+
+
+def _set_card(model: onnx.ModelProto, card: dict) -> None:
+    for prop in model.metadata_props:
+        if prop.key == CARD_KEY:
+            prop.value = json.dumps(card)
+            return
+    model.metadata_props.add(key=CARD_KEY, value=json.dumps(card))
+
+
+def _finish(model: onnx.ModelProto, card: dict, precision: str, plan: dict | None, dst: Path) -> Path:
+    from onnxruntime.transformers.onnx_model import OnnxModel
+
+    OnnxModel(model).topological_sort()  # the fp16 converter appends its Cast nodes at the end
+    card = dict(card, precision=precision)
+    if plan is not None:
+        card["precision_plan"] = plan
+    _set_card(model, card)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(dst))
+    return dst
+
+
+def convert_fp16(src, dst, keep_fp32_nodes=()) -> Path:
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    model = onnx.load(str(src))
+    card = _card(model)
+    block = list(keep_fp32_nodes) or None
+    converted = convert_float_to_float16(model, keep_io_types=True, node_block_list=block)
+    return _finish(converted, card, "fp16", None, Path(dst))
+
+
+@contextlib.contextmanager
+def _scratch_cwd():
+    """onnxruntime's quantizers drop scratch files (augmented models, external data) in the cwd."""
+    previous = os.getcwd()
+    with tempfile.TemporaryDirectory() as scratch:
+        os.chdir(scratch)
+        try:
+            yield
+        finally:
+            os.chdir(previous)
+
+
+def _quiet_quantizer():
+    logging.getLogger().setLevel(logging.ERROR)  # quantize_* log a pre-processing hint at WARNING on root
+    warnings.filterwarnings("ignore", module="onnxruntime.quantization")
+
+
+def quantize_int8_dynamic(src, dst, nodes=None, per_channel: bool = False) -> Path:
+    """Weight int8, activations quantized on the fly; `nodes` limits it to those node names."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    _quiet_quantizer()
+    card = _card(onnx.load(str(src), load_external_data=False))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "q.onnx"
+        src = Path(src).resolve()
+        with _scratch_cwd():
+            quantize_dynamic(str(src), str(out), weight_type=QuantType.QInt8, per_channel=per_channel,
+                             op_types_to_quantize=list(QUANTIZABLE_OPS),
+                             nodes_to_quantize=list(nodes) if nodes is not None else None)
+        model = onnx.load(str(out))
+    return _finish(model, card, "int8", None, Path(dst))
+
+
+class StepCalibrationReader:
+    """Feeds quantize_static every input of every step (imu and states) of the fp32 graph over sequences."""
+
+    def __init__(self, fp32_path, sequences, max_frames_per_sequence: int = 240):
+        import onnxruntime as ort
+
+        from reference_runtime.runner import parse_model_card
+
+        session = ort.InferenceSession(str(fp32_path), providers=["CPUExecutionProvider"])
+        card = parse_model_card(session.get_modelmeta().custom_metadata_map.get(CARD_KEY), fp32_path)
+        output_names = [o.name for o in session.get_outputs()]
+        self._feeds: list[dict[str, np.ndarray]] = []
+        for seq in sequences:
+            states = {s.input: np.asarray(s.initial, dtype=np.float32).reshape(s.shape) for s in card.states}
+            for frame in seq.imu[:max_frames_per_sequence]:
+                feed = {"imu": frame.reshape(1, -1).astype(np.float32), **states}
+                self._feeds.append(feed)
+                produced = dict(zip(output_names, session.run(output_names, feed)))
+                states = {s.input: produced[s.output] for s in card.states}
+        self._iter = iter(self._feeds)
+
+    def get_next(self):
+        return next(self._iter, None)
+
+    def rewind(self):
+        self._iter = iter(self._feeds)
+
+
+def quantize_int8_static(src, dst, sequences, per_channel: bool = True) -> Path:
+    """QDQ int8 (per-channel weights, int8 activations) calibrated on the step graph's real inputs."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    _quiet_quantizer()
+    card = _card(onnx.load(str(src), load_external_data=False))
+    reader = StepCalibrationReader(src, sequences)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "q.onnx"
+        src = Path(src).resolve()
+        with _scratch_cwd():
+            quantize_static(str(src), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=per_channel,
+                        activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                            op_types_to_quantize=list(QUANTIZABLE_OPS), calibrate_method=CalibrationMethod.MinMax,
+                            extra_options={"ActivationSymmetric": True})
+        model = onnx.load(str(out))
+    return _finish(model, card, "int8-static", None, Path(dst))
+
+
+def apply_plan(src, dst, plan: dict) -> Path:
+    """Per-node precisions: int8 nodes by dynamic quantization, then fp16 nodes, the rest fp32."""
+    model = onnx.load(str(src))
+    card = _card(model)
+    nodes = plan.get("nodes")
+    if not isinstance(nodes, dict):
+        raise InputError(plan.get("_source"), "nodes", "expected an object mapping node names to fp32 / fp16 / int8")
+    known = set(quantizable_nodes(model))
+    unknown = sorted(set(nodes) - known)
+    if unknown:
+        raise InputError(plan.get("_source"), "nodes", f"not quantizable nodes of this graph: {', '.join(unknown[:5])}")
+    bad = sorted({v for v in nodes.values() if v not in ("fp32", "fp16", "int8")})
+    if bad:
+        raise InputError(plan.get("_source"), "nodes", f"unknown precisions {bad}; expected fp32, fp16 or int8")
+    int8 = [n for n, p in nodes.items() if p == "int8"]
+    fp16 = {n for n, p in nodes.items() if p == "fp16"}
+    if int8 and fp16:
+        # Both fp16 converters (onnxconverter-common's and onnxruntime's) wrap quantized nodes in
+        # fp16 casts, overflowing MatMulInteger's int32 accumulators (measured: joints off by 0.94 m).
+        raise InputError(plan.get("_source"), "nodes", "a plan cannot mix fp16 and int8 nodes in one ONNX graph yet; "
+                                                        "use fp32/int8 or fp32/fp16 per node")
+    with tempfile.TemporaryDirectory() as tmp:
+        stage = Path(tmp) / "stage.onnx"
+        if int8:
+            quantize_int8_dynamic(src, stage, nodes=int8)
+            staged = onnx.load(str(stage))
+        elif fp16:
+            from onnxruntime.transformers.float16 import convert_float_to_float16
+            block = [n.name for n in model.graph.node if n.name not in fp16]
+            staged = convert_float_to_float16(model, keep_io_types=True, node_block_list=block)
+        else:
+            staged = model
+    clean_plan = {k: v for k, v in plan.items() if not k.startswith("_")}
+    return _finish(staged, card, "mixed", clean_plan, Path(dst))

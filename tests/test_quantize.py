@@ -1,0 +1,111 @@
+"""Quantization: every precision builds, runs in the runtime, and is judged in pose space."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+from mobileposer_export.compare import Sequence
+from mobileposer_export.export.pipeline import export_artifacts
+from mobileposer_export.quantize import onnx_quant
+from mobileposer_export.quantize.auto_plan import build_auto_plan, load_plan
+from reference_runtime.comparison import pose_differences, summarize
+from reference_runtime.errors import InputError
+from reference_runtime.runner import Runner
+from reference_runtime.skeleton import default_skeleton
+from test_foundation import plausible_imu
+
+
+@pytest.fixture(scope="module")
+def fp32_onnx(tmp_path_factory, seeded_checkpoint):
+    out = tmp_path_factory.mktemp("quant") / "export"
+    export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("onnx",), progress=False)
+    return out / "stream_fp32.onnx"
+
+
+@pytest.fixture(scope="module")
+def sequences():
+    return [Sequence("a", plausible_imu(60, seed=21, combo="lw_rp_h"), "walk", "lw_rp_h"),
+            Sequence("b", plausible_imu(60, seed=22, combo="rp"), "box", "rp")]
+
+
+def drift(fp32_path, candidate_path, sequences) -> dict:
+    base, cand = Runner(fp32_path), Runner(candidate_path)
+    return summarize([pose_differences(base.run(s.imu), cand.run(s.imu), base.skeleton) for s in sequences])
+
+
+def op_types(path) -> set[str]:
+    return {n.op_type for n in onnx.load(str(path)).graph.node}
+
+
+def test_int8_dynamic_is_small_and_close(fp32_onnx, sequences, tmp_path):
+    out = onnx_quant.quantize_int8_dynamic(fp32_onnx, tmp_path / "int8.onnx")
+    assert "DynamicQuantizeLSTM" in op_types(out) and "LSTM" not in op_types(out)
+    assert out.stat().st_size <= 0.30 * fp32_onnx.stat().st_size
+    card = Runner(out).card
+    assert card.precision == "int8"
+    d = drift(fp32_onnx, out, sequences)
+    assert 0 < d["mean_angle_deg"] < 3.0, d["mean_angle_deg"]
+
+
+def test_fp16_keeps_fp32_io_and_stays_close(fp32_onnx, sequences, tmp_path):
+    out = onnx_quant.convert_fp16(fp32_onnx, tmp_path / "fp16.onnx")
+    model = onnx.load(str(out))
+    assert all(i.type.tensor_type.elem_type == onnx.TensorProto.FLOAT for i in model.graph.input)
+    assert any(i.data_type == onnx.TensorProto.FLOAT16 for i in model.graph.initializer)
+    d = drift(fp32_onnx, out, sequences)
+    assert 0 < d["mean_angle_deg"] <= 0.2 and d["contact_agreement"] >= 0.99
+
+
+def test_int8_static_calibrates_on_step_inputs(fp32_onnx, sequences, tmp_path):
+    reader = onnx_quant.StepCalibrationReader(fp32_onnx, sequences, max_frames_per_sequence=20)
+    feeds = [reader.get_next() for _ in range(40)]
+    assert reader.get_next() is None
+    assert feeds[0]["started"][0] == 0 and feeds[1]["started"][0] == 1  # states carried between steps
+    assert np.any(feeds[10]["vel_h"] != 0) and feeds[20]["started"][0] == 0  # a reset per sequence
+    short = [Sequence(s.name, s.imu[:20], s.kind, s.combo) for s in sequences]
+    out = onnx_quant.quantize_int8_static(fp32_onnx, tmp_path / "static.onnx", short)
+    assert {"QuantizeLinear", "DequantizeLinear"} <= op_types(out)
+    result = Runner(out).run(sequences[0].imu)
+    assert np.all(np.isfinite(result["pose"]))
+
+
+def test_plan_applies_per_node_and_rejects_bad_plans(fp32_onnx, tmp_path):
+    nodes = onnx_quant.quantizable_nodes(onnx.load(str(fp32_onnx)))
+    assert len(nodes) == 18
+    lstm = [n for n in nodes if n.endswith("LSTM") or "/LSTM" in n]
+    chosen = {lstm[0]: "int8", nodes[0]: "fp32"}
+    out = onnx_quant.apply_plan(fp32_onnx, tmp_path / "mixed.onnx", {"nodes": chosen})
+    model = onnx.load(str(out))
+    kinds = [n.op_type for n in model.graph.node]
+    assert kinds.count("DynamicQuantizeLSTM") == 1 and kinds.count("LSTM") == sum(1 for n in nodes if "LSTM" in n) - 1
+    assert Runner(out).card.raw["precision_plan"]["nodes"] == chosen
+    with pytest.raises(InputError, match="not quantizable"):
+        onnx_quant.apply_plan(fp32_onnx, tmp_path / "x.onnx", {"nodes": {"/nope": "int8"}})
+    with pytest.raises(InputError, match="cannot mix fp16 and int8"):
+        onnx_quant.apply_plan(fp32_onnx, tmp_path / "x.onnx", {"nodes": {nodes[0]: "int8", nodes[1]: "fp16"}})
+    assert not (tmp_path / "x.onnx").exists()
+
+
+def test_auto_plan_meets_budget_and_reapplies_deterministically(fp32_onnx, tmp_path):
+    calib = [Sequence("c", plausible_imu(30, seed=31, combo="lw_rp_h"), "walk", "lw_rp_h")]
+    limits = {"mean_angle_deg_max": 0.3, "contact_agreement_min": 0.99}
+    plan = build_auto_plan(fp32_onnx, calib, limits)
+    assert set(plan["nodes"].values()) <= {"int8", "fp32"}
+    assert any(p == "int8" for p in plan["nodes"].values())
+    assert plan["measured"]["mean_angle_deg"] <= 0.3
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps(plan))
+    first = onnx_quant.apply_plan(fp32_onnx, tmp_path / "m1.onnx", load_plan(path))
+    second = onnx_quant.apply_plan(fp32_onnx, tmp_path / "m2.onnx", load_plan(path))
+    assert hashlib.sha256(first.read_bytes()).digest() == hashlib.sha256(second.read_bytes()).digest()
+    # measured independently of the search: the re-applied plan meets the budget on the same data
+    assert drift(fp32_onnx, first, calib)["mean_angle_deg"] <= 0.3
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"nodes": {}}))
+    with pytest.raises(InputError, match="format"):
+        load_plan(bad)
