@@ -19,9 +19,16 @@ import struct
 import sys
 from pathlib import Path
 
+import contextlib
+
 import numpy as np
 
 from reference_runtime.errors import InputError
+
+try:  # optional: keeps BLAS on one thread (see _one_blas_thread)
+    import threadpoolctl
+except ImportError:  # pragma: no cover - depends on the environment
+    threadpoolctl = None
 
 MODEL_FILE = Path("Data") / "com.apple.CoreML" / "model.mlmodel"
 BLOB_SENTINEL = 0xDEADBEEF
@@ -190,6 +197,14 @@ def _axes(value):
     return None if value is None else tuple(int(a) for a in np.atleast_1d(value))
 
 
+def _one_blas_thread():
+    """The interpreter's matmuls are tiny (1 x 256 by 256 x 1024 per LSTM step): BLAS threads only add
+    hand-off cost, and on a loaded machine their spin-waits made a frame ~15x slower (950 vs 64 ms)."""
+    if threadpoolctl is None:
+        return contextlib.nullcontext()
+    return threadpoolctl.threadpool_limits(1, user_api="blas")
+
+
 class MILProgram:
     """A loaded ML Program; call run(inputs, states) with numpy arrays."""
 
@@ -266,7 +281,8 @@ class MILProgram:
             if op.type == "const":
                 self.constants[op.outputs[0].name] = self._value(op.attributes["val"])
                 continue
-            args = {}
+            # constexpr ops (iOS16/17) carry their constant operands as attributes, not inputs
+            args = {key: [("const", self._value(value))] for key, value in op.attributes.items() if key != "name"}
             for key, argument in op.inputs.items():
                 bindings = []
                 for binding in argument.arguments:
@@ -297,8 +313,9 @@ class MILProgram:
             if name not in inputs:
                 raise InputError(self.package, name, "missing model input")
             env[name] = np.asarray(inputs[name]).astype(dtype).reshape(shape)
-        for step in self.plan:
-            self._execute(step, env, states)
+        with _one_blas_thread():
+            for step in self.plan:
+                self._execute(step, env, states)
         return {name: env[name] for name in self.output_names}
 
     def _execute(self, step, env, states) -> None:
@@ -527,8 +544,13 @@ class MILProgram:
         return (quantized_data.astype(np.float32) - along(zero_point)) * along(scale)
 
     def _op_constexpr_lut_to_dense(self, indices, lut, shape=None, vector_axis=None):
-        if shape is not None:  # iOS16 form: flat lut, packed indices, explicit shape
-            return np.asarray(lut)[np.asarray(indices).astype(np.int64)].reshape(tuple(int(s) for s in shape))
+        if shape is not None:  # iOS16 form: flat lut of 2^n entries, n-bit indices packed LSB first, shape
+            lut = np.asarray(lut)
+            shape = tuple(int(s) for s in shape)
+            bits = int(np.log2(lut.size))
+            packed = np.asarray(indices).astype(np.uint8)
+            flat = packed if bits == 8 else _unpack_sub_byte(packed.tobytes(), bits, False, int(np.prod(shape)))
+            return lut[flat.astype(np.int64)].reshape(shape)
         # iOS18 form: indices (same rank as weight), lut (blocks..., n_entries, vector) per block of indices
         if vector_axis is not None:
             raise NotImplementedError("constexpr_lut_to_dense with vector_axis is not implemented in the MIL interpreter")
