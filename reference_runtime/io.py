@@ -70,3 +70,20 @@ def save_npz(path, arrays: dict[str, np.ndarray]) -> Path:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
     return atomic_write(path, write)
+
+
+def save_npz_deterministic(path, arrays: dict[str, np.ndarray]) -> Path:
+    """Compressed .npz whose bytes depend only on the arrays (fixed zip timestamps, sorted keys),
+    so regenerated golden files can be compared by hash."""
+    import io as _io
+
+    def write(tmp: Path):
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+            for key in sorted(arrays):
+                buffer = _io.BytesIO()
+                np.lib.format.write_array(buffer, np.asarray(arrays[key]), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                archive.writestr(info, buffer.getvalue())
+    return atomic_write(path, write)

@@ -94,7 +94,8 @@ def test_plan_applies_per_node_and_rejects_bad_plans(fp32_onnx, tmp_path):
 def test_auto_plan_meets_budget_and_reapplies_deterministically(fp32_onnx, tmp_path):
     calib = [Sequence("c", plausible_imu(30, seed=31, combo="lw_rp_h"), "walk", "lw_rp_h")]
     limits = {"mean_angle_deg_max": 0.3, "contact_agreement_min": 0.99}
-    plan = build_auto_plan(fp32_onnx, calib, limits)
+    plan, timing = build_auto_plan(fp32_onnx, calib, limits)
+    assert set(timing["network_p50_ms"]) == set(plan["search"]) and timing["chosen"] in plan["search"]
     assert set(plan["nodes"].values()) <= {"int8", "fp32"}
     assert any(p == "int8" for p in plan["nodes"].values())
     assert plan["measured"]["mean_angle_deg"] <= 0.3

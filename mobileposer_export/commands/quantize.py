@@ -48,14 +48,16 @@ def quantize_command(
             raise InputError(source, None, "--auto works on an fp32 .onnx step graph")
         limits = budget_section(load_budgets(budget), budget_section_name, budget)
         calibration = sequences_from(sequences)
-        result = build_auto_plan(source, calibration, limits, progress=lambda items, label: frame_progress(items, label))
+        result, timing = build_auto_plan(source, calibration, limits,
+                                         progress=lambda items, label: frame_progress(items, label))
         atomic_write(out, lambda tmp: tmp.write_text(json.dumps(result, indent=1) + "\n"))
         m = result["measured"]
         n_int8 = sum(1 for p in result["nodes"].values() if p == "int8")
         typer.echo(f"plan: {n_int8}/{len(result['nodes'])} layers int8; mean angle drift {m['mean_angle_deg']:.3f}°, "
                    f"p99 {m['p99_angle_deg']:.3f}°, translation drift {m['tran_drift_cm_per_10s']:.2f} cm/10 s, "
-                   f"contact agreement {m['contact_agreement'] * 100:.2f} %; network {m['network_p50_ms']:.2f} ms "
-                   f"(fp32 {m['fp32_network_p50_ms']:.2f} ms), {m['bytes'] / 1e6:.1f} MB (fp32 {m['fp32_bytes'] / 1e6:.1f} MB)")
+                   f"contact agreement {m['contact_agreement'] * 100:.2f} %; network p50 "
+                   f"{timing['network_p50_ms'][timing['chosen']]:.2f} ms (fp32 {timing['network_p50_ms']['0']:.2f} ms, "
+                   f"same run), {m['bytes'] / 1e6:.1f} MB (fp32 {m['fp32_bytes'] / 1e6:.1f} MB)")
         typer.echo(f"wrote {out}")
         return
     if precision is None:

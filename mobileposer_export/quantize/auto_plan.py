@@ -3,8 +3,10 @@
 1. Sensitivity: quantize ONE weight-bearing node to int8, run the calibration sequences, measure the
    pose-space drift against fp32 (mean joint angle, translation drift, contact agreement).
 2. Order the nodes from least to most sensitive; the candidate with the k least sensitive nodes in
-   int8 grows cheaper with k. Binary-search the largest k whose plan meets every budget (each
-   candidate is built and measured for real), then keep the fastest passing candidate measured.
+   int8 grows cheaper with k (smaller, and faster: measured for every candidate and reported).
+   Binary-search the largest k whose plan meets every budget (each candidate is built and
+   measured for real) and keep it.
+The plan itself holds no timings, so the same inputs give the same plan bytes.
 """
 
 from __future__ import annotations
@@ -43,8 +45,9 @@ def _evaluate(path: Path, sequences, baselines) -> dict:
     return summary
 
 
-def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lambda items, label: items) -> dict:
-    """Measure sensitivities, search the plan, and return it (JSON-ready, re-applied by apply_plan)."""
+def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lambda items, label: items):
+    """Measure sensitivities and search the plan. Returns (plan, timing): the plan is JSON-ready and
+    re-applied by apply_plan; timing holds the measured network p50 (ms) of each candidate."""
     fp32_path = Path(fp32_path)
     nodes = quantizable_nodes(onnx.load(str(fp32_path), load_external_data=False))
     base_runner = Runner(fp32_path, threads=1)
@@ -76,9 +79,11 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
             else:
                 hi = k - 1
     passing = {k: s for k, s in evaluated.items() if all(c.passed for c in check_budgets(limits, s))}
-    best = min(passing, key=lambda k: (passing[k]["network_p50_ms"], passing[k]["bytes"]))
+    best = max(passing)
     chosen = passing[best]
-    return {
+    timing = {"network_p50_ms": {str(k): s["network_p50_ms"] for k, s in sorted(evaluated.items())},
+              "chosen": str(best)}
+    plan = {
         "format": PLAN_FORMAT, "format_version": PLAN_FORMAT_VERSION,
         "source_sha256": file_sha256(fp32_path),
         "budget": limits,
@@ -86,17 +91,16 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
         "measured": {
             "mean_angle_deg": chosen["mean_angle_deg"], "p99_angle_deg": chosen["p99_angle_deg"],
             "tran_drift_cm_per_10s": chosen["tran_drift_cm_per_10s"], "contact_agreement": chosen["contact_agreement"],
-            "network_p50_ms": chosen["network_p50_ms"], "fp32_network_p50_ms": fp32["network_p50_ms"],
             "bytes": chosen["bytes"], "fp32_bytes": fp32["bytes"],
             "sequences": [s.name for s in sequences], "frames": chosen["frames"],
         },
         "sensitivity": sensitivity,
         "search": {str(k): {"int8_nodes": k, "mean_angle_deg": s["mean_angle_deg"],
                             "tran_drift_cm_per_10s": s["tran_drift_cm_per_10s"],
-                            "contact_agreement": s["contact_agreement"], "network_p50_ms": s["network_p50_ms"],
-                            "passed": k in passing}
+                            "contact_agreement": s["contact_agreement"], "bytes": s["bytes"], "passed": k in passing}
                    for k, s in sorted(evaluated.items())},
     }
+    return plan, timing
 
 
 def load_plan(path) -> dict:

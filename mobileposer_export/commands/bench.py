@@ -1,0 +1,51 @@
+"""`mpx bench`: the 60 Hz latency benchmark, JSON out."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from reference_runtime.io import atomic_write
+
+from ..bench import bench_workdir, format_table, prepare_artifacts, run_bench, select_artifacts
+from ..defaults import GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
+from ..progress import frame_progress
+
+DEMO_PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
+
+
+def bench_command(
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint for the torch baseline (and the exports); default: the bundled demo."),
+    skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON."),
+    artifacts: Optional[Path] = typer.Option(None, "--artifacts", help="An export directory (manifest.json); default: export fp32, int8 and the demo's mixed plan now."),
+    threads: int = typer.Option(1, "--threads", help="Threads for every engine (torch and onnxruntime)."),
+    frames: int = typer.Option(600, "--frames", help="Timed frames per engine, after 30 warm-up frames."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON to this file."),
+    memory: bool = typer.Option(True, "--memory/--no-memory", help="Measure peak RSS per config in a child process."),
+):
+    """Per-frame latency: the release's eager torch compat pipeline against ONNX fp32 stream and
+    compat, int8 stream and the best mixed plan, each with and without physics, interleaved in one process.
+
+    Example: mpx bench --checkpoint golden/checkpoints/demo.pt --frames 600 --json bench.json
+    """
+    ckpt = resolve_checkpoint(checkpoint)
+    sk = resolve_skeleton_for(ckpt, skeleton)
+    with bench_workdir() as tmp:
+        if artifacts is not None:
+            chosen = select_artifacts(artifacts)
+        else:
+            plan = DEMO_PLAN if DEMO_PLAN.exists() and checkpoint is None else None
+            chosen = prepare_artifacts(ckpt, sk, Path(tmp), plan)
+        report = run_bench(ckpt, sk, chosen, threads=threads, frames=frames, measure_memory=memory,
+                           progress=lambda it: frame_progress(it, "bench", total=len(it)))
+    typer.echo(format_table(report))
+    if json_out is not None:
+        atomic_write(json_out, lambda p: p.write_text(json.dumps(report, indent=1) + "\n"))
+        typer.echo(f"wrote {json_out}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("bench")(bench_command)
