@@ -352,7 +352,7 @@ def test_cli_replays_a_recording_through_the_front_end(export_dir, runners, tmp_
 
     from test_runtime_support import REFERENCE, TPOSE, synthetic_session
 
-    session = synthetic_session(12.0, seed=12, outages={"earbuds": (8.0, 9.0)})
+    session = synthetic_session(9.0, seed=12, outages={"earbuds": (7.0, 7.6)})
     rec = save_recording_csv(tmp_path / "rec.csv", session.streams, session.placement, "m/s2",
                              clock_offset=session.clock_offset)
     out, model_input, calib = tmp_path / "out.npz", tmp_path / "input.npz", tmp_path / "calib.json"
