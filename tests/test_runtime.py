@@ -293,6 +293,7 @@ TORCH_FREE = textwrap.dedent("""
     from reference_runtime.cli import main
     from reference_runtime.runner import Runner
     from reference_runtime import frontend, faults  # noqa: F401
+    from reference_runtime.physics import optimizer  # noqa: F401  (what --physics loads)
     export_dir, inp, out = sys.argv[1:4]
     runner = Runner(export_dir, mode="compat")
     imu = np.load(inp)["imu"]
