@@ -643,7 +643,7 @@ class CoreMLBackend:
         inputs = {"imu": np.asarray(frame, dtype=np.float32).reshape(1, -1)}
         if self.loop is not None:
             inputs.update(self.loop.values)
-        out = self.model.predict(inputs, self.state) if self.stateful else self.model.predict(inputs)
+        out = self.model.predict(inputs, state=self.state) if self.stateful else self.model.predict(inputs)
         out = {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
         if self.loop is not None:
             self.loop.advance(out)

@@ -212,5 +212,6 @@ STATEFUL_ENCODING = "fp16_high_low"  # state value = float32(part 0) + float32(p
 
 
 def stateful_states_entry() -> list[dict]:
-    return [{"name": s.name, "shape": [2, *s.shape], "dtype": "float16", "encoding": STATEFUL_ENCODING}
-            for s in STATE_SPECS]
+    # Core ML zero-fills new MLState buffers; the graph reads started == 0 as the first call
+    return [{"name": s.name, "shape": [2, *s.shape], "dtype": "float16", "encoding": STATEFUL_ENCODING,
+             "initial": "zeros"} for s in STATE_SPECS]
