@@ -40,15 +40,18 @@ def make_backend(backend: str, mode: str | None, checkpoint: Checkpoint | None =
     if backend_for_artifact(artifact) != backend:
         raise InputError(artifact, None, f"the {backend} backend cannot run this artifact type")
     if backend == "onnx":
-        from .onnx_backend import OnnxBackend
-        runner = OnnxBackend(artifact)
+        # the project's torch-free runtime owns the ORT state loop (io_binding, fault handling)
+        from reference_runtime.runner import Runner
+        runner = Runner(artifact)
+        card = runner.card.raw
     else:
         from .coreml_mil import CoreMLBackend
         runner = CoreMLBackend(artifact)
+        card = runner.card
     if mode is not None and mode != runner.mode:
         raise InputError(artifact, "model_card.mode", f"the artifact is a {runner.mode} step graph; --mode asked for {mode}")
     if skeleton is not None:
-        baked = skeleton_from_dict(runner.card.get("skeleton"), f"{artifact}: model_card.skeleton")
+        baked = skeleton_from_dict(card.get("skeleton"), f"{artifact}: model_card.skeleton")
         if not skeleton.same_as(baked):
             raise InputError(artifact, "model_card.skeleton",
                              f"--skeleton {skeleton.name!r} differs from the skeleton baked into the artifact "
