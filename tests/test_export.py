@@ -13,7 +13,6 @@ import json
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import onnx
@@ -23,7 +22,7 @@ import torch
 from mobileposer_export.checkpoints import Checkpoint, save_release_state_dict, seeded_model
 from mobileposer_export.coreml_mil import CoreMLBackend, MILProgram
 from mobileposer_export.export.card import CARD_KEY
-from mobileposer_export.export.manifest import MANIFEST_NAME, artifact_digest, load_manifest, verify_manifest
+from mobileposer_export.export.manifest import artifact_digest, load_manifest, verify_manifest
 from mobileposer_export.export.parity import max_abs_diff, plausible_imu
 from mobileposer_export.export.pipeline import export_artifacts
 from mobileposer_export.export.step_graph import INPUT_NAMES, OUTPUT_NAMES, STATE_SPECS, StepGraph, initial_states

@@ -13,7 +13,7 @@ import torch
 
 from .card import CARD_KEY, card_json
 from .step_graph import (
-    INPUT_NAMES, OUTPUT_NAMES, RESULT_OUTPUTS, STATE_SPECS, StatefulStepGraph, StepGraph, stateful_states_entry,
+    INPUT_NAMES, OUTPUT_NAMES, RESULT_OUTPUTS, StatefulStepGraph, StepGraph, example_inputs, stateful_states_entry,
 )
 
 TARGETS = ("ios17", "ios18")
@@ -81,17 +81,13 @@ def _register_fixes() -> None:
     _FIXES_REGISTERED = True
 
 
-def _example_inputs(initial: dict) -> tuple[torch.Tensor, ...]:
-    return (torch.zeros(1, 60),) + tuple(torch.from_numpy(initial[s.name].copy()) for s in STATE_SPECS)
-
-
 def convert_coreml(step: StepGraph, initial: dict, skeleton, path: Path, card: dict, target: str, precision: str):
     """Convert and save one .mlpackage. precision: fp32 or fp16 (compute precision; I/O stay fp32)."""
     if target not in TARGETS:
         raise ValueError(f"unknown Core ML target {target!r}; expected one of {TARGETS}")
     ct = _ct()
     compute_precision = {"fp32": ct.precision.FLOAT32, "fp16": ct.precision.FLOAT16}[precision]
-    example = _example_inputs(initial)
+    example = example_inputs(initial)
     with _quiet(), torch.no_grad():
         if target == "ios17":
             traced = torch.jit.trace(step.eval(), example)

@@ -69,7 +69,7 @@ def _inspect_ort(path: Path) -> dict:
 
 
 def _inspect_coreml(path: Path) -> dict:
-    from ..coreml_mil import _dtype_tables, _proto_modules, load_model_proto, user_metadata
+    from ..coreml_mil import _proto_modules, load_model_proto, user_metadata
 
     model = load_model_proto(path)
     _, mil_pb2 = _proto_modules()

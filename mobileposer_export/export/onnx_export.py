@@ -14,14 +14,10 @@ import onnx
 import torch
 
 from .card import CARD_KEY, card_json
-from .step_graph import INPUT_NAMES, OUTPUT_NAMES, STATE_SPECS, StepGraph
+from .step_graph import INPUT_NAMES, OUTPUT_NAMES, StepGraph, example_inputs
 
 OPSET = 18
 REQUIRED_OPERATORS_SUFFIX = ".required_operators.config"
-
-
-def example_inputs(step: StepGraph, initial: dict) -> tuple[torch.Tensor, ...]:
-    return (torch.zeros(1, 60),) + tuple(torch.from_numpy(initial[s.name].copy()) for s in STATE_SPECS)
 
 
 def export_onnx(step: StepGraph, initial: dict, path: Path, card: dict) -> Path:
@@ -31,7 +27,7 @@ def export_onnx(step: StepGraph, initial: dict, path: Path, card: dict) -> Path:
         # the TorchScript exporter maps nn.LSTM onto ONNX LSTM nodes (the dynamo one is ~15x slower here);
         # its deprecation and batch-size warnings do not apply to these fixed-shape graphs
         warnings.simplefilter("ignore")
-        torch.onnx.export(step.eval(), example_inputs(step, initial), str(path), input_names=list(INPUT_NAMES),
+        torch.onnx.export(step.eval(), example_inputs(initial), str(path), input_names=list(INPUT_NAMES),
                           output_names=list(OUTPUT_NAMES), opset_version=OPSET, dynamo=False,
                           do_constant_folding=True)
     model = onnx.load(str(path))
@@ -50,12 +46,9 @@ def export_onnx(step: StepGraph, initial: dict, path: Path, card: dict) -> Path:
 def check_static(model: onnx.ModelProto) -> None:
     """Every graph input and output has a fully known static shape."""
     for value in list(model.graph.input) + list(model.graph.output):
-        dims = value.type.tensor_type.shape.dim
-        if not dims and value.name not in ("started", "started_next", "root_y", "root_y_next", "tran", "tran_prev"):
-            raise ValueError(f"ONNX value {value.name} has no shape")
-        for d in dims:
-            if not d.HasField("dim_value"):
-                raise ValueError(f"ONNX value {value.name} has a dynamic dimension {d}")
+        tensor = value.type.tensor_type
+        if not tensor.HasField("shape") or not all(d.HasField("dim_value") for d in tensor.shape.dim):
+            raise ValueError(f"ONNX value {value.name} lacks a static shape")
 
 
 @contextlib.contextmanager

@@ -61,6 +61,11 @@ def initial_states(skeleton: Skeleton) -> dict[str, np.ndarray]:
     return values
 
 
+def example_inputs(initial: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
+    """Tracing inputs: a zero frame and the initial states, in INPUT_NAMES order."""
+    return (torch.zeros(1, IMU_DIM),) + tuple(torch.from_numpy(initial[s.name].copy()) for s in STATE_SPECS)
+
+
 def _single_layer(block: RNNBlock, layer: int, reverse: bool, bidirectional: bool = False) -> nn.LSTM:
     """A one-layer LSTM holding (copies of) one layer/direction of `block.rnn`'s weights."""
     h = block.hidden
