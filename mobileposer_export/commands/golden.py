@@ -1,0 +1,81 @@
+"""`mpx golden generate` / `mpx golden verify`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ..defaults import DEMO_CHECKPOINT, GOLDEN_DIR
+from ..progress import frame_progress
+
+golden_app = typer.Typer(help="Golden inputs, expected outputs and budgets.", no_args_is_help=True)
+
+
+@golden_app.command("generate")
+def generate_command(
+    out: Path = typer.Option(GOLDEN_DIR, "--out", help="Golden directory (sequences/, expected/, MANIFEST.json)."),
+    checkpoint: Path = typer.Option(DEMO_CHECKPOINT, "--checkpoint", help="The checkpoint whose float reference outputs are expected."),
+):
+    """Rebuild the golden sequences and the float reference's expected outputs, deterministically.
+
+    Example: mpx golden generate
+    """
+    import torch
+
+    from ..golden import generate
+
+    torch.set_num_threads(1)
+    manifest = generate(out, checkpoint, progress=lambda work: frame_progress(work, "golden"))
+    typer.echo(f"wrote {len(manifest['files'])} golden files and {out / 'MANIFEST.json'}")
+
+
+@golden_app.command("verify")
+def verify_command(
+    target: Path = typer.Argument(..., help="An artifact (.onnx/.ort/.mlpackage) or an export directory."),
+    golden: Path = typer.Option(GOLDEN_DIR, "--golden", help="Golden directory."),
+    sequences: Optional[str] = typer.Option(None, "--sequences", help="Comma-separated golden sequence names (default: all)."),
+    physics: bool = typer.Option(False, "--physics/--no-physics", help="Also check fp32 ONNX artifacts with physics on."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+):
+    """Check artifacts against the golden outputs and budgets; exit 1 when any budget fails.
+
+    Example: mpx golden verify out/ --json
+    """
+    import torch
+
+    from ..golden import artifacts_in, check_manifest, verify_artifact
+
+    torch.set_num_threads(1)
+    manifest = check_manifest(golden)
+    names = [s.strip() for s in sequences.split(",")] if sequences else None
+    reports = []
+    paths = artifacts_in(target)
+    for path in frame_progress(paths, "verify"):
+        reports.append(verify_artifact(path, golden, names, manifest=manifest))
+        if physics and reports[-1]["backend"] == "onnx" and reports[-1]["precision"] == "fp32" and reports[-1]["mode"] == "stream":
+            reports.append(verify_artifact(path, golden, names, physics=True, manifest=manifest))
+    passed = all(r["passed"] for r in reports)
+    if as_json:
+        typer.echo(json.dumps({"passed": passed, "reports": reports}, indent=1))
+    else:
+        console = Console()
+        table = Table("artifact", "budget", "limit", "measured", "result", title=f"golden verify ({golden})")
+        for r in reports:
+            label = Path(r["artifact"]).name + (" +physics" if r["physics"] else "")
+            for c in r["checks"]:
+                measured = "—" if c["measured"] is None else f"{c['measured']:.4g}"
+                table.add_row(label, f"{r['budget_section']}.{c['metric']}", f"{c['kind']} {c['limit']:g}", measured,
+                              "[green]pass[/]" if c["passed"] else "[red]FAIL[/]")
+                label = ""
+        console.print(table)
+        console.print("[green]all budgets met[/]" if passed else "[red]budget failures[/]")
+    raise typer.Exit(0 if passed else 1)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(golden_app, name="golden")

@@ -1,0 +1,265 @@
+"""Golden files: inputs, the float reference's expected outputs, budgets and a manifest of hashes.
+
+`generate` rebuilds golden/sequences and golden/expected deterministically (same bytes on a re-run
+on the same versions) from procedural motions and the demo checkpoint; `verify` runs an exported
+artifact through the runtime on the golden sequences and checks it against the expected outputs and
+golden/budgets.toml.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from reference_runtime.comparison import pose_differences, summarize, tensor_errors
+from reference_runtime.constants import COMBOS, MODES, site_mask
+from reference_runtime.errors import InputError
+from reference_runtime.io import atomic_write, load_npz, save_npz_deterministic
+from reference_runtime.rotations import matrix_to_axis_angle
+
+from .budgets import budget_section, check_budgets, load_budgets
+from .checkpoints import Checkpoint, file_sha256
+from .compare import load_sequence
+from .defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
+
+MANIFEST_NAME = "MANIFEST.json"
+GENERATE_COMMAND = "mpx golden generate"
+SECONDS = 4.0  # 120 frames a sequence keeps golden/ lean and CI fast
+
+
+@dataclass(frozen=True)
+class GoldenSpec:
+    kind: str
+    combo: str
+    seed: int  # from 5000 on: never used for training or calibration
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind}_{self.combo}"
+
+
+# Every motion kind, and 1-, 2- and 3-device combinations.
+SPECS: tuple[GoldenSpec, ...] = (
+    GoldenSpec("walk", "lw_rp_h", 5001), GoldenSpec("run", "rp_h", 5002), GoldenSpec("jumping_jacks", "lw_lp_h", 5003),
+    GoldenSpec("squat", "rp", 5004), GoldenSpec("lunge", "lw_rp", 5005), GoldenSpec("wave", "rw_rp_h", 5006),
+    GoldenSpec("box", "lw_lp", 5007), GoldenSpec("reach", "rw_lp", 5008), GoldenSpec("sit_stand", "lp_h", 5009),
+    GoldenSpec("idle", "lp", 5010), GoldenSpec("mixed", "rw_rp", 5011), GoldenSpec("walk", "rp", 5012),
+)
+# A procedural walk recorded by phone (right pocket), watch (left wrist) and earbuds (head) at their
+# own rates and clocks, calibrated and resampled by the device front end.
+RAW_SPEC = GoldenSpec("walk", "lw_rp_h", 5013)
+RAW_NAME = "raw_walk_lw_rp_h"
+RAW_RECORDING = "raw_walk_recording.npz"
+EXPECTED_CONFIGS = tuple((mode, False) for mode in MODES) + (("stream", True),)
+
+
+def expected_name(sequence: str, mode: str, physics: bool) -> str:
+    return f"{sequence}_{mode}{'_physics' if physics else ''}.npz"
+
+
+def _versions() -> dict:
+    import numpy
+    import onnxruntime
+    import osqp
+    import torch
+    return {"python": platform.python_version(), "numpy": numpy.__version__, "torch": torch.__version__,
+            "onnxruntime": onnxruntime.__version__, "osqp": getattr(osqp, "__version__", "unknown")}
+
+
+def make_sequence(spec: GoldenSpec) -> dict[str, np.ndarray]:
+    """Model input and ground truth of one golden sequence."""
+    from .synth.imu import synthesize
+    from .synth.motion import generate
+
+    motion = generate(spec.kind, SECONDS, spec.seed)
+    frames = int(round(SECONDS * 30))
+    synth = synthesize(motion.pose[:frames], motion.tran[:frames], motion.skeleton)
+    imu = (synth["imu"] * site_mask(COMBOS[spec.combo])).astype(np.float32)
+    kinds = np.asarray(motion.kinds[:frames] if len(motion.kinds) >= frames else [spec.kind] * frames).astype(str)
+    return {"imu": imu, "kind": kinds, "combo": np.array(spec.combo), "seed": np.array(spec.seed),
+            "gt_pose_aa": matrix_to_axis_angle(synth["pose"]).astype(np.float32),
+            "gt_tran": synth["tran"], "gt_contact": synth["contact"].astype(np.uint8)}
+
+
+def make_raw_sequence(out_dir: Path) -> dict[str, np.ndarray]:
+    """The raw recording (written to sequences/) and the model input the front end makes of it."""
+    import tempfile
+
+    from reference_runtime.frontend import calibrate, load_recording, to_model_input
+
+    from .synth.devices import record_devices
+    from .synth.imu import synthesize
+    from .synth.motion import generate
+
+    motion = generate(RAW_SPEC.kind, SECONDS, RAW_SPEC.seed)
+    frames = int(round(SECONDS * 30))
+    recording = record_devices(motion, seed=RAW_SPEC.seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        raw_path = recording.save(Path(tmp) / RAW_RECORDING)
+        save_npz_deterministic(out_dir / "sequences" / RAW_RECORDING, load_npz(raw_path))
+    loaded = load_recording(out_dir / "sequences" / RAW_RECORDING)
+    imu = to_model_input(loaded, calibrate(loaded), recording.motion_times()).imu[:frames]
+    synth = synthesize(motion.pose[:frames], motion.tran[:frames], motion.skeleton)
+    return {"imu": imu.astype(np.float32), "kind": np.array([RAW_SPEC.kind] * frames), "combo": np.array(RAW_SPEC.combo),
+            "seed": np.array(RAW_SPEC.seed), "recording": np.array(RAW_RECORDING),
+            "gt_pose_aa": matrix_to_axis_angle(synth["pose"]).astype(np.float32),
+            "gt_tran": synth["tran"], "gt_contact": synth["contact"].astype(np.uint8)}
+
+
+def physics_optimizer(skeleton):
+    """The physics step with no wall-clock cap (OSQP's own default), so golden outputs do not depend on
+    machine load; the iteration cap still bounds it."""
+    from dataclasses import replace
+
+    from reference_runtime.constants import FPS
+    from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
+
+    return PhysicsOptimizer(skeleton, fps=FPS, settings=replace(PhysicsSettings(), time_limit_s=1e10))
+
+
+def reference_outputs(checkpoint: Checkpoint, skeleton, imu: np.ndarray, mode: str, physics: bool) -> dict:
+    from reference_runtime.refine import PhysicsRefined
+
+    from .reference import TorchReference
+
+    backend = TorchReference(checkpoint.build_model(), skeleton, mode)
+    if physics:
+        backend = PhysicsRefined(backend, physics_optimizer(skeleton))
+    return backend.run(imu)
+
+
+def generate(out_dir: Path = GOLDEN_DIR, checkpoint_path: Path = DEMO_CHECKPOINT, progress=None) -> dict:
+    """Rebuild sequences/ and expected/ and MANIFEST.json under out_dir."""
+    from .checkpoints import load_checkpoint
+
+    checkpoint = load_checkpoint(checkpoint_path)
+    skeleton = resolve_skeleton_for(checkpoint)
+    out_dir = Path(out_dir)
+    names = [s.name for s in SPECS] + [RAW_NAME]
+    work = [(name, cfg) for name in names for cfg in [None, *EXPECTED_CONFIGS]]
+    specs = {s.name: s for s in SPECS}
+    sequences: dict[str, np.ndarray] = {}
+    for name, cfg in (progress(work) if progress else work):
+        if cfg is None:
+            data = make_raw_sequence(out_dir) if name == RAW_NAME else make_sequence(specs[name])
+            sequences[name] = data["imu"]
+            save_npz_deterministic(out_dir / "sequences" / f"{name}.npz", data)
+        else:
+            mode, physics = cfg
+            outputs = reference_outputs(checkpoint, skeleton, sequences[name], mode, physics)
+            save_npz_deterministic(out_dir / "expected" / expected_name(name, mode, physics), outputs)
+    written = {f"{n}.npz" for n in names} | {RAW_RECORDING} | {
+        expected_name(n, m, p) for n in names for m, p in EXPECTED_CONFIGS}
+    files = sorted(p for sub in ("sequences", "expected") for p in (out_dir / sub).glob("*.npz") if p.name in written)
+    files.append(out_dir / "budgets.toml")
+    manifest = {
+        "generator": GENERATE_COMMAND,
+        "checkpoint": {"path": _relative(checkpoint_path, out_dir), "sha256": checkpoint.sha256},
+        "skeleton": skeleton.name,
+        "versions": _versions(),
+        "sequences": [{"name": s.name, "kind": s.kind, "combo": s.combo, "seed": s.seed, "frames": int(SECONDS * 30)}
+                      for s in SPECS] + [{"name": RAW_NAME, "kind": RAW_SPEC.kind, "combo": RAW_SPEC.combo,
+                                          "seed": RAW_SPEC.seed, "frames": int(SECONDS * 30), "recording": RAW_RECORDING}],
+        "expected": [{"mode": m, "physics": p} for m, p in EXPECTED_CONFIGS],
+        "files": {_relative(p, out_dir): file_sha256(p) for p in files},
+    }
+    atomic_write(out_dir / MANIFEST_NAME, lambda tmp: tmp.write_text(json.dumps(manifest, indent=1) + "\n"))
+    return manifest
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return str(path)
+
+
+def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
+    """The manifest, after checking every listed file's hash; stale or edited goldens are an error."""
+    path = Path(golden_dir) / MANIFEST_NAME
+    try:
+        manifest = json.loads(path.read_text())
+    except OSError:
+        raise InputError(path, None, f"no golden manifest; run `{GENERATE_COMMAND}`") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, None, f"not valid JSON ({exc.msg})") from None
+    stale = []
+    for rel, sha in manifest.get("files", {}).items():
+        file = Path(golden_dir) / rel
+        if not file.is_file():
+            stale.append(f"{rel} (missing)")
+        elif file_sha256(file) != sha:
+            stale.append(f"{rel} (sha256 differs)")
+    if stale:
+        raise InputError(path, "files", f"stale golden files: {', '.join(stale[:5])}"
+                                        f"{' ...' if len(stale) > 5 else ''}; regenerate with `{GENERATE_COMMAND}`")
+    return manifest
+
+
+def budget_name(backend: str, precision: str) -> str:
+    if backend == "coreml":
+        return f"accuracy.{precision if precision.startswith('coreml-') else 'coreml-' + precision}"
+    return f"accuracy.{precision}"
+
+
+def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[str] | None = None,
+                    physics: bool = False, manifest: dict | None = None) -> dict:
+    """Run one artifact over the golden sequences; every budget of its precision with its measured value."""
+    from reference_runtime.refine import PhysicsRefined
+
+    from .backends import backend_for_artifact, make_backend
+
+    manifest = manifest or check_manifest(golden_dir)
+    backend_kind = backend_for_artifact(path)
+    backend = make_backend(backend_kind, None, artifact=path)
+    card_sha = backend.card.raw.get("source_checkpoint_sha256") if backend_kind == "onnx" else backend.card.get("source_checkpoint_sha256")
+    if card_sha and card_sha != manifest["checkpoint"]["sha256"]:
+        raise InputError(path, "model_card.source_checkpoint_sha256",
+                         f"exported from checkpoint {card_sha[:12]}…, but the goldens are of {manifest['checkpoint']['sha256'][:12]}… "
+                         f"({manifest['checkpoint']['path']})")
+    if physics:
+        backend = PhysicsRefined(backend, physics_optimizer(backend.skeleton))
+    names = sequences or [s["name"] for s in manifest["sequences"]]
+    known = {s["name"] for s in manifest["sequences"]}
+    unknown = sorted(set(names) - known)
+    if unknown:
+        raise InputError(None, "--sequences", f"no golden sequence {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    diffs, produced, expected = [], [], []
+    for name in names:
+        seq = load_sequence(Path(golden_dir) / "sequences" / f"{name}.npz")
+        exp = load_npz(Path(golden_dir) / "expected" / expected_name(name, backend.mode, physics))
+        out = backend.run(seq.imu)
+        produced.append(out)
+        expected.append(exp)
+        diffs.append(pose_differences(exp, out, backend.skeleton))
+    keys = ("pose", "joints", "tran", "contact_logits")
+    tensors = tensor_errors({k: np.concatenate([e[k] for e in expected]) for k in keys},
+                            {k: np.concatenate([o[k] for o in produced]) for k in keys})
+    measured = dict(summarize(diffs))
+    measured.update({f"{k}_max_abs": v["max_abs"] for k, v in tensors.items()})
+    section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")
+    budgets_path = Path(golden_dir) / "budgets.toml"
+    checks = check_budgets(budget_section(load_budgets(budgets_path), section, budgets_path), measured)
+    return {"artifact": str(path), "backend": backend_kind, "precision": backend.precision, "mode": backend.mode,
+            "physics": physics, "sequences": names, "budget_section": section,
+            "checks": [c.to_dict() for c in checks], "passed": all(c.passed for c in checks),
+            "tensor": tensors}
+
+
+def artifacts_in(target: Path) -> list[Path]:
+    """An artifact itself, or every artifact listed in an export directory's manifest."""
+    target = Path(target)
+    if target.is_dir() and target.suffix != ".mlpackage":
+        manifest_path = target / "manifest.json"
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(manifest_path, None, f"not an export directory ({exc})") from None
+        return [target / a["path"] for a in manifest.get("artifacts", [])]
+    if not target.exists():
+        raise InputError(target, None, "artifact not found")
+    return [target]

@@ -1,0 +1,39 @@
+"""Physics refinement around any backend with the common interface (torch, onnxruntime, Core ML)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .constants import VEL_SCALE
+from .results import FrameResult, stack_results
+
+
+class PhysicsRefined:
+    """reset() / step(frame) / run(imu) of `backend`, each frame's pose and translation refined by
+    `optimizer` (reference_runtime.physics.optimizer.PhysicsOptimizer) as the runner does."""
+
+    def __init__(self, backend, optimizer):
+        self.backend = backend
+        self.optimizer = optimizer
+        self.mode = backend.mode
+        self.precision = getattr(backend, "precision", "fp32")
+        self.skeleton = backend.skeleton
+        self.card = getattr(backend, "card", None)
+
+    def reset(self) -> None:
+        self.backend.reset()
+        self.optimizer.reset()
+
+    def step(self, frame) -> FrameResult:
+        result = self.backend.step(frame)
+        probability = 1.0 / (1.0 + np.exp(-np.asarray(result.contact_logits, dtype=np.float64)))
+        refined = self.optimizer.step(result.pose, result.joint_velocity * VEL_SCALE, probability, result.tran)
+        result.pose = refined.pose.astype(np.float32)
+        result.tran = refined.tran.astype(np.float32)
+        if refined.fell_back:
+            result.flags.append("physics_fallback")
+        return result
+
+    def run(self, imu) -> dict[str, np.ndarray]:
+        self.reset()
+        return stack_results([self.step(frame) for frame in np.asarray(imu, dtype=np.float32)])
