@@ -24,6 +24,7 @@ import contextlib
 import numpy as np
 
 from reference_runtime.errors import InputError
+from reference_runtime.skeleton import skeleton_from_dict
 
 try:  # optional: keeps BLAS on one thread (see _one_blas_thread)
     import threadpoolctl
@@ -620,6 +621,7 @@ class CoreMLBackend:
         self.card = model_card(self.path)
         self.mode = self.card.get("mode")
         self.precision = self.card.get("precision")
+        self.skeleton = skeleton_from_dict(self.card.get("skeleton"), f"{self.path}: model_card.skeleton")
         self.use_coreml = sys.platform == "darwin" if use_coreml is None else use_coreml
         if self.use_coreml:
             import coremltools as ct

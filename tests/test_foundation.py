@@ -326,3 +326,19 @@ def test_replay_bad_input_exits_2(tmp_path, seeded_checkpoint, payload, field):
     assert str(inp) in proc.stderr and f"'{field}'" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists()
+
+
+def test_replay_with_physics_refines_and_offline_refuses(tmp_path, seeded_checkpoint):
+    ckpt = save_release_state_dict(tmp_path / "m.pt", seeded_checkpoint.build_model())
+    inp = tmp_path / "in.npz"
+    np.savez(inp, imu=plausible_imu(20, seed=4))
+    plain, refined = tmp_path / "plain.npz", tmp_path / "physics.npz"
+    assert _mpx("replay", inp, "--checkpoint", ckpt, "--out", plain).returncode == 0
+    proc = _mpx("replay", inp, "--checkpoint", ckpt, "--physics", "--out", refined)
+    assert proc.returncode == 0, proc.stderr
+    with np.load(plain) as a, np.load(refined) as b:
+        assert np.all(np.isfinite(b["pose"])) and np.all(np.isfinite(b["tran"]))
+        np.testing.assert_array_equal(a["contact_logits"], b["contact_logits"])  # the networks are untouched
+        assert np.abs(a["pose"] - b["pose"]).max() > 1e-3
+    proc = _mpx("replay", inp, "--checkpoint", ckpt, "--mode", "offline", "--physics", "--out", tmp_path / "x.npz")
+    assert proc.returncode == 2 and "--physics" in proc.stderr

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -17,12 +17,16 @@ def export(
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON baked into the graphs (rest feet, floor)."),
     mode: str = typer.Option("stream,compat", "--mode", help="Comma-separated online modes: stream, compat."),
     fmt: str = typer.Option("onnx,coreml", "--format", help="Comma-separated formats: onnx (also writes .ort), coreml."),
-    precision: str = typer.Option("fp32", "--precision", help="Comma-separated precisions: fp32, fp16 (Core ML)."),
+    precision: str = typer.Option("fp32", "--precision", help="Comma-separated: fp32, fp16, int8 (ONNX dynamic + Core ML w8), int8-static (ONNX), mixed (ONNX by --plan, Core ML fp16 networks), coreml-w8, coreml-p6, coreml-p4."),
+    plan: Optional[Path] = typer.Option(None, "--plan", help="Per-node precision plan (mpx quantize --auto) for ONNX mixed."),
+    calibration: Optional[List[Path]] = typer.Option(None, "--calibration", help="Calibration .npz sequences for int8-static (default: procedural)."),
     as_json: bool = typer.Option(False, "--json", help="Print the manifest as JSON instead of a table."),
 ):
     """Export the online step graphs of a checkpoint.
 
-    Example: mpx export golden/checkpoints/demo.pt --out exports/demo --format onnx,coreml --precision fp32,fp16
+    Examples:
+      mpx export golden/checkpoints/demo.pt --out exports/demo --format onnx,coreml --precision fp32,fp16
+      mpx export --out exports/q --mode stream --precision fp32,int8,mixed --plan golden/plans/demo_stream_mixed.json
     """
     import torch
 
@@ -36,7 +40,8 @@ def export(
     precisions = parse_list(precision, PRECISIONS, "--precision")
     ckpt = resolve_checkpoint(checkpoint)
     skel = resolve_skeleton_for(ckpt, skeleton)
-    report = export_artifacts(ckpt, skel, out, modes, formats, precisions, progress=not as_json)
+    report = export_artifacts(ckpt, skel, out, modes, formats, precisions, progress=not as_json, plan_path=plan,
+                              calibration_paths=calibration)
     if as_json:
         typer.echo(json.dumps({"out": str(out), "seconds": round(report.total_seconds, 2), **report.manifest}))
         return

@@ -36,8 +36,8 @@ def replay(
     """
     if mode is not None and mode not in MODES:
         raise InputError(None, "--mode", f"expected one of {', '.join(MODES)}, got {mode!r}")
-    if physics:
-        raise InputError(None, "--physics", "physics refinement is not available yet in this build")
+    if physics and mode == "offline":
+        raise InputError(None, "--physics", "physics refines frame by frame; use --mode stream or compat")
     imu = load_imu_sequence(input_npz)
     if artifact is not None:
         backend = backend or backend_for_artifact(artifact)
@@ -54,13 +54,18 @@ def replay(
         ckpt = resolve_checkpoint(checkpoint)
         runner = make_backend(backend, mode or "stream", checkpoint=ckpt, skeleton=resolve_skeleton_for(ckpt, skeleton))
     mode = runner.mode
+    if physics:
+        from reference_runtime.constants import FPS
+        from reference_runtime.physics.optimizer import PhysicsOptimizer
+        from reference_runtime.refine import PhysicsRefined
+        runner = PhysicsRefined(runner, PhysicsOptimizer(runner.skeleton, fps=FPS))
     if mode == "offline":
         outputs = runner.run(imu)
     else:
         runner.reset()
         outputs = stack_results([runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")])
     save_npz(out, outputs)
-    typer.echo(f"wrote {out} ({len(imu)} frames, mode {mode}, backend {backend})")
+    typer.echo(f"wrote {out} ({len(imu)} frames, mode {mode}, backend {backend}{', physics' if physics else ''})")
 
 
 def register(app: typer.Typer) -> None:

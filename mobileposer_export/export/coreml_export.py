@@ -17,6 +17,7 @@ from .step_graph import (
 )
 
 TARGETS = ("ios17", "ios18")
+FP16_OPS_OF_MIXED = frozenset({"lstm", "linear", "matmul", "relu"})
 AUTHOR = "mobileposer-export"
 
 
@@ -82,11 +83,17 @@ def _register_fixes() -> None:
 
 
 def convert_coreml(step: StepGraph, initial: dict, skeleton, path: Path, card: dict, target: str, precision: str):
-    """Convert and save one .mlpackage. precision: fp32 or fp16 (compute precision; I/O stay fp32)."""
+    """Convert and save one .mlpackage. precision: fp32, fp16 or mixed (compute precision; I/O stay fp32).
+
+    mixed: fp16 for the networks' heavy ops, fp32 for everything else, so the running translation,
+    root height and window state are not rounded to fp16 every frame.
+    """
     if target not in TARGETS:
         raise ValueError(f"unknown Core ML target {target!r}; expected one of {TARGETS}")
     ct = _ct()
-    compute_precision = {"fp32": ct.precision.FLOAT32, "fp16": ct.precision.FLOAT16}[precision]
+    compute_precision = {"fp32": ct.precision.FLOAT32, "fp16": ct.precision.FLOAT16,
+                         "mixed": ct.transform.FP16ComputePrecision(op_selector=lambda op: op.op_type in FP16_OPS_OF_MIXED),
+                         }[precision]
     example = example_inputs(initial)
     with _quiet(), torch.no_grad():
         if target == "ios17":
