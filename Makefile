@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 MPX := $(VENV)/bin/mpx
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench
+.PHONY: setup demo test bench demo-checkpoint golden
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
@@ -23,3 +23,12 @@ test: setup
 
 bench: setup
 	$(MPX) bench --json bench.json
+
+# Reproduces golden/checkpoints/demo.pt (fixed steps and seeds; ~35 min on one free core). The state
+# file makes an interrupted run resume to the same weights.
+demo-checkpoint: setup
+	$(MPX) train --out golden/checkpoints/demo.pt --steps 1800 --batch-size 16 --data-seed 1 --seed 0 --sequences 200 --seconds 45 --noise 0.25 --threads 1 --state build/demo-train.state --checkpoint-every 100 --half --manifest golden/checkpoints/demo.json
+
+# Rebuilds golden/ (sequences, expected outputs, the mixed-precision plan, MANIFEST.json) from the demo checkpoint.
+golden: setup
+	$(MPX) golden generate

@@ -54,6 +54,7 @@ SPECS: tuple[GoldenSpec, ...] = (
 RAW_SPEC = GoldenSpec("walk", "lw_rp_h", 5013)
 RAW_NAME = "raw_walk_lw_rp_h"
 RAW_RECORDING = "raw_walk_recording.npz"
+PLAN_PATH = "plans/demo_stream_mixed.json"
 EXPECTED_CONFIGS = tuple((mode, False) for mode in MODES) + (("stream", True),)
 
 
@@ -132,34 +133,65 @@ def reference_outputs(checkpoint: Checkpoint, skeleton, imu: np.ndarray, mode: s
     return backend.run(imu)
 
 
-def generate(out_dir: Path = GOLDEN_DIR, checkpoint_path: Path = DEMO_CHECKPOINT, progress=None) -> dict:
-    """Rebuild sequences/ and expected/ and MANIFEST.json under out_dir."""
-    from .checkpoints import load_checkpoint
+def sequence_names() -> list[str]:
+    return [s.name for s in SPECS] + [RAW_NAME]
 
-    checkpoint = load_checkpoint(checkpoint_path)
+
+def write_files(out_dir: Path, checkpoint: Checkpoint, names=None, progress=None) -> list[Path]:
+    """Write the sequences and expected outputs of `names` (default: all) under out_dir."""
     skeleton = resolve_skeleton_for(checkpoint)
-    out_dir = Path(out_dir)
-    names = [s.name for s in SPECS] + [RAW_NAME]
-    work = [(name, cfg) for name in names for cfg in [None, *EXPECTED_CONFIGS]]
+    names = list(names or sequence_names())
     specs = {s.name: s for s in SPECS}
-    sequences: dict[str, np.ndarray] = {}
+    work = [(name, cfg) for name in names for cfg in [None, *EXPECTED_CONFIGS]]
+    written = []
+    imu: dict[str, np.ndarray] = {}
     for name, cfg in (progress(work) if progress else work):
         if cfg is None:
             data = make_raw_sequence(out_dir) if name == RAW_NAME else make_sequence(specs[name])
-            sequences[name] = data["imu"]
-            save_npz_deterministic(out_dir / "sequences" / f"{name}.npz", data)
+            imu[name] = data["imu"]
+            written.append(save_npz_deterministic(out_dir / "sequences" / f"{name}.npz", data))
+            if name == RAW_NAME:
+                written.append(out_dir / "sequences" / RAW_RECORDING)
         else:
             mode, physics = cfg
-            outputs = reference_outputs(checkpoint, skeleton, sequences[name], mode, physics)
-            save_npz_deterministic(out_dir / "expected" / expected_name(name, mode, physics), outputs)
-    written = {f"{n}.npz" for n in names} | {RAW_RECORDING} | {
-        expected_name(n, m, p) for n in names for m, p in EXPECTED_CONFIGS}
-    files = sorted(p for sub in ("sequences", "expected") for p in (out_dir / sub).glob("*.npz") if p.name in written)
+            outputs = reference_outputs(checkpoint, skeleton, imu[name], mode, physics)
+            written.append(save_npz_deterministic(out_dir / "expected" / expected_name(name, mode, physics), outputs))
+    return written
+
+
+def write_plan(out_dir: Path, checkpoint: Checkpoint, progress=None) -> Path:
+    """The automatic precision plan of the checkpoint's stream graph, within budget accuracy.mixed."""
+    import tempfile
+
+    from .export.pipeline import export_artifacts
+    from .quantize.auto_plan import build_auto_plan
+    from .quantize.calibration import procedural_sequences
+
+    budgets_path = out_dir / "budgets.toml"
+    limits = budget_section(load_budgets(budgets_path), "accuracy.mixed", budgets_path)
+    with tempfile.TemporaryDirectory() as tmp:
+        export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), Path(tmp) / "x", modes=("stream",),
+                         formats=("onnx",), progress=False)
+        plan, _ = build_auto_plan(Path(tmp) / "x" / "stream_fp32.onnx", procedural_sequences(), limits,
+                                  progress=(lambda items, label: progress(items)) if progress else (lambda i, label: i))
+    path = out_dir / PLAN_PATH
+    atomic_write(path, lambda tmp_path: tmp_path.write_text(json.dumps(plan, indent=1) + "\n"))
+    return path
+
+
+def generate(out_dir: Path = GOLDEN_DIR, checkpoint_path: Path = DEMO_CHECKPOINT, progress=None) -> dict:
+    """Rebuild sequences/, expected/, the mixed-precision plan and MANIFEST.json under out_dir."""
+    from .checkpoints import load_checkpoint
+
+    checkpoint = load_checkpoint(checkpoint_path)
+    out_dir = Path(out_dir)
+    files = sorted(write_files(out_dir, checkpoint, progress=progress))
+    files.append(write_plan(out_dir, checkpoint, progress))
     files.append(out_dir / "budgets.toml")
     manifest = {
         "generator": GENERATE_COMMAND,
-        "checkpoint": {"path": _relative(checkpoint_path, out_dir), "sha256": checkpoint.sha256},
-        "skeleton": skeleton.name,
+        "checkpoint": {"path": _relative(checkpoint_path, out_dir.parent), "sha256": checkpoint.sha256},
+        "skeleton": resolve_skeleton_for(checkpoint).name,
         "versions": _versions(),
         "sequences": [{"name": s.name, "kind": s.kind, "combo": s.combo, "seed": s.seed, "frames": int(SECONDS * 30)}
                       for s in SPECS] + [{"name": RAW_NAME, "kind": RAW_SPEC.kind, "combo": RAW_SPEC.combo,

@@ -341,7 +341,9 @@ def test_failed_export_leaves_no_partial_directory(tmp_path, parity_checkpoint, 
 def test_option_values_are_checked(tmp_path):
     assert _cli(["export", "--out", str(tmp_path / "o"), "--mode", "offline"]) == 2
     assert _cli(["export", "--out", str(tmp_path / "o"), "--format", "tflite"]) == 2
-    assert _cli(["export", "--out", str(tmp_path / "o"), "--format", "onnx", "--precision", "fp16"]) == 2
+    assert _cli(["export", "--out", str(tmp_path / "o"), "--precision", "int4"]) == 2
+    assert _cli(["export", "--out", str(tmp_path / "o"), "--format", "onnx", "--precision", "coreml-p6"]) == 2
+    assert _cli(["export", "--out", str(tmp_path / "o"), "--format", "onnx", "--precision", "mixed"]) == 2  # no --plan
     assert not (tmp_path / "o").exists()
 
 

@@ -63,15 +63,17 @@ def verify_command(
     if as_json:
         typer.echo(json.dumps({"passed": passed, "reports": reports}, indent=1))
     else:
-        console = Console()
-        table = Table("artifact", "budget", "limit", "measured", "result", title=f"golden verify ({golden})")
+        console = Console(width=max(Console().width, 120))
+        table = Table("artifact", "budget section", "metric", "limit", "measured", "result",
+                      title=f"golden verify ({golden})")
         for r in reports:
             label = Path(r["artifact"]).name + (" +physics" if r["physics"] else "")
+            section = r["budget_section"]
             for c in r["checks"]:
                 measured = "—" if c["measured"] is None else f"{c['measured']:.4g}"
-                table.add_row(label, f"{r['budget_section']}.{c['metric']}", f"{c['kind']} {c['limit']:g}", measured,
+                table.add_row(label, section, c["metric"], f"{c['kind']} {c['limit']:g}", measured,
                               "[green]pass[/]" if c["passed"] else "[red]FAIL[/]")
-                label = ""
+                label = section = ""
         console.print(table)
         console.print("[green]all budgets met[/]" if passed else "[red]budget failures[/]")
     raise typer.Exit(0 if passed else 1)

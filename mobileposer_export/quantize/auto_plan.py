@@ -4,8 +4,9 @@
    pose-space drift against fp32 (mean joint angle, translation drift, contact agreement).
 2. Order the nodes from least to most sensitive; the candidate with the k least sensitive nodes in
    int8 grows cheaper with k (smaller, and faster: measured for every candidate and reported).
-   Binary-search the largest k whose plan meets every budget (each candidate is built and
-   measured for real) and keep it.
+   Binary-search the largest k whose plan meets every budget tightened by a safety margin (each
+   candidate is built and measured for real) and keep it. The margin is there because the plan is
+   chosen on calibration motions and must still hold on motions it has not seen.
 The plan itself holds no timings, so the same inputs give the same plan bytes.
 """
 
@@ -45,10 +46,20 @@ def _evaluate(path: Path, sequences, baselines) -> dict:
     return summary
 
 
-def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lambda items, label: items):
+DEFAULT_MARGIN = 0.6
+
+
+def tightened(limits: dict[str, float], margin: float) -> dict[str, float]:
+    """Each _max limit scaled by margin; each _min limit's distance from 1 scaled by margin."""
+    return {k: (v * margin if k.endswith("_max") else 1 - (1 - v) * margin) for k, v in limits.items()}
+
+
+def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lambda items, label: items,
+                    margin: float = DEFAULT_MARGIN):
     """Measure sensitivities and search the plan. Returns (plan, timing): the plan is JSON-ready and
     re-applied by apply_plan; timing holds the measured network p50 (ms) of each candidate."""
     fp32_path = Path(fp32_path)
+    budget, limits = limits, tightened(limits, margin)
     nodes = quantizable_nodes(onnx.load(str(fp32_path), load_external_data=False))
     base_runner = Runner(fp32_path, threads=1)
     baselines = [base_runner.run(seq.imu) for seq in sequences]
@@ -86,7 +97,9 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
     plan = {
         "format": PLAN_FORMAT, "format_version": PLAN_FORMAT_VERSION,
         "source_sha256": file_sha256(fp32_path),
-        "budget": limits,
+        "budget": budget,
+        "margin": margin,
+        "search_limits": limits,
         "nodes": {n: ("int8" if n in order[:best] else "fp32") for n in nodes},
         "measured": {
             "mean_angle_deg": chosen["mean_angle_deg"], "p99_angle_deg": chosen["p99_angle_deg"],
