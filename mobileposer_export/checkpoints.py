@@ -5,7 +5,6 @@ Every load uses torch.load(weights_only=True): a checkpoint must never run code.
 
 from __future__ import annotations
 
-import hashlib
 import pickle
 import zipfile
 from dataclasses import dataclass, field
@@ -14,7 +13,7 @@ from pathlib import Path
 import torch
 
 from reference_runtime.errors import InputError
-from reference_runtime.io import atomic_write
+from reference_runtime.io import atomic_write, file_sha256
 from reference_runtime.skeleton import Skeleton, skeleton_from_dict
 
 from .models import MobilePoserNetworks
@@ -40,14 +39,6 @@ class Checkpoint:
         model = MobilePoserNetworks()
         model.load_state_dict(self.state_dict)
         return model.eval()
-
-
-def file_sha256(path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def check_state_dict(state_dict: dict, source) -> dict[str, torch.Tensor]:

@@ -13,7 +13,6 @@ previous state survives (see faults.py for everything done to the input before i
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ import onnxruntime as ort
 
 from .constants import ACC_SCALE, FPS, IMU_DIM, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
 from .errors import InputError
+from .io import file_sha256
 from .faults import (
     MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, FrameGuard, interpolate_frames, missing_frames, present_sites,
 )
@@ -62,14 +62,6 @@ class ArtifactRef:
     mode: str | None        # from the manifest entry, when there was one
     precision: str | None
     manifest: Path | None
-
-
-def file_sha256(path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def resolve_artifact(artifact, mode: str | None = None, precision: str = "fp32") -> ArtifactRef:

@@ -10,9 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from mobileposer_export.checkpoints import (
-    Checkpoint, check_state_dict, load_checkpoint, save_checkpoint, save_release_state_dict, seeded_model,
-)
+from mobileposer_export.checkpoints import load_checkpoint, save_checkpoint, save_release_state_dict
 from mobileposer_export.kinematics import r6d_to_matrix as torch_r6d_to_matrix
 from mobileposer_export.models import MobilePoserNetworks, parameter_count
 from mobileposer_export.reference import TorchReference
