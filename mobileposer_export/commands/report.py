@@ -1,0 +1,60 @@
+"""`mpx report`: export (or reuse) artifacts, compare and bench them, write one self-contained HTML page."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from ..export.pipeline import PRECISIONS, parse_list
+
+
+def report_command(
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint (release, Lightning or mpx format); default: the bundled demo."),
+    out: Path = typer.Option(..., "--out", help="Directory for report.html, report.json and (unless --artifacts) artifacts/."),
+    artifacts: Optional[Path] = typer.Option(None, "--artifacts", help="Reuse an export directory (manifest.json) instead of exporting."),
+    sequences: Optional[List[Path]] = typer.Option(None, "--sequences", help="IMU .npz files (imu; optional kind, combo, gt_pose_aa, gt_tran). Default: four golden sequences."),
+    frames: int = typer.Option(150, "--frames", help="Timed latency frames per configuration, after 30 warm-up frames."),
+    sequence_frames: Optional[int] = typer.Option(None, "--sequence-frames", help="Use at most this many frames of each sequence."),
+    precision: str = typer.Option("fp32,int8", "--precision", help="Precisions to export (fp32 is always needed); the demo also gets its mixed plan."),
+    plan: Optional[Path] = typer.Option(None, "--plan", help="Per-node plan for the mixed precision (mpx quantize --auto)."),
+    mode: str = typer.Option("stream", "--mode", help="stream or compat."),
+    reference: str = typer.Option("torch", "--reference", help="Float reference: torch (eager fp32) or onnx (the fp32 artifact, faster)."),
+    budget: Optional[Path] = typer.Option(None, "--budget", help="budgets.toml; default golden/budgets.toml."),
+    skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON."),
+    threads: int = typer.Option(1, "--threads", help="Threads for torch and onnxruntime."),
+    check: bool = typer.Option(False, "--check", help="Exit 1 when any artifact misses a budget."),
+):
+    """Export, compare and benchmark a checkpoint and write OUT/report.html: a summary per artifact
+    (size, latency against 16.67 ms, drift in degrees and cm, budget verdicts), per-joint errors,
+    error over time by motion kind, latency histograms per stage, a skeleton player (float, quantized,
+    ground truth) and the model card. One file, no network.
+
+    Example: mpx report --checkpoint golden/checkpoints/demo.pt --out build/report
+    """
+    from reference_runtime.constants import ONLINE_MODES
+    from reference_runtime.errors import InputError
+
+    from ..report import build_report
+
+    if mode not in ONLINE_MODES:
+        raise InputError(None, "--mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
+    precisions = parse_list(precision, PRECISIONS, "--precision")
+    if "fp32" not in precisions:
+        precisions.insert(0, "fp32")
+    data = build_report(checkpoint, out, artifacts_dir=artifacts, sequence_paths=sequences, frames=frames,
+                        sequence_frames=sequence_frames, precisions=tuple(precisions), plan_path=plan, mode=mode,
+                        reference=reference, budgets_path=budget, skeleton_path=skeleton, threads=threads)
+    for a in data["artifacts"]:
+        o, lat = a["accuracy"]["overall"], a["latency"]
+        typer.echo(f"{a['name']:22} {a['bytes'] / 1e6:6.2f} MB  p99 {lat['total']['p99_ms']:6.2f} ms  "
+                   f"{o['mean_angle_deg']:.3f}° mean  {o['tran_drift_cm_per_10s']:.2f} cm/10 s  "
+                   f"{'pass' if a['passed'] else 'FAIL'}")
+    typer.echo(f"wrote {data['report_path']} ({data['report_bytes'] / 1e6:.2f} MB) in {data['seconds']['total']:.0f} s")
+    failed = not all(a["passed"] for a in data["artifacts"])
+    raise typer.Exit(1 if check and failed else 0)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("report")(report_command)

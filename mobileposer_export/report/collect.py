@@ -1,0 +1,293 @@
+"""The numbers behind `mpx report`: which artifacts, their pose-space differences from the float
+reference on golden sequences, the skeleton player's joint positions, and per-stage latency samples."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from reference_runtime.comparison import global_positions, pose_differences, summarize, tensor_errors
+from reference_runtime.constants import COMBOS, FPS, JOINT_NAMES, SITES, site_mask
+from reference_runtime.errors import InputError
+from reference_runtime.io import load_npz, require_array
+from reference_runtime.rotations import axis_angle_to_matrix, forward_kinematics
+from reference_runtime.skeleton import Skeleton
+
+from ..budgets import budget_section, check_budgets
+from ..compare import Sequence, load_sequence
+from ..export.manifest import MANIFEST_NAME, load_manifest, verify_manifest
+
+# 3, 3, 2 and 1 devices, every motion kind but one in the mix: enough to see where a precision breaks, fast
+DEFAULT_SEQUENCES = ("walk_lw_rp_h", "jumping_jacks_lw_lp_h", "mixed_rw_rp", "squat_rp")
+TENSOR_KEYS = ("pose", "joints", "tran", "contact_logits")
+STAGES = ("frontend", "network", "translation", "physics", "total")
+
+
+@dataclass
+class Artifact:
+    name: str
+    path: Path
+    precision: str
+    mode: str
+    bytes: int
+    sha256: str
+    ort_path: Path | None = None
+    ort_bytes: int | None = None
+
+
+@dataclass
+class ReportSequence:
+    seq: Sequence
+    path: Path
+    gt_pose: np.ndarray | None = None   # (T, 24, 3, 3) local rotations
+    gt_tran: np.ndarray | None = None   # (T, 3)
+    frame_kinds: np.ndarray = field(default_factory=lambda: np.array([]))
+
+
+def select_artifacts(artifacts_dir: Path, mode: str) -> tuple[list[Artifact], list[str]]:
+    """The ONNX artifacts of one mode in an export directory (hashes checked), fp32 first; and the
+    manifest entries left out, with why."""
+    artifacts_dir = Path(artifacts_dir)
+    manifest_path = artifacts_dir / MANIFEST_NAME
+    manifest = load_manifest(artifacts_dir)
+    entries = manifest["artifacts"]
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            raise InputError(manifest_path, f"artifacts[{i}]", f"expected an object, got {type(entry).__name__}")
+        for key in ("path", "format", "precision", "mode", "sha256"):
+            if not isinstance(entry.get(key), str):
+                raise InputError(manifest_path, f"artifacts[{i}].{key}", "missing or not a string")
+        if not isinstance(entry.get("bytes"), int):
+            raise InputError(manifest_path, f"artifacts[{i}].bytes", "missing or not an integer")
+    problems = verify_manifest(artifacts_dir)
+    if problems:
+        raise InputError(manifest_path, "artifacts", "; ".join(problems[:4]) + (" ..." if len(problems) > 4 else ""))
+    ort = {(e["mode"], e["precision"]): e for e in entries if e["format"] == "ort"}
+    chosen, skipped = [], []
+    for entry in entries:
+        if entry["format"] == "ort":
+            continue
+        if entry["format"] != "onnx":
+            skipped.append(f"{entry['path']} ({entry['format']}: the report runs the ONNX artifacts)")
+        elif entry["mode"] != mode:
+            skipped.append(f"{entry['path']} (mode {entry['mode']}; the report compares mode {mode})")
+        else:
+            twin = ort.get((entry["mode"], entry["precision"]))
+            chosen.append(Artifact(f"onnx-{entry['precision']}-{entry['mode']}", artifacts_dir / entry["path"],
+                                   entry["precision"], entry["mode"], entry["bytes"], entry["sha256"],
+                                   artifacts_dir / twin["path"] if twin else None, twin["bytes"] if twin else None))
+    if not any(a.precision == "fp32" for a in chosen):
+        raise InputError(manifest_path, "artifacts", f"needs the {mode} fp32 .onnx artifact (the player's float model)")
+    chosen.sort(key=lambda a: (a.precision != "fp32", a.precision))
+    return chosen, skipped
+
+
+def load_report_sequence(path, max_frames: int | None = None) -> ReportSequence:
+    """A model-input sequence with, when present, its ground truth (gt_pose_aa, gt_tran) checked."""
+    path = Path(path)
+    seq = load_sequence(path)
+    if len(seq.imu) == 0:
+        raise InputError(path, "imu", "expected at least one frame, got 0")
+    data = load_npz(path)
+    frames = len(seq.imu)
+    gt_pose = gt_tran = None
+    if "gt_pose_aa" in data or "gt_tran" in data:
+        aa = require_array(data, "gt_pose_aa", path, shape_tail=(len(JOINT_NAMES), 3), ndim=3)
+        tran = require_array(data, "gt_tran", path, shape_tail=(3,), ndim=2)
+        for key, arr in (("gt_pose_aa", aa), ("gt_tran", tran)):
+            if len(arr) != frames:
+                raise InputError(path, key, f"expected {frames} frames (as imu), got {len(arr)}")
+        gt_pose = axis_angle_to_matrix(aa.astype(np.float64))
+        gt_tran = tran.astype(np.float64)
+    kinds = seq.frame_kinds if seq.frame_kinds is not None else np.array([seq.kind] * frames)
+    if max_frames is not None and frames > max_frames:
+        seq = Sequence(seq.name, seq.imu[:max_frames], seq.kind, seq.combo,
+                       None if seq.frame_kinds is None else seq.frame_kinds[:max_frames])
+        kinds = kinds[:max_frames]
+        gt_pose = None if gt_pose is None else gt_pose[:max_frames]
+        gt_tran = None if gt_tran is None else gt_tran[:max_frames]
+    return ReportSequence(seq, path, gt_pose, gt_tran, np.asarray(kinds).astype(str))
+
+
+def default_sequence_paths(golden_dir: Path) -> list[Path]:
+    paths = [golden_dir / "sequences" / f"{name}.npz" for name in DEFAULT_SEQUENCES]
+    present = [p for p in paths if p.is_file()]
+    if not present:
+        raise InputError(golden_dir / "sequences", None, "none of the default golden sequences found; pass --sequences FILE.npz ...")
+    return present
+
+
+def player_combos(combo: str) -> list[str]:
+    """The sequence's own device combination, then every trained combination using a subset of its devices."""
+    own = set(COMBOS.get(combo, ()))
+    subsets = sorted((name for name, sites in COMBOS.items() if own and set(sites) < own),
+                     key=lambda name: (-len(COMBOS[name]), name))
+    return [combo] + subsets
+
+
+def _labels(seq: Sequence, frame_index: np.ndarray, kinds: np.ndarray) -> np.ndarray:
+    return np.array([f"{seq.name}:{i} ({kinds[i]})" for i in frame_index])
+
+
+def _budget_checks(budgets: dict, section: str, measured: dict, source) -> dict:
+    node = budgets
+    for part in section.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    if not isinstance(node, dict):
+        return {"section": section, "checks": [], "passed": None, "note": "no such budget section"}
+    checks = check_budgets(budget_section(budgets, section, source), measured)
+    return {"section": section, "checks": [c.to_dict() for c in checks], "passed": all(c.passed for c in checks)}
+
+
+def accuracy(reference, artifacts: list[Artifact], runners: dict, sequences: list[ReportSequence],
+             skeleton: Skeleton, budgets: dict, budgets_path, progress=None) -> tuple[dict, dict]:
+    """Each artifact against the float reference on each sequence's own device combination.
+
+    Returns the per-artifact summaries (what `mpx compare` reports, plus budget checks) and the raw
+    outputs per (sequence, artifact name | "reference") for the player and the time series.
+    """
+    from ..golden import budget_name
+
+    outputs: dict = {}
+    diffs = {a.name: [] for a in artifacts}
+    labels = []
+    for rs in (progress(sequences, "accuracy") if progress else sequences):
+        ref_out = reference.run(rs.seq.imu)
+        outputs[(rs.seq.name, "reference")] = ref_out
+        labels.append(_labels(rs.seq, ref_out["frame_index"], rs.frame_kinds))
+        for a in artifacts:
+            out = runners[a.name].run(rs.seq.imu)
+            outputs[(rs.seq.name, a.name)] = out
+            diffs[a.name].append(pose_differences(ref_out, out, skeleton))
+    summaries = {}
+    for a in artifacts:
+        overall = summarize(diffs[a.name], frame_labels=labels)
+        tensors = tensor_errors(
+            {k: np.concatenate([outputs[(rs.seq.name, "reference")][k] for rs in sequences]) for k in TENSOR_KEYS},
+            {k: np.concatenate([outputs[(rs.seq.name, a.name)][k] for rs in sequences]) for k in TENSOR_KEYS})
+        measured = dict(overall)
+        measured.update({f"{k}_max_abs": v["max_abs"] for k, v in tensors.items()})
+        by_combo = {}
+        for combo in sorted({rs.seq.combo for rs in sequences}):
+            picked = [d for d, rs in zip(diffs[a.name], sequences) if rs.seq.combo == combo]
+            by_combo[combo] = {k: v for k, v in summarize(picked).items() if k not in ("per_joint", "worst_frames")}
+        summaries[a.name] = {
+            "overall": overall, "tensor": tensors, "by_combo": by_combo,
+            "budget": _budget_checks(budgets, budget_name("onnx", a.precision), measured, budgets_path),
+            "per_frame_angle_deg": {rs.seq.name: d["angle_deg"].mean(axis=1) for d, rs in zip(diffs[a.name], sequences)},
+        }
+    return summaries, outputs
+
+
+def _root_aligned(pose: np.ndarray, skeleton: Skeleton) -> np.ndarray:
+    _, pos = forward_kinematics(np.asarray(pose, np.float64), skeleton.rest_joints, skeleton.parents)
+    return pos
+
+
+def gt_errors(outputs: dict, names: list[str], rs: ReportSequence, skeleton: Skeleton) -> dict[str, np.ndarray]:
+    """Per-frame MPJPE (cm, root-aligned) of each model against the ground truth of the frame it describes."""
+    if rs.gt_pose is None:
+        return {}
+    result = {}
+    for name in names:
+        out = outputs[(rs.seq.name, name)]
+        truth = _root_aligned(rs.gt_pose[out["frame_index"]], skeleton)
+        result[name] = np.linalg.norm(_root_aligned(out["pose"], skeleton) - truth, axis=-1).mean(axis=1) * 100
+    return result
+
+
+def _model_world(out: dict, skeleton: Skeleton, start_xz: np.ndarray) -> np.ndarray:
+    """World joints with the floor at y = 0 and the first frame's root at start_xz."""
+    pos = global_positions(out["pose"], out["tran"], skeleton)
+    pos[..., 1] -= skeleton.floor_y
+    pos[..., [0, 2]] += start_xz - pos[0, 0, [0, 2]]
+    return pos
+
+
+def _millimetres(pos: np.ndarray) -> list[int]:
+    return np.round(pos * 1000).astype(np.int32).reshape(-1).tolist()
+
+
+def player_data(float_name: str, artifacts: list[Artifact], runners: dict, outputs: dict,
+                sequences: list[ReportSequence], skeleton: Skeleton, progress=None) -> dict:
+    """Joint positions (integer mm, flattened T x 24 x 3) per sequence, device combination and model.
+
+    Row i of a model is the call fed frame i; the ground truth shown with it is the frame that call
+    describes (frame_index), so the three figures move together. Extra combinations mask the
+    sequence's own devices down to a trained subset and run again.
+    """
+    players = []
+    work = [(rs, combo) for rs in sequences for combo in player_combos(rs.seq.combo)]
+    results: dict = {}
+    for rs, combo in (progress(work, "player") if progress else work):
+        for a in artifacts:
+            key = (rs.seq.name, a.name)
+            if combo == rs.seq.combo and key in outputs:
+                results[(rs.seq.name, combo, a.name)] = outputs[key]
+            else:
+                imu = (rs.seq.imu * site_mask(COMBOS[combo])).astype(np.float32)
+                results[(rs.seq.name, combo, a.name)] = runners[a.name].run(imu)
+    for rs in sequences:
+        frame_index = results[(rs.seq.name, rs.seq.combo, float_name)]["frame_index"]
+        entry = {"name": rs.seq.name, "combo": rs.seq.combo, "frames": int(len(frame_index)),
+                 "kinds": rs.frame_kinds[frame_index].tolist(), "frame_index": frame_index.tolist(),
+                 "combos": {}, "gt": None}
+        start_xz = np.zeros(2)
+        if rs.gt_pose is not None:
+            gt = global_positions(rs.gt_pose, rs.gt_tran, skeleton)
+            gt[..., 1] -= gt[..., 1].min()  # the truth's own floor: its lowest point over the sequence
+            gt = gt[frame_index]
+            start_xz = gt[0, 0, [0, 2]]
+            entry["gt"] = _millimetres(gt)
+        for combo in player_combos(rs.seq.combo):
+            entry["combos"][combo] = {
+                "sites": [SITES[i] for i in COMBOS.get(combo, ())],
+                "models": {a.name: _millimetres(_model_world(results[(rs.seq.name, combo, a.name)], skeleton, start_xz))
+                           for a in artifacts}}
+        players.append(entry)
+    return {"fps": FPS, "parents": list(skeleton.parents), "joint_names": list(JOINT_NAMES), "float": float_name,
+            "models": [a.name for a in artifacts], "sequences": players}
+
+
+def _stats(values_ms: np.ndarray) -> dict:
+    v = np.asarray(values_ms, dtype=np.float64)
+    return {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)),
+            "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
+
+
+def latency(artifacts: list[Artifact], frames: int, threads: int = 1, progress=None) -> dict:
+    """Per-stage per-frame latency of each artifact in the torch-free runtime, without and with
+    physics, all runners interleaved frame by frame on one input (as `mpx bench` does) so a busy
+    machine slows them alike; the first WARMUP_FRAMES are not timed."""
+    from reference_runtime.runner import Runner
+
+    from ..bench import WARMUP_FRAMES, bench_sequence
+
+    if frames < 1:
+        raise InputError(None, "--frames", f"expected at least 1, got {frames}")
+    imu = bench_sequence(frames + WARMUP_FRAMES)
+    configs = []
+    for a in artifacts:
+        for physics in (False, True):
+            runner = Runner(a.path, threads=threads, physics=physics)
+            runner.reset()
+            configs.append({"name": a.name + ("+physics" if physics else ""), "artifact": a.name, "physics": physics,
+                            "runner": runner, "samples": {s: [] for s in STAGES}})
+    started = time.perf_counter()
+    rows = range(len(imu))
+    for i in (progress(rows, "latency") if progress else rows):
+        for c in configs:
+            timings = c["runner"].step(imu[i]).timings
+            if i >= WARMUP_FRAMES:
+                for s in STAGES:
+                    c["samples"][s].append(timings[s] * 1000)
+    result = {"frames": frames, "warmup_frames": WARMUP_FRAMES, "threads": threads,
+              "seconds": time.perf_counter() - started, "configs": []}
+    for c in configs:
+        samples = {s: np.asarray(v) for s, v in c["samples"].items()}
+        result["configs"].append({"name": c["name"], "artifact": c["artifact"], "physics": c["physics"],
+                                  "stages": {s: _stats(v) for s, v in samples.items()}, "samples": samples})
+    return result

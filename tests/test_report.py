@@ -1,0 +1,193 @@
+"""mpx report: one self-contained HTML page; its numbers match mpx compare; it renders and plays in a browser."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import struct
+import subprocess
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mobileposer_export.cli import main
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
+
+SEQUENCES = [GOLDEN_DIR / "sequences" / f"{name}.npz" for name in ("walk_lw_rp_h", "squat_rp")]
+CHROMIUM = next((p for p in (shutil.which("chromium"), shutil.which("chromium-browser"), shutil.which("google-chrome")) if p), None)
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (apt-get install -y chromium); "
+                                                            "the browser checks of report.html need it")
+
+
+def _cli(argv) -> int:
+    try:
+        main(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
+
+
+@pytest.fixture(scope="session")
+def report_dir(tmp_path_factory):
+    if not all(p.is_file() for p in SEQUENCES) or not DEMO_CHECKPOINT.is_file():
+        pytest.skip("golden sequences or the demo checkpoint are missing")
+    import torch
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("report") / "out"
+    argv = ["report", "--checkpoint", str(DEMO_CHECKPOINT), "--out", str(out), "--frames", "40", "--precision", "fp32,int8",
+            "--plan", str(GOLDEN_DIR / "plans" / "demo_stream_mixed.json")]
+    for p in SEQUENCES:
+        argv += ["--sequences", str(p)]
+    assert _cli(argv) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def report_html(report_dir) -> str:
+    return (report_dir / "report.html").read_text(encoding="utf-8")
+
+
+def _player(html: str) -> dict:
+    match = re.search(r'<script type="application/json" id="player-data">(.*?)</script>', html, re.S)
+    assert match, "no embedded player data"
+    return json.loads(match.group(1))
+
+
+def test_report_is_one_self_contained_file(report_dir, report_html):
+    assert (report_dir / "artifacts" / "manifest.json").is_file()
+    assert sorted(p.name for p in report_dir.iterdir()) == ["artifacts", "report.html", "report.json"]
+    # nothing fetched from anywhere: no external scripts, styles, images or fonts
+    assert not re.search(r'(src|href)\s*=\s*["\']?(https?:|//)', report_html, re.I)
+    assert "<link" not in report_html and "@import" not in report_html and "url(" not in report_html
+    for marker in ('id="summary"', "<svg", '<canvas id="player"', '<span id="frame">', "Model card", "16.67 ms"):
+        assert marker in report_html
+    assert report_html.count('class="budget"') == 6  # the frame budget line on every latency histogram
+
+
+def test_summary_matches_mpx_compare(report_dir):
+    """The report's drift figures are exactly what `mpx compare` computes on its own for the same inputs."""
+    from mobileposer_export.compare import compare
+
+    data = json.loads((report_dir / "report.json").read_text())
+    names = [a["name"] for a in data["artifacts"]]
+    assert names == ["onnx-fp32-stream", "onnx-int8-stream", "onnx-mixed-stream"]
+    int8 = next(a for a in data["artifacts"] if a["precision"] == "int8")
+    independent = compare(f"torch:{DEMO_CHECKPOINT}", int8["path"], SEQUENCES)
+    for key in ("mean_angle_deg", "p99_angle_deg", "mpjpe_diff_cm", "tran_drift_cm_per_10s", "contact_agreement"):
+        assert int8["accuracy"]["overall"][key] == pytest.approx(independent["overall"][key], rel=1e-9, abs=1e-12), key
+    checks = {c["metric"]: c for c in int8["accuracy"]["budget"]["checks"]}
+    assert int8["accuracy"]["budget"]["section"] == "accuracy.int8"
+    assert checks["mean_angle_deg"]["measured"] == pytest.approx(independent["overall"]["mean_angle_deg"])
+    fp32 = next(a for a in data["artifacts"] if a["precision"] == "fp32")
+    assert fp32["accuracy"]["tensor"]["pose"]["max_abs"] < 1e-4  # the fp32 export is the torch computation
+    assert fp32["bytes"] == (Path(fp32["path"])).stat().st_size
+    for a in data["artifacts"]:
+        lat = a["latency"]
+        assert 0 < lat["total"]["p50_ms"] <= lat["total"]["p99_ms"]
+        assert lat["within_frame_budget"] == (lat["total"]["p99_ms"] < data["frame_budget_ms"])
+
+
+def test_player_figures_keep_the_skeletons_bone_lengths(report_html):
+    """Every embedded figure is a rigid skeleton: each bone's length equals the rest skeleton's (to mm)."""
+    from reference_runtime.skeleton import default_skeleton
+
+    player = _player(report_html)
+    skeleton = default_skeleton()
+    parents = player["parents"]
+    rest = np.asarray(skeleton.rest_joints)
+    bones = np.array([np.linalg.norm(rest[j] - rest[parents[j]]) for j in range(1, 24)]) * 1000
+    assert [s["name"] for s in player["sequences"]] == ["walk_lw_rp_h", "squat_rp"]
+    walk = player["sequences"][0]
+    assert list(walk["combos"]) == ["lw_rp_h", "lw_rp", "rp_h", "rp"]  # its own devices, then the trained subsets
+    figures = [walk["gt"]] + [m for s in player["sequences"] for c in s["combos"].values() for m in c["models"].values()]
+    for figure in figures:
+        pos = np.asarray(figure, dtype=np.float64).reshape(walk["frames"], 24, 3)
+        lengths = np.linalg.norm(pos[:, 1:] - pos[:, parents[1:]], axis=-1)
+        assert np.abs(lengths - bones).max() < 2.0  # integer-mm rounding of both ends
+    # quantized and float figures differ (int8 moves the pose) but stay close
+    models = walk["combos"]["lw_rp_h"]["models"]
+    diff = np.abs(np.asarray(models["onnx-int8-stream"]) - np.asarray(models["onnx-fp32-stream"]))
+    assert 0 < np.median(diff) < 100
+
+
+def _png_pixels(path: Path) -> np.ndarray:
+    """(H, W, C) uint8 pixels of an 8-bit PNG, decoded with zlib (PIL is not a dependency)."""
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", "not a PNG"
+    pos, idat, header = 8, [], None
+    while pos < len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        chunk = data[pos + 8:pos + 8 + length]
+        if kind == b"IHDR":
+            header = struct.unpack(">IIBBBBB", chunk)
+        elif kind == b"IDAT":
+            idat.append(chunk)
+        pos += 12 + length
+    width, height, depth, colour = header[:4]
+    assert depth == 8 and colour in (2, 6), f"unexpected PNG format (depth {depth}, colour type {colour})"
+    channels = 3 if colour == 2 else 4
+    raw = np.frombuffer(zlib.decompress(b"".join(idat)), dtype=np.uint8).reshape(height, 1 + width * channels)
+    out = np.zeros((height, width * channels), dtype=np.int32)
+    prev = np.zeros(width * channels, dtype=np.int32)
+    for y in range(height):
+        kind, row = raw[y, 0], raw[y, 1:].astype(np.int32)
+        if kind == 0:
+            cur = row
+        elif kind == 2:
+            cur = (row + prev) & 0xFF
+        else:  # Sub, Average, Paeth depend on the pixel to the left: byte by byte
+            cur = np.zeros_like(row)
+            for i in range(len(row)):
+                left = cur[i - channels] if i >= channels else 0
+                up, corner = prev[i], (prev[i - channels] if i >= channels else 0)
+                if kind == 1:
+                    pred = left
+                elif kind == 3:
+                    pred = (left + up) // 2
+                else:
+                    p = left + up - corner
+                    pa, pb, pc = abs(p - left), abs(p - up), abs(p - corner)
+                    pred = left if pa <= pb and pa <= pc else (up if pb <= pc else corner)
+                cur[i] = (row[i] + pred) & 0xFF
+        out[y], prev = cur, cur
+    return out.reshape(height, width, channels).astype(np.uint8)
+
+
+def _chromium(tmp_path: Path, url: str, *args: str) -> subprocess.CompletedProcess:
+    profile = tmp_path / f"profile-{len(list(tmp_path.iterdir()))}"
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           f"--user-data-dir={profile}", "--window-size=1400,1000", *args, url]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+@needs_chromium
+def test_report_renders_in_a_browser(report_dir, tmp_path):
+    url = (report_dir / "report.html").resolve().as_uri()
+    shots = []
+    for budget in (500, 2500):
+        shot = tmp_path / f"shot-{budget}.png"
+        proc = _chromium(tmp_path, url, f"--screenshot={shot}", f"--virtual-time-budget={budget}")
+        assert shot.is_file(), proc.stderr[-2000:]
+        shots.append(shot)
+    pixels = _png_pixels(shots[0])
+    assert pixels.shape[:2] == (1000, 1400)
+    grey = pixels[..., :3].astype(np.float64).mean(axis=-1)
+    assert grey.std() > 10, "the screenshot is (nearly) blank"
+    assert len(np.unique(pixels[..., :3].reshape(-1, 3), axis=0)) > 50  # text, tables, colours
+    assert shots[0].read_bytes() != shots[1].read_bytes(), "the page did not change as time passed"
+
+
+@needs_chromium
+def test_player_advances_frames(report_dir, tmp_path):
+    url = (report_dir / "report.html").resolve().as_uri()
+    proc = _chromium(tmp_path, url, "--dump-dom", "--virtual-time-budget=2000")
+    frame = re.search(r'<span id="frame">(\d+)</span>', proc.stdout)
+    advanced = re.search(r'<canvas id="player"[^>]*data-advanced="(\d+)"', proc.stdout)
+    assert frame and advanced, proc.stdout[-2000:] + proc.stderr[-2000:]
+    # 2 s of virtual time at 30 fps autoplay: about 60 frames, well short of the 120-frame sequence's wrap
+    assert int(frame.group(1)) > 10 and int(advanced.group(1)) > 10
+    assert re.search(r'<select id="combo">.*?lw_rp_h: left_wrist, right_thigh, head', proc.stdout, re.S)
