@@ -29,7 +29,7 @@ svg .kindlabel { fill: #666; font-size: 10px; }
 .controls input[type=range] { width: 260px; } .counter { font-variant-numeric: tabular-nums; color: #333; }
 canvas { border: 1px solid #ddd; max-width: 100%; } .note { color: #666; margin: 2px 0; }
 pre { background: #f7f7f7; padding: 8px; overflow: auto; max-height: 420px; font-size: 12px; }
-details { margin: 6px 0; }
+details { margin: 6px 0; } #summary td.l { white-space: nowrap; }
 """
 
 
