@@ -2,7 +2,9 @@
 
 1. Sensitivity: quantize ONE weight-bearing node to int8, run the calibration sequences, measure the
    pose-space drift against fp32 (mean joint angle, translation drift, contact agreement).
-2. Order the nodes from least to most sensitive; the candidate with the k least sensitive nodes in
+2. Order the nodes from least to most sensitive, a node's sensitivity being the largest share of any
+   one budget it uses up alone (so a layer that barely turns joints but moves the translation is
+   judged by the translation budget); the candidate with the k least sensitive nodes in
    int8 grows cheaper with k (smaller, and faster: measured for every candidate and reported).
    Binary-search the largest k whose plan meets every budget tightened by a safety margin (each
    candidate is built and measured for real) and keep it. The margin is there because the plan is
@@ -54,6 +56,17 @@ def tightened(limits: dict[str, float], margin: float) -> dict[str, float]:
     return {k: (v * margin if k.endswith("_max") else 1 - (1 - v) * margin) for k, v in limits.items()}
 
 
+def budget_share(measured: dict, limits: dict[str, float]) -> float:
+    """The largest fraction of a budget that `measured` uses (1.0 = exactly at a limit)."""
+    shares = [0.0]
+    for key, limit in limits.items():
+        metric, kind = key.rsplit("_", 1)
+        if metric in measured:
+            value = measured[metric]
+            shares.append(value / limit if kind == "max" else (1 - value) / max(1 - limit, 1e-12))
+    return max(shares)
+
+
 def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lambda items, label: items,
                     margin: float = DEFAULT_MARGIN):
     """Measure sensitivities and search the plan. Returns (plan, timing): the plan is JSON-ready and
@@ -76,7 +89,7 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
             sensitivity[node] = {"mean_angle_deg": s["mean_angle_deg"], "p99_angle_deg": s["p99_angle_deg"],
                                  "tran_drift_cm_per_10s": s["tran_drift_cm_per_10s"],
                                  "contact_agreement": s["contact_agreement"]}
-        order = sorted(nodes, key=lambda n: (sensitivity[n]["mean_angle_deg"], sensitivity[n]["tran_drift_cm_per_10s"]))
+        order = sorted(nodes, key=lambda n: budget_share(sensitivity[n], limits))
         evaluated: dict[int, dict] = {0: fp32}
         lo, hi = 0, len(order)  # invariant: k = lo passes (fp32 itself)
         steps = list(range(int(np.ceil(np.log2(len(order) + 1))) + 1))
