@@ -329,3 +329,23 @@ def test_installed_commands_print_one_line_not_a_traceback(tmp_path):
 def test_usage_errors_exit_2_without_a_traceback(tmp_path):
     code, err = run_cli(["replay", SEQUENCE])  # --out missing
     assert code == 2 and "Traceback" not in err
+
+
+# ----- mpx report's own inputs -----
+
+def test_report_refuses_artifacts_of_another_checkpoint_and_bad_options(export_dir, tmp_path):
+    from mobileposer_export.checkpoints import save_checkpoint, seeded_model
+
+    other = save_checkpoint(tmp_path / "other.pt", seeded_model(7))
+    out = tmp_path / "report"
+    code, err = run_cli(["report", "--checkpoint", other, "--artifacts", export_dir, "--out", out, "--sequences", SEQUENCE,
+                         "--frames", "2", "--reference", "onnx"])
+    assert_input_error(code, err, export_dir / "stream_fp32.onnx", "model_card.source_checkpoint_sha256")
+    empty = tmp_path / "empty.npz"
+    np.savez(empty, imu=np.zeros((0, 60), np.float32))
+    for argv, file, field in ((["--frames", "0"], "<input>", "--frames"), (["--reference", "tflite"], "<input>", "--reference"),
+                              (["--sequence-frames", "0"], "<input>", "--sequence-frames"),
+                              (["--sequences", empty], empty, "imu"), (["--budget", tmp_path / "none.toml"], tmp_path / "none.toml", None)):
+        code, err = run_cli(["report", "--artifacts", export_dir, "--out", out, "--reference", "onnx", *argv])
+        assert_input_error(code, err, file, field)
+    assert not out.exists()
