@@ -141,8 +141,8 @@ def test_truncated_npz_is_refused_by_every_reader(export_dir, tmp_path):
 
 @pytest.fixture(scope="session")
 def demo_bytes():
-    if not DEMO_CHECKPOINT.is_file():
-        pytest.skip("no demo checkpoint")
+    if not DEMO_CHECKPOINT.is_file() or not SEQUENCE.is_file():
+        pytest.skip("the demo checkpoint or the golden sequences are missing")
     return DEMO_CHECKPOINT.read_bytes()
 
 
@@ -157,7 +157,7 @@ def test_truncated_checkpoint_is_refused(demo_bytes, tmp_path, fraction):
     assert not out.exists()
 
 
-def test_checkpoints_of_the_wrong_layout_name_the_keys(tmp_path):
+def test_checkpoints_of_the_wrong_layout_name_the_keys(demo_bytes, tmp_path):
     import torch
 
     cases = {"list.pt": ([1, 2, 3], "expected a dict"), "wrong-keys.pt": ({"a": torch.zeros(2)}, "unexpected keys: a"),
