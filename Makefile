@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 MPX := $(VENV)/bin/mpx
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench demo-checkpoint golden
+.PHONY: setup demo test bench demo-checkpoint golden report
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
@@ -17,6 +17,10 @@ $(STAMP): pyproject.toml
 
 demo: setup
 	$(MPX) demo
+	$(MPX) report --out build/report
+
+report: setup
+	$(MPX) report --out build/report
 
 test: setup
 	$(PY) -m pytest -q

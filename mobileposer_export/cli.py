@@ -50,8 +50,11 @@ def main(argv: list[str] | None = None) -> None:
         typer.secho("aborted", err=True)
         sys.exit(130)
     except Exception as exc:  # click usage errors carry their own exit code
-        import click
-        if isinstance(exc, click.ClickException):
+        try:
+            from click import ClickException
+        except ImportError:  # typer >= 0.29 vendors click instead of depending on it
+            from typer._click.exceptions import ClickException
+        if isinstance(exc, ClickException):
             exc.show()
             sys.exit(2 if exc.exit_code == 2 else exc.exit_code)
         raise

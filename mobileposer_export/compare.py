@@ -43,6 +43,8 @@ def load_sequence(path) -> Sequence:
     path = Path(path)
     data = load_npz(path)
     imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2).astype(np.float32)
+    if len(imu) == 0:
+        raise InputError(path, "imu", "expected at least one frame, got 0")
     frame_kinds = None
     kind = "unknown"
     if "kind" in data:
@@ -72,7 +74,10 @@ def resolve_manifest_entry(spec: str) -> Path:
         manifest = json.loads(manifest_path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise InputError(manifest_path, None, f"cannot read manifest ({exc})") from None
-    paths = [a.get("path") for a in manifest.get("artifacts", [])]
+    artifacts = manifest.get("artifacts") if isinstance(manifest, dict) else None
+    if not isinstance(artifacts, list):
+        raise InputError(manifest_path, "artifacts", "missing or not a list")
+    paths = [a.get("path") for a in artifacts if isinstance(a, dict)]
     if entry not in paths:
         raise InputError(manifest_path, "artifacts", f"no entry {entry!r}; entries: {', '.join(map(str, paths))}")
     return manifest_path.parent / entry

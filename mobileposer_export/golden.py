@@ -286,12 +286,14 @@ def artifacts_in(target: Path) -> list[Path]:
     """An artifact itself, or every artifact listed in an export directory's manifest."""
     target = Path(target)
     if target.is_dir() and target.suffix != ".mlpackage":
-        manifest_path = target / "manifest.json"
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise InputError(manifest_path, None, f"not an export directory ({exc})") from None
-        return [target / a["path"] for a in manifest.get("artifacts", [])]
+        from .export.manifest import MANIFEST_NAME, load_manifest
+        entries = load_manifest(target)["artifacts"]
+        if not entries:
+            raise InputError(target / MANIFEST_NAME, "artifacts", "lists no artifacts")
+        for i, a in enumerate(entries):
+            if not isinstance(a, dict) or not isinstance(a.get("path"), str):
+                raise InputError(target / MANIFEST_NAME, f"artifacts[{i}].path", "missing or not a string")
+        return [target / a["path"] for a in entries]
     if not target.exists():
         raise InputError(target, None, "artifact not found")
     return [target]

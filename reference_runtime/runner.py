@@ -196,6 +196,16 @@ def _load_physics(card: ModelCard):
     return PhysicsOptimizer(card.skeleton, fps=FPS, floor_y=card.floor_y)
 
 
+def _limit_blas_threads(threads: int) -> None:
+    """The physics step's numpy BLAS would otherwise spin a thread per core beside onnxruntime's
+    (measured: 11.4 -> 6.6 ms CPU per frame at the same wall time). threadpoolctl is optional."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return
+    threadpool_limits(limits=threads, user_api="blas")
+
+
 class Runner:
     """onnxruntime backend with the common interface (reset / step / run)."""
 
@@ -220,6 +230,8 @@ class Runner:
         self._fk = _LevelFK(self.skeleton)
         self.guard = FrameGuard()
         self.physics = _load_physics(self.card) if physics else None
+        if physics:
+            _limit_blas_threads(threads)
         self.stage_seconds = dict.fromkeys(STAGES, 0.0)  # cumulative, for benchmarks
         self.reset()
         if warmup_frames:

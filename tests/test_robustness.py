@@ -222,15 +222,7 @@ def test_report_rejects_every_malformed_manifest_before_writing(export_dir, tmp_
 STRUCTURAL = ("not-json", "a-list", "artifacts-a-string", "entry-an-int", "path-missing", "path-an-int", "file-missing")
 # Known failures (see the report to the lead): these commands index the manifest without checking its
 # shape, so the error escapes as AttributeError / KeyError / TypeError.
-KNOWN_BROKEN = {("bench", "a-list"), ("bench", "artifacts-a-string"), ("bench", "path-missing"), ("bench", "path-an-int"),
-                ("bench", "entry-an-int"), ("verify", "a-list"), ("verify", "artifacts-a-string"),
-                ("verify", "entry-an-int"), ("verify", "path-missing"), ("verify", "path-an-int"),
-                ("compare", "a-list"), ("compare", "artifacts-a-string"), ("compare", "entry-an-int")}
-
-
-BROKEN_MARK = pytest.mark.xfail(strict=True, reason="the command indexes manifest.json without checking its shape: "
-                                                 "an AttributeError / KeyError / TypeError escapes")
-MANIFEST_CASES = [pytest.param(c, m, marks=BROKEN_MARK) if (c, m) in KNOWN_BROKEN else (c, m)
+MANIFEST_CASES = [(c, m)
                   for c in ("runtime", "bench", "verify", "compare") for m in STRUCTURAL
                   if (c, m) != ("runtime", "entry-an-int")]  # the runtime then runs the .ort of the same graph: fine
 
@@ -323,9 +315,6 @@ def test_installed_commands_print_one_line_not_a_traceback(tmp_path):
     assert not (tmp_path / "o.npz").exists()
 
 
-@pytest.mark.xfail(strict=True, raises=ModuleNotFoundError,
-                   reason="cli.main imports click for usage errors, but typer >= 0.29 vendors click (typer._click) "
-                          "and does not install it: every usage error tracebacks")
 def test_usage_errors_exit_2_without_a_traceback(tmp_path):
     code, err = run_cli(["replay", SEQUENCE])  # --out missing
     assert code == 2 and "Traceback" not in err
