@@ -15,10 +15,16 @@ from . import commands
 app = typer.Typer(
     name="mpx",
     help=(
-        "MobilePoser export toolkit: replay, export, compare and benchmark pose-from-IMU models.\n\n"
-        "Common workflows:\n\n"
-        "  mpx demo                                   run the bundled model on a built-in sequence\n\n"
-        "  mpx replay IN.npz --checkpoint CKPT --out OUT.npz   float reference outputs\n\n"
+        "MobilePoser export toolkit: replay, export, quantize, compare and benchmark pose-from-IMU models.\n\n"
+        "Common workflows (the bundled demo checkpoint is the default):\n\n"
+        "  mpx demo: the demo model on a built-in walk, all modes\n\n"
+        "  mpx replay IN.npz --checkpoint CKPT --out OUT.npz: float reference outputs\n\n"
+        "  mpx export --out DIR --precision fp32,int8: ONNX (+ .ort) and Core ML step graphs\n\n"
+        "  mpx quantize DIR/stream_fp32.onnx --auto --out plan.json: cheapest plan within budget\n\n"
+        "  mpx compare DIR/stream_fp32.onnx DIR/stream_int8.onnx: drift in degrees and cm\n\n"
+        "  mpx golden verify DIR: artifacts against the golden outputs\n\n"
+        "  mpx bench --json bench.json: 60 Hz latency benchmark\n\n"
+        "  mpx report --out build/report: one self-contained HTML report\n\n"
         "Exit codes: 0 ok, 1 budget or comparison failure, 2 bad input."
     ),
     no_args_is_help=True,
