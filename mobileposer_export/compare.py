@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,7 +10,7 @@ import numpy as np
 from reference_runtime.comparison import pose_differences, summarize, tensor_errors
 from reference_runtime.constants import COMBOS, IMU_DIM, N_SITES
 from reference_runtime.errors import InputError
-from reference_runtime.io import load_npz, require_array
+from reference_runtime.io import load_manifest_file, load_npz, require_array
 
 from .backends import make_backend
 from .defaults import GOLDEN_DIR, resolve_skeleton_for
@@ -70,14 +69,7 @@ def resolve_manifest_entry(spec: str) -> Path:
     """`DIR/manifest.json#ENTRY` -> the artifact path listed as ENTRY in that manifest."""
     manifest_path, entry = spec.split("#", 1)
     manifest_path = Path(manifest_path)
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(manifest_path, None, f"cannot read manifest ({exc})") from None
-    artifacts = manifest.get("artifacts") if isinstance(manifest, dict) else None
-    if not isinstance(artifacts, list):
-        raise InputError(manifest_path, "artifacts", "missing or not a list")
-    paths = [a.get("path") for a in artifacts if isinstance(a, dict)]
+    paths = [a.get("path") for a in load_manifest_file(manifest_path)["artifacts"] if isinstance(a, dict)]
     if entry not in paths:
         raise InputError(manifest_path, "artifacts", f"no entry {entry!r}; entries: {', '.join(map(str, paths))}")
     return manifest_path.parent / entry

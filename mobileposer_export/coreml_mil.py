@@ -640,7 +640,7 @@ class CoreMLBackend:
         self.calls = 0
 
     def step(self, frame):
-        from reference_runtime.results import FrameResult, online_frame_index
+        from reference_runtime.results import result_from_outputs
 
         inputs = {"imu": np.asarray(frame, dtype=np.float32).reshape(1, -1)}
         if self.loop is not None:
@@ -649,9 +649,7 @@ class CoreMLBackend:
         out = {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
         if self.loop is not None:
             self.loop.advance(out)
-        result = FrameResult(pose=out["pose"], joints=out["joints"], tran=out["tran"],
-                             contact_logits=out["contact_logits"], joint_velocity=out["joint_velocity"],
-                             frame_index=online_frame_index(self.calls))
+        result = result_from_outputs(out, self.calls)
         self.calls += 1
         return result
 

@@ -53,8 +53,7 @@ def fusion_weight(score: torch.Tensor) -> torch.Tensor:
     return (score.clamp(lo, hi) - lo) / (hi - lo)
 
 
-def gravity_velocity(dtype=torch.float32) -> torch.Tensor:
-    return torch.tensor(GRAVITY_VELOCITY, dtype=dtype)
+GRAVITY = torch.tensor(GRAVITY_VELOCITY)  # built once, not per frame
 
 
 def online_translation_step(joints: torch.Tensor, logits: torch.Tensor, net_root_velocity: torch.Tensor,
@@ -68,7 +67,7 @@ def online_translation_step(joints: torch.Tensor, logits: torch.Tensor, net_root
     feet = joints[[LEFT_FOOT, RIGHT_FOOT]]
     foot_delta = last_feet - feet
     left_supports = logits[0] > logits[1]
-    contact_velocity = torch.where(left_supports, foot_delta[0], foot_delta[1]) + gravity_velocity(joints.dtype)
+    contact_velocity = torch.where(left_supports, foot_delta[0], foot_delta[1]) + GRAVITY.to(joints.dtype)
     weight = fusion_weight(contact_score(logits, use_probability))
     velocity = net_root_velocity * (1 - weight) + contact_velocity * weight
     foot_y = root_y + feet[:, 1].min().reshape(1)

@@ -13,7 +13,7 @@ import numpy as np
 
 from reference_runtime.constants import IMU_DIM
 from reference_runtime.errors import InputError
-from reference_runtime.results import FrameResult, online_frame_index, stack_results
+from reference_runtime.results import FrameResult, result_from_outputs, stack_results
 
 CARD_KEY = "model_card"
 
@@ -86,9 +86,7 @@ class OnnxBackend:
         values = self.session.run(self.output_names, {"imu": x, **self.loop.values})
         out = dict(zip(self.output_names, values))
         self.loop.advance(out)
-        result = FrameResult(pose=out["pose"], joints=out["joints"], tran=out["tran"],
-                             contact_logits=out["contact_logits"], joint_velocity=out["joint_velocity"],
-                             frame_index=online_frame_index(self.calls))
+        result = result_from_outputs(out, self.calls)
         self.calls += 1
         return result
 

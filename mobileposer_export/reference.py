@@ -16,13 +16,13 @@ import numpy as np
 import torch
 
 from reference_runtime.constants import (
-    GRAVITY_VELOCITY, IMU_DIM, LEFT_FOOT, MODES, N_JOINTS, OUTPUT_INDEX, RIGHT_FOOT,
+    IMU_DIM, LEFT_FOOT, MODES, N_JOINTS, OUTPUT_INDEX, RIGHT_FOOT,
     VEL_TO_METRES_PER_FRAME, WINDOW,
 )
 from reference_runtime.results import FrameResult, online_frame_index, stack_results
 from reference_runtime.skeleton import Skeleton
 
-from .kinematics import contact_score, fusion_weight, online_translation_step, reduced_r6d_to_local_pose
+from .kinematics import GRAVITY, contact_score, fusion_weight, online_translation_step, reduced_r6d_to_local_pose
 from .models import MobilePoserNetworks
 
 
@@ -108,7 +108,7 @@ class TorchReference:
         left_delta = torch.cat((zero, joints[:-1, LEFT_FOOT] - joints[1:, LEFT_FOOT]))
         right_delta = torch.cat((zero, joints[:-1, RIGHT_FOOT] - joints[1:, RIGHT_FOOT]))
         right_supports = (logits.argmax(dim=1) == 1).unsqueeze(1)
-        contact_velocity = torch.where(right_supports, right_delta, left_delta) + torch.from_numpy(GRAVITY_VELOCITY)
+        contact_velocity = torch.where(right_supports, right_delta, left_delta) + GRAVITY
         weight = fusion_weight(contact_score(logits, use_probability=True)).unsqueeze(1)
         net_root_velocity = velocity_out[:, 0:3] / VEL_TO_METRES_PER_FRAME
         velocity = net_root_velocity * (1 - weight) + contact_velocity * weight

@@ -52,15 +52,3 @@ def site_mask(sites) -> np.ndarray:
     ori = np.repeat(mask[:, 0], 9)
     return np.concatenate([acc, ori])
 
-
-def combo_sites(name: str) -> tuple[int, ...]:
-    try:
-        return COMBOS[name]
-    except KeyError:
-        raise ValueError(f"unknown device combination {name!r}; expected one of {', '.join(COMBOS)}") from None
-
-
-def fusion_weight(m):
-    """Weight of the contact velocity in the translation fusion, from a contact score m."""
-    lo, hi = CONTACT_PROB_RANGE
-    return (np.clip(m, lo, hi) - lo) / (hi - lo)

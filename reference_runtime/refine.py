@@ -8,6 +8,20 @@ from .constants import VEL_SCALE
 from .results import FrameResult, stack_results
 
 
+def refine_result(result: FrameResult, optimizer) -> FrameResult:
+    """Physics on a frame's network output, in place: the velocity output x VEL_SCALE is m/s and the
+    kinematic translation places the body; a fallback frame is flagged."""
+    probability = result.contact_prob
+    if probability is None:
+        probability = 1.0 / (1.0 + np.exp(-np.asarray(result.contact_logits, dtype=np.float64)))
+    refined = optimizer.step(result.pose, result.joint_velocity * VEL_SCALE, probability, result.tran)
+    result.pose = refined.pose.astype(np.float32)
+    result.tran = refined.tran.astype(np.float32)
+    if refined.fell_back:
+        result.flags.append("physics_fallback")
+    return result
+
+
 class PhysicsRefined:
     """reset() / step(frame) / run(imu) of `backend`, each frame's pose and translation refined by
     `optimizer` (reference_runtime.physics.optimizer.PhysicsOptimizer) as the runner does."""
@@ -25,14 +39,7 @@ class PhysicsRefined:
         self.optimizer.reset()
 
     def step(self, frame) -> FrameResult:
-        result = self.backend.step(frame)
-        probability = 1.0 / (1.0 + np.exp(-np.asarray(result.contact_logits, dtype=np.float64)))
-        refined = self.optimizer.step(result.pose, result.joint_velocity * VEL_SCALE, probability, result.tran)
-        result.pose = refined.pose.astype(np.float32)
-        result.tran = refined.tran.astype(np.float32)
-        if refined.fell_back:
-            result.flags.append("physics_fallback")
-        return result
+        return refine_result(self.backend.step(frame), self.optimizer)
 
     def run(self, imu) -> dict[str, np.ndarray]:
         self.reset()

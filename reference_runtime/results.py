@@ -25,6 +25,13 @@ class FrameResult:
     timings: dict[str, float] | None = None   # seconds per stage: frontend, network, translation, physics, total
 
 
+def result_from_outputs(outputs: dict[str, np.ndarray], call_index: int) -> FrameResult:
+    """The FrameResult of one step-graph call (outputs by the contract's names)."""
+    return FrameResult(pose=outputs["pose"], joints=outputs["joints"], tran=outputs["tran"],
+                       contact_logits=outputs["contact_logits"], joint_velocity=outputs["joint_velocity"],
+                       frame_index=online_frame_index(call_index))
+
+
 def stack_results(results: list[FrameResult]) -> dict[str, np.ndarray]:
     return {
         "pose": np.stack([r.pose for r in results]).astype(np.float32),

@@ -23,7 +23,8 @@ import onnxruntime as ort
 
 from .constants import ACC_SCALE, FPS, IMU_DIM, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
 from .errors import InputError
-from .io import file_sha256
+from .io import file_sha256, load_manifest_file
+from .refine import refine_result
 from .faults import (
     MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, FrameGuard, interpolate_frames, missing_frames, present_sites,
 )
@@ -79,15 +80,7 @@ def resolve_artifact(artifact, mode: str | None = None, precision: str = "fp32")
 
 
 def _from_manifest(manifest: Path, mode: str | None, precision: str) -> ArtifactRef:
-    if not manifest.is_file():
-        raise InputError(manifest, None, "not found: an export directory holds manifest.json")
-    try:
-        data = json.loads(manifest.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(manifest, None, f"not readable JSON ({exc})") from None
-    entries = data.get("artifacts") if isinstance(data, dict) else None
-    if not isinstance(entries, list):
-        raise InputError(manifest, "artifacts", "missing or not a list")
+    entries = load_manifest_file(manifest)["artifacts"]
     mode = mode or "stream"
     candidates = [e for e in entries if isinstance(e, dict) and e.get("mode") == mode
                   and e.get("precision") == precision and e.get("format") in ("onnx", "ort")]
@@ -392,13 +385,8 @@ class Runner:
             contact_prob=(1.0 / (1.0 + np.exp(-logits))).astype(np.float32))
 
     def _refine(self, result: FrameResult) -> None:
-        """Physics on the network's pose: the velocity output x VEL_SCALE is m/s, tran places the body."""
-        refined = self.physics.step(result.pose, result.joint_velocity * VEL_SCALE, result.contact_prob, result.tran)
-        result.pose = refined.pose.astype(np.float32)
-        result.tran = refined.tran.astype(np.float32)
+        refine_result(result, self.physics)
         result.global_joints = self._fk.positions(result.pose, result.tran)
-        if refined.fell_back:
-            result.flags.append("physics_fallback")
 
     def _repeat_last(self, flags: list[str]) -> FrameResult:
         last = self._last_result

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 from reference_runtime.errors import InputError
+from reference_runtime.io import load_manifest_file
 
 MANIFEST_NAME = "manifest.json"
 
@@ -49,16 +49,7 @@ def artifact_entry(root: Path, path: Path, fmt: str, precision: str, mode: str, 
 
 
 def load_manifest(export_dir) -> dict:
-    path = Path(export_dir) / MANIFEST_NAME
-    if not path.is_file():
-        raise InputError(path, None, "manifest not found; not an mpx export directory")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("artifacts"), list):
-        raise InputError(path, "artifacts", "expected a list of artifacts")
-    return manifest
+    return load_manifest_file(Path(export_dir) / MANIFEST_NAME)
 
 
 def verify_manifest(export_dir) -> list[str]:
