@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.comparison import pose_differences, summarize, tensor_errors
+from reference_runtime.comparison import budget_figures, pose_differences, summarize, tensor_errors
 from reference_runtime.constants import COMBOS, MODES, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.io import atomic_write, load_npz, save_npz_deterministic
@@ -271,8 +271,7 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
     keys = ("pose", "joints", "tran", "contact_logits")
     tensors = tensor_errors({k: np.concatenate([e[k] for e in expected]) for k in keys},
                             {k: np.concatenate([o[k] for o in produced]) for k in keys})
-    measured = dict(summarize(diffs))
-    measured.update({f"{k}_max_abs": v["max_abs"] for k, v in tensors.items()})
+    measured = budget_figures(summarize(diffs), tensors)
     section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")
     budgets_path = Path(golden_dir) / "budgets.toml"
     checks = check_budgets(budget_section(load_budgets(budgets_path), section, budgets_path), measured)

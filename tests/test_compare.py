@@ -87,7 +87,8 @@ def test_compare_cli_torch_vs_torch_passes_budget(tmp_path, release_dir):
     seq = tmp_path / "walk.npz"
     np.savez(seq, imu=plausible_imu(80, seed=3, combo="rp_h"), kind=np.array("walk"))
     budget = tmp_path / "b.toml"
-    budget.write_text("[accuracy.fp32]\nmean_angle_deg_max = 1e-3\ncontact_agreement_min = 1.0\n")
+    budget.write_text("[accuracy.fp32]\nmean_angle_deg_max = 1e-3\ncontact_agreement_min = 1.0\n"
+                      "pose_max_abs_max = 1e-9\ncontact_logits_mean_abs_max = 1e-9\n")  # tensor figures count too
     ckpt = f"torch:{release_dir / 'release_layout_seed1234.pt'}"
     proc = subprocess.run([sys.executable, "-m", "mobileposer_export", "compare", ckpt, ckpt, "--sequences", str(seq),
                            "--budget", str(budget), "--json"], capture_output=True, text=True)
@@ -95,6 +96,7 @@ def test_compare_cli_torch_vs_torch_passes_budget(tmp_path, release_dir):
     import json
     report = json.loads(proc.stdout)
     assert report["passed"] and report["by_combo"].keys() == {"rp_h"} and report["by_kind"].keys() == {"walk"}
+    assert {c["metric"]: c["measured"] for c in report["budget"]["checks"]}["pose_max_abs"] == 0.0
     budget.write_text("[accuracy.fp32]\ncontact_agreement_min = 1.01\n")
     proc = subprocess.run([sys.executable, "-m", "mobileposer_export", "compare", ckpt, ckpt, "--sequences", str(seq),
                            "--budget", str(budget)], capture_output=True, text=True)

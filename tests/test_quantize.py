@@ -42,12 +42,23 @@ def op_types(path) -> set[str]:
     return {n.op_type for n in onnx.load(str(path)).graph.node}
 
 
+def lstm_weight_scales(path) -> list[tuple[int, ...]]:
+    """Shapes of every DynamicQuantizeLSTM's W_scale: (directions, 4 * hidden) when per channel."""
+    model = onnx.load(str(path))
+    dims = {i.name: tuple(i.dims) for i in model.graph.initializer}
+    return [dims[n.input[8]] for n in model.graph.node if n.op_type == "DynamicQuantizeLSTM"]
+
+
 def test_int8_dynamic_is_small_and_close(fp32_onnx, sequences, tmp_path):
     out = onnx_quant.quantize_int8_dynamic(fp32_onnx, tmp_path / "int8.onnx")
-    assert "DynamicQuantizeLSTM" in op_types(out) and "LSTM" not in op_types(out)
+    kinds = op_types(out)
+    assert "DynamicQuantizeLSTM" in kinds and "LSTM" not in kinds
+    assert "MatMulInteger" not in kinds and "MatMul" in kinds  # the projections stay fp32
+    scales = lstm_weight_scales(out)
+    assert len(scales) == 10 and all(len(s) == 2 and s[1] > 1 for s in scales)  # per output channel
     assert out.stat().st_size <= 0.30 * fp32_onnx.stat().st_size
     card = Runner(out).card
-    assert card.precision == "int8"
+    assert card.precision == "int8" and card.raw["int8_scheme"]["ops"] == ["LSTM"]
     d = drift(fp32_onnx, out, sequences)
     assert 0 < d["mean_angle_deg"] < 3.0, d["mean_angle_deg"]
 
@@ -83,6 +94,9 @@ def test_plan_applies_per_node_and_rejects_bad_plans(fp32_onnx, tmp_path):
     model = onnx.load(str(out))
     kinds = [n.op_type for n in model.graph.node]
     assert kinds.count("DynamicQuantizeLSTM") == 1 and kinds.count("LSTM") == sum(1 for n in nodes if "LSTM" in n) - 1
+    assert lstm_weight_scales(out)[0][1] > 1  # plans quantize per channel too
+    linear = onnx_quant.apply_plan(fp32_onnx, tmp_path / "linear.onnx", {"nodes": {nodes[0]: "int8"}})
+    assert op_types(linear) >= {"MatMulInteger"} and "DynamicQuantizeLSTM" not in op_types(linear)
     assert Runner(out).card.raw["precision_plan"]["nodes"] == chosen
     with pytest.raises(InputError, match="not quantizable"):
         onnx_quant.apply_plan(fp32_onnx, tmp_path / "x.onnx", {"nodes": {"/nope": "int8"}})
@@ -93,8 +107,10 @@ def test_plan_applies_per_node_and_rejects_bad_plans(fp32_onnx, tmp_path):
 
 def test_auto_plan_meets_budget_and_reapplies_deterministically(fp32_onnx, tmp_path):
     calib = [Sequence("c", plausible_imu(30, seed=31, combo="lw_rp_h"), "walk", "lw_rp_h")]
-    limits = {"mean_angle_deg_max": 0.3, "contact_agreement_min": 0.99}
+    limits = {"mean_angle_deg_max": 0.3, "contact_agreement_min": 0.99, "contact_logits_mean_abs_max": 0.05}
     plan, timing = build_auto_plan(fp32_onnx, calib, limits)
+    assert all("contact_logits_mean_abs" in s for s in plan["sensitivity"].values())  # tensor budgets are measured
+    assert plan["measured"]["contact_logits_mean_abs"] <= 0.05 * plan["margin"]
     assert set(timing["network_p50_ms"]) == set(plan["search"]) and timing["chosen"] in plan["search"]
     assert set(plan["nodes"].values()) <= {"int8", "fp32"}
     assert any(p == "int8" for p in plan["nodes"].values())
@@ -109,4 +125,7 @@ def test_auto_plan_meets_budget_and_reapplies_deterministically(fp32_onnx, tmp_p
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"nodes": {}}))
     with pytest.raises(InputError, match="format"):
+        load_plan(bad)
+    bad.write_text(json.dumps(dict(plan, format_version=1)))  # a per-tensor plan would not reproduce
+    with pytest.raises(InputError, match="format_version.*mpx quantize --auto"):
         load_plan(bad)

@@ -10,6 +10,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from reference_runtime.comparison import budget_figures
+
 from ..budgets import budget_section, check_budgets, load_budgets
 from ..compare import compare, default_sequences
 from ..progress import frame_progress
@@ -37,7 +39,8 @@ def compare_command(
     if budget is not None:
         from ..compare import open_spec
         section = budget_section_name or f"accuracy.{getattr(open_spec(b, report['mode']), 'precision', 'fp32')}"
-        checks = check_budgets(budget_section(load_budgets(budget), section, budget), report["overall"])
+        checks = check_budgets(budget_section(load_budgets(budget), section, budget),
+                               budget_figures(report["overall"], report["tensor"]))
         report["budget"] = {"file": str(budget), "section": section, "checks": [c.to_dict() for c in checks]}
         failed = not all(c.passed for c in checks)
     report["passed"] = not failed

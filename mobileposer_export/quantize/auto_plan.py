@@ -4,7 +4,9 @@
    pose-space drift against fp32 (mean joint angle, translation drift, contact agreement).
 2. Order the nodes from least to most sensitive, a node's sensitivity being the largest share of any
    one budget it uses up alone (so a layer that barely turns joints but moves the translation is
-   judged by the translation budget); the candidate with the k least sensitive nodes in
+   judged by the translation budget; a budget on a tensor error such as contact_logits_mean_abs
+   counts like any other, and is the steadier guide where the pose figure jumps, as translation
+   drift does when the supporting foot flips); the candidate with the k least sensitive nodes in
    int8 grows cheaper with k (smaller, and faster: measured for every candidate and reported).
    Binary-search the largest k whose plan meets every budget tightened by a safety margin (each
    candidate is built and measured for real) and keep it. The margin is there because the plan is
@@ -21,34 +23,37 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from reference_runtime.comparison import pose_differences, summarize
-from reference_runtime.runner import Runner
+from reference_runtime.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
+from reference_runtime.runner import Runner, stack_runtime_results
 
 from ..budgets import check_budgets
 from ..checkpoints import file_sha256
 from .onnx_quant import apply_plan, quantizable_nodes
 
 PLAN_FORMAT = "mpx-precision-plan"
-PLAN_FORMAT_VERSION = 1
+PLAN_FORMAT_VERSION = 2  # 2: int8 nodes get per-channel weights (1: per tensor), so v1 plans would not reproduce
 
 
 def _evaluate(path: Path, sequences, baselines) -> dict:
-    """Pose drift of the artifact at `path` against the fp32 outputs, and its median network time."""
+    """Budget figures of the artifact at `path` against the fp32 outputs, and its median network time."""
     runner = Runner(path, threads=1)
-    diffs, network = [], []
+    diffs, network, outputs = [], [], []
     for seq, base in zip(sequences, baselines):
         runner.reset()
         results = [runner.step(frame) for frame in seq.imu]
         network.extend(r.timings["network"] for r in results[5:])
-        from reference_runtime.runner import stack_runtime_results
-        diffs.append(pose_differences(base, stack_runtime_results(results), runner.skeleton))
-    summary = summarize(diffs)
-    summary["network_p50_ms"] = float(np.median(network) * 1e3)
-    summary["bytes"] = path.stat().st_size
-    return summary
+        outputs.append(stack_runtime_results(results))
+        diffs.append(pose_differences(base, outputs[-1], runner.skeleton))
+    tensors = tensor_errors({k: np.concatenate([b[k] for b in baselines]) for k in TENSOR_KEYS},
+                            {k: np.concatenate([o[k] for o in outputs]) for k in TENSOR_KEYS})
+    figures = budget_figures(summarize(diffs), tensors)
+    figures["network_p50_ms"] = float(np.median(network) * 1e3)
+    figures["bytes"] = path.stat().st_size
+    return figures
 
 
 DEFAULT_MARGIN = 0.6
+REPORTED_METRICS = ("mean_angle_deg", "p99_angle_deg", "tran_drift_cm_per_10s", "contact_agreement")
 
 
 def tightened(limits: dict[str, float], margin: float) -> dict[str, float]:
@@ -73,6 +78,7 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
     re-applied by apply_plan; timing holds the measured network p50 (ms) of each candidate."""
     fp32_path = Path(fp32_path)
     budget, limits = limits, tightened(limits, margin)
+    metrics = list(dict.fromkeys(REPORTED_METRICS + tuple(k.rsplit("_", 1)[0] for k in limits)))
     nodes = quantizable_nodes(onnx.load(str(fp32_path), load_external_data=False))
     base_runner = Runner(fp32_path, threads=1)
     baselines = [base_runner.run(seq.imu) for seq in sequences]
@@ -86,9 +92,7 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
         sensitivity = {}
         for node in progress(nodes, "layer sensitivity"):
             s = measure([node])
-            sensitivity[node] = {"mean_angle_deg": s["mean_angle_deg"], "p99_angle_deg": s["p99_angle_deg"],
-                                 "tran_drift_cm_per_10s": s["tran_drift_cm_per_10s"],
-                                 "contact_agreement": s["contact_agreement"]}
+            sensitivity[node] = {m: s[m] for m in metrics}
         order = sorted(nodes, key=lambda n: budget_share(sensitivity[n], limits))
         evaluated: dict[int, dict] = {0: fp32}
         lo, hi = 0, len(order)  # invariant: k = lo passes (fp32 itself)
@@ -115,15 +119,12 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
         "search_limits": limits,
         "nodes": {n: ("int8" if n in order[:best] else "fp32") for n in nodes},
         "measured": {
-            "mean_angle_deg": chosen["mean_angle_deg"], "p99_angle_deg": chosen["p99_angle_deg"],
-            "tran_drift_cm_per_10s": chosen["tran_drift_cm_per_10s"], "contact_agreement": chosen["contact_agreement"],
+            **{m: chosen[m] for m in metrics},
             "bytes": chosen["bytes"], "fp32_bytes": fp32["bytes"],
             "sequences": [s.name for s in sequences], "frames": chosen["frames"],
         },
         "sensitivity": sensitivity,
-        "search": {str(k): {"int8_nodes": k, "mean_angle_deg": s["mean_angle_deg"],
-                            "tran_drift_cm_per_10s": s["tran_drift_cm_per_10s"],
-                            "contact_agreement": s["contact_agreement"], "bytes": s["bytes"], "passed": k in passing}
+        "search": {str(k): {"int8_nodes": k, **{m: s[m] for m in metrics}, "bytes": s["bytes"], "passed": k in passing}
                    for k, s in sorted(evaluated.items())},
     }
     return plan, timing
@@ -142,6 +143,7 @@ def load_plan(path) -> dict:
     if not isinstance(plan, dict) or plan.get("format") != PLAN_FORMAT:
         raise InputError(path, "format", f"expected {PLAN_FORMAT!r}: a plan written by mpx quantize --auto")
     if plan.get("format_version") != PLAN_FORMAT_VERSION:
-        raise InputError(path, "format_version", f"expected {PLAN_FORMAT_VERSION}, got {plan.get('format_version')!r}")
+        raise InputError(path, "format_version", f"expected {PLAN_FORMAT_VERSION}, got {plan.get('format_version')!r}; "
+                                                  "write the plan again with mpx quantize --auto")
     plan["_source"] = str(path)
     return plan

@@ -3,7 +3,8 @@
 - fp16: onnxruntime.transformers.float16 (its copy of onnxconverter-common's converter handles the
   typed state outputs of these graphs; onnxconverter-common's own inserts mistyped casts here),
   graph inputs/outputs kept fp32, optional node block list.
-- int8 dynamic: onnxruntime.quantization.quantize_dynamic (LSTM -> DynamicQuantizeLSTM).
+- int8 dynamic: onnxruntime.quantization.quantize_dynamic: LSTM -> DynamicQuantizeLSTM with weights
+  int8 per output channel; the input/output projections stay fp32 (see quantize_int8_dynamic).
 - int8 static QDQ: quantize_static, per-channel, calibrated by a CalibrationDataReader that streams
   sequences through the fp32 step graph carrying its state.
 - mixed: a per-node plan: fp32 / int8 or fp32 / fp16 per node (see apply_plan for why not all three).
@@ -91,8 +92,20 @@ def _quiet_quantizer():
     warnings.filterwarnings("ignore", module="onnxruntime.quantization")
 
 
-def quantize_int8_dynamic(src, dst, nodes=None, per_channel: bool = False) -> Path:
-    """Weight int8, activations quantized on the fly; `nodes` limits it to those node names."""
+INT8_DYNAMIC_OPS = ("LSTM",)
+INT8_DYNAMIC_SCHEME = {"ops": list(INT8_DYNAMIC_OPS), "weights": "int8 symmetric, per output channel",
+                       "activations": "uint8, range computed per tensor at run time"}
+
+
+def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
+    """The `int8` precision: every LSTM's weights int8 (DynamicQuantizeLSTM), activations quantized on
+    the fly. `nodes` instead names exactly which weight-bearing nodes to quantize (precision plans).
+
+    The linear1/linear2 projections (3% of the weights) stay fp32: dynamic quantization gives their
+    input one uint8 range over the whole 45-frame window of mixed IMU / joint features. Measured on the
+    demo checkpoint's golden sequences: the whole graph in int8 drifts 3.8-4.0 cm per 10 s, the LSTMs
+    alone 0.5 cm. Per-channel weights (also in plans) halve the joint-angle drift of per-tensor ones.
+    """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     _quiet_quantizer()
@@ -101,10 +114,12 @@ def quantize_int8_dynamic(src, dst, nodes=None, per_channel: bool = False) -> Pa
         out = Path(tmp) / "q.onnx"
         src = Path(src).resolve()
         with _scratch_cwd():
-            quantize_dynamic(str(src), str(out), weight_type=QuantType.QInt8, per_channel=per_channel,
-                             op_types_to_quantize=list(QUANTIZABLE_OPS),
+            quantize_dynamic(str(src), str(out), weight_type=QuantType.QInt8, per_channel=True,
+                             op_types_to_quantize=list(QUANTIZABLE_OPS if nodes is not None else INT8_DYNAMIC_OPS),
                              nodes_to_quantize=list(nodes) if nodes is not None else None)
         model = onnx.load(str(out))
+    if nodes is None:
+        card = dict(card, int8_scheme=INT8_DYNAMIC_SCHEME)
     return _finish(model, card, "int8", None, Path(dst))
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.comparison import global_positions, pose_differences, summarize, tensor_errors
+from reference_runtime.comparison import budget_figures, global_positions, pose_differences, summarize, tensor_errors
 from reference_runtime.constants import COMBOS, FPS, JOINT_NAMES, SITES, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.io import load_npz, require_array
@@ -168,8 +168,7 @@ def accuracy(reference, artifacts: list[Artifact], runners: dict, sequences: lis
         tensors = tensor_errors(
             {k: np.concatenate([outputs[(rs.seq.name, "reference")][k] for rs in sequences]) for k in TENSOR_KEYS},
             {k: np.concatenate([outputs[(rs.seq.name, a.name)][k] for rs in sequences]) for k in TENSOR_KEYS})
-        measured = dict(overall)
-        measured.update({f"{k}_max_abs": v["max_abs"] for k, v in tensors.items()})
+        measured = budget_figures(overall, tensors)
         by_combo = {}
         for combo in sorted({rs.seq.combo for rs in sequences}):
             picked = [d for d, rs in zip(diffs[a.name], sequences) if rs.seq.combo == combo]
