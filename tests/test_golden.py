@@ -42,7 +42,7 @@ def exports(tmp_path_factory, demo):
     export_artifacts(checkpoint, skeleton, both, formats=("onnx", "coreml"), precisions=("fp32",), progress=False)
     quantized = root / "quantized"
     export_artifacts(checkpoint, skeleton, quantized, modes=("stream",), formats=("onnx", "coreml"),
-                     precisions=("fp16", "int8", "mixed"), plan_path=PLAN, progress=False)
+                     precisions=("fp16", "int8", "int8-static", "mixed"), plan_path=PLAN, progress=False)
     return both, quantized
 
 
@@ -55,7 +55,8 @@ def test_manifest_matches_every_golden_file():
 
 
 ONNX_ARTIFACTS = ["both/stream_fp32.onnx", "both/compat_fp32.onnx", "both/stream_fp32.ort",
-                  "quantized/stream_fp16.onnx", "quantized/stream_int8.onnx", "quantized/stream_mixed.onnx"]
+                  "quantized/stream_fp16.onnx", "quantized/stream_int8.onnx", "quantized/stream_int8-static.onnx",
+                  "quantized/stream_mixed.onnx"]
 COREML_ARTIFACTS = ["both/stream_fp32_ios17.mlpackage", "both/stream_fp32_ios18.mlpackage",
                     "both/compat_fp32_ios18.mlpackage", "quantized/stream_fp16_ios18.mlpackage",
                     "quantized/stream_coreml-w8_ios17.mlpackage", "quantized/stream_mixed_ios18.mlpackage"]

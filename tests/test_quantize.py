@@ -81,6 +81,11 @@ def test_int8_static_calibrates_on_step_inputs(fp32_onnx, sequences, tmp_path):
     short = [Sequence(s.name, s.imu[:20], s.kind, s.combo) for s in sequences]
     out = onnx_quant.quantize_int8_static(fp32_onnx, tmp_path / "static.onnx", short)
     assert {"QuantizeLinear", "DequantizeLinear"} <= op_types(out)
+    model = onnx.load(str(out))
+    dequantized = {o for n in model.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
+    assert any(i in dequantized for n in model.graph.node if n.op_type == "LSTM" for i in n.input)
+    assert not any(i in dequantized for n in model.graph.node if n.op_type in ("MatMul", "Gemm") for i in n.input)
+    assert Runner(out).card.raw["int8_scheme"]["format"] == "QDQ"
     result = Runner(out).run(sequences[0].imu)
     assert np.all(np.isfinite(result["pose"]))
 

@@ -5,8 +5,8 @@
   graph inputs/outputs kept fp32, optional node block list.
 - int8 dynamic: onnxruntime.quantization.quantize_dynamic: LSTM -> DynamicQuantizeLSTM with weights
   int8 per output channel; the input/output projections stay fp32 (see quantize_int8_dynamic).
-- int8 static QDQ: quantize_static, per-channel, calibrated by a CalibrationDataReader that streams
-  sequences through the fp32 step graph carrying its state.
+- int8 static QDQ: quantize_static of the LSTMs, per-channel, calibrated by a CalibrationDataReader
+  that streams sequences through the fp32 step graph carrying its state.
 - mixed: a per-node plan: fp32 / int8 or fp32 / fp16 per node (see apply_plan for why not all three).
 """
 
@@ -92,9 +92,11 @@ def _quiet_quantizer():
     warnings.filterwarnings("ignore", module="onnxruntime.quantization")
 
 
-INT8_DYNAMIC_OPS = ("LSTM",)
-INT8_DYNAMIC_SCHEME = {"ops": list(INT8_DYNAMIC_OPS), "weights": "int8 symmetric, per output channel",
+INT8_OPS = ("LSTM",)  # what the int8 and int8-static precisions quantize; plans may name any node
+INT8_DYNAMIC_SCHEME = {"ops": list(INT8_OPS), "weights": "int8 symmetric, per output channel",
                        "activations": "uint8, range computed per tensor at run time"}
+INT8_STATIC_SCHEME = {"ops": list(INT8_OPS), "format": "QDQ", "weights": "int8 symmetric, per output channel",
+                      "activations": "int8 symmetric, calibrated min/max per tensor"}
 
 
 def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
@@ -115,7 +117,7 @@ def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
         src = Path(src).resolve()
         with _scratch_cwd():
             quantize_dynamic(str(src), str(out), weight_type=QuantType.QInt8, per_channel=True,
-                             op_types_to_quantize=list(QUANTIZABLE_OPS if nodes is not None else INT8_DYNAMIC_OPS),
+                             op_types_to_quantize=list(QUANTIZABLE_OPS if nodes is not None else INT8_OPS),
                              nodes_to_quantize=list(nodes) if nodes is not None else None)
         model = onnx.load(str(out))
     if nodes is None:
@@ -151,8 +153,11 @@ class StepCalibrationReader:
         self._iter = iter(self._feeds)
 
 
-def quantize_int8_static(src, dst, sequences, per_channel: bool = True) -> Path:
-    """QDQ int8 (per-channel weights, int8 activations) calibrated on the step graph's real inputs."""
+def quantize_int8_static(src, dst, sequences) -> Path:
+    """QDQ int8 of the LSTMs (per-channel weights, int8 activations) calibrated on the step graph's real
+    inputs. The projections stay fp32 for the reason quantize_int8_dynamic gives; measured on the demo
+    checkpoint's golden sequences: 5.3 cm per 10 s of drift with them in int8, 2.2 cm without. ORT's CPU
+    provider has no int8 LSTM kernel for QDQ, so this form is for accelerator back ends, not CPU speed."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     _quiet_quantizer()
@@ -162,12 +167,12 @@ def quantize_int8_static(src, dst, sequences, per_channel: bool = True) -> Path:
         out = Path(tmp) / "q.onnx"
         src = Path(src).resolve()
         with _scratch_cwd():
-            quantize_static(str(src), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=per_channel,
-                        activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                            op_types_to_quantize=list(QUANTIZABLE_OPS), calibrate_method=CalibrationMethod.MinMax,
+            quantize_static(str(src), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=True,
+                            activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                            op_types_to_quantize=list(INT8_OPS), calibrate_method=CalibrationMethod.MinMax,
                             extra_options={"ActivationSymmetric": True})
         model = onnx.load(str(out))
-    return _finish(model, card, "int8-static", None, Path(dst))
+    return _finish(model, dict(card, int8_scheme=INT8_STATIC_SCHEME), "int8-static", None, Path(dst))
 
 
 def apply_plan(src, dst, plan: dict) -> Path:
