@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import subprocess
+import sys
 
 import numpy as np
 import onnx
@@ -11,6 +13,7 @@ import pytest
 
 from mobileposer_export.compare import Sequence
 from mobileposer_export.export.pipeline import export_artifacts
+from mobileposer_export.golden import GOLDEN_DIR
 from mobileposer_export.quantize import onnx_quant
 from mobileposer_export.quantize.auto_plan import build_auto_plan, load_plan
 from reference_runtime.comparison import pose_differences, summarize
@@ -134,3 +137,29 @@ def test_auto_plan_meets_budget_and_reapplies_deterministically(fp32_onnx, tmp_p
     bad.write_text(json.dumps(dict(plan, format_version=1)))  # a per-tensor plan would not reproduce
     with pytest.raises(InputError, match="format_version.*mpx quantize --auto"):
         load_plan(bad)
+
+
+def test_compare_cli_exit_codes_against_a_perturbed_artifact(fp32_onnx, sequences, tmp_path):
+    seq = tmp_path / "walk.npz"
+    np.savez(seq, imu=sequences[0].imu, kind=np.array("walk"))
+    model = onnx.load(str(fp32_onnx))
+    weight = next(i for i in model.graph.initializer if i.name == "pose_net.linear2.weight")
+    values = onnx.numpy_helper.to_array(weight).copy()
+    values += np.random.default_rng(1).normal(scale=0.05, size=values.shape).astype(np.float32)
+    weight.CopyFrom(onnx.numpy_helper.from_array(values, weight.name))
+    perturbed = tmp_path / "perturbed.onnx"
+    onnx.save(model, str(perturbed))
+
+    def compare(b):
+        proc = subprocess.run([sys.executable, "-m", "mobileposer_export", "compare", str(fp32_onnx), str(b),
+                               "--sequences", str(seq), "--budget", str(GOLDEN_DIR / "budgets.toml"), "--json"],
+                              capture_output=True, text=True)
+        return proc.returncode, json.loads(proc.stdout) if proc.stdout.strip() else proc.stderr
+
+    code, report = compare(fp32_onnx)
+    assert code == 0 and report["passed"] and report["budget"]["section"] == "accuracy.fp32"
+    code, report = compare(perturbed)
+    assert code == 1 and not report["passed"]
+    checks = {c["metric"]: c["passed"] for c in report["budget"]["checks"]}
+    assert not checks["pose_max_abs"] and not checks["mean_angle_deg"]
+    assert checks["joints_max_abs"] and checks["contact_logits_max_abs"]  # only the pose head moved
