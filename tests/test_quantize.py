@@ -108,9 +108,26 @@ def test_plan_applies_per_node_and_rejects_bad_plans(fp32_onnx, tmp_path):
     assert Runner(out).card.raw["precision_plan"]["nodes"] == chosen
     with pytest.raises(InputError, match="not quantizable"):
         onnx_quant.apply_plan(fp32_onnx, tmp_path / "x.onnx", {"nodes": {"/nope": "int8"}})
-    with pytest.raises(InputError, match="cannot mix fp16 and int8"):
-        onnx_quant.apply_plan(fp32_onnx, tmp_path / "x.onnx", {"nodes": {nodes[0]: "int8", nodes[1]: "fp16"}})
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_plan_mixes_fp16_and_int8_in_one_graph(fp32_onnx, sequences, tmp_path):
+    nodes = onnx_quant.quantizable_nodes(onnx.load(str(fp32_onnx)))
+    plan = {n: ("fp16" if n.startswith("/pose_net") else "int8" if "LSTM" in n else "fp32") for n in nodes}
+    out = onnx_quant.apply_plan(fp32_onnx, tmp_path / "three.onnx", {"nodes": plan})
+    model = onnx.load(str(out))
+    assert op_types(out) >= {"DynamicQuantizeLSTM", "LSTM"}  # int8 elsewhere, fp16 pose-net LSTMs
+    weight_types = {i.name: i.data_type for i in model.graph.initializer}
+    by_name = {n.name: n for n in model.graph.node}
+    planned_fp16 = [by_name.get(name, by_name.get(f"{name}_MatMul")) for name, p in plan.items() if p == "fp16"]
+    assert all(n is not None and weight_types[n.input[1]] == onnx.TensorProto.FLOAT16 for n in planned_fp16)
+    assert all(weight_types[n.input[1]] != onnx.TensorProto.FLOAT16 for n in model.graph.node
+               if plan.get(n.name) == "fp32")
+    # the quantizer's int32 -> float Cast must not become fp16 (it overflowed: joints off by ~1 m)
+    base, mixed = Runner(fp32_onnx).run(sequences[0].imu), Runner(out).run(sequences[0].imu)
+    assert np.abs(base["joints"] - mixed["joints"]).max() < 0.05
+    d = summarize([pose_differences(base, mixed, default_skeleton())])
+    assert 0 < d["mean_angle_deg"] < 1.0
 
 
 def test_auto_plan_meets_budget_and_reapplies_deterministically(fp32_onnx, tmp_path):

@@ -7,7 +7,7 @@
   int8 per output channel; the input/output projections stay fp32 (see quantize_int8_dynamic).
 - int8 static QDQ: quantize_static of the LSTMs, per-channel, calibrated by a CalibrationDataReader
   that streams sequences through the fp32 step graph carrying its state.
-- mixed: a per-node plan: fp32 / int8 or fp32 / fp16 per node (see apply_plan for why not all three).
+- mixed: a per-node plan: fp32 / fp16 / int8 per node.
 """
 
 from __future__ import annotations
@@ -191,21 +191,21 @@ def apply_plan(src, dst, plan: dict) -> Path:
         raise InputError(plan.get("_source"), "nodes", f"unknown precisions {bad}; expected fp32, fp16 or int8")
     int8 = [n for n, p in nodes.items() if p == "int8"]
     fp16 = {n for n, p in nodes.items() if p == "fp16"}
-    if int8 and fp16:
-        # Both fp16 converters (onnxconverter-common's and onnxruntime's) wrap quantized nodes in
-        # fp16 casts, overflowing MatMulInteger's int32 accumulators (measured: joints off by 0.94 m).
-        raise InputError(plan.get("_source"), "nodes", "a plan cannot mix fp16 and int8 nodes in one ONNX graph yet; "
-                                                        "use fp32/int8 or fp32/fp16 per node")
     with tempfile.TemporaryDirectory() as tmp:
         stage = Path(tmp) / "stage.onnx"
         if int8:
             quantize_int8_dynamic(src, stage, nodes=int8)
             staged = onnx.load(str(stage))
-        elif fp16:
-            from onnxruntime.transformers.float16 import convert_float_to_float16
-            block = [n.name for n in model.graph.node if n.name not in fp16]
-            staged = convert_float_to_float16(model, keep_io_types=True, node_block_list=block)
         else:
             staged = model
+        if fp16:
+            from onnxruntime.transformers.float16 import convert_float_to_float16
+            # Block every node of the staged graph but the planned fp16 ones: the quantizer's own
+            # nodes (DynamicQuantizeLinear, MatMulInteger, its int32 -> float Cast and scale Mul)
+            # must stay fp32, or the Cast to fp16 overflows MatMulInteger's int32 accumulators.
+            # quantize_dynamic rewrites every Gemm, quantized or not, as <name>_MatMul + <name>_Add
+            planned = fp16 | {f"{n}_{part}" for n in fp16 for part in ("MatMul", "Add")}
+            block = [n.name for n in staged.graph.node if n.name not in planned]
+            staged = convert_float_to_float16(staged, keep_io_types=True, node_block_list=block)
     clean_plan = {k: v for k, v in plan.items() if not k.startswith("_")}
     return _finish(staged, card, "mixed", clean_plan, Path(dst))
