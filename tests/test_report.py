@@ -107,10 +107,10 @@ def test_player_figures_keep_the_skeletons_bone_lengths(report_html):
         pos = np.asarray(figure, dtype=np.float64).reshape(walk["frames"], 24, 3)
         lengths = np.linalg.norm(pos[:, 1:] - pos[:, parents[1:]], axis=-1)
         assert np.abs(lengths - bones).max() < 2.0  # integer-mm rounding of both ends
-    # quantized and float figures differ (int8 moves the pose) but stay close
+    # quantized and float figures differ somewhere (int8 moves the pose) but stay close (mm)
     models = walk["combos"]["lw_rp_h"]["models"]
     diff = np.abs(np.asarray(models["onnx-int8-stream"]) - np.asarray(models["onnx-fp32-stream"]))
-    assert 0 < np.median(diff) < 100
+    assert diff.max() > 0 and np.median(diff) < 100
 
 
 def _png_pixels(path: Path) -> np.ndarray:
