@@ -180,3 +180,24 @@ def test_compare_cli_exit_codes_against_a_perturbed_artifact(fp32_onnx, sequence
     checks = {c["metric"]: c["passed"] for c in report["budget"]["checks"]}
     assert not checks["pose_max_abs"] and not checks["mean_angle_deg"]
     assert checks["joints_max_abs"] and checks["contact_logits_max_abs"]  # only the pose head moved
+
+
+def test_quantize_cli_auto_plan_then_mixed_export(fp32_onnx, tmp_path):
+    seq = tmp_path / "calib.npz"
+    np.savez(seq, imu=plausible_imu(30, seed=41, combo="rp_h"), kind=np.array("walk"))
+    budget = tmp_path / "budgets.toml"
+    budget.write_text("[accuracy.mixed]\nmean_angle_deg_max = 0.3\ncontact_logits_mean_abs_max = 0.05\n")
+    plan, mixed = tmp_path / "plan.json", tmp_path / "stream_mixed.onnx"
+
+    def mpx(*args):
+        return subprocess.run([sys.executable, "-m", "mobileposer_export", "quantize", str(fp32_onnx), *map(str, args)],
+                              capture_output=True, text=True)
+
+    proc = mpx("--auto", "--budget", budget, "--sequences", seq, "--out", plan)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "layers int8" in proc.stdout and load_plan(plan)["budget"]["contact_logits_mean_abs_max"] == 0.05
+    proc = mpx("--precision", "mixed", "--plan", plan, "--out", mixed)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert Runner(mixed).card.raw["precision_plan"]["nodes"] == load_plan(plan)["nodes"]
+    proc = mpx("--precision", "mixed", "--out", tmp_path / "none.onnx")
+    assert proc.returncode == 2 and "--plan" in proc.stderr and not (tmp_path / "none.onnx").exists()
