@@ -28,7 +28,6 @@ def tensor_errors(a: dict, b: dict) -> dict[str, dict[str, float]]:
     return out
 
 
-
 def budget_figures(summary: dict, tensors: dict[str, dict[str, float]]) -> dict[str, float]:
     """The flat metric -> value map budgets are checked against: the pose-space summary (see
     summarize) plus <output>_max_abs and <output>_mean_abs of tensor_errors."""
@@ -37,6 +36,7 @@ def budget_figures(summary: dict, tensors: dict[str, dict[str, float]]) -> dict[
         figures[f"{key}_max_abs"] = errors["max_abs"]
         figures[f"{key}_mean_abs"] = errors["mean_abs"]
     return figures
+
 
 def global_positions(pose: np.ndarray, tran: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     """(T, 24, 3) world joint positions from local rotations on the skeleton, placed at tran."""

@@ -58,7 +58,7 @@ import numpy as np
 from .constants import ACC_SCALE, FPS, IMU_DIM, N_SITES, SITES
 from .errors import InputError
 from .faults import ACC_LIMIT_MS2, SITE_SLOTS, slerp
-from .io import atomic_write, load_npz
+from .io import atomic_write, load_npz, read_json
 from .rotations import quaternion_to_matrix
 
 STANDARD_GRAVITY = 9.80665
@@ -393,12 +393,7 @@ def calibrate(recording: Recording, reference_device: str | None = None, referen
 
 def load_calibration(path) -> Calibration:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read calibration ({exc.strerror})") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    data = read_json(path, "calibration")
     if not isinstance(data, dict):
         raise InputError(path, None, "expected a JSON object")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import tempfile
 import zipfile
@@ -22,17 +23,25 @@ def file_sha256(path) -> str:
     return digest.hexdigest()
 
 
+def read_json(path, what: str):
+    """A JSON file's value; an unreadable file or bad JSON is an InputError naming `what` it was to be."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read {what} ({exc.strerror})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+
+
 def load_manifest_file(path) -> dict:
     """An export's manifest.json: a JSON object whose `artifacts` is a list (entries checked by callers)."""
-    import json
-
     path = Path(path)
     if not path.is_file():
         raise InputError(path, None, "manifest not found; not an mpx export directory")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    manifest = read_json(path, "manifest")
     if not isinstance(manifest, dict) or not isinstance(manifest.get("artifacts"), list):
         raise InputError(path, "artifacts", "expected a list of artifacts")
     return manifest

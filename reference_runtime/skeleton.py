@@ -11,6 +11,7 @@ import numpy as np
 
 from .constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT, SMPL_PARENTS
 from .errors import InputError
+from .io import read_json
 
 # Our own adult rest pose (about 1.75 m tall, T-pose), built from segment lengths typical of
 # anthropometric tables (thigh ~0.245 H, shank ~0.246 H, upper arm ~0.186 H, forearm ~0.146 H).
@@ -109,16 +110,7 @@ def skeleton_from_dict(data: dict, source="<dict>") -> Skeleton:
 
 
 def load_skeleton(path) -> Skeleton:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read skeleton file ({exc.strerror})") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    return skeleton_from_dict(data, path)
+    return skeleton_from_dict(read_json(path, "skeleton file"), Path(path))
 
 
 def resolve_skeleton(path=None) -> Skeleton:

@@ -16,7 +16,6 @@ The plan itself holds no timings, so the same inputs give the same plan bytes.
 
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 
@@ -24,6 +23,8 @@ import numpy as np
 import onnx
 
 from reference_runtime.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
+from reference_runtime.errors import InputError
+from reference_runtime.io import read_json
 from reference_runtime.runner import Runner, stack_runtime_results
 
 from ..budgets import check_budgets
@@ -131,15 +132,8 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
 
 
 def load_plan(path) -> dict:
-    from reference_runtime.errors import InputError
-
     path = Path(path)
-    try:
-        plan = json.loads(path.read_text())
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read plan ({exc.strerror})") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    plan = read_json(path, "plan")
     if not isinstance(plan, dict) or plan.get("format") != PLAN_FORMAT:
         raise InputError(path, "format", f"expected {PLAN_FORMAT!r}: a plan written by mpx quantize --auto")
     if plan.get("format_version") != PLAN_FORMAT_VERSION:
