@@ -9,7 +9,7 @@ the release is used. Metrics, each beside a trivial baseline computed on the sam
 - 1 s root translation error (cm): |predicted - true displacement| over every 30-frame window;
   baseline: zero velocity (no displacement);
 - foot-contact accuracy (%): logit > 0 against the synthesis labels; baseline: always "in contact".
-Online outputs lag the input by 5 frames; they are matched to the frame they describe.
+Online outputs lag the input by 4 frames; they are matched to the frame they describe.
 MPJPE and the translation error are reference_runtime.metrics' definitions.
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from reference_runtime import metrics
-from reference_runtime.constants import COMBOS, FPS, SMPL_PARENTS, site_mask
+from reference_runtime.constants import COMBOS, FPS, OUTPUT_LAG_FRAMES, SMPL_PARENTS, site_mask
 from reference_runtime.rotations import forward_kinematics
 
 from .models import MobilePoserNetworks
@@ -82,7 +82,7 @@ def score_sequence(model: MobilePoserNetworks, kind: str, seed: int, seconds: fl
     out = TorchReference(model, motion.skeleton, mode).run(imu)
     keep = np.arange(len(out["frame_index"]))
     if mode != "offline":  # the first outputs all describe frame 0 (window warm-up): keep one per frame
-        keep = keep[5:]
+        keep = keep[OUTPUT_LAG_FRAMES:]
     frames = out["frame_index"][keep]
     rest = motion.skeleton.rest_joints
     true_root = s["joints_root"][frames]

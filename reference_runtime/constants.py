@@ -35,7 +35,9 @@ VEL_TO_METRES_PER_FRAME = FPS / VEL_SCALE  # velocity net output is metres/frame
 PAST_FRAMES = 40
 FUTURE_FRAMES = 5
 WINDOW = PAST_FRAMES + FUTURE_FRAMES
-OUTPUT_INDEX = PAST_FRAMES  # results are read at this window index: output lags input by 5 frames
+OUTPUT_INDEX = PAST_FRAMES  # results are read at this window index
+# The newest frame sits at index WINDOW - 1 = 44, so the call fed frame i describes frame i - 4.
+OUTPUT_LAG_FRAMES = WINDOW - 1 - OUTPUT_INDEX
 GRAVITY_VELOCITY = np.array([0.0, -0.018, 0.0], dtype=np.float32)
 CONTACT_PROB_RANGE = (0.5, 0.9)  # fusion weight ramps from 0 to 1 over this range
 CONTACT_LABEL_THRESHOLD_M = 0.008

@@ -55,6 +55,6 @@ def split_flags(flags: np.ndarray) -> list[list[str]]:
 
 
 def online_frame_index(call_index: int) -> int:
-    """Input frame that call `call_index` (fed that frame) describes: the window lags by 5 frames."""
-    from .constants import FUTURE_FRAMES
-    return max(0, call_index - FUTURE_FRAMES)
+    """Input frame that call `call_index` (fed that frame) describes; the warm-up calls all describe frame 0."""
+    from .constants import OUTPUT_LAG_FRAMES
+    return max(0, call_index - OUTPUT_LAG_FRAMES)

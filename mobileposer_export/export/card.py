@@ -6,7 +6,7 @@ import json
 from importlib import metadata
 
 from reference_runtime.constants import (
-    ACC_SCALE, COMBOS, FPS, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW,
+    ACC_SCALE, COMBOS, FPS, OUTPUT_INDEX, OUTPUT_LAG_FRAMES, SITES, VEL_SCALE, WINDOW,
 )
 from reference_runtime.skeleton import Skeleton
 
@@ -42,7 +42,7 @@ def build_model_card(*, mode: str, precision: str, checkpoint_sha256: str, skele
         "fps": FPS,
         "window": WINDOW,
         "output_index": OUTPUT_INDEX,
-        "output_lag_frames": WINDOW - 1 - OUTPUT_INDEX,
+        "output_lag_frames": OUTPUT_LAG_FRAMES,
         "sites": list(SITES),
         "acc_scale": ACC_SCALE,
         "vel_scale": VEL_SCALE,
