@@ -27,14 +27,9 @@ BASELINE_NAME = "torch-eager-compat"
 
 
 def machine_info(threads: int) -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from reference_runtime.machine import cpu_info
+
+    cpu = cpu_info()["model"]
     import numpy
     import onnx
     import onnxruntime

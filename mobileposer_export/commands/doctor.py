@@ -12,6 +12,8 @@ from pathlib import Path
 
 import typer
 
+from reference_runtime.machine import cpu_info
+
 from ..defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
 
 # (import name, distribution, needed for); every one of these is a dependency in pyproject.toml
@@ -23,10 +25,6 @@ REQUIRED = (("torch", "torch", "everything on the torch side"), ("numpy", "numpy
             ("threadpoolctl", "threadpoolctl", "Core ML interpreter threads"), ("typer", "typer", "the CLI"),
             ("rich", "rich", "the CLI"))
 OPTIONAL = (("pytest", "pytest", "make test"), ("hypothesis", "hypothesis", "property tests"))
-# CPU features the int8 and fp32 kernels of onnxruntime / torch pick up when present
-CPU_FLAGS = {"avx2": "AVX2", "fma": "FMA", "f16c": "F16C", "avx512f": "AVX-512F", "avx512_vnni": "AVX-512 VNNI",
-             "avx_vnni": "AVX-VNNI", "avx512_bf16": "AVX-512 BF16", "amx_tile": "AMX", "asimd": "NEON (asimd)",
-             "asimddp": "NEON dot product"}
 PINNED_TORCH = "2.13.0"
 SHARED_FIXTURE = REPO_ROOT.parent / "shared" / "fixtures" / "release_layout"
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome")
@@ -40,23 +38,6 @@ def _package(module: str, dist: str, purpose: str) -> dict:
     present = importlib.util.find_spec(module) is not None
     return {"module": module, "distribution": dist, "version": version if present else None, "present": present,
             "needed_for": purpose}
-
-
-def cpu_info(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        text = ""
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip()
-        if key in ("model name", "Model") and value.strip():
-            model = value.strip()
-        elif key in ("flags", "Features"):
-            flags |= set(value.split())
-    return {"model": model, "machine": platform.machine(), "source": str(cpuinfo) if text else None,
-            "flags": {label: (flag in flags) if text else None for flag, label in CPU_FLAGS.items()}}
 
 
 def diagnose() -> dict:
