@@ -133,11 +133,21 @@ def test_standing_baseline_keeps_the_true_root_rotation():
     np.testing.assert_allclose(pose[0, 1], np.eye(3))  # legs straight
 
 
-def test_score_sequence_runs_the_reference_and_matches_frames():
-    model = seeded_model(2)
-    score = score_sequence(model, "walk", 900_000_001, 4.0, "lw_rp_h", "offline")
-    assert score.frames > 100 and score.mpjpe > 0 and score.mpjpe_baseline > 0
-    assert 0 <= score.contact <= 100
+def test_score_sequence_scores_each_described_frame_once():
+    """One score row per input frame the outputs describe: every frame offline; online, the warm-up
+    rows that all describe frame 0 count once, so 4 fewer (facts page: the call fed frame i describes
+    frame i - 4). The trained demo model beats both trivial baselines on those frames."""
+    from mobileposer_export.defaults import DEMO_CHECKPOINT
+    from mobileposer_export.synth.motion import generate
+
+    model = load_checkpoint(DEMO_CHECKPOINT).build_model()
+    frames = len(generate("walk", 4.0, 900_000_001).pose)
+    offline = score_sequence(model, "walk", 900_000_001, 4.0, "lw_rp_h", "offline")
+    stream = score_sequence(model, "walk", 900_000_001, 4.0, "lw_rp_h", "stream")
+    assert (offline.frames, stream.frames) == (frames, frames - 4)
+    for score in (offline, stream):
+        assert score.mpjpe < score.mpjpe_baseline and score.tran < score.tran_baseline
+        assert score.contact > score.contact_baseline
 
 
 def test_evaluate_command_reports_every_device_group(tmp_path):
