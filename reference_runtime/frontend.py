@@ -3,16 +3,17 @@
 Recording file formats
 ======================
 A recording holds, per device, timestamped raw samples: time (s, on the device's own clock),
-acceleration (m/s² or g) and orientation quaternion (x, y, z, w; device frame -> the device's
-world frame). All devices are assumed to share one world frame (gravity-aligned, same heading
-reference), as the release's single `smpl2imu` matrix assumes.
+acceleration (m/s² or g: what the accelerometer reads, gravity included) and orientation
+quaternion (x, y, z, w; device frame -> the device's world frame). All devices are assumed to
+share one world frame (gravity-aligned, same heading reference), as the release's single
+`smpl2imu` matrix assumes.
 
 NPZ (`REC.npz`, no pickled objects):
 - `devices`   (D,) str: device names, e.g. ["phone", "watch", "earbuds"]
 - `placement` (D,) str: the body site of each device, one of reference_runtime.constants.SITES
               (left_wrist, right_wrist, left_thigh, right_thigh, head) or its short code (lw, rw, lp, rp, h)
 - `acc_unit`  () str: "m/s2" or "g"
-- `<dev>_t` (N,) seconds, `<dev>_acc` (N, 3), `<dev>_quat` (N, 4) xyzw, for each device name
+- `<dev>_t` (N,) seconds, strictly increasing, `<dev>_acc` (N, 3), `<dev>_quat` (N, 4) xyzw, for each device name
 - optional `acc_frame` () str: "world" (default: acceleration already in the device's world frame,
   as the release's live demo receives it) or "sensor" (device axes; rotated by the sample's quaternion)
 - optional `clock_offset` (D,) seconds: a device's clock minus the common clock (common = t - offset)
@@ -21,7 +22,8 @@ NPZ (`REC.npz`, no pickled objects):
   z forward), `calib_tpose` (2,) [start, end] (every device worn, subject in T-pose)
 
 CSV (`REC.csv`, one file): header `device,t,ax,ay,az,qx,qy,qz,qw`, one row per sample, rows of
-devices interleaved in any order. Metadata in `# key: value` lines before the header:
+devices interleaved in any order (each device's own rows in time order). Metadata in
+`# key: value` lines before the header:
 `# placement: phone=right_thigh watch=left_wrist earbuds=head`, `# acc_unit: g`,
 `# acc_frame: world`, `# clock_offset: watch=0.12 earbuds=-0.05`,
 `# calib_reference: phone 0.0 2.0`, `# calib_tpose: 3.0 5.0`.
@@ -30,7 +32,14 @@ Processing
 ==========
 1. Load: units to m/s², sensor-frame acceleration to the world frame, clocks onto the common
    clock; samples with NaN/Inf, an implausible acceleration or a non-unit quaternion are dropped
-   (frames interpolated across a dropped sample are flagged `bad_samples:<dev>`).
+   (frames interpolated across a dropped sample are flagged `bad_samples:<dev>`). A whole stream
+   that is wrong is refused (InputError naming the device, the field and the row) rather than
+   dropped sample by sample: a device's timestamps must strictly increase (a clock that jumps
+   back, or two samples with one timestamp, is never sorted or merged) and be seconds (a median
+   step of 16.7 is named as milliseconds); its quaternions must be unit as a rule (median norm
+   within QUAT_NORM_TOLERANCE; all-zero ones are named); and where it is at rest (acceleration and
+   orientation nearly constant) its acceleration's median norm must be gravity's in the declared
+   `acc_unit` (within 0.5-2 g), else the unit it looks like is named. Complex arrays are refused.
 2. Calibrate (the release's two steps): reference pose -> smpl2imu = R_mean^T; T-pose ->
    device2bone = (smpl2imu R_mean)^T, acc_offset = smpl2imu a_mean (means over each period).
 3. Resample every device onto one 30 fps grid of the common clock: slerp for orientations,
@@ -68,6 +77,13 @@ SITE_CODES = {"lw": 0, "rw": 1, "lp": 2, "rp": 3, "h": 4}
 CSV_COLUMNS = ("device", "t", "ax", "ay", "az", "qx", "qy", "qz", "qw")
 DEFAULT_MAX_GAP_S = 0.2      # samples further apart than this do not bridge: the device is absent
 QUAT_NORM_TOLERANCE = 0.05   # a device quaternion must be unit within this
+SAMPLE_STEP_RANGE_S = (1e-4, 1.0)   # median time between a device's samples: 1 Hz to 10 kHz, in seconds
+TIME_UNITS = ((1e3, "milliseconds"), (1e6, "microseconds"), (1e9, "nanoseconds"))
+# at rest an accelerometer reads gravity; a median norm outside this range at rest means a wrong unit
+REST_ACC_RANGE_MS2 = (0.5 * 9.80665, 2.0 * 9.80665)
+REST_ACC_CHANGE = 0.05       # at rest: |a_i+1 - a_i| within this fraction of |a_i| ...
+REST_ANGULAR_SPEED = 1.0     # ... and the orientation turning slower than this (rad/s)
+MIN_REST_SAMPLES = 10        # fewer resting samples than this: the unit is not checked
 
 
 @dataclass
@@ -159,6 +175,25 @@ def _window(values, source, key) -> tuple[float, float]:
     return float(arr[0]), float(arr[1])
 
 
+def _real(data, key, source) -> np.ndarray:
+    """data[key] as float64; complex values are refused (a cast would silently drop the imaginary part)."""
+    arr = np.asarray(data[key])
+    if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
+        raise InputError(source, key, f"expected real numbers, got dtype {arr.dtype}")
+    return arr.astype(np.float64)
+
+
+def _npz_rows(device: str):
+    """Where sample i of a device is in an NPZ recording: (field, 'index i'), for error messages."""
+    return lambda kind, i: (f"{device}_{kind}", f"index {i}")
+
+
+def _csv_rows(lines: list[int]):
+    """Where sample i of a device is in a CSV recording: (its columns, 'line N')."""
+    columns = {"t": "t", "acc": "ax,ay,az", "quat": "qx,qy,qz,qw"}
+    return lambda kind, i: (columns[kind], f"line {lines[i]}")
+
+
 def _load_npz(path: Path, placement_override: dict) -> Recording:
     data = load_npz(path)
     if "devices" not in data:
@@ -177,7 +212,7 @@ def _load_npz(path: Path, placement_override: dict) -> Recording:
     frame = _scalar_str(data, "acc_frame", path, "world")
     offsets = np.zeros(len(devices))
     if "clock_offset" in data:
-        offsets = np.asarray(data["clock_offset"], dtype=np.float64).reshape(-1)
+        offsets = _real(data, "clock_offset", path).reshape(-1)
         if offsets.shape != (len(devices),) or not np.all(np.isfinite(offsets)):
             raise InputError(path, "clock_offset", f"expected {len(devices)} finite seconds, got {offsets.tolist()}")
     raw = {}
@@ -188,17 +223,18 @@ def _load_npz(path: Path, placement_override: dict) -> Recording:
             if key not in data:
                 raise InputError(path, key, "missing")
             arr = np.asarray(data[key])
-            if not np.issubdtype(arr.dtype, np.number) or arr.shape[1:] != tail or arr.ndim != 1 + len(tail):
-                raise InputError(path, key, f"expected numbers of shape (N{''.join(', ' + str(n) for n in tail)}), "
+            if (not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating)
+                    or arr.shape[1:] != tail or arr.ndim != 1 + len(tail)):
+                raise InputError(path, key, f"expected real numbers of shape (N{''.join(', ' + str(n) for n in tail)}), "
                                             f"got {arr.dtype} {arr.shape}")
             arrays.append(arr.astype(np.float64))
         if not (len(arrays[0]) == len(arrays[1]) == len(arrays[2])):
             raise InputError(path, f"{d}_t", f"{d}_t, {d}_acc and {d}_quat differ in length "
                                              f"({len(arrays[0])}, {len(arrays[1])}, {len(arrays[2])})")
-        raw[d] = (arrays[0] - offset, arrays[1], arrays[2])
+        raw[d] = (arrays[0] - offset, arrays[1], arrays[2], _npz_rows(d))
     ref_device = _scalar_str(data, "calib_reference_device", path, "") or None
-    ref = _window(data["calib_reference"], path, "calib_reference") if "calib_reference" in data else None
-    tpose = _window(data["calib_tpose"], path, "calib_tpose") if "calib_tpose" in data else None
+    ref = _window(_real(data, "calib_reference", path), path, "calib_reference") if "calib_reference" in data else None
+    tpose = _window(_real(data, "calib_tpose", path), path, "calib_tpose") if "calib_tpose" in data else None
     return _build(path, raw, places, unit, frame, ref_device, ref, tpose)
 
 
@@ -217,6 +253,7 @@ def _load_csv(path: Path, placement_override: dict) -> Recording:
         raise InputError(path, None, "file not found")
     meta: dict[str, str] = {}
     columns: dict[str, list[list[float]]] = {}
+    lines_of: dict[str, list[int]] = {}
     try:
         with open(path, newline="") as fh:
             lines = iter(enumerate(fh, start=1))
@@ -244,6 +281,7 @@ def _load_csv(path: Path, placement_override: dict) -> Recording:
                 except ValueError:
                     raise InputError(path, f"line {row_number}", f"expected numbers after the device name, got {row[1:]}") from None
                 columns.setdefault(row[0].strip(), []).append(values)
+                lines_of.setdefault(row[0].strip(), []).append(row_number)
     except OSError as exc:
         raise InputError(path, None, f"cannot read ({exc.strerror})") from None
     if not columns:
@@ -254,7 +292,7 @@ def _load_csv(path: Path, placement_override: dict) -> Recording:
     raw = {}
     for d, rows in columns.items():
         arr = np.asarray(rows, dtype=np.float64)
-        raw[d] = (arr[:, 0] - offsets.get(d, 0.0), arr[:, 1:4], arr[:, 4:8])
+        raw[d] = (arr[:, 0] - offsets.get(d, 0.0), arr[:, 1:4], arr[:, 4:8], _csv_rows(lines_of[d]))
     ref_device, ref = None, None
     if "calib_reference" in meta:
         parts = meta["calib_reference"].split()
@@ -274,34 +312,120 @@ def _build(path, raw, places, unit, frame, ref_device, ref, tpose) -> Recording:
     if frame not in ACC_FRAMES:
         raise InputError(path, "acc_frame", f"expected one of {', '.join(ACC_FRAMES)}, got {frame!r}")
     streams, used = [], {}
-    for name, (t, acc, quat) in raw.items():
+    for name, (t, acc, quat, rows) in raw.items():
         if not places.get(name):
             raise InputError(path, "placement", f"no site given for device {name!r}")
         site = site_index(places[name], path, "placement")
         if site in used:
             raise InputError(path, "placement", f"devices {used[site]!r} and {name!r} are both at {SITES[site]}")
         used[site] = name
-        streams.append(_clean_stream(name, site, t, acc * ACC_UNITS[unit], quat, frame == "sensor"))
+        _check_times(name, t, path, rows)
+        _check_quaternions(name, quat, path, rows)
+        stream = _clean_stream(name, site, t, acc * ACC_UNITS[unit], quat, frame == "sensor")
+        _check_acc_unit(stream, unit, path)
+        streams.append(stream)
     if ref_device is not None and ref_device not in raw:
         raise InputError(path, "calib_reference_device", f"no device named {ref_device!r}")
     return Recording(streams, str(path), ref_device, ref, tpose)
 
 
 def _clean_stream(name, site, t, acc, quat, sensor_frame: bool) -> DeviceStream:
-    """Drop bad samples, sort by time, drop repeated timestamps, bring acc to the world frame."""
+    """Drop bad samples, bring acc to the world frame (times were checked to increase: _check_times)."""
     with np.errstate(invalid="ignore"):
         norm = np.linalg.norm(quat, axis=1)
         good = (np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(quat).all(axis=1)
                 & (np.abs(norm - 1.0) <= QUAT_NORM_TOLERANCE) & (np.linalg.norm(acc, axis=1) <= ACC_LIMIT_MS2))
     dropped = t[~good & np.isfinite(t)]
     t, acc, quat = t[good], acc[good], quat[good] / norm[good, None]
-    order = np.argsort(t, kind="stable")
-    t, acc, quat = t[order], acc[order], quat[order]
-    keep = np.concatenate([[True], np.diff(t) > 0]) if len(t) else np.zeros(0, bool)
-    t, acc, quat = t[keep], acc[keep], quat[keep]
     if sensor_frame and len(t):
         acc = (quaternion_to_matrix(quat) @ acc[:, :, None])[:, :, 0]
-    return DeviceStream(name, site, t, acc, quat, np.sort(dropped))
+    return DeviceStream(name, site, t, acc, quat, dropped)
+
+
+def _check_times(name, t, source, rows) -> None:
+    """A device's timestamps must increase, in seconds: sorting a clock that jumps back, or keeping one
+    of two samples with the same time, would silently change the input."""
+    finite = np.flatnonzero(np.isfinite(t))
+    steps = np.diff(t[finite])
+    bad = np.flatnonzero(steps <= 0)
+    if len(bad):
+        i, before = finite[bad[0] + 1], finite[bad[0]]
+        field, row = rows("t", i)
+        if steps[bad[0]] == 0:
+            problem = f"repeats the timestamp of {rows('t', before)[1]}"
+        else:
+            problem = f"goes back {-steps[bad[0]]:.3f} s from {rows('t', before)[1]} (a clock jump?)"
+        raise InputError(source, field, f"device {name!r}: {row} {problem}; expected strictly increasing "
+                                        f"times, one sample per timestamp")
+    if not len(steps):
+        return
+    step = float(np.median(steps))
+    low, high = SAMPLE_STEP_RANGE_S
+    if low <= step <= high:
+        return
+    field, _ = rows("t", finite[0])
+    for factor, unit in TIME_UNITS:
+        if low <= step / factor <= high:
+            raise InputError(source, field, f"device {name!r}: timestamps look like {unit} (median step {step:.3g} "
+                                            f"instead of about {step / factor:.3g} s); expected seconds")
+    raise InputError(source, field, f"device {name!r}: median step between samples {step:.3g} s; expected seconds, "
+                                    f"{low} to {high} s apart")
+
+
+def _check_quaternions(name, quat, source, rows) -> None:
+    """Refuse a stream whose quaternions are not unit as a rule (scaled or zero); odd single samples are
+    dropped and flagged instead (_clean_stream)."""
+    with np.errstate(invalid="ignore"):
+        norm = np.linalg.norm(quat, axis=1)
+    finite = np.isfinite(norm)
+    if not finite.any():
+        return  # all NaN/Inf: dropped as bad samples, and calibration names the period left without any
+    median = float(np.median(norm[finite]))
+    if abs(median - 1.0) <= QUAT_NORM_TOLERANCE:
+        return
+    zero = np.flatnonzero(norm == 0)
+    if median == 0:
+        field, row = rows("quat", zero[0])
+        raise InputError(source, field, f"device {name!r}: zero quaternions ({len(zero)} of {len(norm)} samples, the "
+                                        f"first at {row}); expected unit quaternions x, y, z, w (norm 1)")
+    first = int(np.flatnonzero(finite & (np.abs(norm - 1.0) > QUAT_NORM_TOLERANCE))[0])
+    field, row = rows("quat", first)
+    raise InputError(source, field, f"device {name!r}: expected unit quaternions (norm 1 +- {QUAT_NORM_TOLERANCE}), "
+                                    f"got a median norm of {median:.3f} (the first at {row}: {norm[first]:.3f})")
+
+
+def _at_rest(stream: DeviceStream) -> np.ndarray:
+    """Samples (all but the last) where the device is still: acceleration and orientation nearly constant.
+
+    Judged relative to the acceleration's own size, so it does not depend on the unit being checked."""
+    if len(stream.t) < 2:
+        return np.zeros(max(len(stream.t) - 1, 0), bool)
+    acc_norm = np.linalg.norm(stream.acc[:-1], axis=1)
+    change = np.linalg.norm(np.diff(stream.acc, axis=0), axis=1)
+    turn = 2 * np.arccos(np.clip(np.abs(np.sum(stream.quat[:-1] * stream.quat[1:], axis=1)), 0.0, 1.0))
+    return (acc_norm > 0) & (change <= REST_ACC_CHANGE * acc_norm) & (turn <= REST_ANGULAR_SPEED * np.diff(stream.t))
+
+
+def _check_acc_unit(stream: DeviceStream, unit: str, source) -> None:
+    """At rest the acceleration's norm is gravity's: 9.81 m/s² (or 1 g); a 9.81x error shows there."""
+    rest = _at_rest(stream)
+    if rest.sum() < MIN_REST_SAMPLES:
+        return
+    norm = float(np.median(np.linalg.norm(stream.acc[:-1][rest], axis=1)))
+    low, high = REST_ACC_RANGE_MS2
+    if low <= norm <= high:
+        return
+    raw = norm / ACC_UNITS[unit]
+    fits = [u for u in ("m/s2", "g") if low <= raw * ACC_UNITS[u] <= high]
+    if fits:
+        looks = f"the values look like {fits[0]} (median {raw:.3g} {fits[0]} at rest)"
+    elif norm < low:
+        return  # gravity removed (linear acceleration) reads ~0 at rest in any unit: nothing to tell
+    else:
+        looks = "in neither m/s2 nor g"
+    raise InputError(source, "acc_unit", f"device {stream.name!r}: acceleration at rest has a median norm of "
+                                         f"{norm:.3g} m/s² with acc_unit {unit!r}, expected about {STANDARD_GRAVITY:.2f} "
+                                         f"(gravity); {looks}")
 
 
 def save_recording_npz(path, streams: dict[str, dict], placement: dict[str, str], acc_unit: str = "m/s2",
@@ -365,7 +489,10 @@ def mean_rotation(quat: np.ndarray) -> np.ndarray:
 def _samples_in(stream: DeviceStream, window, source, key):
     inside = (stream.t >= window[0]) & (stream.t <= window[1])
     if not inside.any():
-        raise InputError(source, key, f"device {stream.name!r} has no good samples in [{window[0]}, {window[1]}] s")
+        dropped = int(np.sum((stream.dropped_t >= window[0]) & (stream.dropped_t <= window[1])))
+        why = (f" ({dropped} there were dropped: NaN/Inf, |acc| above {ACC_LIMIT_MS2:.0f} m/s² or a non-unit quaternion)"
+               if dropped else "")
+        raise InputError(source, key, f"device {stream.name!r} has no good samples in [{window[0]}, {window[1]}] s{why}")
     return stream.acc[inside], stream.quat[inside]
 
 

@@ -64,6 +64,8 @@ def require_array(data: dict, key: str, source, shape_tail=None, ndim=None, fini
     arr = np.asarray(data[key])
     if not np.issubdtype(arr.dtype, np.number):
         raise InputError(source, key, f"expected numbers, got dtype {arr.dtype}")
+    if np.issubdtype(arr.dtype, np.complexfloating):  # a cast to float would silently drop the imaginary part
+        raise InputError(source, key, f"expected real numbers, got dtype {arr.dtype}")
     if ndim is not None and arr.ndim != ndim:
         raise InputError(source, key, f"expected {ndim} dimensions, got shape {arr.shape}")
     if shape_tail is not None and tuple(arr.shape[arr.ndim - len(shape_tail):]) != tuple(shape_tail):
