@@ -7,9 +7,10 @@
   python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat]
   python -m reference_runtime bench --artifact DIR_OR_ONNX [--mode] [--frames 600] [--threads 1] [--physics]
 
-IN.npz holds `imu` (T, 60) float32 (normalised, masked model input; NaN/Inf frames are handled by
-the runtime's fault rules and flagged, not rejected) and optionally `timestamps` (T,) seconds,
-which enables gap handling. A recording (format in frontend.py) goes through the device front end
+IN.npz holds `imu` (T, 60) float32 (normalised, masked model input) and optionally `timestamps`
+(T,) seconds, which enables gap handling. NaN/Inf values are refused (exit 2, first bad index), as
+by `mpx replay`; `--nan hold` instead holds the site's last good values and flags the frame
+(`held:<site>`, the fault rules in faults.py). A recording (format in frontend.py) goes through the device front end
 first; calibration periods come from the options or from the recording itself.
 OUT.npz: pose, joints, tran, contact_logits, frame_index (as `mpx replay`) plus `flags` (T,) strings,
 each frame's flags joined by commas. Exit codes: 0 ok, 2 bad input (one line naming file and field).
@@ -28,6 +29,7 @@ import numpy as np
 
 from .constants import IMU_DIM, ONLINE_MODES
 from .errors import InputError
+from .faults import NAN_POLICIES
 from .io import load_npz, require_array, save_npz
 
 PROGRESS_EVERY = 300
@@ -56,10 +58,10 @@ def _placement_arg(items) -> dict[str, str]:
     return out
 
 
-def _load_imu_input(path: Path):
-    """imu (T, 60) float32 allowing NaN/Inf (the runtime flags them), and optional timestamps."""
+def _load_imu_input(path: Path, nan: str):
+    """imu (T, 60) float32 (NaN/Inf only with nan="hold": the runtime holds and flags them), optional timestamps."""
     data = load_npz(path)
-    imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2, finite=False)
+    imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2, finite=nan == "refuse")
     if imu.shape[0] == 0:
         raise InputError(path, "imu", "expected at least one frame, got 0")
     timestamps = None
@@ -114,7 +116,7 @@ def replay(args) -> dict:
         imu, timestamps, input_flags, clock_offsets = _frontend_input(args)
     else:
         clock_offsets = {}
-        imu, timestamps = _load_imu_input(args.input)
+        imu, timestamps = _load_imu_input(args.input, args.nan)
         input_flags = [[] for _ in range(len(imu))]
     runner.reset()
     results = []
@@ -193,6 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True, type=Path, help="OUT.npz")
     rp.add_argument("--physics", action=argparse.BooleanOptionalAction, default=False, help="physics refinement")
     rp.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    rp.add_argument("--nan", choices=NAN_POLICIES, default="refuse",
+                    help="NaN/Inf in IN.npz: refuse (default, exit 2 naming the first) or hold the last good values, flagged")
     rp.add_argument("--recording", type=Path, help="raw device recording, REC.npz or REC.csv (see frontend.py)")
     rp.add_argument("--placement", action="append", metavar="DEV=SITE", help="override a device's body site")
     rp.add_argument("--calibration", type=Path, help="calibration JSON (instead of the calibration periods)")

@@ -27,6 +27,9 @@ ORTHONORMAL_TOLERANCE = 0.05       # max |R R^T - I| entry for a plausible rotat
 HOLD_LIMIT_FRAMES = 15             # 0.5 s of holding a bad site, then mask it
 MAX_FILL_FRAMES = 10               # gaps up to 1/3 s are interpolated
 RESET_AFTER_EMPTY_FRAMES = 15      # 0.5 s without any device resets the state
+# what the replay commands (mpx and the runtime) do with NaN/Inf in a model-input file: refuse it
+# (the default) or hold the last good values as above
+NAN_POLICIES = ("refuse", "hold")
 
 # SITE_SLOTS[s] = the 12 positions of site s in the 60-float input: 3 acc, then 9 orientation.
 SITE_SLOTS = np.array([[3 * s + k for k in range(3)] + [3 * N_SITES + 9 * s + k for k in range(9)]

@@ -77,10 +77,10 @@ def require_array(data: dict, key: str, source, shape_tail=None, ndim=None, fini
     return arr
 
 
-def load_imu_sequence(path) -> np.ndarray:
-    """The `imu` (T, 60) float32 model input of an IN.npz."""
+def load_imu_sequence(path, finite: bool = True) -> np.ndarray:
+    """The `imu` (T, 60) float32 model input of an IN.npz (finite=False lets NaN/Inf through, to be held)."""
     data = load_npz(path)
-    imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2)
+    imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2, finite=finite)
     if imu.shape[0] == 0:
         raise InputError(path, "imu", "expected at least one frame, got 0")
     return imu.astype(np.float32)

@@ -44,7 +44,12 @@ def stack_results(results: list[FrameResult]) -> dict[str, np.ndarray]:
 
 def stack_flags(results: list[FrameResult]) -> np.ndarray:
     """(T,) unicode strings, each the frame's flags joined by commas ('' when clean); NPZ-safe without pickle."""
-    joined = [FLAG_SEPARATOR.join(r.flags) for r in results]
+    return flags_array([r.flags for r in results])
+
+
+def flags_array(flags: list[list[str]]) -> np.ndarray:
+    """stack_flags of per-frame flag lists."""
+    joined = [FLAG_SEPARATOR.join(f) for f in flags]
     width = max([1] + [len(s) for s in joined])
     return np.array(joined, dtype=f"<U{width}")
 

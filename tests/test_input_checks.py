@@ -10,12 +10,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mobileposer_export.defaults import GOLDEN_DIR
+from mobileposer_export.cli import main as mpx_main
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from mobileposer_export.synth.devices import STANDARD_GRAVITY, record_devices
 from mobileposer_export.synth.motion import generate
+from reference_runtime.cli import main as runtime_main
 from reference_runtime.errors import InputError
+from reference_runtime.faults import SITE_SLOTS
 from reference_runtime.frontend import calibrate, load_recording, save_recording_csv, save_recording_npz
 from reference_runtime.io import load_imu_sequence
+
+from test_robustness import assert_input_error, run_cli
 
 SEQUENCE = GOLDEN_DIR / "sequences" / "squat_rp.npz"
 
@@ -159,3 +164,44 @@ def test_g_labelled_metres_per_second_squared_is_refused(tmp_path, recorded):
 def test_the_golden_recording_is_still_accepted():
     recording = load_recording(GOLDEN_DIR / "sequences" / "raw_walk_recording.npz")
     calibrate(recording)
+
+
+# ----- NaN frames: one behaviour for mpx replay and the runtime -----
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory):
+    from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
+    from mobileposer_export.export.pipeline import export_artifacts
+
+    if not DEMO_CHECKPOINT.is_file() or not SEQUENCE.is_file():
+        pytest.skip("the demo checkpoint or the golden sequences are missing")
+    checkpoint = resolve_checkpoint(DEMO_CHECKPOINT)
+    out = tmp_path_factory.mktemp("nan") / "export"
+    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
+                     precisions=("fp32",), progress=False)
+    return out / "stream_fp32.onnx"
+
+
+def test_nan_frames_get_one_behaviour_in_both_replays(tmp_path, artifact):
+    with np.load(SEQUENCE) as data:
+        imu = data["imu"][:40].copy()
+    imu[25, SITE_SLOTS[3, 2]] = np.nan     # right thigh acceleration
+    source = tmp_path / "nan.npz"
+    np.savez(source, imu=imu)
+    clis = {"mpx": (mpx_main, tmp_path / "mpx.npz"), "runtime": (runtime_main, tmp_path / "runtime.npz")}
+    for entry, out in clis.values():        # default: refused, naming the first bad value
+        code, err = run_cli(["replay", source, "--artifact", artifact, "--out", out], entry)
+        assert_input_error(code, err, source, "imu")
+        assert "(25, 11)" in err and not out.exists()
+    outputs = {}
+    for name, (entry, out) in clis.items():  # --nan hold: the runtime's fault rule, flagged
+        code, err = run_cli(["replay", source, "--artifact", artifact, "--out", out, "--nan", "hold"], entry)
+        assert code == 0, err
+        with np.load(out) as data:
+            outputs[name] = {k: data[k] for k in data.files}
+    for name, out in outputs.items():
+        assert [i for i, f in enumerate(out["flags"]) if f] == [25], name
+        assert out["flags"][25] == "held:right_thigh" and np.isfinite(out["pose"]).all()
+    np.testing.assert_allclose(outputs["mpx"]["tran"], outputs["runtime"]["tran"], atol=1e-5)
+    code, err = run_cli(["replay", source, "--artifact", artifact, "--out", tmp_path / "x.npz", "--nan", "drop"])
+    assert code == 2 and "--nan" in err

@@ -300,7 +300,7 @@ TORCH_FREE = textwrap.dedent("""
     direct = runner.run(imu)
     np.savez(out + ".direct.npz", tran=direct["tran"], pose=direct["pose"])
     assert "mobileposer_export" not in sys.modules and sys.modules["torch"] is None
-    main(["replay", inp, "--artifact", export_dir, "--mode", "compat", "--out", out, "--json"])
+    main(["replay", inp, "--artifact", export_dir, "--mode", "compat", "--out", out, "--json", "--nan", "hold"])
 """)
 
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 
 from reference_runtime.constants import MODES
 from reference_runtime.errors import InputError
+from reference_runtime.faults import NAN_POLICIES, FrameGuard
 from reference_runtime.io import load_imu_sequence, save_npz
-from reference_runtime.results import stack_results
+from reference_runtime.results import flags_array, stack_results
 from reference_runtime.skeleton import load_skeleton
 
 from ..backends import backend_for_artifact, make_backend
@@ -27,6 +29,8 @@ def replay(
     backend: Optional[str] = typer.Option(None, "--backend", help="torch (default), onnx or coreml (these two run --artifact)."),
     artifact: Optional[Path] = typer.Option(None, "--artifact", help="Exported step graph: .onnx, .ort or .mlpackage (from mpx export)."),
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Physics refinement of pose and translation."),
+    nan: str = typer.Option("refuse", "--nan", help="NaN/Inf in IN.npz: refuse (exit 2 naming the first) or hold "
+                                                     "(each bad site keeps its last good values, as the runtime does; OUT.npz gets `flags`)."),
 ):
     """Replay an IMU sequence through the model.
 
@@ -38,7 +42,12 @@ def replay(
         raise InputError(None, "--mode", f"expected one of {', '.join(MODES)}, got {mode!r}")
     if physics and mode == "offline":
         raise InputError(None, "--physics", "physics refines frame by frame; use --mode stream or compat")
-    imu = load_imu_sequence(input_npz)
+    if nan not in NAN_POLICIES:
+        raise InputError(None, "--nan", f"expected one of {', '.join(NAN_POLICIES)}, got {nan!r}")
+    imu = load_imu_sequence(input_npz, finite=nan == "refuse")
+    flags = None
+    if nan == "hold":
+        imu, flags = _hold_bad_sites(imu)
     if artifact is not None:
         backend = backend or backend_for_artifact(artifact)
         if backend == "torch":
@@ -64,8 +73,18 @@ def replay(
     else:
         runner.reset()
         outputs = stack_results([runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")])
+    if flags is not None:
+        outputs["flags"] = flags_array(flags)
     save_npz(out, outputs)
     typer.echo(f"wrote {out} ({len(imu)} frames, mode {mode}, backend {backend}{', physics' if physics else ''})")
+
+
+def _hold_bad_sites(imu: np.ndarray):
+    """The runtime's input guard over the whole sequence: clean frames and each frame's `held:`/`masked:` flags."""
+    guard = FrameGuard()
+    flags = [[] for _ in range(len(imu))]
+    clean = np.stack([guard.sanitise(frame, frame_flags).copy() for frame, frame_flags in zip(imu, flags)])
+    return clean, flags
 
 
 def register(app: typer.Typer) -> None:
