@@ -80,7 +80,7 @@ QUAT_NORM_TOLERANCE = 0.05   # a device quaternion must be unit within this
 SAMPLE_STEP_RANGE_S = (1e-4, 1.0)   # median time between a device's samples: 1 Hz to 10 kHz, in seconds
 TIME_UNITS = ((1e3, "milliseconds"), (1e6, "microseconds"), (1e9, "nanoseconds"))
 # at rest an accelerometer reads gravity; a median norm outside this range at rest means a wrong unit
-REST_ACC_RANGE_MS2 = (0.5 * 9.80665, 2.0 * 9.80665)
+REST_ACC_RANGE_MS2 = (0.5 * STANDARD_GRAVITY, 2.0 * STANDARD_GRAVITY)
 REST_ACC_CHANGE = 0.05       # at rest: |a_i+1 - a_i| within this fraction of |a_i| ...
 REST_ANGULAR_SPEED = 1.0     # ... and the orientation turning slower than this (rad/s)
 MIN_REST_SAMPLES = 10        # fewer resting samples than this: the unit is not checked
@@ -422,7 +422,7 @@ def _check_acc_unit(stream: DeviceStream, unit: str, source) -> None:
     elif norm < low:
         return  # gravity removed (linear acceleration) reads ~0 at rest in any unit: nothing to tell
     else:
-        looks = "in neither m/s2 nor g"
+        looks = "the values look like neither m/s2 nor g"
     raise InputError(source, "acc_unit", f"device {stream.name!r}: acceleration at rest has a median norm of "
                                          f"{norm:.3g} m/s² with acc_unit {unit!r}, expected about {STANDARD_GRAVITY:.2f} "
                                          f"(gravity); {looks}")
