@@ -15,6 +15,7 @@ from reference_runtime.rotations import matrix_to_axis_angle
 from reference_runtime.skeleton import load_skeleton, resolve_skeleton
 
 from ..amass import FRAMES, load_body_model, load_motion
+from ..bvh import UNITS, UPS, load_bvh_motion
 from ..synth.imu import synthesize
 from ..synth.motion import KINDS, generate, scaled_skeleton
 
@@ -56,24 +57,48 @@ def synth_motion(
 
 
 def synth_imu(
-    motion: Path = typer.Argument(..., help="MOTION.npz: poses (T,72|156) axis-angle, trans (T,3), mocap_framerate."),
+    motion: Path = typer.Argument(..., help="MOTION.npz: poses (T,72|156) axis-angle, trans (T,3), mocap_framerate; "
+                                            "or MOTION.bvh (CMU, Mixamo, Xsens MVN, Rokoko rigs, or --map)."),
     out: Path = typer.Option(..., "--out", help="OUT.npz: imu, pose, joints, tran, contact (+ velocity)."),
     skeleton: Path = typer.Option(None, help="Skeleton JSON (default: the built-in adult)."),
-    frame: str = typer.Option("yup", help="yup: already y up, +x left, facing +z; amass: apply the release's rotation."),
+    frame: str = typer.Option("yup", help="yup: already y up, +x left, facing +z; amass: apply the release's rotation "
+                                          "(.npz only; a BVH's axes are detected, or --up)."),
     smpl: Path = typer.Option(None, help="Optional SMPL model (.npz/.pkl): shaped joints, vertex-attached sensors."),
+    joint_map: Path = typer.Option(None, "--map", help="BVH only: JSON of BVH joint name -> SMPL joint name."),
+    units: str = typer.Option(None, help=f"BVH only: {', '.join(UNITS)} (default: from the leg length)."),
+    up: str = typer.Option(None, help=f"BVH only: the up axis, {', '.join(UPS)} (default: from the rest pose)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ):
     """Synthesise the five virtual IMUs (normalised model input) and training targets, as released.
 
-    Example: mpx synth-imu walk.npz --out walk_imu.npz
+    Examples:
+      mpx synth-imu walk.npz --out walk_imu.npz
+      mpx synth-imu take.bvh --out take_imu.npz
     """
     if frame not in FRAMES:
         raise InputError(None, "--frame", f"expected one of {', '.join(FRAMES)}, got {frame!r}")
     if smpl is not None and skeleton is not None:
         raise InputError(None, "--skeleton", "give either --skeleton or --smpl (the model defines the skeleton)")
-    data = load_motion(motion, frame)
-    if smpl is not None:
-        body = load_body_model(smpl)
+    is_bvh = motion.suffix.lower() == ".bvh"
+    if is_bvh and frame != "yup":
+        raise InputError(None, "--frame", "applies to .npz motions; a BVH's axes are detected (or give --up)")
+    for flag, value in (("--map", joint_map), ("--units", units), ("--up", up)):
+        if value is not None and not is_bvh:
+            raise InputError(None, flag, f"applies to .bvh motions only, got {motion}")
+    body = load_body_model(smpl) if smpl is not None else None
+    bvh = None
+    if is_bvh:
+        # a body model's joints define the skeleton the BVH rest pose is aligned to
+        bvh = load_bvh_motion(motion, body.skeleton() if body is not None else resolve_skeleton(skeleton),
+                              joint_map, units, up)
+        data = bvh.data
+        info = bvh.summary()
+        typer.echo(f"{motion}: rig {info['rig']}, units {info['units']}, up {info['up']}; BVH joints not mapped "
+                   f"(folded into the mapped joints below them, or dropped): {', '.join(info['unmapped_bvh']) or 'none'}; "
+                   f"SMPL joints with no BVH joint (identity): {', '.join(info['unmapped_smpl']) or 'none'}", err=True)
+    else:
+        data = load_motion(motion, frame)
+    if body is not None:
         joints, vertices = body.forward(data.pose, data.tran, data.betas)
         skel = body.skeleton(data.betas)
         result = synthesize(data.pose, data.tran, skel, vertices=vertices, joints=joints)
@@ -83,10 +108,13 @@ def synth_imu(
     save_npz(out, {"imu": result["imu"], "pose": result["pose"], "joints": result["joints"], "tran": result["tran"],
                    "contact": result["contact"], "velocity": result["velocity"], "fps": np.array(float(FPS))})
     frames = result["imu"].shape[0]
-    summary = {"out": str(out), "frames": frames, "fps": FPS, "source_fps": data.source_fps, "frame": frame,
+    summary = {"out": str(out), "frames": frames, "fps": FPS, "source_fps": data.source_fps,
+               "frame": "bvh" if bvh is not None else frame,
                "sensors": "smpl vertices" if smpl is not None else "bone points", "skeleton": skel.name,
                "contact_fraction": [round(float(v), 3) for v in result["contact"].mean(axis=0)],
                "max_acc_ms2": round(float(np.abs(result["acc"][:, :5]).max()), 2)}
+    if bvh is not None:
+        summary["bvh"] = bvh.summary()
     typer.echo(json.dumps(summary, indent=2) if as_json else
                f"wrote {out}: {frames} frames at {FPS} fps (from {data.source_fps:g}), sensors on "
                f"{summary['sensors']}, skeleton {skel.name}")
