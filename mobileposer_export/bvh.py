@@ -16,11 +16,14 @@ local rotation (e.g. the hands of MVN, which has no finger joints).
 Rest pose: a BVH's rest pose (all channels zero) need not be SMPL's T-pose (A-pose arms, bones along
 other directions). For each mapped SMPL joint j, C_j is the rotation that takes the SMPL rest bone
 directions out of j (to its nearest mapped descendants) onto the BVH rest directions between the
-same joints: the smallest such rotation for one bone, the least-squares one (Kabsch, unit vectors)
-for several (pelvis, spine3), the parent's C for a joint with none. Then SMPL global rotation
-G_j = B_j C_j, with B_j the BVH joint's global rotation: at BVH rest every SMPL bone lies along its
-BVH bone, and in every frame it turns with it. Twist about a single bone is not observable from
-bone directions; the smallest rotation assumes none. SMPL local = G_parent^T G_j.
+same joints: for one bone, the parent's C followed by the smallest rotation still needed (so a
+limb keeps one frame down its chain); for several (pelvis, spine3), the least-squares rotation
+(Kabsch, unit vectors); for none, the parent's C. Then SMPL global rotation G_j = B_j C_j, with B_j
+the BVH joint's global rotation: at BVH rest every SMPL bone lies along its BVH bone, and in every
+frame it turns with it (bone lengths stay the skeleton's). Twist about a single bone is not
+observable from bone directions: an A-pose rest (arms turned 45 degrees about the forward axis)
+comes out with a constant twist of about 4 degrees about the upper arm, because the default rest
+arm is not quite horizontal and the smallest rotation is not that turn. SMPL local = G_parent^T G_j.
 
 Axes: up is the rest-pose direction pelvis -> head snapped to the nearest axis (or `--up`), left the
 right -> left hip and shoulder direction; the world is turned to y up, +x left, facing +z. Units:
