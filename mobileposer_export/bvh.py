@@ -145,8 +145,11 @@ class _Tokens:
 
     def rest_of_line(self, line: int) -> list[str]:
         out = []
-        while self.pos < len(self.items) and self.items[self.pos][1] == line and self.items[self.pos][0] not in ("{", "}"):
-            out.append(self.items[self.pos][0])
+        while self.pos < len(self.items) and self.items[self.pos][1] == line:
+            tok = self.items[self.pos][0]
+            if tok in ("{", "}"):
+                break
+            out.append(tok)
             self.pos += 1
         return out
 

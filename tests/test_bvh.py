@@ -121,8 +121,12 @@ def write_bvh(path, spec, pose, tran, fps=None):
     glob_smpl = local_to_global(local, SMPL_PARENTS)
     n = len(nodes)
     glob = np.empty((len(t_out), n, 3, 3))
+    # unmapped joints move (up to 10 degrees) and the mapped joints below them undo it in their local
+    # rotation, as a real rig's extra joints share a bend: the reader must fold them in, not drop them
+    wobble = Rotation.from_rotvec(np.stack([0.17 * np.sin(2 * np.pi * t_out), 0.1 * np.cos(3 * t_out),
+                                            np.zeros_like(t_out)], 1)).as_matrix()
     for i, (_, parent, k, _) in enumerate(nodes):
-        glob[:, i] = glob_smpl[:, k] @ align[k].T if k is not None else glob[:, parent]
+        glob[:, i] = glob_smpl[:, k] @ align[k].T if k is not None else glob[:, parent] @ wobble
     rows = []
     chans = {}
     lines = ["HIERARCHY"]
@@ -136,7 +140,8 @@ def write_bvh(path, spec, pose, tran, fps=None):
         lines.append(pad + "{")
         lines.append(f"{pad}  OFFSET {offset[0]:.6f} {offset[1]:.6f} {offset[2]:.6f}")
         six = parent < 0 or spec["all6"]
-        lines.append(f"{pad}  CHANNELS {6 if six else 3} " + ("Xposition Yposition Zposition " if six else "") + rot_names)
+        positions = "Xposition Yposition Zposition " if six else ""
+        lines.append(f"{pad}  CHANNELS {6 if six else 3} {positions}{rot_names}")
         chans[i] = (six, offset)
         kids = [c for c in range(n) if nodes[c][1] == i]
         for c in kids:
@@ -344,6 +349,15 @@ Frame Time: 0.0333333
 0 90 0 0 0 0 0 0 0
 0 90 0 0 0 0 0 0 0
 """
+
+
+def test_frame_rows_beyond_the_frames_count_exit_2_naming_the_first_extra_row(tmp_path, capsys):
+    path, out = tmp_path / "long.bvh", tmp_path / "o.npz"
+    path.write_text(VALID + "0 90 0 0 0 0 0 0 0\n")
+    capsys.readouterr()
+    assert _synth(path, out) == 2
+    err = capsys.readouterr().err
+    assert "line 21:" in err and "Frames: 2" in err and not out.exists(), err
 
 
 @pytest.mark.parametrize("case, line, text", [

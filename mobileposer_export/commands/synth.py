@@ -93,9 +93,10 @@ def synth_imu(
                               joint_map, units, up)
         data = bvh.data
         info = bvh.summary()
+        unmapped_bvh, unmapped_smpl = (", ".join(info[k]) or "none" for k in ("unmapped_bvh", "unmapped_smpl"))
         typer.echo(f"{motion}: rig {info['rig']}, units {info['units']}, up {info['up']}; BVH joints not mapped "
-                   f"(folded into the mapped joints below them, or dropped): {', '.join(info['unmapped_bvh']) or 'none'}; "
-                   f"SMPL joints with no BVH joint (identity): {', '.join(info['unmapped_smpl']) or 'none'}", err=True)
+                   f"(folded into the mapped joints below them, or dropped): {unmapped_bvh}; "
+                   f"SMPL joints with no BVH joint (identity): {unmapped_smpl}", err=True)
     else:
         data = load_motion(motion, frame)
     if body is not None:
