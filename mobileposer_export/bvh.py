@@ -82,7 +82,15 @@ RIGS: dict[str, dict] = {
         "l_shoulder": "LeftUpperArm", "r_shoulder": "RightUpperArm", "l_elbow": "LeftForeArm",
         "r_elbow": "RightForeArm", "l_wrist": "LeftHand", "r_wrist": "RightHand"},
         "signature": ("T12",)},
-    # Rokoko Studio's names as we know them; not checked against an export (see README).
+    # MVN's BVH export as found in files in the wild: Chest..Chest4, Collar/Shoulder/Elbow/Wrist, Hip/Knee/Ankle
+    "mvn-chest": {"map": {
+        "pelvis": "Hips", "l_hip": "LeftHip", "r_hip": "RightHip", "spine1": "Chest", "l_knee": "LeftKnee",
+        "r_knee": "RightKnee", "spine2": "Chest2", "l_ankle": "LeftAnkle", "r_ankle": "RightAnkle",
+        "spine3": "Chest4", "l_foot": "LeftToe", "r_foot": "RightToe", "neck": "Neck", "l_collar": "LeftCollar",
+        "r_collar": "RightCollar", "head": "Head", "l_shoulder": "LeftShoulder", "r_shoulder": "RightShoulder",
+        "l_elbow": "LeftElbow", "r_elbow": "RightElbow", "l_wrist": "LeftWrist", "r_wrist": "RightWrist"},
+        "signature": ("Chest3",)},
+    # Rokoko's Newton skeleton; names checked against third-party code, not against a Rokoko Studio export.
     "rokoko": {"map": {
         "pelvis": "Hips", "l_hip": "LeftThigh", "r_hip": "RightThigh", "spine1": "Spine1",
         "l_knee": "LeftShin", "r_knee": "RightShin", "spine2": "Spine2", "l_ankle": "LeftFoot",
@@ -90,7 +98,7 @@ RIGS: dict[str, dict] = {
         "neck": "Neck", "l_collar": "LeftShoulder", "r_collar": "RightShoulder", "head": "Head",
         "l_shoulder": "LeftArm", "r_shoulder": "RightArm", "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm",
         "l_wrist": "LeftHand", "r_wrist": "RightHand"},
-        "signature": ("Spine3", "LeftToeEnd", "RightToeEnd")},
+        "signature": ("Spine3", "LeftToeTip", "RightToeTip")},
 }
 # The sensor bones (thighs, forearms, head) and what orients them.
 REQUIRED = ("pelvis", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_shoulder", "r_shoulder",
@@ -334,7 +342,8 @@ def rest_positions(bvh: Bvh) -> np.ndarray:
 
 
 def _base(name: str) -> str:
-    return name.rsplit(":", 1)[-1].lower()
+    """A joint name without namespace (`Character1:`, `mixamorig:`, `mixamorig` run together) or case."""
+    return re.sub(r"^mixamorig\d*_?", "", name.rsplit(":", 1)[-1], flags=re.IGNORECASE).lower()
 
 
 @dataclass

@@ -45,6 +45,12 @@ MVN = {"pelvis": "Pelvis", "l_hip": "LeftUpperLeg", "r_hip": "RightUpperLeg", "s
        "l_collar": "LeftShoulder", "r_collar": "RightShoulder", "head": "Head", "l_shoulder": "LeftUpperArm",
        "r_shoulder": "RightUpperArm", "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm",
        "l_wrist": "LeftHand", "r_wrist": "RightHand"}
+MVN_CHEST = {"pelvis": "Hips", "l_hip": "LeftHip", "r_hip": "RightHip", "spine1": "Chest", "l_knee": "LeftKnee",
+             "r_knee": "RightKnee", "spine2": "Chest2", "l_ankle": "LeftAnkle", "r_ankle": "RightAnkle",
+             "spine3": "Chest4", "l_foot": "LeftToe", "r_foot": "RightToe", "neck": "Neck",
+             "l_collar": "LeftCollar", "r_collar": "RightCollar", "head": "Head", "l_shoulder": "LeftShoulder",
+             "r_shoulder": "RightShoulder", "l_elbow": "LeftElbow", "r_elbow": "RightElbow",
+             "l_wrist": "LeftWrist", "r_wrist": "RightWrist"}
 ROKOKO = {"pelvis": "Hips", "l_hip": "LeftThigh", "r_hip": "RightThigh", "spine1": "Spine1", "l_knee": "LeftShin",
           "r_knee": "RightShin", "spine2": "Spine2", "l_ankle": "LeftFoot", "r_ankle": "RightFoot",
           "spine3": "Spine4", "l_foot": "LeftToe", "r_foot": "RightToe", "neck": "Neck",
@@ -75,6 +81,8 @@ RIGS = {
                    units="cm", up="y", fps=30, order="ZXY", all6=True, rest=A_POSE),
     "mvn": dict(names=MVN, between=[("T12", "spine3")], leaves=[], axes=Z_UP, unit=0.01, units="cm", up="z",
                 fps=60, order="ZXY", all6=False, rest={}),
+    "mvn-chest": dict(names=MVN_CHEST, between=[("Chest3", "spine3")], leaves=[], axes=Y_UP, unit=0.01,
+                      units="cm", up="y", fps=60, order="YXZ", all6=False, rest={}),
     "rokoko": dict(names=ROKOKO, between=[("Spine3", "spine3")], leaves=[], axes=Y_UP, unit=1.0, units="m",
                    up="y", fps=100, order="YXZ", all6=False, rest={}),
 }
@@ -195,10 +203,10 @@ def walk():
 # the forward axis; bone directions do not show twist about a bone, and the reader's smallest rotation
 # differs from that turn by a twist about the upper arm (measured 3.9 deg, carried down the arm) while
 # every joint position stays exact.
-ROT_TOL_DEG = {"cmu": 1e-3, "mixamo": 1e-3, "mvn": 1e-3, "rokoko": 1.5}
+ROT_TOL_DEG = {"cmu": 1e-3, "mixamo": 1e-3, "mvn": 1e-3, "mvn-chest": 1e-3, "rokoko": 1.5}
 ARM_TWIST_TOL_DEG = 4.5
-TRAN_TOL_M = {"cmu": 1e-5, "mixamo": 1e-5, "mvn": 1e-5, "rokoko": 2e-3}
-JOINT_TOL_M = {"cmu": 1e-5, "mixamo": 1e-5, "mvn": 1e-5, "rokoko": 5e-3}
+TRAN_TOL_M = {"cmu": 1e-5, "mixamo": 1e-5, "mvn": 1e-5, "mvn-chest": 1e-5, "rokoko": 2e-3}
+JOINT_TOL_M = {"cmu": 1e-5, "mixamo": 1e-5, "mvn": 1e-5, "mvn-chest": 1e-5, "rokoko": 5e-3}
 
 
 @pytest.mark.parametrize("rig", list(RIGS))
@@ -313,6 +321,16 @@ def test_a_pose_rest_is_aligned_to_smpl_bones(tmp_path):
         rest = REST[JOINT_NAMES.index(b)] - REST[JOINT_NAMES.index(a)]
         drop = np.degrees(np.arcsin(-got[1] / np.linalg.norm(got)) - np.arcsin(-rest[1] / np.linalg.norm(rest)))
         assert drop == pytest.approx(45, abs=0.5)
+
+
+def test_mixamo_names_without_the_colon_are_mixamo(tmp_path, capsys):
+    # three.js and some exporters run the prefix into the name: mixamorigHips
+    names = {k: v.replace("mixamorig:", "mixamorig") for k, v in MIXAMO.items()}
+    spec = dict(RIGS["mixamo"], names=names, leaves=[], rest={})
+    path = _hand_file(tmp_path, spec, {})
+    capsys.readouterr()
+    assert _synth(path, tmp_path / "o.npz") == 0
+    assert json.loads(capsys.readouterr().out)["bvh"]["rig"] == "mixamo"
 
 
 def test_map_file_for_an_unknown_rig(tmp_path, walk):
