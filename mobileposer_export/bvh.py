@@ -53,6 +53,7 @@ from .amass import MotionData, resample
 CHANNELS = ("xposition", "yposition", "zposition", "xrotation", "yrotation", "zrotation")
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254, "cmu": 0.0254 / 0.45}
 UPS = ("x", "y", "z")
+CHUNK_FRAMES = 4096  # frames converted at a time: a long capture needs no (T, joints, 3, 3) arrays at once
 ADULT_LEG_M = 0.8  # thigh + shank of an adult, for telling units apart
 LEG_RANGE_M = (0.35, 1.4)
 
@@ -303,13 +304,14 @@ def _axis_rotation(axis: str, degrees: np.ndarray) -> np.ndarray:
     return np.stack(rows[axis], axis=-1).reshape(a.shape + (3, 3))
 
 
-def bvh_forward(bvh: Bvh):
-    """Global rotations (T, J, 3, 3) and positions (T, J, 3) in the file's axes and units.
+def bvh_forward(bvh: Bvh, rows: slice = slice(None)):
+    """Global rotations (T, J, 3, 3) and positions (T, J, 3) of some frames, in the file's axes and units.
 
     Rotation channels apply in the order listed (R = R_first R_second R_third); position channels
     replace that component of the OFFSET.
     """
-    t = bvh.motion.shape[0]
+    motion = bvh.motion[rows]
+    t = motion.shape[0]
     n = len(bvh.joints)
     glob = np.empty((t, n, 3, 3))
     pos = np.empty((t, n, 3))
@@ -317,7 +319,7 @@ def bvh_forward(bvh: Bvh):
         local = np.broadcast_to(np.eye(3), (t, 3, 3))
         offset = np.broadcast_to(joint.offset, (t, 3)).copy()
         for k, ch in enumerate(joint.channels):
-            values = bvh.motion[:, joint.first + k]
+            values = motion[:, joint.first + k]
             if ch.endswith("rotation"):
                 local = local @ _axis_rotation(ch[0], values)
             else:
@@ -553,19 +555,21 @@ def load_bvh_motion(path, skeleton: Skeleton, map_path=None, units: str | None =
     leg = leg_length(rest, mapping)
     unit = choose_units(bvh, leg, units)
     scale = UNITS[unit]
-    glob, pos = bvh_forward(bvh)
-    glob = world @ glob @ world.T
     align = rest_alignment(rest @ world.T * scale, mapping, skeleton)
-    t = glob.shape[0]
-    smpl_glob = np.empty((t, N_JOINTS, 3, 3))
-    for k in range(N_JOINTS):
-        b = mapping.joint_of[k]
-        smpl_glob[:, k] = glob[:, b] @ align[k] if b is not None else smpl_glob[:, SMPL_PARENTS[k]]
-    local = np.swapaxes(smpl_glob[:, [max(p, 0) for p in SMPL_PARENTS]], -1, -2) @ smpl_glob
-    local[:, 0] = smpl_glob[:, 0]
-    tran = pos[:, mapping.joint_of[0]] @ world.T * scale
+    axis_angle, tran = [], []
+    for start in range(0, bvh.motion.shape[0], CHUNK_FRAMES):
+        glob, pos = bvh_forward(bvh, slice(start, start + CHUNK_FRAMES))
+        glob = world @ glob @ world.T
+        smpl_glob = np.empty((glob.shape[0], N_JOINTS, 3, 3))
+        for k in range(N_JOINTS):
+            b = mapping.joint_of[k]
+            smpl_glob[:, k] = glob[:, b] @ align[k] if b is not None else smpl_glob[:, SMPL_PARENTS[k]]
+        local = np.swapaxes(smpl_glob[:, [max(p, 0) for p in SMPL_PARENTS]], -1, -2) @ smpl_glob
+        local[:, 0] = smpl_glob[:, 0]
+        axis_angle.append(matrix_to_axis_angle(local))
+        tran.append(pos[:, mapping.joint_of[0]] @ world.T * scale)
     source_fps = 1.0 / bvh.frame_time
-    pose, tran = resample(matrix_to_axis_angle(local), tran, source_fps, target_fps)
+    pose, tran = resample(np.concatenate(axis_angle), np.concatenate(tran), source_fps, target_fps)
     if pose.shape[0] < 2:
         raise InputError(path, None, f"only {pose.shape[0]} frame at {target_fps:g} fps; expected at least 2")
     used = set(b for b in mapping.joint_of if b is not None)

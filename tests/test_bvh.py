@@ -210,8 +210,10 @@ JOINT_TOL_M = {"cmu": 1e-5, "mixamo": 1e-5, "mvn": 1e-5, "mvn-chest": 1e-5, "rok
 
 
 @pytest.mark.parametrize("rig", list(RIGS))
-def test_bvh_of_each_rig_recovers_the_motion_and_replays(tmp_path, capsys, walk, rig):
+def test_bvh_of_each_rig_recovers_the_motion_and_replays(tmp_path, capsys, monkeypatch, walk, rig):
     spec = RIGS[rig]
+    # frames are converted in blocks; small blocks put block boundaries all through this short file
+    monkeypatch.setattr("mobileposer_export.bvh.CHUNK_FRAMES", 7)
     pose, tran = walk
     bvh, out, replayed = tmp_path / f"{rig}.bvh", tmp_path / f"{rig}_imu.npz", tmp_path / f"{rig}_out.npz"
     write_bvh(bvh, spec, pose, tran)
