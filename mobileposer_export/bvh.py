@@ -37,7 +37,7 @@ drives the chosen skeleton's bones, with the BVH's translation in metres.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -122,7 +122,6 @@ class Bvh:
     joints: list[BvhJoint]
     motion: np.ndarray          # (T, channels)
     frame_time: float
-    end_sites: list[tuple[int, np.ndarray]] = field(default_factory=list)
 
 
 # ---- parsing ---------------------------------------------------------------------------------------
@@ -188,7 +187,7 @@ def _parse_joint(tok: _Tokens, bvh: Bvh, parent: int, n_channels: int) -> int:
         raise tok.error(line, f"joint name {name!r} is used twice")
     tok.expect("{")
     index = len(bvh.joints)
-    joint = BvhJoint(name, parent, None, (), n_channels, line)
+    joint = BvhJoint(name, parent, None, (), 0, line)
     bvh.joints.append(joint)
     while True:
         word, wline = tok.next(f"OFFSET, CHANNELS, JOINT, End Site or '}}' in joint {name!r}")
@@ -208,7 +207,7 @@ def _parse_joint(tok: _Tokens, bvh: Bvh, parent: int, n_channels: int) -> int:
                                            f"Xrotation, Yrotation or Zrotation")
             if len(set(names)) != len(names):
                 raise tok.error(wline, "a channel is listed twice")
-            joint.channels = tuple(names)
+            joint.channels, joint.first = tuple(names), n_channels
             n_channels += count
         elif key == "JOINT":
             n_channels = _parse_joint(tok, bvh, index, n_channels)
@@ -216,7 +215,7 @@ def _parse_joint(tok: _Tokens, bvh: Bvh, parent: int, n_channels: int) -> int:
             tok.expect("Site")
             tok.expect("{")
             oline = tok.expect("OFFSET")
-            bvh.end_sites.append((index, tok.numbers(oline, "OFFSET", 3)))
+            tok.numbers(oline, "OFFSET", 3)  # checked; an end site drives nothing here
             tok.expect("}")
         elif key == "}":
             break
