@@ -71,6 +71,45 @@ def _versions() -> dict:
             "onnxruntime": onnxruntime.__version__, "osqp": getattr(osqp, "__version__", "unknown")}
 
 
+def float_fingerprint() -> dict:
+    """Where float results are reproducible to the bit: the CPU's vector units (reference_runtime.machine)
+    and the kernel family torch dispatches to on it."""
+    import torch
+
+    from reference_runtime.machine import float_fingerprint as cpu_fingerprint
+
+    return {**cpu_fingerprint(), "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
+def same_float_machine(manifest: dict) -> bool:
+    """True when this machine and these versions are the ones the goldens were made with, so a
+    regeneration must give the same bytes; elsewhere it agrees only within [regeneration]."""
+    return manifest.get("made_on") == float_fingerprint() and manifest.get("versions") == _versions()
+
+
+def regeneration_differences(regenerated: Path, committed: Path, tolerances: dict[str, float]) -> list[str]:
+    """How a regenerated golden file departs from the committed one beyond the stated tolerances:
+    keys, shapes and dtypes must match, integers and strings exactly, floats within the
+    `<key>_abs_max` tolerance (or `float_abs_max` for keys without their own)."""
+    new, old = load_npz(regenerated), load_npz(committed)
+    if sorted(new) != sorted(old):
+        return [f"keys {sorted(new)} != {sorted(old)}"]
+    problems = []
+    for key in sorted(new):
+        a, b = new[key], old[key]
+        if a.shape != b.shape or a.dtype != b.dtype:
+            problems.append(f"{key}: {a.dtype}{a.shape} != {b.dtype}{b.shape}")
+        elif not np.issubdtype(a.dtype, np.floating):
+            if not np.array_equal(a, b):
+                problems.append(f"{key}: {int(np.sum(a != b))} values differ")
+        else:
+            limit = tolerances.get(f"{key}_abs_max", tolerances["float_abs_max"])
+            worst = float(np.max(np.abs(a.astype(np.float64) - b), initial=0.0))
+            if not worst <= limit:
+                problems.append(f"{key}: max |difference| {worst:.3g} > {limit:g}")
+    return problems
+
+
 def make_sequence(spec: GoldenSpec) -> dict[str, np.ndarray]:
     """Model input and ground truth of one golden sequence."""
     from .synth.imu import synthesize
@@ -193,6 +232,7 @@ def generate(out_dir: Path = GOLDEN_DIR, checkpoint_path: Path = DEMO_CHECKPOINT
         "checkpoint": {"path": _relative(checkpoint_path, out_dir.parent), "sha256": checkpoint.sha256},
         "skeleton": resolve_skeleton_for(checkpoint).name,
         "versions": _versions(),
+        "made_on": float_fingerprint(),
         "sequences": [{"name": s.name, "kind": s.kind, "combo": s.combo, "seed": s.seed, "frames": int(SECONDS * 30)}
                       for s in SPECS] + [{"name": RAW_NAME, "kind": RAW_SPEC.kind, "combo": RAW_SPEC.combo,
                                           "seed": RAW_SPEC.seed, "frames": int(SECONDS * 30), "recording": RAW_RECORDING}],

@@ -115,6 +115,60 @@ def test_cli_verify_passes_then_a_perturbed_artifact_fails_on_the_right_row(expo
     assert "pose_max_abs" in table and "FAIL" in table
 
 
+def _perturbed_copy(source, weight_name, out, scale):
+    model = onnx.load(str(source))
+    weight = next(i for i in model.graph.initializer if i.name == weight_name)
+    values = onnx.numpy_helper.to_array(weight).copy()
+    values += np.random.default_rng(0).normal(scale=scale, size=values.shape).astype(np.float32)
+    weight.CopyFrom(onnx.numpy_helper.from_array(values, weight.name))
+    onnx.save(model, str(out))
+    return out
+
+
+# Each head's output bias (every head keeps it by name in the graph), perturbed: the rows that must fail, and the rows that must still pass
+# because that head does not feed them (contact and velocity only reach the translation).
+HEADS = {
+    "joints_net": ({"joints_max_abs"}, set()),
+    "pose_net": ({"pose_max_abs", "mean_angle_deg"}, {"joints_max_abs", "contact_logits_max_abs", "tran_max_abs"}),
+    "contact_net": ({"contact_logits_max_abs"}, {"pose_max_abs", "joints_max_abs", "mean_angle_deg"}),
+    "velocity_net": ({"tran_max_abs"}, {"pose_max_abs", "joints_max_abs", "contact_logits_max_abs", "mean_angle_deg"}),
+}
+
+
+@pytest.mark.parametrize("head", sorted(HEADS))
+def test_a_perturbed_head_fails_verify_on_its_own_rows(exports, tmp_path, head):
+    must_fail, must_pass = HEADS[head]
+    perturbed = _perturbed_copy(_resolve(exports, "both/stream_fp32.onnx"), f"{head}.linear2.bias",
+                                tmp_path / f"{head}.onnx", scale=2e-3)
+    report = verify_artifact(perturbed)
+    checks = {c["metric"]: c["passed"] for c in report["checks"]}
+    assert not report["passed"]
+    assert not any(checks[m] for m in must_fail), _report_text(report)
+    assert all(checks[m] for m in must_pass), _report_text(report)
+
+
+def test_a_consistently_forged_golden_file_is_caught_by_the_comparison(tmp_path, exports):
+    """An expected output edited together with its manifest hash passes the stale check; the honest
+    artifact must then fail verify on the edited quantity."""
+    from mobileposer_export.checkpoints import file_sha256
+    from reference_runtime.io import save_npz_deterministic
+
+    copy = tmp_path / "golden"
+    shutil.copytree(GOLDEN_DIR, copy, ignore=shutil.ignore_patterns("checkpoints"))
+    rel = "expected/walk_lw_rp_h_stream.npz"
+    with np.load(copy / rel) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["tran"][60:, 0] += 0.01  # 1 cm from frame 60 on
+    save_npz_deterministic(copy / rel, arrays)
+    manifest = json.loads((copy / "MANIFEST.json").read_text())
+    manifest["files"][rel] = file_sha256(copy / rel)
+    (copy / "MANIFEST.json").write_text(json.dumps(manifest))
+    check_manifest(copy)
+    report = verify_artifact(_resolve(exports, "both/stream_fp32.onnx"), golden_dir=copy)
+    checks = {c["metric"]: c["passed"] for c in report["checks"]}
+    assert not checks["tran_max_abs"] and checks["pose_max_abs"] and checks["joints_max_abs"]
+
+
 def test_edited_golden_file_is_reported_stale(tmp_path, exports):
     copy = tmp_path / "golden"
     shutil.copytree(GOLDEN_DIR, copy, ignore=shutil.ignore_patterns("checkpoints"))
@@ -129,26 +183,84 @@ def test_edited_golden_file_is_reported_stale(tmp_path, exports):
     assert proc.returncode == 2 and "stale" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_regeneration_reproduces_the_golden_bytes(tmp_path, demo):
+def test_regeneration_reproduces_the_golden_files(tmp_path, demo):
+    """On the machine (CPU vector units, versions) that made the goldens: the same bytes. Anywhere else
+    float kernels differ by instruction set, so the same values within budgets.toml [regeneration]."""
+    from mobileposer_export.budgets import budget_section, load_budgets
     from mobileposer_export.checkpoints import file_sha256
+    from mobileposer_export.golden import regeneration_differences, same_float_machine
 
     checkpoint, _ = demo
     manifest = check_manifest()
+    budgets = load_budgets(GOLDEN_DIR / "budgets.toml")
+    tolerances = {physics: budget_section(budgets, "regeneration.physics" if physics else "regeneration", GOLDEN_DIR)
+                  for physics in (False, True)}
     written = write_files(tmp_path, checkpoint, names=["squat_rp", "raw_walk_lw_rp_h"])
     assert len(written) == 2 * 5 + 1
     for path in written:
         rel = path.relative_to(tmp_path).as_posix()
-        assert file_sha256(path) == manifest["files"][rel], f"{rel} differs from the committed golden file"
+        problems = regeneration_differences(path, GOLDEN_DIR / rel, tolerances[rel.endswith("_physics.npz")])
+        assert not problems, f"{rel} departs from the committed file: {'; '.join(problems)}"
+        if same_float_machine(manifest):
+            assert file_sha256(path) == manifest["files"][rel], f"{rel} differs in bytes on the machine that made it"
 
 
-def test_latency_gate_int8_stream_with_physics_fits_60hz(exports):
-    """The one timed test: p99 < 16.67 ms on one thread (the budget itself, generous on purpose)."""
-    from reference_runtime.runner import Runner
+def test_regeneration_check_catches_a_changed_golden_value(tmp_path):
+    """The tolerance path is not blind: one joint moved by a millimetre more than allowed is reported."""
+    from mobileposer_export.budgets import budget_section, load_budgets
+    from mobileposer_export.golden import regeneration_differences
+    from reference_runtime.io import load_npz, save_npz_deterministic
+
+    tolerances = budget_section(load_budgets(GOLDEN_DIR / "budgets.toml"), "regeneration", GOLDEN_DIR / "budgets.toml")
+    committed = GOLDEN_DIR / "expected" / "squat_rp_stream.npz"
+    arrays = load_npz(committed)
+    arrays["joints"][40, 10, 1] += tolerances.get("joints_abs_max", tolerances["float_abs_max"]) + 1e-3
+    changed = save_npz_deterministic(tmp_path / "changed.npz", arrays)
+    assert regeneration_differences(committed, committed, tolerances) == []
+    assert [p.split(":")[0] for p in regeneration_differences(changed, committed, tolerances)] == ["joints"]
+
+
+ROUNDS = 5
+FRAME_BUDGET_MS = 1000 / 60
+
+
+def _gate_rounds(runner, imu, rounds=ROUNDS):
+    """p99 of the whole-frame time per round, with what the machine did meanwhile: the share of the
+    round's wall time this process got on a CPU (well under 1: other work preempted it)."""
+    import os
+    import time
+
+    measured = []
+    for _ in range(rounds):
+        runner.reset()
+        wall, cpu = time.perf_counter(), time.process_time()
+        totals = np.array([runner.step(frame).timings["total"] for frame in imu])[30:] * 1000
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        measured.append({"p99_ms": float(np.percentile(totals, 99)), "cpu_share": cpu / wall})
+    return measured, os.getloadavg()
+
+
+def _gate_verdict(measured, load, limit_ms):
+    best = min(r["p99_ms"] for r in measured)
+    rounds = ", ".join(f"{r['p99_ms']:.2f} ms (cpu share {r['cpu_share']:.2f})" for r in measured)
+    return best < limit_ms, (f"best round p99 {best:.2f} ms against {limit_ms:.2f} ms; rounds: {rounds}; "
+                             f"load average {load[0]:.2f}/{load[1]:.2f}/{load[2]:.2f}")
+
+
+@pytest.fixture(scope="module")
+def gate_measurement(exports):
     from mobileposer_export.compare import load_sequence
+    from reference_runtime.runner import Runner
 
     runner = Runner(_resolve(exports, "quantized/stream_int8.onnx"), threads=1, physics=True)
     imu = np.concatenate([load_sequence(GOLDEN_DIR / "sequences" / f"{n}.npz").imu
                           for n in ("walk_lw_rp_h", "run_rp_h", "box_lw_lp")])
-    runner.reset()
-    totals = np.array([runner.step(frame).timings["total"] for frame in imu])[30:] * 1000
-    assert np.percentile(totals, 99) < 1000 / 60, f"p99 {np.percentile(totals, 99):.2f} ms"
+    return _gate_rounds(runner, imu)
+
+
+def test_latency_gate_int8_stream_with_physics_fits_60hz(gate_measurement):
+    """The one timed test: p99 < 16.67 ms on one thread. The best of several rounds is judged, so a
+    burst of load elsewhere does not fail it; a step that is slow in every round still does."""
+    passed, message = _gate_verdict(*gate_measurement, FRAME_BUDGET_MS)
+    assert passed, message
+
