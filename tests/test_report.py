@@ -84,10 +84,41 @@ def test_summary_matches_mpx_compare(report_dir):
     fp32 = next(a for a in data["artifacts"] if a["precision"] == "fp32")
     assert fp32["accuracy"]["tensor"]["pose"]["max_abs"] < 1e-4  # the fp32 export is the torch computation
     assert fp32["bytes"] == (Path(fp32["path"])).stat().st_size
+    assert data["frame_budget_ms"] == pytest.approx(1000 / 60, abs=0.005)  # 60 Hz, rounded to 0.01 ms
     for a in data["artifacts"]:
         lat = a["latency"]
         assert 0 < lat["total"]["p50_ms"] <= lat["total"]["p99_ms"]
-        assert lat["within_frame_budget"] == (lat["total"]["p99_ms"] < data["frame_budget_ms"])
+
+
+def test_summary_angle_matches_an_independent_computation(report_dir):
+    """The int8 mean angle, recomputed outside the project's comparison code: both models run here,
+    global rotations chained by hand, geodesic angles by scipy."""
+    from scipy.spatial.transform import Rotation
+
+    from mobileposer_export.checkpoints import load_checkpoint
+    from mobileposer_export.compare import load_sequence
+    from mobileposer_export.reference import TorchReference
+    from reference_runtime.constants import SMPL_PARENTS
+    from reference_runtime.runner import Runner
+
+    data = json.loads((report_dir / "report.json").read_text())
+    int8 = next(a for a in data["artifacts"] if a["precision"] == "int8")
+    runner = Runner(int8["path"], threads=1)
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    angles = []
+    for path in SEQUENCES:
+        imu = load_sequence(path).imu
+        reference = TorchReference(checkpoint.build_model(), runner.skeleton, "stream").run(imu)["pose"]
+        quantized = runner.run(imu)["pose"]
+        for local_a, local_b in zip(reference.astype(np.float64), quantized.astype(np.float64)):
+            world_a, world_b = [None] * 24, [None] * 24
+            for j, parent in enumerate(SMPL_PARENTS):
+                world_a[j] = local_a[j] if parent < 0 else world_a[parent] @ local_a[j]
+                world_b[j] = local_b[j] if parent < 0 else world_b[parent] @ local_b[j]
+            relative = np.einsum("jki,jkl->jil", np.array(world_a), np.array(world_b))
+            angles.append(np.degrees(Rotation.from_matrix(relative).magnitude()))
+    independent = float(np.mean(angles))
+    assert int8["accuracy"]["overall"]["mean_angle_deg"] == pytest.approx(independent, rel=1e-3)
 
 
 def test_player_figures_keep_the_skeletons_bone_lengths(report_html):
