@@ -75,6 +75,8 @@ def load_checkpoint(path) -> Checkpoint:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, None, "checkpoint file not found")
+    if path.stat().st_size == 0:
+        raise InputError(path, None, "empty file (0 bytes), expected a torch checkpoint")
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -82,7 +84,8 @@ def load_checkpoint(path) -> Checkpoint:
         raise InputError(path, None, "refused: the file holds objects other than tensors and plain containers "
                                      f"(loaded with weights_only=True; {first_line})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
-        raise InputError(path, None, f"not a readable torch checkpoint (truncated or corrupt?): {exc}") from None
+        detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(path, None, f"not a readable torch checkpoint (truncated or corrupt?): {detail}") from None
     sha = file_sha256(path)
     if not isinstance(raw, dict):
         raise InputError(path, None, f"expected a dict (state dict or checkpoint), got {type(raw).__name__}")

@@ -48,14 +48,56 @@ def load_manifest_file(path) -> dict:
 
 
 def load_npz(path) -> dict[str, np.ndarray]:
+    """Every array of an .npz; each member's header is checked against its stored size before
+    anything is allocated, so a corrupt or hostile header is refused instead of exhausting memory."""
     path = Path(path)
     if not path.exists():
         raise InputError(path, None, "file not found")
+    if path.is_dir():
+        raise InputError(path, None, "is a directory, expected an .npz file")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+        archive = zipfile.ZipFile(path)
+    except zipfile.BadZipFile:
+        with open(path, "rb") as fh:
+            npy = fh.read(6) == b"\x93NUMPY"
+        raise InputError(path, None, "not a zip/npz archive" + (" (it is a single .npy array; write it with np.savez)"
+                                                                 if npy else "")) from None
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read ({exc.strerror})") from None
+    arrays = {}
+    try:
+        with archive:
+            for info in archive.infolist():
+                key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                with archive.open(info) as fh:
+                    _check_npy_header(fh, info.file_size, path, key)
+                with archive.open(info) as fh:
+                    arrays[key] = np.lib.format.read_array(fh, allow_pickle=False)
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise InputError(path, None, f"not a readable .npz archive ({exc})") from None
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(path, None, f"not a readable .npz archive (truncated or corrupt? {exc})") from None
+    return arrays
+
+
+_NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def _check_npy_header(fh, member_bytes: int, path, key: str) -> None:
+    try:
+        version = np.lib.format.read_magic(fh)
+    except ValueError:
+        raise InputError(path, key, "not a .npy array (the archive member has no numpy header)") from None
+    if version not in _NPY_HEADER_READERS:
+        raise InputError(path, key, f"unsupported .npy format version {version}")
+    shape, _, dtype = _NPY_HEADER_READERS[version](fh)
+    if dtype.hasobject:
+        raise InputError(path, key, "holds pickled (object) data, which is never loaded; expected numbers")
+    claimed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    stored = member_bytes - fh.tell()
+    if claimed > stored:
+        raise InputError(path, key, f"header claims shape {tuple(shape)} of {dtype} ({claimed} bytes) but the archive "
+                                    f"holds {stored} bytes (corrupt or truncated)")
 
 
 def require_array(data: dict, key: str, source, shape_tail=None, ndim=None, finite=True) -> np.ndarray:

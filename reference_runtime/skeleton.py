@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT, SMPL_PARENTS
+from .constants import JOINT_NAMES, LEFT_FOOT, N_JOINTS, RIGHT_FOOT, SMPL_PARENTS
 from .errors import InputError
 from .io import read_json
 
@@ -41,6 +41,10 @@ _DEFAULT_REST = (
     (0.785, 0.440, -0.055),   # l_hand
     (-0.785, 0.440, -0.055),  # r_hand
 )
+
+
+# Shorter bones make the skeleton degenerate: scale, heights and the physics' inertias divide by them.
+MIN_BONE_M = 1e-3
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,13 @@ def skeleton_from_dict(data: dict, source="<dict>") -> Skeleton:
     if not np.all(np.isfinite(rest)):
         raise InputError(source, "rest_joints", "expected finite numbers")
     rest = rest - rest[0]  # the model works relative to the root
+    bones = np.linalg.norm(rest[1:] - rest[list(parents[1:])], axis=1)
+    if bones.min() < MIN_BONE_M:
+        joint = int(bones.argmin()) + 1
+        raise InputError(source, "rest_joints", f"joint {joint} ({JOINT_NAMES[joint]}) is {bones.min():.4f} m from its "
+                                                f"parent; expected every bone at least {MIN_BONE_M} m long")
+    if not rest[[LEFT_FOOT, RIGHT_FOOT], 1].max() < 0:
+        raise InputError(source, "rest_joints", "expected both feet below the pelvis (y up, metres)")
     return Skeleton(tuple(parents), rest.astype(np.float32), str(data.get("name", Path(str(source)).stem)))
 
 

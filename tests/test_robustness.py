@@ -338,3 +338,79 @@ def test_report_refuses_artifacts_of_another_checkpoint_and_bad_options(export_d
         code, err = run_cli(["report", "--artifacts", export_dir, "--out", out, "--reference", "onnx", *argv])
         assert_input_error(code, err, file, field)
     assert not out.exists()
+
+
+# ----- messages that must say what is wrong (issue 13, items 4 and 5) -----
+
+def _npz_with_header(path: Path, shape, payload: bytes = b"\0" * 240) -> Path:
+    """An .npz whose imu member's header claims `shape` float32 but holds only `payload`."""
+    import zipfile
+
+    member = io.BytesIO()
+    np.lib.format.write_array_header_1_0(member, {"descr": "<f4", "fortran_order": False, "shape": shape})
+    member.write(payload)
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("imu.npy", member.getvalue())
+    return path
+
+
+def test_npz_header_claiming_more_than_the_file_holds_is_refused_without_allocating(export_dir, tmp_path):
+    huge = _npz_with_header(tmp_path / "huge.npz", (10 ** 12, 60))
+    out = tmp_path / "out"
+    out.mkdir()
+    for entry, argv in ((mpx_main, ["replay", huge, "--artifact", export_dir / "stream_int8.onnx", "--out", out / "o.npz"]),
+                        (mpx_main, ["compare", export_dir / "stream_fp32.onnx", export_dir / "stream_int8.onnx", "--sequences", huge]),
+                        (runtime_main, ["replay", huge, "--artifact", export_dir / "stream_int8.onnx", "--out", out / "r.npz"])):
+        code, err = run_cli(argv, entry)
+        assert_input_error(code, err, huge, "imu")
+        assert "header claims shape (1000000000000, 60)" in err, err
+    assert leftovers(out) == []
+
+
+def test_garbage_named_npz_is_called_not_an_archive(export_dir, tmp_path):
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(np.random.default_rng(0).integers(0, 256, 3000, dtype=np.uint8).tobytes())
+    npy = tmp_path / "array.npz"
+    with open(npy, "wb") as fh:
+        np.save(fh, np.zeros((3, 60), np.float32))
+    for bad, fragment in ((garbage, "not a zip/npz archive"), (npy, "single .npy array")):
+        for entry, argv in ((mpx_main, ["replay", bad, "--out", tmp_path / "o.npz"]),
+                            (runtime_main, ["replay", bad, "--artifact", export_dir / "stream_int8.onnx", "--out", tmp_path / "o.npz"])):
+            code, err = run_cli(argv, entry)
+            assert_input_error(code, err, bad)
+            assert fragment in err and "pickled" not in err, err
+    objects = tmp_path / "objects.npz"
+    np.savez(objects, imu=np.array([{"a": 1}], dtype=object))
+    code, err = run_cli(["replay", objects, "--out", tmp_path / "o.npz"])
+    assert_input_error(code, err, objects, "imu")
+    assert "pickled (object) data" in err
+    assert not (tmp_path / "o.npz").exists()
+
+
+def test_empty_checkpoint_says_it_is_empty(tmp_path):
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    for argv in (["replay", SEQUENCE, "--checkpoint", empty, "--out", tmp_path / "o.npz"],
+                 ["export", empty, "--out", tmp_path / "exp", "--format", "onnx"]):
+        code, err = run_cli(argv)
+        assert_input_error(code, err, empty)
+        assert "empty file" in err and not err.rstrip().endswith(":"), err
+    assert leftovers(tmp_path) == ["empty.pt"]
+
+
+@pytest.mark.parametrize("name, rest", [
+    ("all-zero", lambda r: np.zeros_like(r)),
+    ("knee-on-hip", lambda r: np.concatenate([r[:4], r[1:2], r[5:]])),
+    ("upside-down", lambda r: r * np.array([1.0, -1.0, 1.0])),
+])
+def test_degenerate_skeleton_is_refused_at_load(tmp_path, name, rest):
+    from reference_runtime.skeleton import default_skeleton
+
+    base = default_skeleton()
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps({"parents": list(base.parents), "rest_joints": rest(base.rest_joints.astype(float)).tolist()}))
+    for argv in (["synth-motion", "--seconds", "1", "--skeleton", path, "--out", tmp_path / "m.npz"],
+                 ["export", DEMO_CHECKPOINT, "--skeleton", path, "--out", tmp_path / "exp", "--format", "onnx", "--mode", "stream"]):
+        code, err = run_cli(argv)
+        assert_input_error(code, err, path, "rest_joints")
+    assert leftovers(tmp_path) == [path.name]
