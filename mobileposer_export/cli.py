@@ -9,6 +9,7 @@ import sys
 import typer
 
 from reference_runtime.errors import InputError
+from reference_runtime.interrupts import INTERRUPTS, exit_code, sigterm_raises
 
 from . import commands
 
@@ -46,7 +47,8 @@ for _info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.nam
 def main(argv: list[str] | None = None) -> None:
     """Entry point: bad input becomes one clear line on stderr and exit code 2, never a traceback."""
     try:
-        code = app(args=argv, standalone_mode=False)  # a typer.Exit comes back as its exit code here
+        with sigterm_raises():
+            code = app(args=argv, standalone_mode=False)  # a typer.Exit comes back as its exit code here
     except InputError as exc:
         typer.secho(f"error: {exc}", err=True, fg="red")
         sys.exit(2)
@@ -55,6 +57,9 @@ def main(argv: list[str] | None = None) -> None:
     except typer.Abort:
         typer.secho("aborted", err=True)
         sys.exit(130)
+    except INTERRUPTS as exc:  # SIGTERM (typer itself turns Ctrl-C into exit code 130); cleanup has run
+        typer.secho("terminated" if exit_code(exc) == 143 else "aborted", err=True)
+        sys.exit(exit_code(exc))
     except Exception as exc:  # click usage errors carry their own exit code
         try:
             from click import ClickException

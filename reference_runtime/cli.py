@@ -28,7 +28,8 @@ import numpy as np
 
 from .constants import IMU_DIM, ONLINE_MODES
 from .errors import InputError
-from .io import load_npz, require_array, save_npz
+from .interrupts import INTERRUPTS, exit_code, sigterm_raises
+from .io import check_output_path, load_npz, require_array, save_npz
 
 PROGRESS_EVERY = 300
 
@@ -109,6 +110,11 @@ def replay(args) -> dict:
 
     if (args.input is None) == (args.recording is None):
         raise InputError(None, "IN.npz", "give exactly one input: IN.npz (model input) or --recording REC")
+    inputs = (args.input, args.recording, args.artifact, args.calibration)
+    check_output_path(args.out, inputs)
+    for option, path in (("--save-calibration", args.save_calibration), ("--save-input", args.save_input)):
+        if path is not None:
+            check_output_path(path, inputs + (args.out,), option=option)
     runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics)
     if args.recording is not None:
         imu, timestamps, input_flags, clock_offsets = _frontend_input(args)
@@ -227,10 +233,14 @@ def main(argv: list[str] | None = None) -> None:
         print("error: --threads: expected at least 1", file=sys.stderr)
         sys.exit(2)
     try:
-        summary = args.handler(args)
+        with sigterm_raises():
+            summary = args.handler(args)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except INTERRUPTS as exc:  # Ctrl-C or SIGTERM: cleanup has run; one line, the shell's exit code
+        print("terminated" if exit_code(exc) == 143 else "interrupted", file=sys.stderr)
+        sys.exit(exit_code(exc))
     if args.json:
         print(json.dumps(summary, indent=1))
     else:

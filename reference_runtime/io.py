@@ -126,9 +126,49 @@ def load_imu_sequence(path) -> np.ndarray:
     return imu.astype(np.float32)
 
 
+def same_file(a, b) -> bool:
+    """Whether two paths name one file: the same resolved path, or the same inode (hard links)."""
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_output_path(out, inputs=(), option: str = "--out", directory: bool = False) -> Path:
+    """Refuse, before any work is done, an output path that is one of the inputs, lies inside an input
+    directory over an existing file, or cannot be written (an ancestor is a file, no permission)."""
+    out = Path(out)
+    for source in inputs:
+        if source is None:
+            continue
+        source = Path(source)
+        if same_file(out, source):
+            raise InputError(out, option, f"is also an input ({source}); refusing to overwrite it")
+        if source.is_dir() and out.exists() and out.resolve().is_relative_to(source.resolve()):
+            raise InputError(out, option, f"is a file of the input {source}; refusing to overwrite it")
+    if directory:
+        if out.exists() and not out.is_dir():
+            raise InputError(out, option, "exists and is not a directory")
+    elif out.is_dir():
+        raise InputError(out, option, "is a directory; expected a file path")
+    ancestor = out.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(out, option, f"cannot be created: {ancestor} is not a directory")
+    try:  # an unnamed temporary file: the real test of writability, even as root, leaving nothing behind
+        tempfile.TemporaryFile(dir=ancestor).close()
+    except OSError as exc:
+        raise InputError(out, option, f"cannot write in {ancestor} ({exc.strerror})") from None
+    return out
+
+
 def atomic_write(path, write_fn) -> Path:
     """Call write_fn(tmp_path) then rename onto path, so a failure leaves nothing half-written."""
-    path = Path(path)
+    path = check_output_path(path, option="output")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)

@@ -10,7 +10,7 @@ from typing import List, Optional
 import typer
 
 from reference_runtime.errors import InputError
-from reference_runtime.io import atomic_write
+from reference_runtime.io import atomic_write, check_output_path
 
 from ..budgets import budget_section, load_budgets
 from ..defaults import GOLDEN_DIR
@@ -41,6 +41,9 @@ def quantize_command(
 
     if not source.exists():
         raise InputError(source, None, "artifact not found")
+    check_output_path(out, (source, plan, budget, *(sequences or ())), directory=source.is_dir())
+    if source.is_dir() and out.exists() and not (out.suffix == ".mlpackage" and (out / "Manifest.json").is_file()):
+        raise InputError(out, "--out", "exists and is not an .mlpackage; refusing to replace it")
     if auto:
         from ..quantize.auto_plan import build_auto_plan
 

@@ -9,7 +9,7 @@ import typer
 
 from reference_runtime.constants import MODES
 from reference_runtime.errors import InputError
-from reference_runtime.io import load_imu_sequence, save_npz
+from reference_runtime.io import check_output_path, load_imu_sequence, save_npz
 from reference_runtime.results import stack_results
 from reference_runtime.skeleton import load_skeleton
 
@@ -38,6 +38,7 @@ def replay(
         raise InputError(None, "--mode", f"expected one of {', '.join(MODES)}, got {mode!r}")
     if physics and mode == "offline":
         raise InputError(None, "--physics", "physics refines frame by frame; use --mode stream or compat")
+    check_output_path(out, (input_npz, checkpoint, artifact, skeleton))
     imu = load_imu_sequence(input_npz)
     if artifact is not None:
         backend = backend or backend_for_artifact(artifact)

@@ -10,7 +10,7 @@ import typer
 
 from reference_runtime.constants import FPS
 from reference_runtime.errors import InputError
-from reference_runtime.io import atomic_write, save_npz
+from reference_runtime.io import atomic_write, check_output_path, save_npz
 from reference_runtime.rotations import matrix_to_axis_angle
 from reference_runtime.skeleton import load_skeleton, resolve_skeleton
 
@@ -37,6 +37,9 @@ def synth_motion(
         raise InputError(None, "--kind", f"expected one of {', '.join(KINDS)}, got {kind!r}")
     if skeleton is not None and height is not None:
         raise InputError(None, "--height", "give either --height or --skeleton, not both")
+    check_output_path(out, (skeleton,))
+    if skeleton_out is not None:
+        check_output_path(skeleton_out, (skeleton, out), option="--skeleton-out")
     body = load_skeleton(skeleton) if skeleton is not None else (scaled_skeleton(height) if height else resolve_skeleton())
     motion = generate(kind, seconds, seed, skeleton=body)
     poses = matrix_to_axis_angle(motion.pose).reshape(motion.frames, -1).astype(np.float32)
@@ -71,6 +74,7 @@ def synth_imu(
         raise InputError(None, "--frame", f"expected one of {', '.join(FRAMES)}, got {frame!r}")
     if smpl is not None and skeleton is not None:
         raise InputError(None, "--skeleton", "give either --skeleton or --smpl (the model defines the skeleton)")
+    check_output_path(out, (motion, skeleton, smpl))
     data = load_motion(motion, frame)
     if smpl is not None:
         body = load_body_model(smpl)
