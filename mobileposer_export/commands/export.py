@@ -13,7 +13,8 @@ from ..defaults import resolve_checkpoint, resolve_skeleton_for
 
 def export(
     checkpoint: Optional[Path] = typer.Argument(None, help="Checkpoint (release, Lightning or ours); default: the bundled demo."),
-    out: Path = typer.Option(..., "--out", help="Export directory DIR (written atomically; holds manifest.json)."),
+    out: Path = typer.Option(..., "--out", help="Export directory DIR: new or empty (written atomically; holds manifest.json)."),
+    force: bool = typer.Option(False, "--force", help="Replace an earlier export in DIR: only the files its manifest lists; other files are kept."),
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON baked into the graphs (rest feet, floor)."),
     mode: str = typer.Option("stream,compat", "--mode", help="Comma-separated online modes: stream, compat."),
     fmt: str = typer.Option("onnx,coreml", "--format", help="Comma-separated formats: onnx (also writes .ort), coreml."),
@@ -23,6 +24,9 @@ def export(
     as_json: bool = typer.Option(False, "--json", help="Print the manifest as JSON instead of a table."),
 ):
     """Export the online step graphs of a checkpoint.
+
+    DIR must be new or empty: mpx export never writes into another directory, and replaces an earlier
+    export only with --force (and then only that export's own files). One export at a time may write DIR.
 
     Examples:
       mpx export golden/checkpoints/demo.pt --out exports/demo --format onnx,coreml --precision fp32,fp16
@@ -41,7 +45,7 @@ def export(
     ckpt = resolve_checkpoint(checkpoint)
     skel = resolve_skeleton_for(ckpt, skeleton)
     report = export_artifacts(ckpt, skel, out, modes, formats, precisions, progress=not as_json, plan_path=plan,
-                              calibration_paths=calibration)
+                              calibration_paths=calibration, force=force)
     if as_json:
         typer.echo(json.dumps({"out": str(out), "seconds": round(report.total_seconds, 2), **report.manifest}))
         return

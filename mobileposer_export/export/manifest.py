@@ -9,6 +9,35 @@ from reference_runtime.errors import InputError
 from reference_runtime.io import load_manifest_file
 
 MANIFEST_NAME = "manifest.json"
+# What marks a manifest.json as ours (another tool's manifest.json must never be taken for an export).
+GENERATOR = "mpx export"
+MANIFEST_FORMAT = "mobileposer-export-manifest"
+MANIFEST_FORMAT_VERSION = 1
+
+
+def is_export_manifest(manifest) -> bool:
+    return (isinstance(manifest, dict) and manifest.get("generator") == GENERATOR
+            and manifest.get("format") == MANIFEST_FORMAT and isinstance(manifest.get("artifacts"), list))
+
+
+def owned_files(export_dir: Path, manifest: dict) -> list[str]:
+    """The files an earlier export wrote (its manifest and every artifact and companion it lists),
+    each still as written; anything else is refused, since --force must replace only our own files."""
+    manifest_path = export_dir / MANIFEST_NAME
+    names = [MANIFEST_NAME]
+    for index, entry in enumerate(manifest["artifacts"]):
+        items = [entry] + [v for v in entry.values() if isinstance(v, dict) and "sha256" in v] if isinstance(entry, dict) else [entry]
+        for item in items:
+            name = item.get("path") if isinstance(item, dict) else None
+            if not isinstance(name, str) or Path(name).name != name or name in ("", ".", ".."):
+                raise InputError(manifest_path, f"artifacts[{index}].path",
+                                 f"expected a file name in the export directory, got {name!r}; not replacing this export")
+            target = export_dir / name
+            if target.is_symlink() or (target.exists() and artifact_digest(target) != (item.get("sha256"), item.get("bytes"))):
+                raise InputError(target, None, "was changed after the export (not what mpx export wrote); "
+                                               "refusing to replace it; move it away first")
+            names.append(name)
+    return list(dict.fromkeys(names))
 
 
 def artifact_digest(path) -> tuple[str, int]:

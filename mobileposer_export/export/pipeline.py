@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import shutil
@@ -13,12 +15,15 @@ from typing import Callable
 
 from reference_runtime.constants import ONLINE_MODES
 from reference_runtime.errors import InputError
+from reference_runtime.io import check_output_path, read_json
 from reference_runtime.skeleton import Skeleton
 
 from ..checkpoints import Checkpoint
 from ..progress import frame_progress
 from .card import build_model_card
-from .manifest import MANIFEST_NAME, artifact_entry
+from .manifest import (
+    GENERATOR, MANIFEST_FORMAT, MANIFEST_FORMAT_VERSION, MANIFEST_NAME, artifact_entry, is_export_manifest, owned_files,
+)
 from .step_graph import StepGraph, initial_states
 
 FORMATS = ("onnx", "coreml")
@@ -58,32 +63,41 @@ def _common_card(checkpoint: Checkpoint, skeleton: Skeleton, modes, precisions) 
 
 def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=ONLINE_MODES,
                      formats=FORMATS, precisions=("fp32",), progress: bool = True, plan_path=None,
-                     calibration_paths=None) -> ExportReport:
-    """Build every artifact in a temporary directory beside out_dir, then rename it into place.
+                     calibration_paths=None, force: bool = False) -> ExportReport:
+    """Build every artifact in a temporary directory beside out_dir, then move it into place.
 
-    Quantized artifacts are made from the fp32 ones (built in staging/.fp32 when fp32 itself was not
-    asked for); `plan_path` is the per-node plan for ONNX `mixed`.
+    out_dir must be new, empty, or (with `force`) an earlier export, of which only the files its
+    manifest lists are replaced; other files there are kept. Any other existing directory is refused.
+    One export at a time holds out_dir (a lock beside it). Quantized artifacts are made from the fp32
+    ones (built in staging/.fp32 when fp32 itself was not asked for); `plan_path` is the per-node plan
+    for ONNX `mixed`.
     """
     out_dir = Path(out_dir)
     if "onnx" in formats and "mixed" in precisions and plan_path is None:
         raise InputError(None, "--plan", "--precision mixed needs --plan PLAN.json for ONNX (write one with mpx quantize --auto)")
     if not any((f == "onnx" and p in ONNX_FORM) or (f == "coreml" and p in COREML_FORM) for f in formats for p in precisions):
         raise InputError(None, "--precision", f"none of {', '.join(precisions)} exists in format(s) {', '.join(formats)}")
-    if out_dir.exists() and not (out_dir.is_dir() and ((out_dir / MANIFEST_NAME).is_file() or not any(out_dir.iterdir()))):
-        raise InputError(out_dir, None, "exists and is not an earlier export (no manifest.json); refusing to overwrite it")
+    check_output_path(out_dir, (checkpoint.path, plan_path, *(calibration_paths or ())), directory=True)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    with _output_lock(out_dir):
+        return _export_locked(checkpoint, skeleton, out_dir, modes, formats, precisions, progress, plan_path,
+                              calibration_paths, _previous_export(out_dir, force))
+
+
+def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisions, progress, plan_path,
+                   calibration_paths, previous: list[str] | None) -> ExportReport:
     source_sha = checkpoint.sha256 or "unknown"
     if not checkpoint.sha256:
         checkpoint = Checkpoint(checkpoint.state_dict, checkpoint.kind, checkpoint.path, source_sha, checkpoint.metadata)
     model = checkpoint.build_model()
     initial = initial_states(skeleton)
+    steps = {mode: StepGraph(model, skeleton, mode, pruned=True).eval() for mode in modes}
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.export-", dir=out_dir.parent))
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(staging, 0o777 & ~umask)  # mkdtemp makes it private; the export is an ordinary directory
     tasks: list[tuple[str, Callable[[], list[dict]]]] = []
-    steps = {mode: StepGraph(model, skeleton, mode, pruned=True).eval() for mode in modes}
 
     def card_for(mode, precision):
         return build_model_card(mode=mode, precision=precision, checkpoint_sha256=source_sha, skeleton=skeleton)
@@ -147,26 +161,95 @@ def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=
                 seconds[entry["path"]] = time.perf_counter() - t0
             artifacts.extend(entries)
         shutil.rmtree(base_dir, ignore_errors=True)
-        manifest = {"artifacts": artifacts, "model_card": _common_card(checkpoint, skeleton, list(modes), list(precisions))}
+        manifest = {"generator": GENERATOR, "format": MANIFEST_FORMAT, "format_version": MANIFEST_FORMAT_VERSION,
+                    "artifacts": artifacts, "model_card": _common_card(checkpoint, skeleton, list(modes), list(precisions))}
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1) + "\n")
-        _replace_dir(staging, out_dir)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+        _install(staging, out_dir, previous)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # gone already when it was renamed into place
     return ExportReport(manifest, seconds, time.perf_counter() - started)
 
 
-def _replace_dir(staging: Path, out_dir: Path) -> None:
-    """Rename staging onto out_dir; an earlier export there is moved aside first and removed after."""
+@contextlib.contextmanager
+def _output_lock(out_dir: Path):
+    """An exclusive lock on out_dir for the whole export: a second writer is refused, naming the holder.
+
+    The lock file sits beside out_dir and is removed while still locked, so nothing is left behind;
+    a process that opened it just before is told by the inode check to take a fresh one."""
+    lock_path = out_dir.parent / f".{out_dir.name}.mpx-lock"
+    while True:
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise InputError(out_dir, None, f"another mpx export (pid {holder}) is writing it; "
+                                            f"wait for it to finish (lock {lock_path})") from None
+        try:
+            current = os.stat(lock_path)
+        except FileNotFoundError:
+            current = None
+        if current is not None and os.path.samestat(os.fstat(fd), current):
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield
+    finally:
+        os.unlink(lock_path)
+        os.close(fd)
+
+
+def _previous_export(out_dir: Path, force: bool) -> list[str] | None:
+    """None: out_dir is absent. Else the names of the files of out_dir that this export may replace
+    (those of an earlier export with --force; none in an empty directory)."""
     if not out_dir.exists():
+        return None
+    if not any(out_dir.iterdir()):
+        return []
+    manifest_path = out_dir / MANIFEST_NAME
+    manifest = read_json(manifest_path, "manifest") if manifest_path.is_file() else None
+    if not is_export_manifest(manifest):
+        what = ("its manifest.json does not name mpx export as its generator" if manifest_path.is_file()
+                else "it is not an mpx export (no manifest.json)")
+        raise InputError(out_dir, None, f"exists and is not empty, and {what}; refusing to write into it "
+                                        f"(choose a new or empty directory)")
+    if not force:
+        raise InputError(out_dir, None, "holds an earlier mpx export; pass --force to replace its files "
+                                        "(other files there are kept)")
+    return owned_files(out_dir, manifest)
+
+
+def _install(staging: Path, out_dir: Path, previous: list[str] | None) -> None:
+    """Put the new export in place. Into an absent out_dir: one rename. Otherwise the earlier export's
+    own files are moved aside, the new ones moved in (manifest last), and only then the old removed;
+    a name that exists and is not the earlier export's is refused before anything moves."""
+    if previous is None:
         staging.rename(out_dir)
         return
-    old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
-    old.rmdir()
-    out_dir.rename(old)
+    names = sorted((p.name for p in staging.iterdir()), key=lambda n: n == MANIFEST_NAME)
+    for name in names:
+        target = out_dir / name
+        if (target.exists() or target.is_symlink()) and name not in previous:
+            raise InputError(target, None, "exists and was not written by mpx export; refusing to overwrite it")
+    aside = Path(tempfile.mkdtemp(prefix=".mpx-replaced-", dir=out_dir))
+    moved_aside: list[str] = []
+    moved_in: list[str] = []
     try:
-        staging.rename(out_dir)
+        for name in previous:
+            if (out_dir / name).exists():
+                (out_dir / name).rename(aside / name)
+                moved_aside.append(name)
+        for name in names:
+            (staging / name).rename(out_dir / name)
+            moved_in.append(name)
     except BaseException:
-        old.rename(out_dir)
+        for name in reversed(moved_in):
+            (out_dir / name).rename(staging / name)
+        for name in moved_aside:
+            (aside / name).rename(out_dir / name)
+        aside.rmdir()
         raise
-    shutil.rmtree(old, ignore_errors=True)
+    shutil.rmtree(aside, ignore_errors=True)

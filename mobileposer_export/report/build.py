@@ -80,8 +80,9 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
         if "mixed" in wanted and plan is None:
             raise InputError(None, "--plan", "precision mixed needs --plan PLAN.json for this checkpoint")
         artifacts_dir = out_dir / "artifacts"
+        # a report run again replaces its own earlier export (only the files that export wrote)
         export_artifacts(checkpoint, skeleton, artifacts_dir, modes=(mode,), formats=("onnx",), precisions=tuple(wanted),
-                         progress=progress, plan_path=plan)
+                         progress=progress, plan_path=plan, force=True)
     artifacts, skipped = collect.select_artifacts(Path(artifacts_dir), mode)
     seconds["export"] = time.perf_counter() - t0
 

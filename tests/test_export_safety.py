@@ -1,0 +1,280 @@
+"""Nothing lost: mpx export writes only its own files, outputs never overwrite inputs, and an
+interrupted, terminated or concurrent run leaves the disk as it found it (issue 13, items 1-4)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mobileposer_export.cli import main as mpx_main
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
+from mobileposer_export.export.manifest import verify_manifest
+from reference_runtime.cli import main as runtime_main
+from test_robustness import assert_input_error, run_cli
+
+SEQUENCE = GOLDEN_DIR / "sequences" / "squat_rp.npz"
+FAST_EXPORT = ["--mode", "stream", "--format", "onnx", "--precision", "fp32"]
+UNWRITABLE = Path("/sys/mpx-unwritable/out")  # read-only even for root, unlike a chmod-ed directory
+
+
+def tree(root: Path) -> dict[str, str]:
+    """relative path -> sha256 of every file under root (directories by their files)."""
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def user_files(root: Path) -> dict[str, str]:
+    """Write the user's own files into root; returns their tree entries."""
+    (root / "sub").mkdir(parents=True, exist_ok=True)
+    (root / "precious.txt").write_text("the only copy\n")
+    (root / "sub" / "deep.txt").write_text("also precious\n")
+    return {k: v for k, v in tree(root).items() if k in ("precious.txt", "sub/deep.txt")}
+
+
+@pytest.fixture(scope="module")
+def demo():
+    if not DEMO_CHECKPOINT.is_file() or not SEQUENCE.is_file():
+        pytest.skip("the demo checkpoint or the golden sequences are missing")
+    return DEMO_CHECKPOINT
+
+
+@pytest.fixture(scope="module")
+def exported(demo, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("safety") / "export"
+    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT])
+    assert code == 0, err
+    return out
+
+
+# ----- item 1: export deletes what it did not write -----
+
+def test_export_refuses_a_directory_with_another_tools_manifest(demo, tmp_path):
+    out = tmp_path / "webapp"
+    user_files(out)
+    (out / "manifest.json").write_text('{"name": "my web app"}\n')
+    before = tree(out)
+    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT])
+    assert_input_error(code, err, out)
+    assert "not an mpx export" in err or "generator" in err, err
+    assert tree(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["webapp"]  # no staging directory, no lock left
+
+
+def test_export_refuses_a_non_empty_directory_without_a_manifest(demo, tmp_path):
+    out = tmp_path / "mine"
+    before = user_files(out)
+    assert_input_error(*run_cli(["export", demo, "--out", out, *FAST_EXPORT]), out)
+    assert tree(out) == before
+
+
+def test_reexport_needs_force_and_replaces_only_the_earlier_exports_files(demo, exported, tmp_path):
+    out = tmp_path / "export"
+    out.mkdir()
+    for f in exported.iterdir():
+        os.link(f, out / f.name)
+    old_files = set(tree(out))
+    mine = user_files(out)
+    before = tree(out)
+    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT])
+    assert_input_error(code, err, out)
+    assert "--force" in err
+    assert tree(out) == before
+    # --force with another precision: the old export's files go, the new ones come, the user's stay
+    code, err = run_cli(["export", demo, "--out", out, "--mode", "stream", "--format", "onnx", "--precision", "int8",
+                         "--force"])
+    assert code == 0, err
+    after = tree(out)
+    assert {k: after.get(k) for k in mine} == mine
+    assert not any(name.startswith("stream_fp32") for name in after), sorted(after)
+    assert {"stream_int8.onnx", "stream_int8.ort", "manifest.json"} <= set(after)
+    assert verify_manifest(out) == []
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
+    assert old_files - set(after) == {n for n in old_files if n.startswith("stream_fp32")}
+
+
+def test_force_refuses_a_changed_artifact_and_a_foreign_file_of_the_same_name(demo, exported, tmp_path):
+    out = tmp_path / "export"
+    out.mkdir()
+    for f in exported.iterdir():
+        (out / f.name).write_bytes(f.read_bytes())
+    (out / "stream_fp32.ort").write_bytes(b"my own edited graph")  # no longer what mpx export wrote
+    before = tree(out)
+    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT, "--force"])
+    assert_input_error(code, err, out / "stream_fp32.ort")
+    assert tree(out) == before
+    # a file the earlier export did not write, where the new export would put one of its own
+    (out / "stream_fp32.ort").write_bytes((exported / "stream_fp32.ort").read_bytes())
+    (out / "stream_int8.onnx").write_text("not ours")
+    before = tree(out)
+    code, err = run_cli(["export", demo, "--out", out, "--mode", "stream", "--format", "onnx", "--precision",
+                         "fp32,int8", "--force"])
+    assert_input_error(code, err, out / "stream_int8.onnx")
+    assert tree(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]
+
+
+def test_force_never_follows_a_manifest_path_out_of_the_directory(demo, exported, tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("outside the export\n")
+    out = tmp_path / "export"
+    out.mkdir()
+    manifest = json.loads((exported / "manifest.json").read_text())
+    digest = hashlib.sha256(victim.read_bytes()).hexdigest()
+    manifest["artifacts"].append({"path": "../victim.txt", "format": "onnx", "precision": "fp32", "mode": "stream",
+                                  "state": "explicit", "sha256": digest, "bytes": victim.stat().st_size})
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT, "--force"])
+    assert_input_error(code, err, out / "manifest.json", "artifacts[")
+    assert victim.read_text() == "outside the export\n"
+
+
+# ----- item 2: --out equal to an input -----
+
+def test_out_equal_to_an_input_is_refused_before_anything_runs(exported, tmp_path):
+    seq = tmp_path / "in.npz"
+    seq.write_bytes(SEQUENCE.read_bytes())
+    linked = tmp_path / "linked.npz"
+    os.link(seq, linked)
+    symlinked = tmp_path / "symlinked.npz"
+    symlinked.symlink_to(seq)
+    graph = tmp_path / "graph.onnx"
+    graph.write_bytes((exported / "stream_fp32.onnx").read_bytes())
+    before = tree(tmp_path)
+    cases = [
+        (["replay", seq, "--out", seq], None, seq),
+        (["replay", seq, "--out", tmp_path / "." / "in.npz"], None, tmp_path / "." / "in.npz"),
+        (["replay", seq, "--out", linked], None, linked),
+        (["replay", seq, "--artifact", graph, "--out", graph], None, graph),
+        (["replay", seq, "--artifact", graph, "--out", seq], runtime_main, seq),
+        (["replay", seq, "--artifact", graph, "--out", graph], runtime_main, graph),
+        (["replay", seq, "--artifact", graph, "--out", symlinked], runtime_main, symlinked),
+        (["replay", seq, "--artifact", exported, "--out", exported / "stream_fp32.onnx"], runtime_main,
+         exported / "stream_fp32.onnx"),
+        (["synth-imu", seq, "--out", seq], None, seq),
+        (["quantize", graph, "--precision", "int8", "--out", graph], None, graph),
+    ]
+    exported_before = tree(exported)
+    for argv, entry, named in cases:
+        code, err = run_cli(argv, entry or mpx_main)
+        assert_input_error(code, err, named, "--out")
+        assert "input" in err, err
+    assert tree(tmp_path) == before
+    assert tree(exported) == exported_before
+
+
+# ----- item 4: output paths that cannot be written -----
+
+@pytest.mark.parametrize("kind", ["parent-is-a-file", "is-a-directory", "unwritable"])
+def test_unwritable_out_is_one_line_before_any_work(exported, tmp_path, kind):
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "dir.npz").mkdir()
+    out = {"parent-is-a-file": tmp_path / "file" / "o.npz", "is-a-directory": tmp_path / "dir.npz",
+           "unwritable": UNWRITABLE / "o.npz"}[kind]
+    graph = exported / "stream_fp32.onnx"
+    for argv, entry in ((["replay", SEQUENCE, "--out", out], mpx_main),
+                        (["replay", SEQUENCE, "--artifact", graph, "--out", out], runtime_main),
+                        (["synth-motion", "--seconds", "1", "--out", out], mpx_main),
+                        (["synth-imu", SEQUENCE, "--out", out], mpx_main),
+                        (["quantize", graph, "--precision", "int8", "--out", out], mpx_main)):
+        code, err = run_cli(argv, entry)
+        assert_input_error(code, err, out, "--out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dir.npz", "file"]
+    assert list((tmp_path / "dir.npz").iterdir()) == [] and (tmp_path / "file").read_text() == "x"
+
+
+def test_export_into_a_file_or_under_a_file_is_refused(demo, tmp_path):
+    (tmp_path / "file").write_text("x")
+    for out in (tmp_path / "file", tmp_path / "file" / "sub", UNWRITABLE):
+        assert_input_error(*run_cli(["export", demo, "--out", out, *FAST_EXPORT]), out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"] and (tmp_path / "file").read_text() == "x"
+
+
+# ----- item 3: SIGTERM and concurrent exports, with real processes -----
+
+def _mpx(*argv) -> list[str]:
+    return [sys.executable, "-m", "mobileposer_export", *map(str, argv)]
+
+
+def _wait_for(predicate, proc, timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.02)
+    return False
+
+
+def test_sigterm_during_export_removes_its_staging_directory(demo, tmp_path):
+    out = tmp_path / "export"
+    proc = subprocess.Popen(_mpx("export", demo, "--out", out, "--mode", "stream,compat", "--format", "onnx",
+                                 "--precision", "fp32,int8"), cwd=REPO_ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        staged = lambda: any(p.name.startswith(".export.export-") for p in tmp_path.iterdir())  # noqa: E731
+        assert _wait_for(staged, proc), f"no staging directory appeared: {proc.communicate()}"
+        time.sleep(1.0)  # let it write into the staging directory
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == [], sorted(p.name for p in tmp_path.iterdir())
+
+
+def test_a_second_export_into_the_same_directory_is_refused_naming_the_first(demo, tmp_path):
+    out = tmp_path / "export"
+    first = subprocess.Popen(_mpx("export", demo, "--out", out, "--mode", "stream,compat", "--format", "onnx",
+                                  "--precision", "fp32,int8"), cwd=REPO_ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        locked = lambda: any(p.name.startswith(".export.export-") for p in tmp_path.iterdir())  # noqa: E731
+        assert _wait_for(locked, first), f"the first export never started: {first.communicate()}"
+        second = subprocess.run(_mpx("export", demo, "--out", out, *FAST_EXPORT), cwd=REPO_ROOT,
+                                capture_output=True, text=True, timeout=300)
+        first_running = first.poll() is None
+        _, first_err = first.communicate(timeout=600)
+    finally:
+        first.kill()
+    assert first_running, "the first export finished before the second asked for the lock; the test proves nothing"
+    assert second.returncode == 2, second.stderr
+    assert f"pid {first.pid}" in second.stderr and str(out) in second.stderr, second.stderr
+    assert "Traceback" not in second.stderr
+    assert first.returncode == 0, first_err
+    assert verify_manifest(out) == []
+    assert len(json.loads((out / "manifest.json").read_text())["artifacts"]) == 8
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]  # the lock file is gone too
+
+
+# ----- item 4: Ctrl-C and SIGTERM in the torch-free runtime -----
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_runtime_interrupted_exits_cleanly(exported, tmp_path, sig, code):
+    long = tmp_path / "long.npz"
+    with np.load(SEQUENCE) as data:
+        np.savez(long, imu=np.tile(data["imu"], (500, 1)))  # 60,000 frames: still running when signalled
+    out = tmp_path / "o.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "reference_runtime", "replay", str(long), "--artifact",
+                             str(exported / "stream_fp32.onnx"), "--out", str(out)], cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(6.0)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.npz"]
