@@ -201,8 +201,7 @@ def read_model_file(path) -> dict:
     if not path.is_file():
         raise InputError(path, None, "SMPL model file not found")
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+        return load_npz(path)
     if path.suffix != ".pkl":
         raise InputError(path, None, "expected an SMPL model as .npz or .pkl")
     raw = path.read_bytes()

@@ -41,6 +41,8 @@ def load_budgets(path) -> dict:
         raise InputError(path, None, f"cannot read budget file ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(path, None, f"not valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise InputError(path, None, "not valid TOML (not UTF-8 text)") from None
 
 
 def budget_section(budgets: dict, dotted: str, source) -> dict[str, float]:
@@ -49,6 +51,8 @@ def budget_section(budgets: dict, dotted: str, source) -> dict[str, float]:
         if not isinstance(node, dict) or part not in node:
             raise InputError(source, dotted, f"no such budget section; sections: {', '.join(_sections(budgets))}")
         node = node[part]
+    if not isinstance(node, dict):
+        raise InputError(source, dotted, f"expected a table of limits, got {type(node).__name__}")
     limits = {k: v for k, v in node.items() if not isinstance(v, dict)}
     for key, value in limits.items():
         if not (key.endswith("_max") or key.endswith("_min")) or not isinstance(value, (int, float)):

@@ -30,6 +30,8 @@ def read_json(path, what: str):
         text = path.read_text()
     except OSError as exc:
         raise InputError(path, None, f"cannot read {what} ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise InputError(path, None, f"not valid JSON (not UTF-8 text); expected a {what}") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:

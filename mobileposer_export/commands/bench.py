@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from reference_runtime.io import atomic_write
+from reference_runtime.io import atomic_write, check_output_path
 
 from ..bench import bench_workdir, format_table, prepare_artifacts, run_bench, select_artifacts
 from ..defaults import GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
@@ -31,6 +31,8 @@ def bench_command(
 
     Example: mpx bench --checkpoint golden/checkpoints/demo.pt --frames 600 --json bench.json
     """
+    if json_out is not None:
+        check_output_path(json_out, (checkpoint, skeleton, artifacts), option="--json")
     ckpt = resolve_checkpoint(checkpoint)
     sk = resolve_skeleton_for(ckpt, skeleton)
     with bench_workdir() as tmp:

@@ -33,13 +33,14 @@ def compare_command(
     Example: mpx compare out/stream_fp32.onnx out/stream_int8.onnx --budget golden/budgets.toml
     """
     paths = list(sequences) if sequences else default_sequences()
+    budgets = load_budgets(budget) if budget is not None else None  # a bad file is refused before the work
     report = compare(a, b, paths, mode=mode, skeleton_path=skeleton,
                      progress=lambda seqs: frame_progress(seqs, "comparing"))
     failed = False
     if budget is not None:
         from ..compare import open_spec
         section = budget_section_name or f"accuracy.{getattr(open_spec(b, report['mode']), 'precision', 'fp32')}"
-        checks = check_budgets(budget_section(load_budgets(budget), section, budget),
+        checks = check_budgets(budget_section(budgets, section, budget),
                                budget_figures(report["overall"], report["tensor"]))
         report["budget"] = {"file": str(budget), "section": section, "checks": [c.to_dict() for c in checks]}
         failed = not all(c.passed for c in checks)

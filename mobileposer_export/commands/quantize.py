@@ -42,6 +42,10 @@ def quantize_command(
     if not source.exists():
         raise InputError(source, None, "artifact not found")
     check_output_path(out, (source, plan, budget, *(sequences or ())), directory=source.is_dir())
+    if source.is_dir() and source.suffix != ".mlpackage":
+        raise InputError(source, None, "is a directory; expected an fp32 .onnx step graph or an .mlpackage")
+    if not source.is_dir():
+        _check_onnx_source(source)
     if source.is_dir() and out.exists() and not (out.suffix == ".mlpackage" and (out / "Manifest.json").is_file()):
         raise InputError(out, "--out", "exists and is not an .mlpackage; refusing to replace it")
     if auto:
@@ -69,6 +73,23 @@ def quantize_command(
     typer.echo(f"wrote {out} ({precision})")
 
 
+def _check_onnx_source(source: Path) -> None:
+    """A readable ONNX step graph with its model card, before any quantizer sees it."""
+    import onnx
+
+    from ..quantize.onnx_quant import _card
+
+    try:
+        model = onnx.load(str(source), load_external_data=False)
+    except Exception as exc:  # onnx raises DecodeError and friends
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(source, None, f"not a readable ONNX model (truncated or corrupt?): {first}") from None
+    try:
+        _card(model)
+    except InputError as exc:
+        raise InputError(source, exc.field, exc.problem) from None
+
+
 def quantize_artifact(source: Path, out: Path, precision: str, plan_path=None, sequence_paths=None) -> Path:
     """One quantized artifact from an fp32 one; shared by `mpx quantize` and `mpx export`."""
     if precision in COREML_PRECISIONS:
@@ -76,6 +97,7 @@ def quantize_artifact(source: Path, out: Path, precision: str, plan_path=None, s
 
         if source.suffix != ".mlpackage":
             raise InputError(source, None, f"{precision} needs an fp32 .mlpackage")
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
         return compress_mlpackage(source, out, precision)
     if precision not in ONNX_PRECISIONS:
         raise InputError(None, "--precision", f"expected one of {', '.join(ONNX_PRECISIONS + COREML_PRECISIONS)}, got {precision!r}")
@@ -83,6 +105,7 @@ def quantize_artifact(source: Path, out: Path, precision: str, plan_path=None, s
         raise InputError(source, None, f"{precision} needs an fp32 .onnx step graph")
     from ..quantize import onnx_quant
 
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=Path(out).resolve().parent) as tmp:
         staged = Path(tmp) / Path(out).name
         if precision == "fp16":

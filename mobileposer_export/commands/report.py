@@ -35,12 +35,14 @@ def report_command(
     """
     from reference_runtime.constants import ONLINE_MODES
     from reference_runtime.errors import InputError
+    from reference_runtime.io import check_output_path
 
     from ..report import build_report
 
     if mode not in ONLINE_MODES:
         raise InputError(None, "--mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
     precisions = parse_list(precision, PRECISIONS, "--precision")
+    check_output_path(out, (checkpoint, artifacts, plan, budget, skeleton, *(sequences or ())), directory=True)
     if "fp32" not in precisions:
         precisions.insert(0, "fp32")
     data = build_report(checkpoint, out, artifacts_dir=artifacts, sequence_paths=sequences, frames=frames,

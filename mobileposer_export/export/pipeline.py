@@ -77,6 +77,9 @@ def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=
         raise InputError(None, "--plan", "--precision mixed needs --plan PLAN.json for ONNX (write one with mpx quantize --auto)")
     if not any((f == "onnx" and p in ONNX_FORM) or (f == "coreml" and p in COREML_FORM) for f in formats for p in precisions):
         raise InputError(None, "--precision", f"none of {', '.join(precisions)} exists in format(s) {', '.join(formats)}")
+    if plan_path is not None and "mixed" in precisions:
+        from ..quantize.auto_plan import load_plan
+        load_plan(plan_path)  # a bad plan is refused before anything is built
     check_output_path(out_dir, (checkpoint.path, plan_path, *(calibration_paths or ())), directory=True)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     with _output_lock(out_dir):
