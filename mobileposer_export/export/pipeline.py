@@ -230,7 +230,10 @@ def _install(staging: Path, out_dir: Path, previous: list[str] | None) -> None:
     own files are moved aside, the new ones moved in (manifest last), and only then the old removed;
     a name that exists and is not the earlier export's is refused before anything moves."""
     if previous is None:
-        staging.rename(out_dir)
+        try:
+            staging.rename(out_dir)  # onto nothing or an empty directory only: never over files
+        except OSError:
+            raise InputError(out_dir, None, "appeared, not empty, while the export ran; not replacing it") from None
         return
     names = sorted((p.name for p in staging.iterdir()), key=lambda n: n == MANIFEST_NAME)
     for name in names:
