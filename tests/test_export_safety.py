@@ -278,3 +278,15 @@ def test_runtime_interrupted_exits_cleanly(exported, tmp_path, sig, code):
     assert proc.returncode == code, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["long.npz"]
+
+
+def test_quantize_never_replaces_a_directory_that_is_not_an_mlpackage(demo, tmp_path):
+    """`--out DIR` for a Core ML compression used to rmtree DIR (and then fail): the user's files gone."""
+    source = tmp_path / "coreml"
+    assert run_cli(["export", demo, "--out", source, "--mode", "stream", "--format", "coreml"])[0] == 0
+    victim = tmp_path / "victim"
+    mine = user_files(victim)
+    code, err = run_cli(["quantize", source / "stream_fp32_ios17.mlpackage", "--precision", "coreml-w8", "--out", victim])
+    assert_input_error(code, err, victim, "--out")
+    assert tree(victim) == mine
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["coreml", "victim"]
