@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from mobileposer_export.cli import main as mpx_main
-from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
+from mobileposer_export.defaults import DEMO_CHECKPOINT
 from reference_runtime.cli import main as runtime_main
 from test_robustness import RECORDING, SEQUENCE, run_cli
 
