@@ -30,6 +30,8 @@ def read_json(path, what: str):
         text = path.read_text()
     except OSError as exc:
         raise InputError(path, None, f"cannot read {what} ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise InputError(path, None, f"not valid JSON (not UTF-8 text); expected a {what}") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
@@ -48,14 +50,56 @@ def load_manifest_file(path) -> dict:
 
 
 def load_npz(path) -> dict[str, np.ndarray]:
+    """Every array of an .npz; each member's header is checked against its stored size before
+    anything is allocated, so a corrupt or hostile header is refused instead of exhausting memory."""
     path = Path(path)
     if not path.exists():
         raise InputError(path, None, "file not found")
+    if path.is_dir():
+        raise InputError(path, None, "is a directory, expected an .npz file")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+        archive = zipfile.ZipFile(path)
+    except zipfile.BadZipFile:
+        with open(path, "rb") as fh:
+            npy = fh.read(6) == b"\x93NUMPY"
+        raise InputError(path, None, "not a zip/npz archive" + (" (it is a single .npy array; write it with np.savez)"
+                                                                 if npy else "")) from None
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read ({exc.strerror})") from None
+    arrays = {}
+    try:
+        with archive:
+            for info in archive.infolist():
+                key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                with archive.open(info) as fh:
+                    _check_npy_header(fh, info.file_size, path, key)
+                with archive.open(info) as fh:
+                    arrays[key] = np.lib.format.read_array(fh, allow_pickle=False)
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise InputError(path, None, f"not a readable .npz archive ({exc})") from None
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(path, None, f"not a readable .npz archive (truncated or corrupt? {exc})") from None
+    return arrays
+
+
+_NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def _check_npy_header(fh, member_bytes: int, path, key: str) -> None:
+    try:
+        version = np.lib.format.read_magic(fh)
+    except ValueError:
+        raise InputError(path, key, "not a .npy array (the archive member has no numpy header)") from None
+    if version not in _NPY_HEADER_READERS:
+        raise InputError(path, key, f"unsupported .npy format version {version}")
+    shape, _, dtype = _NPY_HEADER_READERS[version](fh)
+    if dtype.hasobject:
+        raise InputError(path, key, "holds pickled (object) data, which is never loaded; expected numbers")
+    claimed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    stored = member_bytes - fh.tell()
+    if claimed > stored:
+        raise InputError(path, key, f"header claims shape {tuple(shape)} of {dtype} ({claimed} bytes) but the archive "
+                                    f"holds {stored} bytes (corrupt or truncated)")
 
 
 def require_array(data: dict, key: str, source, shape_tail=None, ndim=None, finite=True) -> np.ndarray:
@@ -86,9 +130,49 @@ def load_imu_sequence(path, finite: bool = True) -> np.ndarray:
     return imu.astype(np.float32)
 
 
+def same_file(a, b) -> bool:
+    """Whether two paths name one file: the same resolved path, or the same inode (hard links)."""
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_output_path(out, inputs=(), option: str = "--out", directory: bool = False) -> Path:
+    """Refuse, before any work is done, an output path that is one of the inputs, lies inside an input
+    directory over an existing file, or cannot be written (an ancestor is a file, no permission)."""
+    out = Path(out)
+    for source in inputs:
+        if source is None:
+            continue
+        source = Path(source)
+        if same_file(out, source):
+            raise InputError(out, option, f"is also an input ({source}); refusing to overwrite it")
+        if source.is_dir() and out.exists() and out.resolve().is_relative_to(source.resolve()):
+            raise InputError(out, option, f"is a file of the input {source}; refusing to overwrite it")
+    if directory:
+        if out.exists() and not out.is_dir():
+            raise InputError(out, option, "exists and is not a directory")
+    elif out.is_dir():
+        raise InputError(out, option, "is a directory; expected a file path")
+    ancestor = out.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(out, option, f"cannot be created: {ancestor} is not a directory")
+    try:  # an unnamed temporary file: the real test of writability, even as root, leaving nothing behind
+        tempfile.TemporaryFile(dir=ancestor).close()
+    except OSError as exc:
+        raise InputError(out, option, f"cannot write in {ancestor} ({exc.strerror})") from None
+    return out
+
+
 def atomic_write(path, write_fn) -> Path:
     """Call write_fn(tmp_path) then rename onto path, so a failure leaves nothing half-written."""
-    path = Path(path)
+    path = check_output_path(path, option="output")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)

@@ -11,7 +11,7 @@ import typer
 from reference_runtime.constants import MODES
 from reference_runtime.errors import InputError
 from reference_runtime.faults import NAN_POLICIES, FrameGuard
-from reference_runtime.io import load_imu_sequence, save_npz
+from reference_runtime.io import check_output_path, load_imu_sequence, save_npz
 from reference_runtime.results import flags_array, stack_results
 from reference_runtime.skeleton import load_skeleton
 
@@ -44,6 +44,7 @@ def replay(
         raise InputError(None, "--physics", "physics refines frame by frame; use --mode stream or compat")
     if nan not in NAN_POLICIES:
         raise InputError(None, "--nan", f"expected one of {', '.join(NAN_POLICIES)}, got {nan!r}")
+    check_output_path(out, (input_npz, checkpoint, artifact, skeleton))
     imu = load_imu_sequence(input_npz, finite=nan == "refuse")
     flags = None
     if nan == "hold":
