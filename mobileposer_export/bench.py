@@ -64,22 +64,14 @@ def _stats(values_ms) -> dict:
 
 def select_artifacts(artifacts_dir: Path) -> dict[str, tuple[Path, str, str]]:
     """name -> (path, precision, mode) of the configs the benchmark runs, from an export manifest."""
-    from .export.manifest import load_manifest
+    from reference_runtime.artifacts import load_manifest
 
-    manifest_path = artifacts_dir / "manifest.json"
     manifest = load_manifest(artifacts_dir)
     wanted = [("stream", "fp32"), ("compat", "fp32"), ("stream", "int8"), ("stream", "mixed")]
-    chosen = {}
-    for i, entry in enumerate(manifest["artifacts"]):
-        if not isinstance(entry, dict):
-            raise InputError(manifest_path, f"artifacts[{i}]", f"expected an object, got {type(entry).__name__}")
-        key = (entry.get("mode"), entry.get("precision"))
-        if entry.get("format") == "onnx" and key in wanted:
-            if not isinstance(entry.get("path"), str):
-                raise InputError(manifest_path, f"artifacts[{i}].path", "missing or not a string")
-            chosen[f"onnx-{key[1]}-{key[0]}"] = (artifacts_dir / entry["path"], key[1], key[0])
-    if ("onnx-fp32-stream") not in chosen:
-        raise InputError(manifest_path, "artifacts", "needs at least the stream fp32 .onnx artifact")
+    chosen = {f"onnx-{e.precision}-{e.mode}": (manifest.verified(e), e.precision, e.mode)
+              for e in manifest.entries if e.format == "onnx" and (e.mode, e.precision) in wanted}
+    if "onnx-fp32-stream" not in chosen:
+        raise InputError(manifest.path, "artifacts", "needs at least the stream fp32 .onnx artifact")
     return chosen
 
 

@@ -10,7 +10,8 @@ import numpy as np
 from reference_runtime.comparison import pose_differences, summarize, tensor_errors
 from reference_runtime.constants import COMBOS, IMU_DIM, N_SITES
 from reference_runtime.errors import InputError
-from reference_runtime.io import load_manifest_file, load_npz, require_array
+from reference_runtime.artifacts import load_manifest, verify_listed
+from reference_runtime.io import load_npz, require_array
 
 from .backends import make_backend
 from .defaults import GOLDEN_DIR, resolve_skeleton_for
@@ -66,13 +67,14 @@ def default_sequences() -> list[Path]:
 
 
 def resolve_manifest_entry(spec: str) -> Path:
-    """`DIR/manifest.json#ENTRY` -> the artifact path listed as ENTRY in that manifest."""
-    manifest_path, entry = spec.split("#", 1)
-    manifest_path = Path(manifest_path)
-    paths = [a.get("path") for a in load_manifest_file(manifest_path)["artifacts"] if isinstance(a, dict)]
-    if entry not in paths:
-        raise InputError(manifest_path, "artifacts", f"no entry {entry!r}; entries: {', '.join(map(str, paths))}")
-    return manifest_path.parent / entry
+    """`DIR/manifest.json#ENTRY` -> the artifact listed as ENTRY (its path) in that manifest, checked."""
+    manifest_path, name = spec.split("#", 1)
+    manifest = load_manifest(manifest_path)
+    entry = next((e for e in manifest.entries if e.raw["path"] == name), None)
+    if entry is None:
+        raise InputError(manifest.path, "artifacts", f"no entry {name!r}; entries: "
+                                                     f"{', '.join(e.raw['path'] for e in manifest.entries)}")
+    return manifest.verified(entry)
 
 
 def open_spec(spec: str, mode: str | None, skeleton_path=None):
@@ -81,7 +83,7 @@ def open_spec(spec: str, mode: str | None, skeleton_path=None):
         checkpoint = load_checkpoint(spec[len("torch:"):])
         return make_backend("torch", mode or "stream", checkpoint=checkpoint,
                             skeleton=resolve_skeleton_for(checkpoint, skeleton_path))
-    path = resolve_manifest_entry(spec) if "#" in spec else Path(spec)
+    path = resolve_manifest_entry(spec) if "#" in spec else verify_listed(spec)
     backend = ARTIFACT_BACKENDS.get(path.suffix)
     if backend is None:
         raise InputError(path, None, "expected torch:CKPT, an .onnx/.ort/.mlpackage artifact or DIR/manifest.json#ENTRY")

@@ -282,17 +282,14 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
 
 
 def artifacts_in(target: Path) -> list[Path]:
-    """An artifact itself, or every artifact listed in an export directory's manifest."""
+    """An artifact itself, or every artifact listed in an export directory's manifest; whatever a
+    manifest lists is checked against it first (sha256, bytes, inside the directory)."""
+    from reference_runtime.artifacts import load_manifest, verify_listed
+
     target = Path(target)
     if target.is_dir() and target.suffix != ".mlpackage":
-        from .export.manifest import MANIFEST_NAME, load_manifest
-        entries = load_manifest(target)["artifacts"]
-        if not entries:
-            raise InputError(target / MANIFEST_NAME, "artifacts", "lists no artifacts")
-        for i, a in enumerate(entries):
-            if not isinstance(a, dict) or not isinstance(a.get("path"), str):
-                raise InputError(target / MANIFEST_NAME, f"artifacts[{i}].path", "missing or not a string")
-        return [target / a["path"] for a in entries]
+        manifest = load_manifest(target)
+        return [manifest.verified(entry) for entry in manifest.entries]
     if not target.exists():
         raise InputError(target, None, "artifact not found")
-    return [target]
+    return [verify_listed(target)]

@@ -36,17 +36,6 @@ def read_json(path, what: str):
         raise InputError(path, None, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
 
 
-def load_manifest_file(path) -> dict:
-    """An export's manifest.json: a JSON object whose `artifacts` is a list (entries checked by callers)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, None, "manifest not found; not an mpx export directory")
-    manifest = read_json(path, "manifest")
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("artifacts"), list):
-        raise InputError(path, "artifacts", "expected a list of artifacts")
-    return manifest
-
-
 def load_npz(path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.exists():

@@ -23,7 +23,7 @@ import onnxruntime as ort
 
 from .constants import ACC_SCALE, FPS, IMU_DIM, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
 from .errors import InputError
-from .io import file_sha256, load_manifest_file
+from .artifacts import CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest
 from .refine import refine_result
 from .faults import (
     MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, FrameGuard, interpolate_frames, missing_frames, present_sites,
@@ -31,8 +31,6 @@ from .faults import (
 from .results import FrameResult, online_frame_index, stack_flags, stack_results
 from .skeleton import Skeleton, skeleton_from_dict
 
-CARD_KEY = "model_card"
-CARD_FORMAT_VERSION = 1
 RESULT_NAMES = ("pose", "joints", "tran", "contact_logits", "joint_velocity")
 STAGES = ("frontend", "network", "translation", "physics", "total")
 ARTIFACT_SUFFIXES = (".onnx", ".ort")
@@ -66,38 +64,32 @@ class ArtifactRef:
 
 
 def resolve_artifact(artifact, mode: str | None = None, precision: str = "fp32") -> ArtifactRef:
-    """An .onnx/.ort file as is; a directory (or its manifest.json) -> the matching manifest entry."""
+    """An .onnx/.ort file; a directory (or its manifest.json) -> the matching manifest entry. Whatever
+    a manifest lists is checked against it (sha256, bytes, inside the directory) before it is opened."""
     path = Path(artifact)
-    if path.is_dir():
-        path = path / "manifest.json"
-    if path.name == "manifest.json":
+    if path.is_dir() or path.name == MANIFEST_NAME:
         return _from_manifest(path, mode, precision)
     if not path.is_file():
         raise InputError(path, None, "artifact not found (expected an .onnx/.ort file or an export directory)")
     if path.suffix not in ARTIFACT_SUFFIXES:
         raise InputError(path, None, f"expected an .onnx or .ort file or an export directory, got {path.suffix!r}")
-    return ArtifactRef(path, None, None, None)
+    listed = listed_artifact(path)  # a file of an export directory is checked against its manifest too
+    if listed is None:
+        return ArtifactRef(path, None, None, None)
+    manifest, entry = listed
+    return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
 
 
-def _from_manifest(manifest: Path, mode: str | None, precision: str) -> ArtifactRef:
-    entries = load_manifest_file(manifest)["artifacts"]
+def _from_manifest(target: Path, mode: str | None, precision: str) -> ArtifactRef:
+    manifest = load_manifest(target)
     mode = mode or "stream"
-    candidates = [e for e in entries if isinstance(e, dict) and e.get("mode") == mode
-                  and e.get("precision") == precision and e.get("format") in ("onnx", "ort")]
+    candidates = [e for e in manifest.entries if e.mode == mode and e.precision == precision and e.format in ("onnx", "ort")]
     if not candidates:
-        have = sorted({f"{e.get('mode')}/{e.get('precision')}/{e.get('format')}" for e in entries if isinstance(e, dict)})
-        raise InputError(manifest, "artifacts", f"no ONNX artifact for mode {mode!r}, precision {precision!r}; "
-                                                f"has {', '.join(have) or 'none'}")
-    entry = sorted(candidates, key=lambda e: e.get("format") != "onnx")[0]  # prefer .onnx over .ort
-    index = entries.index(entry)
-    if not isinstance(entry.get("path"), str):
-        raise InputError(manifest, f"artifacts[{index}].path", "missing or not a string")
-    path = manifest.parent / entry["path"]
-    if not path.is_file():
-        raise InputError(manifest, f"artifacts[{index}].path", f"{path} does not exist")
-    if "sha256" in entry and file_sha256(path) != entry["sha256"]:
-        raise InputError(path, f"artifacts[{index}].sha256", "the file does not match the manifest (modified or truncated?)")
-    return ArtifactRef(path, entry.get("mode"), entry.get("precision"), manifest)
+        have = sorted({f"{e.mode}/{e.precision}/{e.format}" for e in manifest.entries})
+        raise InputError(manifest.path, "artifacts", f"no ONNX artifact for mode {mode!r}, precision {precision!r}; "
+                                                     f"has {', '.join(have)}")
+    entry = sorted(candidates, key=lambda e: e.format != "onnx")[0]  # prefer .onnx over .ort
+    return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
 
 
 def _card_field(card: dict, key: str, source, expected=None):

@@ -21,13 +21,12 @@ import torch
 
 from mobileposer_export.checkpoints import Checkpoint, save_release_state_dict, seeded_model
 from mobileposer_export.coreml_mil import CoreMLBackend, MILProgram
-from mobileposer_export.export.card import CARD_KEY
-from mobileposer_export.export.manifest import artifact_digest, load_manifest, verify_manifest
 from mobileposer_export.export.parity import max_abs_diff, plausible_imu
 from mobileposer_export.export.pipeline import export_artifacts
 from mobileposer_export.export.step_graph import INPUT_NAMES, OUTPUT_NAMES, STATE_SPECS, StepGraph, initial_states
 from mobileposer_export.onnx_backend import OnnxBackend
 from mobileposer_export.reference import TorchReference
+from reference_runtime.artifacts import CARD_KEY, artifact_digest, load_manifest
 from reference_runtime.errors import InputError
 from reference_runtime.skeleton import default_skeleton
 
@@ -99,12 +98,12 @@ def coreml_fp32_outputs(exports, imu):
 # --- manifest, card, graph form ----------------------------------------------------------------------
 
 def test_manifest_lists_every_artifact_with_matching_hashes(exports):
-    manifest = load_manifest(exports["fp32"])
+    manifest = load_manifest(exports["fp32"]).raw
     names = sorted(entry["path"] for entry in manifest["artifacts"])
     expected = sorted(f"{m}_fp32{s}" for m in ("stream", "compat") for s in (".onnx", ".ort", "_ios17.mlpackage", "_ios18.mlpackage"))
     assert names == expected
-    assert verify_manifest(exports["fp32"]) == []
-    assert verify_manifest(exports["fp16"]) == []
+    load_manifest(exports["fp32"]).verify_all()
+    load_manifest(exports["fp16"]).verify_all()
     for entry in manifest["artifacts"]:
         assert (entry["sha256"], entry["bytes"]) == artifact_digest(exports["fp32"] / entry["path"])
         assert entry["state"] == ("mlstate" if entry["path"].endswith("_ios18.mlpackage") else "explicit")
@@ -116,7 +115,9 @@ def test_manifest_lists_every_artifact_with_matching_hashes(exports):
     shutil.copytree(exports["fp32"], tampered)
     with open(tampered / "stream_fp32.ort", "ab") as fh:
         fh.write(b"\0")
-    assert verify_manifest(tampered) == ["stream_fp32.ort: sha256/bytes do not match the manifest"]
+    with pytest.raises(InputError) as info:
+        load_manifest(tampered).verify_all()
+    assert info.value.file == str(tampered / "stream_fp32.ort") and info.value.field.endswith(".sha256")
 
 
 def test_model_card_is_enough_to_own_the_state_loop(exports, skeleton):
@@ -366,7 +367,7 @@ def test_replay_with_artifact_and_skeleton_check(exports, imu, tmp_path, skeleto
 
 
 def test_inspect_reports_card_ops_precision_and_hash(exports, capsys):
-    manifest = {e["path"]: e for e in load_manifest(exports["fp32"])["artifacts"]}
+    manifest = {e["path"]: e for e in load_manifest(exports["fp32"]).raw["artifacts"]}
     for name in ("compat_fp32.onnx", "compat_fp32_ios18.mlpackage"):
         capsys.readouterr()
         assert _cli(["inspect", str(exports["fp32"] / name), "--json"]) == 0

@@ -20,9 +20,11 @@ def inspect(
 
     Example: mpx inspect exports/demo/stream_fp32_ios18.mlpackage
     """
+    from reference_runtime.artifacts import verify_listed
+
     from ..export.inspection import inspect_artifact
 
-    info = inspect_artifact(artifact)
+    info = inspect_artifact(verify_listed(artifact))
     if as_json:
         typer.echo(json.dumps(info))
         return

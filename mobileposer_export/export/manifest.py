@@ -1,38 +1,11 @@
-"""DIR/manifest.json: the artifacts of one export, each with its hash and size, and the model card."""
+"""Writing DIR/manifest.json entries: each artifact with its hash and size. Reading and checking a
+manifest is reference_runtime.artifacts' job (the runtime and every mpx command share that reader)."""
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
-from reference_runtime.errors import InputError
-from reference_runtime.io import load_manifest_file
-
-MANIFEST_NAME = "manifest.json"
-
-
-def artifact_digest(path) -> tuple[str, int]:
-    """(sha256, bytes) of a file, or of a directory artifact (.mlpackage).
-
-    For a directory the hash covers every file's relative path and contents, in sorted order:
-    sha256 over lines "<relative path>\\0<sha256 of file>\\n".
-    """
-    path = Path(path)
-    if path.is_file():
-        digest = hashlib.sha256()
-        with open(path, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                digest.update(chunk)
-        return digest.hexdigest(), path.stat().st_size
-    if not path.is_dir():
-        raise InputError(path, None, "artifact not found")
-    digest = hashlib.sha256()
-    total = 0
-    for file in sorted(p for p in path.rglob("*") if p.is_file()):
-        file_sha, size = artifact_digest(file)
-        digest.update(f"{file.relative_to(path).as_posix()}\0{file_sha}\n".encode())
-        total += size
-    return digest.hexdigest(), total
+from reference_runtime.artifacts import MANIFEST_NAME, artifact_digest  # noqa: F401  (MANIFEST_NAME: for the writer)
 
 
 def artifact_entry(root: Path, path: Path, fmt: str, precision: str, mode: str, state: str, **extra) -> dict:
@@ -46,24 +19,3 @@ def artifact_entry(root: Path, path: Path, fmt: str, precision: str, mode: str, 
         else:
             entry[key] = value
     return entry
-
-
-def load_manifest(export_dir) -> dict:
-    return load_manifest_file(Path(export_dir) / MANIFEST_NAME)
-
-
-def verify_manifest(export_dir) -> list[str]:
-    """Problems found: missing artifacts, or hashes and sizes that do not match the files."""
-    export_dir = Path(export_dir)
-    problems = []
-    for entry in load_manifest(export_dir)["artifacts"]:
-        items = [entry] + [v for v in entry.values() if isinstance(v, dict) and "sha256" in v]
-        for item in items:
-            target = export_dir / item["path"]
-            if not target.exists():
-                problems.append(f"{item['path']}: missing")
-                continue
-            sha, size = artifact_digest(target)
-            if sha != item["sha256"] or size != item["bytes"]:
-                problems.append(f"{item['path']}: sha256/bytes do not match the manifest")
-    return problems

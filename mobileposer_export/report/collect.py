@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from reference_runtime.artifacts import load_manifest
 from reference_runtime.comparison import budget_figures, global_positions, pose_differences, summarize, tensor_errors
 from reference_runtime.constants import COMBOS, FPS, JOINT_NAMES, SITES, site_mask
 from reference_runtime.errors import InputError
@@ -18,7 +19,6 @@ from reference_runtime.skeleton import Skeleton
 
 from ..budgets import budget_section, check_budgets
 from ..compare import Sequence, load_sequence
-from ..export.manifest import MANIFEST_NAME, load_manifest, verify_manifest
 
 # 3, 3, 2 and 1 devices, every motion kind but one in the mix: enough to see where a precision breaks, fast
 DEFAULT_SEQUENCES = ("walk_lw_rp_h", "jumping_jacks_lw_lp_h", "mixed_rw_rp", "squat_rp")
@@ -48,39 +48,26 @@ class ReportSequence:
 
 
 def select_artifacts(artifacts_dir: Path, mode: str) -> tuple[list[Artifact], list[str]]:
-    """The ONNX artifacts of one mode in an export directory (hashes checked), fp32 first; and the
-    manifest entries left out, with why."""
-    artifacts_dir = Path(artifacts_dir)
-    manifest_path = artifacts_dir / MANIFEST_NAME
+    """The ONNX artifacts of one mode in an export directory (every entry checked against the
+    manifest), fp32 first; and the manifest entries left out, with why."""
     manifest = load_manifest(artifacts_dir)
-    entries = manifest["artifacts"]
-    for i, entry in enumerate(entries):
-        if not isinstance(entry, dict):
-            raise InputError(manifest_path, f"artifacts[{i}]", f"expected an object, got {type(entry).__name__}")
-        for key in ("path", "format", "precision", "mode", "sha256"):
-            if not isinstance(entry.get(key), str):
-                raise InputError(manifest_path, f"artifacts[{i}].{key}", "missing or not a string")
-        if not isinstance(entry.get("bytes"), int):
-            raise InputError(manifest_path, f"artifacts[{i}].bytes", "missing or not an integer")
-    problems = verify_manifest(artifacts_dir)
-    if problems:
-        raise InputError(manifest_path, "artifacts", "; ".join(problems[:4]) + (" ..." if len(problems) > 4 else ""))
-    ort = {(e["mode"], e["precision"]): e for e in entries if e["format"] == "ort"}
+    manifest.verify_all()
+    ort = {(e.mode, e.precision): e for e in manifest.entries if e.format == "ort"}
     chosen, skipped = [], []
-    for entry in entries:
-        if entry["format"] == "ort":
+    for e in manifest.entries:
+        rel = e.raw["path"]
+        if e.format == "ort":
             continue
-        if entry["format"] != "onnx":
-            skipped.append(f"{entry['path']} ({entry['format']}: the report runs the ONNX artifacts)")
-        elif entry["mode"] != mode:
-            skipped.append(f"{entry['path']} (mode {entry['mode']}; the report compares mode {mode})")
+        if e.format != "onnx":
+            skipped.append(f"{rel} ({e.format}: the report runs the ONNX artifacts)")
+        elif e.mode != mode:
+            skipped.append(f"{rel} (mode {e.mode}; the report compares mode {mode})")
         else:
-            twin = ort.get((entry["mode"], entry["precision"]))
-            chosen.append(Artifact(f"onnx-{entry['precision']}-{entry['mode']}", artifacts_dir / entry["path"],
-                                   entry["precision"], entry["mode"], entry["bytes"], entry["sha256"],
-                                   artifacts_dir / twin["path"] if twin else None, twin["bytes"] if twin else None))
+            twin = ort.get((e.mode, e.precision))
+            chosen.append(Artifact(f"onnx-{e.precision}-{e.mode}", e.path, e.precision, e.mode, e.bytes, e.sha256,
+                                   twin.path if twin else None, twin.bytes if twin else None))
     if not any(a.precision == "fp32" for a in chosen):
-        raise InputError(manifest_path, "artifacts", f"needs the {mode} fp32 .onnx artifact (the player's float model)")
+        raise InputError(manifest.path, "artifacts", f"needs the {mode} fp32 .onnx artifact (the player's float model)")
     chosen.sort(key=lambda a: (a.precision != "fp32", a.precision))
     return chosen, skipped
 

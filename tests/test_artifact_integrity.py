@@ -1,0 +1,154 @@
+"""A verdict is about the bytes the export wrote: every command that takes an export directory or a
+manifest entry checks the entry's sha256 and bytes, and reads nothing outside the directory.
+
+Real exports of the demo checkpoint, real CLI processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
+
+SEQUENCE = GOLDEN_DIR / "sequences" / "squat_rp.npz"
+
+if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file():
+    pytest.skip("needs golden/MANIFEST.json and golden/checkpoints/demo.pt", allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def export_dir(tmp_path_factory):
+    from mobileposer_export.checkpoints import load_checkpoint
+    from mobileposer_export.defaults import resolve_skeleton_for
+    from mobileposer_export.export.pipeline import export_artifacts
+
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    out = tmp_path_factory.mktemp("integrity") / "export"
+    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
+                     precisions=("fp32", "int8"), progress=False)
+    return out
+
+
+def run(module: str, *args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True,
+                          cwd=REPO_ROOT, timeout=900)
+
+
+def assert_refused(proc: subprocess.CompletedProcess, *fragments) -> None:
+    """Exit 2 with one line naming every fragment (file, field, what was wrong), no traceback."""
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == 2, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}"
+    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    for fragment in fragments:
+        assert str(fragment) in lines[0], lines[0]
+
+
+def commands(export: Path, tmp: Path) -> dict[str, tuple[str, list]]:
+    """Each command that takes an export directory (or an entry of its manifest), run on `export`."""
+    manifest = export / "manifest.json"
+    return {
+        "runtime": ("reference_runtime", ["replay", SEQUENCE, "--artifact", export, "--out", tmp / "o.npz"]),
+        "verify": ("mobileposer_export", ["golden", "verify", export]),
+        "bench": ("mobileposer_export", ["bench", "--artifacts", export, "--frames", "2", "--no-memory"]),
+        "compare": ("mobileposer_export", ["compare", f"{manifest}#stream_fp32.onnx",
+                                           f"{manifest}#stream_int8.onnx", "--sequences", SEQUENCE]),
+        "report": ("mobileposer_export", ["report", "--artifacts", export, "--out", tmp / "report",
+                                          "--sequences", SEQUENCE, "--frames", "2", "--reference", "onnx"]),
+    }
+
+
+def entry_index(manifest: dict, path: str) -> int:
+    return next(i for i, a in enumerate(manifest["artifacts"]) if a["path"] == path)
+
+
+@pytest.fixture(scope="module")
+def swapped(export_dir, tmp_path_factory):
+    """The export with stream_int8.onnx copied over stream_fp32.onnx (the manifest left as written)."""
+    export = tmp_path_factory.mktemp("swapped") / "export"
+    shutil.copytree(export_dir, export)
+    shutil.copyfile(export / "stream_int8.onnx", export / "stream_fp32.onnx")
+    return export
+
+
+@pytest.mark.parametrize("command", ["runtime", "verify", "bench", "compare", "report"])
+def test_a_swapped_artifact_is_refused_naming_its_sha256(swapped, tmp_path, command):
+    manifest = json.loads((swapped / "manifest.json").read_text())
+    module, argv = commands(swapped, tmp_path)[command]
+    proc = run(module, *argv)
+    assert_refused(proc, swapped / "stream_fp32.onnx", "sha256",
+                   f"artifacts[{entry_index(manifest, 'stream_fp32.onnx')}]")
+    assert not (tmp_path / "o.npz").exists() and not (tmp_path / "report").exists()
+
+
+def test_inspect_checks_the_hash_of_an_artifact_in_an_export(swapped, export_dir):
+    assert run("mobileposer_export", "inspect", export_dir / "stream_fp32.onnx").returncode == 0
+    assert_refused(run("mobileposer_export", "inspect", swapped / "stream_fp32.onnx"),
+                   swapped / "stream_fp32.onnx", "sha256")
+
+
+def test_a_swapped_ort_twin_is_refused_too(export_dir, tmp_path):
+    """An entry's bytes count as much as its hash: a longer or shorter file is named by its size."""
+    export = tmp_path / "export"
+    shutil.copytree(export_dir, export)
+    with open(export / "stream_int8.ort", "ab") as fh:
+        fh.write(b"\0")
+    proc = run("mobileposer_export", "golden", "verify", export)
+    assert_refused(proc, export / "stream_int8.ort", "bytes")
+
+
+def _escaping_exports(export_dir: Path, root: Path) -> dict[str, Path]:
+    """Export directories whose stream fp32 entry leads outside the directory, the file there intact."""
+    from reference_runtime.io import file_sha256
+
+    other = root / "other"
+    other.mkdir()
+    shutil.copyfile(export_dir / "stream_fp32.onnx", other / "x.onnx")
+    manifest = json.loads((export_dir / "manifest.json").read_text())
+    first = entry_index(manifest, "stream_fp32.onnx")
+    exports = {}
+    for name, path in (("dotdot", "../other/x.onnx"), ("absolute", "/etc/passwd"),
+                       ("absolute-onnx", str(other / "x.onnx")), ("symlink", "stream_fp32.onnx")):
+        export = root / name
+        shutil.copytree(export_dir, export)
+        edited = json.loads(json.dumps(manifest))
+        edited["artifacts"][first]["path"] = path
+        target = Path(path) if path.startswith("/") else export / path
+        if name == "symlink":
+            (export / "stream_fp32.onnx").unlink()
+            os.symlink(other / "x.onnx", export / "stream_fp32.onnx")
+        if target.is_file():  # the hash and size of what is there, so only the path can be wrong
+            edited["artifacts"][first].update(sha256=file_sha256(target), bytes=target.stat().st_size)
+        (export / "manifest.json").write_text(json.dumps(edited, indent=1))
+        exports[name] = export
+    return exports
+
+
+@pytest.mark.parametrize("command", ["runtime", "verify"])
+def test_manifest_paths_outside_the_export_directory_are_refused(export_dir, tmp_path, command):
+    manifest = json.loads((export_dir / "manifest.json").read_text())
+    field = f"artifacts[{entry_index(manifest, 'stream_fp32.onnx')}].path"
+    for name, export in _escaping_exports(export_dir, tmp_path).items():
+        module, argv = commands(export, tmp_path)[command]
+        proc = run(module, *argv)
+        assert_refused(proc, export / "manifest.json", field)
+        assert not (tmp_path / "o.npz").exists(), name
+
+
+def test_a_directory_holding_only_a_manifest_does_not_verify(export_dir, tmp_path):
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    shutil.copyfile(export_dir / "manifest.json", lone / "manifest.json")
+    assert_refused(run("mobileposer_export", "golden", "verify", lone, "--json"), lone / "manifest.json")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "manifest.json").write_text('{"artifacts": []}')
+    assert_refused(run("mobileposer_export", "golden", "verify", empty, "--json"), empty / "manifest.json", "artifacts")
+    assert_refused(run("reference_runtime", "replay", SEQUENCE, "--artifact", empty, "--out", tmp_path / "o.npz"),
+                   empty / "manifest.json", "artifacts")
