@@ -14,7 +14,6 @@ runtime can use it too.
 from __future__ import annotations
 
 import importlib.util
-import json
 import struct
 import sys
 from pathlib import Path
@@ -23,7 +22,9 @@ import contextlib
 
 import numpy as np
 
+from reference_runtime.artifacts import CARD_KEY
 from reference_runtime.errors import InputError
+from reference_runtime.runner import parse_model_card
 from reference_runtime.skeleton import skeleton_from_dict
 
 try:  # optional: keeps BLAS on one thread (see _one_blas_thread)
@@ -592,14 +593,8 @@ class CoreMLInterpreterModel:
 
 
 def model_card(package) -> dict:
-    model = load_model_proto(package)
-    raw = user_metadata(model).get("model_card")
-    if raw is None:
-        raise InputError(package, "model_card", "missing from the package's user-defined metadata; not an mpx export")
-    try:
-        return json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise InputError(package, "model_card", f"not valid JSON ({exc.msg})") from None
+    """The card in the package's user-defined metadata, checked by the runtime's one card reader."""
+    return parse_model_card(user_metadata(load_model_proto(package)).get(CARD_KEY), package).raw
 
 
 class CoreMLBackend:

@@ -6,16 +6,15 @@ their initial values and which output carries each one's next value.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from reference_runtime.artifacts import CARD_KEY
 from reference_runtime.constants import IMU_DIM
 from reference_runtime.errors import InputError
 from reference_runtime.results import FrameResult, result_from_outputs, stack_results
-
-CARD_KEY = "model_card"
+from reference_runtime.runner import parse_model_card
 
 
 def _session(path: Path, threads: int):
@@ -33,16 +32,7 @@ def _session(path: Path, threads: int):
 
 
 def card_from_session(session, path) -> dict:
-    raw = session.get_modelmeta().custom_metadata_map.get(CARD_KEY)
-    if raw is None:
-        raise InputError(path, CARD_KEY, "missing from the model's metadata; not an mpx export")
-    try:
-        card = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise InputError(path, CARD_KEY, f"not valid JSON ({exc.msg})") from None
-    if card.get("format_version") != 1:
-        raise InputError(path, "model_card.format_version", f"expected 1, got {card.get('format_version')!r}")
-    return card
+    return parse_model_card(session.get_modelmeta().custom_metadata_map.get(CARD_KEY), path).raw
 
 
 class StateLoop:

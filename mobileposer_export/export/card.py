@@ -5,15 +5,13 @@ from __future__ import annotations
 import json
 from importlib import metadata
 
+from reference_runtime.artifacts import CARD_FORMAT_VERSION
 from reference_runtime.constants import (
     ACC_SCALE, COMBOS, FPS, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW,
 )
 from reference_runtime.skeleton import Skeleton
 
 from .step_graph import INPUT_NAMES, OUTPUT_NAMES, RESULT_SHAPES, STATE_SPECS, initial_states
-
-FORMAT_VERSION = 1
-CARD_KEY = "model_card"
 
 
 def _version(dist: str) -> str:
@@ -38,7 +36,7 @@ def states_entry(skeleton: Skeleton) -> list[dict]:
 def build_model_card(*, mode: str, precision: str, checkpoint_sha256: str, skeleton: Skeleton,
                      pruned: bool = True) -> dict:
     return {
-        "format_version": FORMAT_VERSION,
+        "format_version": CARD_FORMAT_VERSION,
         "fps": FPS,
         "window": WINDOW,
         "output_index": OUTPUT_INDEX,

@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .card import CARD_KEY, card_json
+from reference_runtime.artifacts import CARD_KEY
+
+from .card import card_json
 from .step_graph import (
     INPUT_NAMES, OUTPUT_NAMES, RESULT_OUTPUTS, StatefulStepGraph, StepGraph, example_inputs, stateful_states_entry,
 )

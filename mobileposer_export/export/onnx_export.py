@@ -13,7 +13,9 @@ from pathlib import Path
 import onnx
 import torch
 
-from .card import CARD_KEY, card_json
+from reference_runtime.artifacts import CARD_KEY
+
+from .card import card_json
 from .step_graph import INPUT_NAMES, OUTPUT_NAMES, StepGraph, example_inputs
 
 OPSET = 18

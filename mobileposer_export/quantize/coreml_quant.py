@@ -13,7 +13,9 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from ..export.card import CARD_KEY
+from reference_runtime.artifacts import CARD_KEY
+from reference_runtime.runner import parse_model_card
+
 from ..export.coreml_export import _quiet
 
 COREML_COMPRESSIONS = ("coreml-w8", "coreml-p6", "coreml-p4")
@@ -37,7 +39,7 @@ def compress_mlpackage(src, dst, precision: str) -> Path:
             nbits = int(precision[-1])
             config = OptimizationConfig(global_config=OpPalettizerConfig(nbits=nbits, mode="kmeans", granularity="per_tensor"))
             compressed = palettize_weights(model, config)
-    card = json.loads(model.user_defined_metadata[CARD_KEY])
+    card = parse_model_card(model.user_defined_metadata.get(CARD_KEY), src).raw
     card["precision"] = precision
     compressed.user_defined_metadata[CARD_KEY] = json.dumps(card)
     compressed.author = model.author

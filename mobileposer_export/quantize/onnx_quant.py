@@ -24,7 +24,8 @@ import numpy as np
 import onnx
 
 from reference_runtime.errors import InputError
-from reference_runtime.runner import CARD_KEY
+from reference_runtime.artifacts import CARD_KEY
+from reference_runtime.runner import parse_model_card
 
 QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")
 PRECISIONS = ("fp32", "fp16", "int8", "int8-static", "mixed")
@@ -37,11 +38,9 @@ def quantizable_nodes(model: onnx.ModelProto) -> list[str]:
             if n.op_type == "LSTM" or (n.op_type in ("MatMul", "Gemm") and len(n.input) > 1 and n.input[1] in initializers)]
 
 
-def _card(model: onnx.ModelProto) -> dict:
-    for prop in model.metadata_props:
-        if prop.key == CARD_KEY:
-            return json.loads(prop.value)
-    raise InputError(None, CARD_KEY, "the ONNX model carries no model card; export it with mpx export")
+def _card(model: onnx.ModelProto, source=None) -> dict:
+    text = next((prop.value for prop in model.metadata_props if prop.key == CARD_KEY), None)
+    return parse_model_card(text, source).raw
 
 
 def _set_card(model: onnx.ModelProto, card: dict) -> None:
@@ -130,8 +129,6 @@ class StepCalibrationReader:
 
     def __init__(self, fp32_path, sequences, max_frames_per_sequence: int = 240):
         import onnxruntime as ort
-
-        from reference_runtime.runner import parse_model_card
 
         session = ort.InferenceSession(str(fp32_path), providers=["CPUExecutionProvider"])
         card = parse_model_card(session.get_modelmeta().custom_metadata_map.get(CARD_KEY), fp32_path)
