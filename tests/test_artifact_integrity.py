@@ -152,3 +152,26 @@ def test_a_directory_holding_only_a_manifest_does_not_verify(export_dir, tmp_pat
     assert_refused(run("mobileposer_export", "golden", "verify", empty, "--json"), empty / "manifest.json", "artifacts")
     assert_refused(run("reference_runtime", "replay", SEQUENCE, "--artifact", empty, "--out", tmp_path / "o.npz"),
                    empty / "manifest.json", "artifacts")
+
+
+def test_every_card_reader_refuses_what_the_runtime_refuses(export_dir, tmp_path):
+    """One card reader: a card the runtime rejects (60 fps where the model runs at 30) is rejected by
+    the ONNX backend and the quantizer too, naming the same field."""
+    import onnx
+
+    from mobileposer_export.onnx_backend import OnnxBackend
+    from reference_runtime.errors import InputError
+    from reference_runtime.runner import Runner
+
+    model = onnx.load(str(export_dir / "stream_fp32.onnx"))
+    prop = next(p for p in model.metadata_props if p.key == "model_card")
+    prop.value = json.dumps({**json.loads(prop.value), "fps": 60})
+    forged = tmp_path / "fps60.onnx"
+    onnx.save(model, str(forged))
+    for open_artifact in (Runner, OnnxBackend):
+        with pytest.raises(InputError) as info:
+            open_artifact(forged)
+        assert info.value.field == "model_card.fps", open_artifact
+    out = tmp_path / "q.onnx"
+    assert_refused(run("mobileposer_export", "quantize", forged, "--precision", "int8", "--out", out), "model_card.fps")
+    assert not out.exists()
