@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 import sys
 
@@ -9,12 +11,16 @@ import numpy as np
 import pytest
 
 from mobileposer_export.budgets import budget_section, check_budgets, load_budgets
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from reference_runtime.comparison import (
     jitter, pose_differences, summarize, tensor_errors, translation_drift_per_10s,
 )
 from reference_runtime.errors import InputError
 from reference_runtime.rotations import axis_angle_to_matrix
 from reference_runtime.skeleton import default_skeleton
+
+# Feet often off the ground, so translation leans on the velocity head (on a walk it barely does)
+SEQUENCES = [GOLDEN_DIR / "sequences" / f"{name}.npz" for name in ("run_rp_h", "jumping_jacks_lw_lp_h")]
 
 
 def outputs(frames=90, seed=0):
@@ -82,22 +88,70 @@ def test_budgets(tmp_path):
         budget_section(load_budgets(path), "accuracy.int8", path)
 
 
-def test_compare_cli_torch_vs_torch_passes_budget(tmp_path, release_dir):
-    from test_foundation import plausible_imu
-    seq = tmp_path / "walk.npz"
-    np.savez(seq, imu=plausible_imu(80, seed=3, combo="rp_h"), kind=np.array("walk"))
-    budget = tmp_path / "b.toml"
-    budget.write_text("[accuracy.fp32]\nmean_angle_deg_max = 1e-3\ncontact_agreement_min = 1.0\n"
-                      "pose_max_abs_max = 1e-9\ncontact_logits_mean_abs_max = 1e-9\n")  # tensor figures count too
-    ckpt = f"torch:{release_dir / 'release_layout_seed1234.pt'}"
-    proc = subprocess.run([sys.executable, "-m", "mobileposer_export", "compare", ckpt, ckpt, "--sequences", str(seq),
-                           "--budget", str(budget), "--json"], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    import json
-    report = json.loads(proc.stdout)
-    assert report["passed"] and report["by_combo"].keys() == {"rp_h"} and report["by_kind"].keys() == {"walk"}
-    assert {c["metric"]: c["measured"] for c in report["budget"]["checks"]}["pose_max_abs"] == 0.0
-    budget.write_text("[accuracy.fp32]\ncontact_agreement_min = 1.01\n")
-    proc = subprocess.run([sys.executable, "-m", "mobileposer_export", "compare", ckpt, ckpt, "--sequences", str(seq),
-                           "--budget", str(budget)], capture_output=True, text=True)
-    assert proc.returncode == 1 and "FAIL" in proc.stdout
+@pytest.fixture(scope="module")
+def demo_exports(tmp_path_factory):
+    """The demo checkpoint's stream fp32 graph exported twice, into two directories."""
+    from mobileposer_export.checkpoints import load_checkpoint
+    from mobileposer_export.defaults import resolve_skeleton_for
+    from mobileposer_export.export.pipeline import export_artifacts
+
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    root = tmp_path_factory.mktemp("compare")
+    for name in ("a", "b"):
+        export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), root / name, modes=("stream",),
+                         formats=("onnx",), progress=False)
+    return root / "a", root / "b"
+
+
+def compare_cli(a, b) -> tuple[int, dict]:
+    """`mpx compare A B` on SEQUENCES against golden/budgets.toml: (exit code, JSON report)."""
+    sequences = [arg for seq in SEQUENCES for arg in ("--sequences", str(seq))]
+    proc = subprocess.run([sys.executable, "-m", "mobileposer_export", "compare", str(a), str(b), *sequences,
+                           "--budget", str(GOLDEN_DIR / "budgets.toml"), "--json"], capture_output=True, text=True,
+                          timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"})  # torch threads spin on a busy machine
+    assert "Traceback" not in proc.stderr and proc.returncode in (0, 1), proc.stderr
+    return proc.returncode, json.loads(proc.stdout)
+
+
+def verdicts(report: dict) -> dict[str, bool]:
+    return {c["metric"]: c["passed"] for c in report["budget"]["checks"]}
+
+
+def test_torch_and_its_onnx_export_agree_within_the_fp32_budget(demo_exports):
+    """Two implementations of one checkpoint (eager torch, the exported step graph in onnxruntime)."""
+    a, _ = demo_exports
+    code, report = compare_cli(f"torch:{DEMO_CHECKPOINT}", f"{a / 'manifest.json'}#stream_fp32.onnx")
+    assert code == 0 and report["passed"] and report["budget"]["section"] == "accuracy.fp32", report["budget"]
+    assert set(report["by_combo"]) == {"rp_h", "lw_lp_h"} and report["overall"]["frames"] == 240
+    # not one computation twice: float rounding differs somewhere between torch and onnxruntime
+    assert max(e["max_abs"] for e in report["tensor"].values()) > 0
+
+
+def test_a_separately_exported_artifact_gives_the_same_outputs(demo_exports):
+    a, b = demo_exports
+    code, report = compare_cli(f"{a / 'manifest.json'}#stream_fp32.onnx", b / "stream_fp32.onnx")
+    assert code == 0 and report["passed"]
+    assert all(e["max_abs"] == 0 for e in report["tensor"].values()), report["tensor"]
+
+
+@pytest.mark.parametrize("weight, fails, holds", [
+    ("velocity_net.linear2.weight", {"tran_max_abs"}, {"pose_max_abs", "joints_max_abs", "contact_logits_max_abs", "mean_angle_deg"}),
+    ("contact_net.linear2.weight", {"contact_logits_max_abs"}, {"pose_max_abs", "joints_max_abs", "mean_angle_deg"}),
+    ("pose_net.linear2.weight", {"pose_max_abs", "mean_angle_deg"}, {"joints_max_abs", "tran_max_abs", "contact_logits_max_abs"}),
+])
+def test_a_perturbed_head_fails_its_own_metrics_only(demo_exports, tmp_path, weight, fails, holds):
+    import onnx
+
+    a, _ = demo_exports
+    model = onnx.load(str(a / "stream_fp32.onnx"))
+    init = next(i for i in model.graph.initializer if i.name == weight)
+    values = onnx.numpy_helper.to_array(init).copy()
+    values += np.random.default_rng(3).normal(scale=0.05, size=values.shape).astype(np.float32)
+    init.CopyFrom(onnx.numpy_helper.from_array(values, init.name))
+    perturbed = tmp_path / "perturbed.onnx"
+    onnx.save(model, str(perturbed))
+    code, report = compare_cli(a / "stream_fp32.onnx", perturbed)
+    assert code == 1 and not report["passed"]
+    checks = verdicts(report)
+    assert {m for m in fails if not checks[m]} == fails, checks
+    assert {m for m in holds if checks[m]} == holds, checks
