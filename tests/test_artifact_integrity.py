@@ -173,5 +173,5 @@ def test_every_card_reader_refuses_what_the_runtime_refuses(export_dir, tmp_path
             open_artifact(forged)
         assert info.value.field == "model_card.fps", open_artifact
     out = tmp_path / "q.onnx"
-    assert_refused(run("mobileposer_export", "quantize", forged, "--precision", "int8", "--out", out), "model_card.fps")
+    assert_refused(run("mobileposer_export", "quantize", forged, "--precision", "int8", "--out", out), forged, "model_card.fps")
     assert not out.exists()

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from reference_runtime.errors import InputError
 from reference_runtime.artifacts import CARD_KEY
+from reference_runtime.errors import InputError
 from reference_runtime.runner import parse_model_card
 
 QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")
@@ -38,7 +38,7 @@ def quantizable_nodes(model: onnx.ModelProto) -> list[str]:
             if n.op_type == "LSTM" or (n.op_type in ("MatMul", "Gemm") and len(n.input) > 1 and n.input[1] in initializers)]
 
 
-def _card(model: onnx.ModelProto, source=None) -> dict:
+def _card(model: onnx.ModelProto, source) -> dict:
     text = next((prop.value for prop in model.metadata_props if prop.key == CARD_KEY), None)
     return parse_model_card(text, source).raw
 
@@ -68,7 +68,7 @@ def convert_fp16(src, dst, keep_fp32_nodes=()) -> Path:
     from onnxruntime.transformers.float16 import convert_float_to_float16
 
     model = onnx.load(str(src))
-    card = _card(model)
+    card = _card(model, src)
     block = list(keep_fp32_nodes) or None
     converted = convert_float_to_float16(model, keep_io_types=True, node_block_list=block)
     return _finish(converted, card, "fp16", None, Path(dst))
@@ -110,7 +110,7 @@ def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     _quiet_quantizer()
-    card = _card(onnx.load(str(src), load_external_data=False))
+    card = _card(onnx.load(str(src), load_external_data=False), src)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "q.onnx"
         src = Path(src).resolve()
@@ -158,7 +158,7 @@ def quantize_int8_static(src, dst, sequences) -> Path:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     _quiet_quantizer()
-    card = _card(onnx.load(str(src), load_external_data=False))
+    card = _card(onnx.load(str(src), load_external_data=False), src)
     reader = StepCalibrationReader(src, sequences)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "q.onnx"
@@ -175,7 +175,7 @@ def quantize_int8_static(src, dst, sequences) -> Path:
 def apply_plan(src, dst, plan: dict) -> Path:
     """Per-node precisions: int8 nodes by dynamic quantization, then fp16 nodes, the rest fp32."""
     model = onnx.load(str(src))
-    card = _card(model)
+    card = _card(model, src)
     nodes = plan.get("nodes")
     if not isinstance(nodes, dict):
         raise InputError(plan.get("_source"), "nodes", "expected an object mapping node names to fp32 / fp16 / int8")
