@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from .artifacts import CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest
 from .constants import ACC_SCALE, FPS, IMU_DIM, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
 from .errors import InputError
-from .artifacts import CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest
 from .refine import refine_result
 from .faults import (
     MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, FrameGuard, interpolate_frames, missing_frames, present_sites,

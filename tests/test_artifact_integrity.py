@@ -87,10 +87,21 @@ def test_a_swapped_artifact_is_refused_naming_its_sha256(swapped, tmp_path, comm
     assert not (tmp_path / "o.npz").exists() and not (tmp_path / "report").exists()
 
 
-def test_inspect_checks_the_hash_of_an_artifact_in_an_export(swapped, export_dir):
-    assert run("mobileposer_export", "inspect", export_dir / "stream_fp32.onnx").returncode == 0
-    assert_refused(run("mobileposer_export", "inspect", swapped / "stream_fp32.onnx"),
-                   swapped / "stream_fp32.onnx", "sha256")
+@pytest.mark.parametrize("command", ["inspect", "runtime", "verify", "compare"])
+def test_a_listed_file_given_directly_is_checked_too(swapped, export_dir, tmp_path, command):
+    """An artifact in an export directory whose manifest lists it is held to that manifest."""
+    def argv(artifact):
+        return {"inspect": ("mobileposer_export", ["inspect", artifact]),
+                "runtime": ("reference_runtime", ["replay", SEQUENCE, "--artifact", artifact, "--out", tmp_path / "o.npz"]),
+                "verify": ("mobileposer_export", ["golden", "verify", artifact, "--sequences", "squat_rp"]),
+                "compare": ("mobileposer_export", ["compare", export_dir / "stream_int8.onnx", artifact,
+                                                   "--sequences", SEQUENCE])}[command]
+    module, args = argv(export_dir / "stream_fp32.onnx")
+    assert run(module, *args).returncode == 0
+    (tmp_path / "o.npz").unlink(missing_ok=True)
+    module, args = argv(swapped / "stream_fp32.onnx")
+    assert_refused(run(module, *args), swapped / "stream_fp32.onnx", "sha256")
+    assert not (tmp_path / "o.npz").exists()
 
 
 def test_a_swapped_ort_twin_is_refused_too(export_dir, tmp_path):
