@@ -20,6 +20,7 @@ import pytest
 from mobileposer_export.cli import main as mpx_main
 from mobileposer_export.defaults import DEMO_CHECKPOINT
 from reference_runtime.cli import main as runtime_main
+from reference_runtime.errors import InputError
 from test_robustness import RECORDING, SEQUENCE, run_cli
 
 UNWRITABLE = Path("/sys/mpx-fuzz")  # read-only even for root
@@ -204,8 +205,12 @@ def complete(out: Path, directory: bool) -> bool:
     """A finished output: an export or report directory with its index, or a readable file."""
     if directory:
         if (out / "manifest.json").is_file():
-            from mobileposer_export.export.manifest import verify_manifest
-            return verify_manifest(out) == []
+            from reference_runtime.artifacts import load_manifest
+            try:
+                load_manifest(out).verify_all()
+            except InputError:
+                return False
+            return True
         return (out / "report.html").is_file() and (out / "report.json").is_file()
     if out.suffix == ".npz":
         with np.load(out) as data:

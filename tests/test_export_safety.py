@@ -17,7 +17,7 @@ import pytest
 
 from mobileposer_export.cli import main as mpx_main
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
-from mobileposer_export.export.manifest import verify_manifest
+from reference_runtime.artifacts import load_manifest
 from reference_runtime.cli import main as runtime_main
 from test_robustness import assert_input_error, run_cli
 
@@ -96,7 +96,7 @@ def test_reexport_needs_force_and_replaces_only_the_earlier_exports_files(demo, 
     assert {k: after.get(k) for k in mine} == mine
     assert not any(name.startswith("stream_fp32") for name in after), sorted(after)
     assert {"stream_int8.onnx", "stream_int8.ort", "manifest.json"} <= set(after)
-    assert verify_manifest(out) == []
+    load_manifest(out).verify_all()  # every listed file as written
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
     assert old_files - set(after) == {n for n in old_files if n.startswith("stream_fp32")}
 
@@ -252,7 +252,7 @@ def test_a_second_export_into_the_same_directory_is_refused_naming_the_first(dem
     assert f"pid {first.pid}" in second.stderr and str(out) in second.stderr, second.stderr
     assert "Traceback" not in second.stderr
     assert first.returncode == 0, first_err
-    assert verify_manifest(out) == []
+    load_manifest(out).verify_all()  # every listed file as written
     assert len(json.loads((out / "manifest.json").read_text())["artifacts"]) == 8
     assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]  # the lock file is gone too
 
