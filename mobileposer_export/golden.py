@@ -232,10 +232,13 @@ def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
     return manifest
 
 
-def budget_name(backend: str, precision: str) -> str:
+def budget_name(backend: str, measured_precision: str) -> str:
+    """The budget section of an artifact whose graph measures `measured_precision` (the backend's
+    `precision`: the runtime and the Core ML backend measure it, a card's claim does not count)."""
     if backend == "coreml":
-        return f"accuracy.{precision if precision.startswith('coreml-') else 'coreml-' + precision}"
-    return f"accuracy.{precision}"
+        name = measured_precision if measured_precision.startswith("coreml-") else "coreml-" + measured_precision
+        return f"accuracy.{name}"
+    return f"accuracy.{measured_precision}"
 
 
 def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[str] | None = None,
@@ -272,7 +275,7 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
     tensors = tensor_errors({k: np.concatenate([e[k] for e in expected]) for k in keys},
                             {k: np.concatenate([o[k] for o in produced]) for k in keys})
     measured = budget_figures(summarize(diffs), tensors)
-    section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")
+    section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")  # measured, not the card's
     budgets_path = Path(golden_dir) / "budgets.toml"
     checks = check_budgets(budget_section(load_budgets(budgets_path), section, budgets_path), measured)
     return {"artifact": str(path), "backend": backend_kind, "precision": backend.precision, "mode": backend.mode,

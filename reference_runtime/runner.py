@@ -24,6 +24,7 @@ import onnxruntime as ort
 from .constants import ACC_SCALE, FPS, IMU_DIM, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
 from .errors import InputError
 from .io import file_sha256, load_manifest_file
+from .precision import check_card, check_claim, measure_artifact, plan_nodes
 from .refine import refine_result
 from .faults import (
     MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, FrameGuard, interpolate_frames, missing_frames, present_sites,
@@ -215,7 +216,13 @@ class Runner:
         if mode is not None and self.card.mode != mode:
             raise InputError(self.ref.path, "model_card.mode", f"the artifact is a {self.card.mode!r} graph, not {mode!r}")
         self.mode = self.card.mode
-        self.precision = self.card.precision
+        # the precision is the graph's, measured; a card or manifest claiming another is refused
+        self.measured = measure_artifact(self.ref.path)
+        check_card(self.ref.path, self.card.raw, self.measured)
+        if self.ref.precision is not None:
+            check_claim(self.ref.manifest, f"artifacts[{self.ref.path.name}].precision", self.ref.precision,
+                        self.measured, plan_nodes(self.card.raw))
+        self.precision = self.measured.precision
         self.skeleton = self.card.skeleton
         self.threads = threads
         self._check_signature()
