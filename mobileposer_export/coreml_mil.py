@@ -17,6 +17,7 @@ import importlib.util
 import json
 import struct
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import contextlib
@@ -591,6 +592,108 @@ class CoreMLInterpreterModel:
         return self.program.run(inputs, state)
 
 
+# --- precision, measured from the program (here beside the MIL parser it shares) ---------------------
+# ops whose float output says nothing about compute precision: constants, casts, MLState reads
+_NOT_COMPUTE = ("const", "cast", "read_state", "write_state")
+# weight-bearing ops and their weight arguments
+_WEIGHT_ARGS = {"linear": ("weight",), "lstm": ("weight_ih", "weight_hh"), "matmul": ("y",), "conv": ("weight",)}
+_INT_BITS = {"INT8": 8, "UINT8": 8, "INT4": 4, "UINT4": 4}
+
+
+@dataclass(frozen=True)
+class MeasuredProgram:
+    precision: str             # fp32 / fp16 / mixed / coreml-w<bits> / coreml-p<bits> / none
+    compute: dict[str, str]    # float compute op (by its output name) -> fp32 / fp16
+    weights: dict[str, str]    # weight-bearing op -> how its weights are stored: fp32 / fp16 / coreml-w8 / coreml-p4 ...
+
+
+def measure_precision(package) -> MeasuredProgram:
+    """The package's precision from its MIL program: compressed weights by the constexpr op that expands
+    them (affine_dequantize / blockwise_shift_scale: int weights; lut_to_dense: palettized, its bits from
+    the table size), otherwise the compute dtype of its float ops (all fp32, all fp16, or both: mixed).
+    coremltools leaves weights under its size threshold uncompressed, so a compressed program may hold a
+    few plain ones; two different compressions measure as mixed."""
+    model = load_model_proto(package)
+    _, mil_pb2 = _proto_modules()
+    dtype_name = {v: k for k, v in mil_pb2.DataType.items()}
+    function = model.mlProgram.functions.get("main")
+    if function is None:
+        raise InputError(package, "mlProgram", "has no 'main' function")
+    block = function.block_specializations[function.opset]
+    producers = {o.name: op for op in block.operations for o in op.outputs}
+
+    def tensor_of(op, key):
+        """The type of a constexpr operand: an attribute (iOS16/17), an inline value or a const op's output."""
+        if key in op.attributes:
+            return op.attributes[key].type.tensorType
+        for binding in op.inputs[key].arguments if key in op.inputs else ():
+            if binding.HasField("value"):
+                return binding.value.type.tensorType
+            source = producers.get(binding.name)
+            if source is not None:
+                return source.outputs[0].type.tensorType
+        return None
+
+    def storage(name) -> str | None:
+        op = producers.get(name)
+        if op is None:
+            return None
+        out = op.outputs[0].type.tensorType
+        if op.type in ("constexpr_affine_dequantize", "constexpr_blockwise_shift_scale"):
+            data = tensor_of(op, "quantized_data" if op.type == "constexpr_affine_dequantize" else "data")
+            return f"coreml-w{_INT_BITS.get(dtype_name.get(data.dataType), '?') if data is not None else '?'}"
+        if op.type == "constexpr_lut_to_dense":
+            lut = tensor_of(op, "lut")
+            dims = [int(d.constant.size) for d in lut.dimensions] if lut is not None else []
+            entries = dims[0] if len(dims) == 1 else (dims[-2] if len(dims) >= 2 else 0)
+            return f"coreml-p{entries.bit_length() - 1}" if entries else "coreml-p?"
+        if op.type == "const":
+            return dtype_name.get(out.dataType, "other").lower().replace("float", "fp")
+        return None
+
+    compute, weights = {}, {}
+    for op in block.operations:
+        if op.type in _WEIGHT_ARGS:
+            stored = [storage(b.name) for arg in _WEIGHT_ARGS[op.type] if arg in op.inputs
+                      for b in op.inputs[arg].arguments if b.name]
+            stored = [s for s in stored if s is not None]
+            if stored:
+                weights[op.outputs[0].name] = "+".join(sorted(set(stored)))
+        if op.type in _NOT_COMPUTE or op.type.startswith("constexpr_") or not op.outputs:
+            continue
+        out = op.outputs[0].type
+        if out.HasField("tensorType") and dtype_name.get(out.tensorType.dataType) in ("FLOAT32", "FLOAT16"):
+            compute[op.outputs[0].name] = "fp32" if out.tensorType.dataType == mil_pb2.DataType.FLOAT32 else "fp16"
+    compressions = {s for s in weights.values() if s.startswith("coreml-")}
+    if len(compressions) == 1:
+        precision = compressions.pop()
+    elif compressions or any("+" in s for s in weights.values()):
+        precision = "mixed"
+    elif not compute:
+        precision = "none"
+    else:
+        kinds = set(compute.values())
+        precision = kinds.pop() if len(kinds) == 1 else "mixed"
+    return MeasuredProgram(precision, compute, weights)
+
+
+def check_card_precision(package, card: dict, measured: MeasuredProgram) -> None:
+    """The card's precision must be what the program measures; the error names an op that disagrees."""
+    claim = card.get("precision")
+    if claim == measured.precision:
+        return
+    if isinstance(claim, str) and claim.startswith("coreml-"):
+        culprit = next((f"op {name} has {s} weights" for name, s in measured.weights.items() if s != claim), None)
+    elif claim in ("fp32", "fp16"):
+        culprit = next((f"op {name} computes in {p}" for name, p in measured.compute.items() if p != claim), None)
+        culprit = culprit or next((f"op {name} has {s} weights" for name, s in measured.weights.items()
+                                   if s.startswith("coreml-")), None)
+    else:
+        culprit = None
+    raise InputError(package, "model_card.precision", f"says {claim!r}, but the program measures {measured.precision!r}"
+                                                      + (f" ({culprit})" if culprit else ""))
+
+
 def model_card(package) -> dict:
     model = load_model_proto(package)
     raw = user_metadata(model).get("model_card")
@@ -619,8 +722,10 @@ class CoreMLBackend:
         if not self.path.is_dir():
             raise InputError(self.path, None, "Core ML package (.mlpackage directory) not found")
         self.card = model_card(self.path)
+        self.measured = measure_precision(self.path)
+        check_card_precision(self.path, self.card, self.measured)
         self.mode = self.card.get("mode")
-        self.precision = self.card.get("precision")
+        self.precision = self.measured.precision
         self.skeleton = skeleton_from_dict(self.card.get("skeleton"), f"{self.path}: model_card.skeleton")
         self.use_coreml = sys.platform == "darwin" if use_coreml is None else use_coreml
         if self.use_coreml:
