@@ -24,6 +24,7 @@ import numpy as np
 import onnx
 
 from reference_runtime.errors import InputError
+from reference_runtime.precision import measure_graph, parse_onnx
 from reference_runtime.runner import CARD_KEY
 
 QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")
@@ -52,13 +53,16 @@ def _set_card(model: onnx.ModelProto, card: dict) -> None:
     model.metadata_props.add(key=CARD_KEY, value=json.dumps(card))
 
 
-def _finish(model: onnx.ModelProto, card: dict, precision: str, plan: dict | None, dst: Path) -> Path:
+def _finish(model: onnx.ModelProto, card: dict, precision: str, plan: dict | None, dst: Path,
+            node_precision: dict | None = None) -> Path:
     from onnxruntime.transformers.onnx_model import OnnxModel
 
     OnnxModel(model).topological_sort()  # the fp16 converter appends its Cast nodes at the end
     card = dict(card, precision=precision)
     if plan is not None:
         card["precision_plan"] = plan
+    if node_precision is not None:
+        card["node_precision"] = node_precision
     _set_card(model, card)
     onnx.checker.check_model(model)
     onnx.save(model, str(dst))
@@ -111,7 +115,13 @@ def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     _quiet_quantizer()
-    card = _card(onnx.load(str(src), load_external_data=False))
+    source = onnx.load(str(src), load_external_data=False)
+    card = _card(source)
+    if nodes is not None:
+        # quantize_dynamic first rewrites every Gemm as <name>_MatMul + <name>_Add, then matches
+        # nodes_to_quantize against the new names: a Gemm is quantized under its MatMul's name
+        gemms = {n.name for n in source.graph.node if n.op_type == "Gemm"}
+        nodes = [f"{n}_MatMul" if n in gemms else n for n in nodes]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "q.onnx"
         src = Path(src).resolve()
@@ -207,5 +217,12 @@ def apply_plan(src, dst, plan: dict) -> Path:
             planned = fp16 | {f"{n}_{part}" for n in fp16 for part in ("MatMul", "Add")}
             block = [n.name for n in staged.graph.node if n.name not in planned]
             staged = convert_float_to_float16(staged, keep_io_types=True, node_block_list=block)
+    # the card records what the written graph measures; a plan entry the graph does not hold fails
+    measured = measure_graph(parse_onnx(staged.SerializeToString(), dst)).nodes
+    for name, planned in nodes.items():
+        if measured.get(name) != planned:
+            raise InputError(plan.get("_source"), f"nodes.{name}",
+                             f"planned {planned}, but the quantized graph has that node {measured.get(name, 'removed')}: "
+                             "this plan entry cannot be applied")
     clean_plan = {k: v for k, v in plan.items() if not k.startswith("_")}
-    return _finish(staged, card, "mixed", clean_plan, Path(dst))
+    return _finish(staged, card, "mixed", clean_plan, Path(dst), node_precision=measured)
