@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import os
 import shutil
 import tempfile
 import warnings
@@ -62,26 +63,145 @@ def _quiet_logger(name: str):
         logger.setLevel(level)
 
 
+# onnxruntime's converter reads its optimization level from this variable (default "all")
+ORT_LEVEL_VARIABLE = "ORT_CONVERT_ONNX_MODELS_TO_ORT_OPTIMIZATION_LEVEL"
+
+
+@contextlib.contextmanager
+def _environment(name: str, value: str):
+    previous = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = previous
+
+
 def convert_to_ort(onnx_path: Path, ort_path: Path) -> tuple[Path, Path]:
-    """Write the ORT Mobile form of `onnx_path` and, beside it, its required-operators config."""
+    """Write the ORT Mobile form of `onnx_path` and, beside it, its required-operators config.
+
+    The .ort holds the weights in the dtype the .onnx does: at level "all" the CPU provider, which has
+    no fp16 LSTM/Gemm kernels, constant-folds the Casts it inserts in front of fp16 weights into fp32
+    copies of them (an "fp16" .ort of 26.9 MB holding fp32 weights); level "extended" keeps the fp16
+    weights and the Casts, and is used for graphs that store any fp16 weight. The written .ort must
+    measure as the .onnx does, or the export fails. Its bytes are made canonical (_canonical_ort).
+    """
     from onnxruntime.tools.convert_onnx_models_to_ort import OptimizationStyle, convert_onnx_models_to_ort
+
+    from reference_runtime.precision import measure_artifact
 
     ort_path = Path(ort_path)
     config_path = ort_path.with_name(ort_path.stem + REQUIRED_OPERATORS_SUFFIX)
+    measured = measure_artifact(onnx_path)
+    level = "extended" if measured.weights.get("fp16") else "all"
     with tempfile.TemporaryDirectory(dir=ort_path.parent, prefix=".ort-") as tmp:
         source = Path(tmp) / "model.onnx"
         shutil.copyfile(onnx_path, source)
         out_dir = Path(tmp) / "out"
         # the converter narrates on stdout; keep the CLI's own output clean
-        with contextlib.redirect_stdout(io.StringIO()), _quiet_logger("ort_format_model.utils"):
+        with contextlib.redirect_stdout(io.StringIO()), _quiet_logger("ort_format_model.utils"), \
+                _environment(ORT_LEVEL_VARIABLE, level):
             convert_onnx_models_to_ort(source, output_dir=out_dir, optimization_styles=[OptimizationStyle.Fixed])
         produced = list(out_dir.glob("*.ort"))
         configs = list(out_dir.glob("*.config"))
         if len(produced) != 1 or len(configs) != 1:
             raise RuntimeError(f"ORT conversion produced {produced} and {configs}; expected one model and one config")
+        produced[0].write_bytes(_canonical_ort(produced[0].read_bytes()))
+        got = measure_artifact(produced[0])
+        if (got.precision, got.nodes, set(got.weights)) != (measured.precision, measured.nodes, set(measured.weights)):
+            raise RuntimeError(f"the ORT form of {onnx_path.name} measures {got.precision} {got.weights}, "
+                               f"the ONNX model {measured.precision} {measured.weights}")
         shutil.move(str(produced[0]), ort_path)
         # the generated header names the temporary model; name the real one instead
         lines = [f"# - {ort_path.name}" if line.startswith("# - ") else line
                  for line in configs[0].read_text().splitlines()]
         config_path.write_text("\n".join(lines) + "\n")
     return ort_path, config_path
+
+
+def _canonical_ort(data: bytes) -> bytes:
+    """The same ORT model with its kernel type string resolver written in sorted order.
+
+    onnxruntime serializes the resolver from a hash map whose seed is an address, so its layout (and
+    the file's first few KB) changes from process to process while everything else is identical. The
+    resolver is the last thing written before the root table, so it and the root lie in front of the
+    model: this keeps the model's bytes as they are, drops everything in front of them and rebuilds
+    the resolver (sorted by operator and type string) and the root table in front of the model.
+    """
+    import flatbuffers
+
+    from reference_runtime.precision import ort_schema
+
+    fbs = ort_schema()
+
+    root = fbs.InferenceSession.InferenceSession.GetRootAsInferenceSession(data, 0)
+    tab = root._tab
+    if tab.Offset(8):  # a deprecated session state: not written by this onnxruntime; keep the file as is
+        return data
+    version_pos = tab.Indirect(tab.Pos + tab.Offset(4))
+    model_pos = tab.Indirect(tab.Pos + tab.Offset(6))
+    model_vtable = model_pos - flatbuffers.encode.Get(flatbuffers.packer.soffset, data, model_pos)
+    cut = min(model_pos, model_vtable)
+    resolver = root.KernelTypeStrResolver()
+    ops = []
+    for i in range(resolver.OpKernelTypeStrArgsLength()):
+        op = resolver.OpKernelTypeStrArgs(i)
+        entries = []
+        for j in range(op.KernelTypeStrArgsLength()):
+            entry = op.KernelTypeStrArgs(j)
+            args = [(entry.Args(k).ArgType(), entry.Args(k).Index()) for k in range(entry.ArgsLength())]
+            entries.append((entry.KernelTypeStr(), args))
+        ops.append((op.OpId(), sorted(entries)))
+    ops.sort()
+
+    builder = flatbuffers.Builder(len(data) - cut + 4096)
+    tail = data[cut:]
+    builder.head = len(builder.Bytes) - len(tail)
+    builder.Bytes[builder.head:] = tail  # offsets count from the end, so the model's stay valid
+    end = len(data)  # an object at position p of `data` is at offset end - p from the end
+    op_offsets = []
+    for op_id, entries in ops:
+        entry_offsets = []
+        for type_str, args in entries:
+            arg_offsets = []
+            for arg_type, index in args:
+                fbs.ArgTypeAndIndex.Start(builder)
+                fbs.ArgTypeAndIndex.AddArgType(builder, arg_type)
+                fbs.ArgTypeAndIndex.AddIndex(builder, index)
+                arg_offsets.append(fbs.ArgTypeAndIndex.End(builder))
+            fbs.KernelTypeStrArgsEntry.StartArgsVector(builder, len(arg_offsets))
+            for offset in reversed(arg_offsets):
+                builder.PrependUOffsetTRelative(offset)
+            args_vector = builder.EndVector()
+            name = builder.CreateString(type_str)
+            fbs.KernelTypeStrArgsEntry.Start(builder)
+            fbs.KernelTypeStrArgsEntry.AddKernelTypeStr(builder, name)
+            fbs.KernelTypeStrArgsEntry.AddArgs(builder, args_vector)
+            entry_offsets.append(fbs.KernelTypeStrArgsEntry.End(builder))
+        fbs.OpIdKernelTypeStrArgsEntry.StartKernelTypeStrArgsVector(builder, len(entry_offsets))
+        for offset in reversed(entry_offsets):
+            builder.PrependUOffsetTRelative(offset)
+        entries_vector = builder.EndVector()
+        name = builder.CreateString(op_id)
+        fbs.OpIdKernelTypeStrArgsEntry.Start(builder)
+        fbs.OpIdKernelTypeStrArgsEntry.AddOpId(builder, name)
+        fbs.OpIdKernelTypeStrArgsEntry.AddKernelTypeStrArgs(builder, entries_vector)
+        op_offsets.append(fbs.OpIdKernelTypeStrArgsEntry.End(builder))
+    fbs.KernelTypeStrResolver.StartOpKernelTypeStrArgsVector(builder, len(op_offsets))
+    for offset in reversed(op_offsets):
+        builder.PrependUOffsetTRelative(offset)
+    ops_vector = builder.EndVector()
+    fbs.KernelTypeStrResolver.Start(builder)
+    fbs.KernelTypeStrResolver.AddOpKernelTypeStrArgs(builder, ops_vector)
+    resolver_offset = fbs.KernelTypeStrResolver.End(builder)
+    fbs.InferenceSession.Start(builder)
+    fbs.InferenceSession.AddOrtVersion(builder, end - version_pos)
+    fbs.InferenceSession.AddModel(builder, end - model_pos)
+    fbs.InferenceSession.AddKernelTypeStrResolver(builder, resolver_offset)
+    session = fbs.InferenceSession.End(builder)
+    builder.minalign = max(builder.minalign, 16)  # keep the model's alignment: the cut point's was 16 at most
+    builder.Finish(session, file_identifier=data[4:8])
+    return bytes(builder.Output())
