@@ -6,7 +6,10 @@ import json
 from collections import Counter
 from pathlib import Path
 
+from reference_runtime.constants import IMU_DIM
 from reference_runtime.errors import InputError
+from reference_runtime.precision import check_card, measure_artifact
+from reference_runtime.runner import RESULT_NAMES, parse_model_card
 
 from .manifest import artifact_digest
 
@@ -127,6 +130,41 @@ def inspect_artifact(path) -> dict:
         card = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise InputError(path, "model_card", f"not valid JSON ({exc.msg})") from None
+    parsed = parse_model_card(raw, path)
+    _check_step_graph(path, info, parsed)
+    # the precision shown is the graph's own; a card claiming another is refused
+    if suffix == ".mlpackage":
+        from ..coreml_mil import check_card_precision, measure_precision
+
+        measured = measure_precision(path)
+        check_card_precision(path, card, measured)
+        info["node_precision"] = measured.weights
+    else:
+        measured = measure_artifact(path)
+        check_card(path, card, measured)
+        info["node_precision"] = measured.nodes
+    info["precision"] = measured.precision
     sha, size = artifact_digest(path)
     states = [{k: s[k] for k in ("name", "input", "output", "shape", "dtype")} for s in card.get("states", [])]
     return {"path": str(path), "sha256": sha, "bytes": size, **info, "states": states, "model_card": card}
+
+
+def _check_step_graph(path: Path, info: dict, card) -> None:
+    """The graph's inputs and outputs must be the step graph its card describes (states are inputs
+    and outputs, except in MLState packages, which hold them inside)."""
+    inputs = {v["name"]: list(v["shape"]) for v in info["inputs"]}
+    outputs = {v["name"] for v in info["outputs"]}
+    expected = {"imu": [1, IMU_DIM]}
+    if not info.get("mlstates"):
+        expected.update({s.input: list(s.shape) for s in card.states})
+    for name, shape in expected.items():
+        if inputs.get(name) != shape:
+            got = "missing" if name not in inputs else f"shape {inputs[name]}"
+            raise InputError(path, f"graph input {name}", f"expected {shape}, got {got}: not the step graph its card describes")
+    extra = sorted(set(inputs) - set(expected))
+    if extra:
+        raise InputError(path, "graph inputs", f"unexpected inputs {extra}: not the step graph its card describes")
+    wanted = set(RESULT_NAMES) | (set() if info.get("mlstates") else {s.output for s in card.states})
+    missing = sorted(wanted - outputs)
+    if missing:
+        raise InputError(path, "graph outputs", f"missing {missing}: not the step graph its card describes")
