@@ -1,0 +1,282 @@
+"""Precision is measured from the graph, never copied from a card: relabelled artifacts are refused,
+plan entries that cannot be applied fail, an fp16 .ort is fp16 on disk, .ort bytes are reproducible."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import helper, numpy_helper
+
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
+from mobileposer_export.export.pipeline import export_artifacts
+from mobileposer_export.quantize import onnx_quant
+from reference_runtime.errors import InputError
+from reference_runtime.runner import Runner
+from reference_runtime.skeleton import default_skeleton
+from test_foundation import plausible_imu
+
+REPO = Path(__file__).resolve().parent.parent
+VELOCITY_WEIGHT = "velocity_net.linear2.weight"  # the velocity head's output projection (a Gemm)
+GEMM = "/pose_net/linear2/Gemm"
+
+
+def mpx(*args, module="mobileposer_export"):
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True, cwd=REPO)
+
+
+def sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def card_of(model: onnx.ModelProto) -> dict:
+    return json.loads(next(p.value for p in model.metadata_props if p.key == "model_card"))
+
+
+def set_card(model: onnx.ModelProto, card: dict) -> None:
+    next(p for p in model.metadata_props if p.key == "model_card").value = json.dumps(card)
+
+
+def ort_weight_elements(path) -> Counter:
+    """Stored initializer elements per ONNX dtype name, read straight from the .ort flatbuffer."""
+    from onnxruntime.tools.ort_format_model.ort_flatbuffers_py import fbs
+
+    graph = fbs.InferenceSession.InferenceSession.GetRootAsInferenceSession(Path(path).read_bytes(), 0).Model().Graph()
+    counts: Counter = Counter()
+    for i in range(graph.InitializersLength()):
+        t = graph.Initializers(i)
+        counts[onnx.TensorProto.DataType.Name(t.DataType())] += int(np.prod([t.Dims(j) for j in range(t.DimsLength())]))
+    return counts
+
+
+@pytest.fixture(scope="module")
+def seeded_exports(tmp_path_factory, seeded_checkpoint):
+    """The same checkpoint exported twice (fp32 and fp16, stream, ONNX + .ort)."""
+    root = tmp_path_factory.mktemp("measured")
+    dirs = []
+    for name in ("a", "b"):
+        export_artifacts(seeded_checkpoint, default_skeleton(), root / name, modes=("stream",), formats=("onnx",),
+                         precisions=("fp32", "fp16"), progress=False)
+        dirs.append(root / name)
+    return dirs
+
+
+@pytest.fixture(scope="module")
+def fp32_onnx(seeded_exports):
+    return seeded_exports[0] / "stream_fp32.onnx"
+
+
+# ----- a relabelled artifact -----
+
+@pytest.mark.skipif(not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file(),
+                    reason="needs golden/ and the demo checkpoint")
+def test_fp32_graph_relabelled_int8_is_refused_by_verify(tmp_path):
+    """An fp32 graph whose card and manifest say int8 (a velocity-head weight nudged so it is not the
+    fp32 file) used to pass every int8 budget. Its budget now follows what the graph measures, and the
+    card that disagrees with it is refused, naming a node."""
+    from mobileposer_export.checkpoints import load_checkpoint
+    from mobileposer_export.defaults import resolve_skeleton_for
+
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    out = tmp_path / "export"
+    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
+                     precisions=("fp32",), progress=False)
+    path = out / "stream_fp32.onnx"
+    model = onnx.load(str(path))
+    weight = next(i for i in model.graph.initializer if i.name == VELOCITY_WEIGHT)
+    values = numpy_helper.to_array(weight).copy()
+    values.flat[0] *= 1.01
+    weight.CopyFrom(numpy_helper.from_array(values, VELOCITY_WEIGHT))
+    set_card(model, dict(card_of(model), precision="int8"))
+    onnx.save(model, str(path))
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["artifacts"] = [e for e in manifest["artifacts"] if e["path"] == path.name]
+    manifest["artifacts"][0].update(precision="int8", sha256=sha256(path), bytes=path.stat().st_size)
+    (out / "manifest.json").write_text(json.dumps(manifest))
+
+    result = mpx("golden", "verify", out)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr
+    assert "model_card.precision" in result.stderr and "says 'int8'" in result.stderr
+    assert "node /joints_net/rnn/LSTM measures fp32" in result.stderr, result.stderr
+    with pytest.raises(InputError, match="measures fp32"):
+        Runner(path)
+
+
+def test_the_runtime_reports_the_measured_precision(seeded_exports):
+    a = seeded_exports[0]
+    assert Runner(a / "stream_fp32.onnx").precision == "fp32"
+    fp16 = Runner(a / "stream_fp16.onnx")
+    assert fp16.precision == "fp16" and set(fp16.measured.nodes.values()) == {"fp16"}
+    assert len(fp16.measured.nodes) == 18  # 10 LSTMs, 5 MatMuls, 3 Gemms
+
+
+def test_a_manifest_claiming_another_precision_is_refused(seeded_exports, tmp_path):
+    out = tmp_path / "export"
+    shutil.copytree(seeded_exports[0], out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    for entry in manifest["artifacts"]:
+        if entry["path"] == "stream_fp16.onnx":
+            entry["precision"] = "fp32"
+        elif entry["precision"] == "fp32":
+            entry["precision"] = "int8"
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match=r"artifacts\[stream_fp16.onnx\].precision.*says 'fp32'.*measures fp16"):
+        Runner(out, precision="fp32")
+
+
+# ----- plans that lie -----
+
+def test_a_gemm_planned_int8_is_int8_in_the_written_graph(fp32_onnx, tmp_path):
+    """quantize_dynamic renames each Gemm before matching node names, so the planned Gemm was left fp32
+    (bit-identical outputs) while the card recorded it int8."""
+    out = onnx_quant.apply_plan(fp32_onnx, tmp_path / "mixed.onnx", {"nodes": {GEMM: "int8"}})
+    model = onnx.load(str(out))
+    ops = {n.name: n.op_type for n in model.graph.node}
+    assert ops.get(f"{GEMM}_MatMul_quant") == "MatMulInteger", sorted(n for n in ops if "linear2" in n)
+    int8 = {i.name for i in model.graph.initializer if i.data_type == onnx.TensorProto.INT8}
+    assert int8 == {f"{VELOCITY_WEIGHT.replace('velocity', 'pose')}_Transposed_quantized",
+                    f"{VELOCITY_WEIGHT.replace('velocity', 'pose')}_Transposed_zero_point"}
+    card = card_of(model)
+    assert card["node_precision"][GEMM] == "int8"
+    assert sum(p == "int8" for p in card["node_precision"].values()) == 1
+    imu = plausible_imu(40, seed=3, combo="lw_rp_h")
+    base, quantized = Runner(fp32_onnx).run(imu), Runner(out).run(imu)
+    assert np.abs(base["pose"] - quantized["pose"]).max() > 1e-5  # the pose head's output layer changed
+
+
+def test_a_plan_entry_that_cannot_be_applied_fails_naming_the_node(fp32_onnx, tmp_path):
+    """A Gemm quantize_dynamic cannot rewrite (alpha != 1) stays fp32: the plan entry asking for int8
+    fails the quantization, exit 2, naming the node; nothing is written."""
+    model = onnx.load(str(fp32_onnx))
+    gemm = next(n for n in model.graph.node if n.name == GEMM)
+    kept = [a for a in gemm.attribute if a.name != "alpha"]
+    del gemm.attribute[:]
+    gemm.attribute.extend(kept + [helper.make_attribute("alpha", 1.0000001)])
+    source = tmp_path / "stream_fp32.onnx"
+    onnx.save(model, str(source))
+    plan = json.loads((GOLDEN_DIR / "plans" / "demo_stream_mixed.json").read_text())
+    plan["nodes"] = {GEMM: "int8", "/rnn/LSTM": "int8"}
+    plan_path = tmp_path / "plan.json"
+    plan_path.write_text(json.dumps(plan))
+    with pytest.raises(InputError, match=f"nodes.{GEMM}.*planned int8.*fp32"):
+        onnx_quant.apply_plan(source, tmp_path / "direct.onnx", dict(plan, _source=str(plan_path)))
+    result = mpx("quantize", source, "--precision", "mixed", "--plan", plan_path, "--out", tmp_path / "mixed.onnx")
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr and GEMM in result.stderr and str(plan_path) in result.stderr
+    assert not (tmp_path / "mixed.onnx").exists() and not (tmp_path / "direct.onnx").exists()
+
+
+def test_a_mixed_plan_with_fp16_and_int8_gemms_exports_and_measures_as_planned(seeded_checkpoint, tmp_path):
+    plan = json.loads((GOLDEN_DIR / "plans" / "demo_stream_mixed.json").read_text())
+    plan["nodes"] = {GEMM: "int8", "/contact_net/linear2/Gemm": "fp16", "/rnn/LSTM": "int8"}
+    plan_path = tmp_path / "plan.json"
+    plan_path.write_text(json.dumps(plan))
+    out = tmp_path / "export"
+    export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("onnx",),
+                     precisions=("mixed",), plan_path=plan_path, progress=False)
+    for name in ("stream_mixed.onnx", "stream_mixed.ort"):
+        runner = Runner(out / name)
+        assert runner.precision == "mixed"
+        assert {n: p for n, p in runner.measured.nodes.items() if p != "fp32"} == plan["nodes"], name
+
+
+# ----- what the .ort holds -----
+
+def test_fp16_ort_holds_fp16_weights(seeded_exports):
+    """The .ort of the fp16 graph used to be 26.9 MB of fp32 weights (ORT folded its Casts at level "all")."""
+    a = seeded_exports[0]
+    fp16, fp32 = ort_weight_elements(a / "stream_fp16.ort"), ort_weight_elements(a / "stream_fp32.ort")
+    assert fp16["FLOAT16"] >= 0.99 * fp32["FLOAT"], (fp16, fp32)
+    assert fp16["FLOAT"] < 0.01 * fp32["FLOAT"], fp16
+    assert (a / "stream_fp16.ort").stat().st_size < 0.55 * (a / "stream_fp32.ort").stat().st_size
+    imu = plausible_imu(40, seed=4, combo="rp")
+    got, want = Runner(a / "stream_fp16.ort").run(imu), Runner(a / "stream_fp16.onnx").run(imu)
+    assert np.abs(got["pose"] - want["pose"]).max() < 5e-3
+
+
+def test_two_exports_give_the_same_ort_bytes(seeded_exports):
+    """onnxruntime lays out the .ort's kernel type resolver in hash-map order seeded by an address."""
+    a, b = seeded_exports
+    for name in ("stream_fp32.onnx", "stream_fp32.ort", "stream_fp16.ort"):
+        assert sha256(a / name) == sha256(b / name), name
+
+
+# ----- mpx inspect -----
+
+def test_inspect_refuses_a_forged_card_on_an_identity_graph(fp32_onnx, tmp_path):
+    card = card_of(onnx.load(str(fp32_onnx)))
+    graph = helper.make_graph([helper.make_node("Identity", ["imu"], ["pose"])], "forged",
+                              [helper.make_tensor_value_info("imu", onnx.TensorProto.FLOAT, [1, 60])],
+                              [helper.make_tensor_value_info("pose", onnx.TensorProto.FLOAT, [1, 60])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.metadata_props.add(key="model_card", value=json.dumps(card))
+    path = tmp_path / "forged.onnx"
+    onnx.save(model, str(path))
+    result = mpx("inspect", path)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr and "not the step graph its card describes" in result.stderr
+
+
+def test_inspect_reports_the_measured_precision_and_refuses_a_relabelled_card(seeded_exports, tmp_path):
+    result = mpx("inspect", "--json", seeded_exports[0] / "stream_fp16.ort")
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    assert info["precision"] == "fp16" and set(info["node_precision"].values()) == {"fp16"}
+    model = onnx.load(str(seeded_exports[0] / "stream_fp32.onnx"))
+    set_card(model, dict(card_of(model), precision="fp16"))
+    path = tmp_path / "relabelled.onnx"
+    onnx.save(model, str(path))
+    result = mpx("inspect", path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "says 'fp16', but node /joints_net/linear1/MatMul measures fp32, not fp16" in result.stderr, result.stderr
+
+
+# ----- Core ML -----
+
+@pytest.fixture(scope="module")
+def coreml_exports(tmp_path_factory, seeded_checkpoint):
+    out = tmp_path_factory.mktemp("measured_coreml") / "export"
+    export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("coreml",),
+                     precisions=("fp32", "coreml-w8"), progress=False)
+    return out
+
+
+def relabel_package(src: Path, dst: Path, precision: str) -> Path:
+    from mobileposer_export.coreml_mil import MODEL_FILE, _proto_modules
+
+    shutil.copytree(src, dst)
+    model_pb2, _ = _proto_modules()
+    model = model_pb2.Model()
+    model.ParseFromString((dst / MODEL_FILE).read_bytes())
+    card = json.loads(model.description.metadata.userDefined["model_card"])
+    model.description.metadata.userDefined["model_card"] = json.dumps(dict(card, precision=precision))
+    (dst / MODEL_FILE).write_bytes(model.SerializeToString())
+    return dst
+
+
+def test_coreml_precision_is_measured_from_the_program(coreml_exports, tmp_path):
+    from mobileposer_export.coreml_mil import CoreMLBackend, measure_precision
+
+    for target in ("ios17", "ios18"):
+        fp32 = coreml_exports / f"stream_fp32_{target}.mlpackage"
+        w8 = coreml_exports / f"stream_coreml-w8_{target}.mlpackage"
+        assert measure_precision(fp32).precision == "fp32"
+        assert measure_precision(w8).precision == "coreml-w8"
+        assert CoreMLBackend(w8).precision == "coreml-w8"
+        forged = relabel_package(fp32, tmp_path / f"forged_{target}.mlpackage", "coreml-p4")
+        with pytest.raises(InputError, match=r"says 'coreml-p4', but the program measures 'fp32' \(op \S+ has fp32 weights\)"):
+            CoreMLBackend(forged)
+        result = mpx("inspect", forged)
+        assert result.returncode == 2 and "Traceback" not in result.stderr and "coreml-p4" in result.stderr
+    forged = relabel_package(coreml_exports / "stream_coreml-w8_ios17.mlpackage", tmp_path / "w8_as_fp32.mlpackage", "fp32")
+    with pytest.raises(InputError, match="has coreml-w8 weights"):
+        CoreMLBackend(forged)
