@@ -86,8 +86,11 @@ def convert_to_ort(onnx_path: Path, ort_path: Path) -> tuple[Path, Path]:
     The .ort holds the weights in the dtype the .onnx does: at level "all" the CPU provider, which has
     no fp16 LSTM/Gemm kernels, constant-folds the Casts it inserts in front of fp16 weights into fp32
     copies of them (an "fp16" .ort of 26.9 MB holding fp32 weights); level "extended" keeps the fp16
-    weights and the Casts, and is used for graphs that store any fp16 weight. The written .ort must
-    measure as the .onnx does, or the export fails. Its bytes are made canonical (_canonical_ort).
+    weights and the Casts, and is used for graphs that store any fp16 weight. The price: a session on
+    an .ort does not fold those Casts, so each call casts the weights (measured on a loaded 2-core
+    machine: 40 ms a step against 28 ms for the fp32 .ort); the fp16 .ort is the download-size form.
+    The written .ort must measure as the .onnx does, or the export fails. Its bytes are made
+    canonical (_canonical_ort).
     """
     from onnxruntime.tools.convert_onnx_models_to_ort import OptimizationStyle, convert_onnx_models_to_ort
 
@@ -126,10 +129,11 @@ def _canonical_ort(data: bytes) -> bytes:
     """The same ORT model with its kernel type string resolver written in sorted order.
 
     onnxruntime serializes the resolver from a hash map whose seed is an address, so its layout (and
-    the file's first few KB) changes from process to process while everything else is identical. The
-    resolver is the last thing written before the root table, so it and the root lie in front of the
-    model: this keeps the model's bytes as they are, drops everything in front of them and rebuilds
-    the resolver (sorted by operator and type string) and the root table in front of the model.
+    the file's first few KB) changes from process to process while everything else is identical. A
+    flatbuffer is written back to front, children before parents, and the resolver and the root table
+    are written after the model, so they lie in front of it: this keeps the model's bytes (everything
+    from the model table on) as they are and rebuilds the resolver, sorted by operator and type
+    string, and the root table in front of them.
     """
     import flatbuffers
 
@@ -141,7 +145,6 @@ def _canonical_ort(data: bytes) -> bytes:
     tab = root._tab
     if tab.Offset(8):  # a deprecated session state: not written by this onnxruntime; keep the file as is
         return data
-    version_pos = tab.Indirect(tab.Pos + tab.Offset(4))
     model_pos = tab.Indirect(tab.Pos + tab.Offset(6))
     model_vtable = model_pos - flatbuffers.encode.Get(flatbuffers.packer.soffset, data, model_pos)
     cut = min(model_pos, model_vtable)
@@ -197,11 +200,13 @@ def _canonical_ort(data: bytes) -> bytes:
     fbs.KernelTypeStrResolver.Start(builder)
     fbs.KernelTypeStrResolver.AddOpKernelTypeStrArgs(builder, ops_vector)
     resolver_offset = fbs.KernelTypeStrResolver.End(builder)
+    version = builder.CreateString(root.OrtVersion())
     fbs.InferenceSession.Start(builder)
-    fbs.InferenceSession.AddOrtVersion(builder, end - version_pos)
+    fbs.InferenceSession.AddOrtVersion(builder, version)
     fbs.InferenceSession.AddModel(builder, end - model_pos)
     fbs.InferenceSession.AddKernelTypeStrResolver(builder, resolver_offset)
     session = fbs.InferenceSession.End(builder)
-    builder.minalign = max(builder.minalign, 16)  # keep the model's alignment: the cut point's was 16 at most
+    # flatbuffers align from the end: a total length that is a multiple of 16 keeps the model's alignment
+    builder.minalign = max(builder.minalign, 16)
     builder.Finish(session, file_identifier=data[4:8])
     return bytes(builder.Output())
