@@ -219,10 +219,11 @@ def apply_plan(src, dst, plan: dict) -> Path:
             staged = convert_float_to_float16(staged, keep_io_types=True, node_block_list=block)
     # the card records what the written graph measures; a plan entry the graph does not hold fails
     measured = measure_graph(parse_onnx(staged.SerializeToString(), dst)).nodes
-    for name, planned in nodes.items():
-        if measured.get(name) != planned:
+    for name in sorted(set(nodes) | set(measured)):
+        planned, got = nodes.get(name, "fp32"), measured.get(name, "removed")
+        if got != planned:
             raise InputError(plan.get("_source"), f"nodes.{name}",
-                             f"planned {planned}, but the quantized graph has that node {measured.get(name, 'removed')}: "
-                             "this plan entry cannot be applied")
+                             f"planned {planned}{'' if name in nodes else ' (unlisted)'}, but the quantized graph has "
+                             f"that node {got}: this plan entry cannot be applied")
     clean_plan = {k: v for k, v in plan.items() if not k.startswith("_")}
     return _finish(staged, card, "mixed", clean_plan, Path(dst), node_precision=measured)
