@@ -13,6 +13,7 @@ import numpy as np
 
 from reference_runtime.constants import IMU_DIM
 from reference_runtime.errors import InputError
+from reference_runtime.precision import check_card, measure_artifact
 from reference_runtime.results import FrameResult, result_from_outputs, stack_results
 
 CARD_KEY = "model_card"
@@ -71,8 +72,10 @@ class OnnxBackend:
             raise InputError(self.path, None, "artifact file not found")
         self.session = _session(self.path, threads)
         self.card = card_from_session(self.session, self.path)
+        self.measured = measure_artifact(self.path)
+        check_card(self.path, self.card, self.measured)
         self.mode = self.card["mode"]
-        self.precision = self.card["precision"]
+        self.precision = self.measured.precision
         self.output_names = [o.name for o in self.session.get_outputs()]
         self.loop = StateLoop(self.card)
         self.reset()
