@@ -32,7 +32,7 @@ def inspect(
     lines = [f"{info['path']}  ({info['format']}, {info['bytes'] / 1e6:.2f} MB)", f"sha256: {info['sha256']}"]
     if info["format"] == "coreml":
         lines.append(f"author: {info['author']}; version: {info['version']}; {info['short_description']}")
-    lines.append(f"mode: {card['mode']}  precision: {card['precision']}  window: {card['window']} "
+    lines.append(f"mode: {card['mode']}  precision: {info['precision']} (measured)  window: {card['window']} "
                  f"(output index {card['output_index']})  fps: {card['fps']}  floor_y: {card['floor_y']:.4f}")
     lines.append(f"skeleton: {card['skeleton']['name']}  source checkpoint sha256: {card['source_checkpoint_sha256'][:16]}")
     lines += ["inputs:"] + _table(info["inputs"]) + ["outputs:"] + _table(info["outputs"])
