@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from pathlib import Path
 
@@ -126,11 +125,8 @@ def inspect_artifact(path) -> dict:
     raw = info.pop("card_raw")
     if raw is None:
         raise InputError(path, "model_card", "missing; not an mpx export")
-    try:
-        card = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise InputError(path, "model_card", f"not valid JSON ({exc.msg})") from None
     parsed = parse_model_card(raw, path)
+    card = parsed.raw
     _check_step_graph(path, info, parsed)
     # the precision shown is the graph's own; a card claiming another is refused
     if suffix == ".mlpackage":
