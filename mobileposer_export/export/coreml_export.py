@@ -82,6 +82,59 @@ def _register_fixes() -> None:
     _FIXES_REGISTERED = True
 
 
+# the operands that carry weights, per op type (an op's other const inputs are parameters)
+WEIGHT_INPUTS = {"linear": ("weight",), "lstm": ("weight_ih", "weight_hh"), "matmul": ("x", "y"), "conv": ("weight",)}
+
+
+def _pose_decode_ops(block) -> set[int]:
+    """ids of the ops between the pose head's last weight-bearing op and the `pose` output: the 6D ->
+    matrix decode (normalisations, cross product) and the parent^T @ child products. Rounded to fp16,
+    their matrices are off orthonormal by ~1e-3."""
+    def inputs(op):
+        for value in op.inputs.values():
+            yield from (value if isinstance(value, (list, tuple)) else (value,))
+
+    def weighted(op):
+        operands = [op.inputs.get(name) for name in WEIGHT_INPUTS.get(op.op_type, ())]
+        return any(v is not None and v.op is not None and v.op.op_type.startswith(("const", "constexpr_")) for v in operands)
+
+    def upstream(ops):
+        seen, stack = {}, list(ops)
+        while stack:
+            op = stack.pop()
+            for var in inputs(op):
+                if var.op is not None and id(var.op) not in seen:
+                    seen[id(var.op)] = var.op
+                    stack.append(var.op)
+        return seen
+
+    pose = next(v for v in block.outputs if v.name == "pose")
+    before_pose = upstream([pose.op])
+    before_pose[id(pose.op)] = pose.op
+    weights = [op for op in before_pose.values() if weighted(op)]
+    before_weights = upstream(weights)
+    after_weights, stack = set(), list(weights)
+    while stack:
+        for var in stack.pop().outputs:
+            for child in var.child_ops:
+                if id(child) not in after_weights:
+                    after_weights.add(id(child))
+                    stack.append(child)
+    return (set(before_pose) & after_weights) - set(before_weights) - {id(op) for op in weights}
+
+
+def _keeping_pose_decode_fp32(selector):
+    """An FP16ComputePrecision op selector: `selector`'s ops in fp16, except the pose decode."""
+    decode: dict[int, set[int]] = {}  # per block, found at the pass's first look at it
+
+    def select(op) -> bool:
+        block = op.enclosing_block
+        if id(block) not in decode:
+            decode[id(block)] = _pose_decode_ops(block)
+        return selector(op) and id(op) not in decode[id(block)]
+    return select
+
+
 def convert_coreml(step: StepGraph, initial: dict, skeleton, path: Path, card: dict, target: str, precision: str):
     """Convert and save one .mlpackage. precision: fp32, fp16 or mixed (compute precision; I/O stay fp32).
 
@@ -91,9 +144,9 @@ def convert_coreml(step: StepGraph, initial: dict, skeleton, path: Path, card: d
     if target not in TARGETS:
         raise ValueError(f"unknown Core ML target {target!r}; expected one of {TARGETS}")
     ct = _ct()
-    compute_precision = {"fp32": ct.precision.FLOAT32, "fp16": ct.precision.FLOAT16,
-                         "mixed": ct.transform.FP16ComputePrecision(op_selector=lambda op: op.op_type in FP16_OPS_OF_MIXED),
-                         }[precision]
+    in_fp16 = {"fp16": lambda op: True, "mixed": lambda op: op.op_type in FP16_OPS_OF_MIXED}
+    compute_precision = (ct.precision.FLOAT32 if precision == "fp32" else ct.transform.FP16ComputePrecision(
+        op_selector=_keeping_pose_decode_fp32(in_fp16[precision])))
     example = example_inputs(initial)
     with _quiet(), torch.no_grad():
         if target == "ios17":

@@ -65,14 +65,75 @@ def _finish(model: onnx.ModelProto, card: dict, precision: str, plan: dict | Non
     return dst
 
 
+def pose_decode_nodes(model: onnx.ModelProto) -> list[str]:
+    """The nodes between the pose head's last weight-bearing node and the `pose` output: the 6D ->
+    matrix decode (normalisations, cross product) and the parent^T @ child products. In fp16 their
+    matrices are off orthonormal by ~1e-3, so the fp16 conversion keeps them fp32."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    consumers: dict[str, list] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+
+    def walk(tensors, step):
+        seen, stack = set(), list(tensors)
+        while stack:
+            for node in step(stack.pop()):
+                if node.name not in seen:
+                    seen.add(node.name)
+                    stack.extend(node.input if step is upstream else node.output)
+        return seen
+
+    def upstream(tensor):
+        return [producer[tensor]] if tensor in producer else []
+
+    weighted = [n for n in model.graph.node if n.name in set(quantizable_nodes(model))]
+    after_weights = walk([t for n in weighted for t in n.output], lambda t: consumers.get(t, ()))
+    before_weights = walk([t for n in weighted for t in n.input], upstream)
+    decode = (walk(["pose"], upstream) & after_weights) - before_weights - {n.name for n in weighted}
+    return [n.name for n in model.graph.node if n.name in decode]
+
+
 def convert_fp16(src, dst, keep_fp32_nodes=()) -> Path:
     from onnxruntime.transformers.float16 import convert_float_to_float16
 
     model = onnx.load(str(src))
     card = _card(model)
-    block = list(keep_fp32_nodes) or None
+    block = list(keep_fp32_nodes) + pose_decode_nodes(model)
     converted = convert_float_to_float16(model, keep_io_types=True, node_block_list=block)
+    _pass_fp32_between_blocked(converted, set(block))
     return _finish(converted, card, "fp16", None, Path(dst))
+
+
+def _cast_to(node) -> int | None:
+    return next((a.i for a in node.attribute if a.name == "to"), None)
+
+
+def _pass_fp32_between_blocked(model: onnx.ModelProto, blocked: set[str]) -> None:
+    """The converter passes every tensor from one blocked (fp32) node to the next through a Cast to
+    fp16 and a Cast back, rounding it anyway: give the consumer the fp32 tensor itself."""
+    float32, float16 = onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16
+    graph = model.graph
+    producer = {out: node for node in graph.node for out in node.output}
+    fp32 = {o for node in graph.node if node.name in blocked for o in node.output}
+    fp32 |= {i.name for i in graph.input if i.type.tensor_type.elem_type == float32}
+    outputs = {o.name for o in graph.output}
+    for node in list(graph.node):
+        first = producer.get(node.input[0]) if node.op_type == "Cast" and _cast_to(node) == float32 else None
+        if first is None or first.op_type != "Cast" or _cast_to(first) != float16 or first.input[0] not in fp32:
+            continue
+        if node.output[0] in outputs:  # a graph output keeps its name: an Identity of the fp32 tensor
+            node.op_type = "Identity"
+            del node.attribute[:]
+            node.input[0] = first.input[0]
+            continue
+        for consumer in graph.node:
+            consumer.input[:] = [first.input[0] if i == node.output[0] else i for i in consumer.input]
+        graph.node.remove(node)
+    used = {i for node in graph.node for i in node.input} | outputs
+    for node in list(graph.node):
+        if node.op_type == "Cast" and node.output[0] not in used:
+            graph.node.remove(node)
 
 
 @contextlib.contextmanager
