@@ -140,9 +140,17 @@ class _Blobs:
         return values.copy()
 
 
+def _sigmoid(v):
+    """1 / (1 + exp(-v)) in one buffer (called ~450 times a frame)."""
+    out = np.negative(v)
+    np.exp(out, out=out)
+    out += 1.0
+    return np.reciprocal(out, out=out)
+
+
 def _act(name: str):
     table = {
-        "sigmoid": lambda v: 1.0 / (1.0 + np.exp(-v)),
+        "sigmoid": _sigmoid,
         "tanh": np.tanh,
         "relu": lambda v: np.maximum(v, 0),
         "linear": lambda v: v,
@@ -152,25 +160,27 @@ def _act(name: str):
     return table[name]
 
 
-def _lstm_direction(x_proj, w_hh, h, c, reverse, acts, half, clip):
-    """One direction over the sequence. x_proj (s, b, 4H) = x W_ih^T + bias; gates in MIL order i, f, o, z."""
+def _lstm_directions(x_proj, w_hh_t, h, c, acts, half, clip):
+    """Directions side by side (a bidirectional layer's two run in one loop, halving the per-step numpy
+    calls), each over its own time order. x_proj (d, s, b, 4H) = x W_ih^T + bias in that order,
+    w_hh_t (d, H, 4H) = W_hh^T, h and c (d, b, H); gates in MIL order i, f, o, z."""
     rec, cell_act, out_act = acts
-    steps = x_proj.shape[0]
+    steps = x_proj.shape[1]
     hidden = h.shape[-1]
-    w_hh_t = np.ascontiguousarray(w_hh.T)
     outputs = np.empty((steps,) + h.shape, dtype=np.float32)
-    for t in (range(steps - 1, -1, -1) if reverse else range(steps)):
-        gates = x_proj[t] + h @ w_hh_t
+    for t in range(steps):
+        gates = np.matmul(h, w_hh_t)
+        gates += x_proj[:, t]
         if half:
             gates = gates.astype(np.float16).astype(np.float32)
-        ifo = rec(gates[:, :3 * hidden])
-        z = cell_act(gates[:, 3 * hidden:])
-        c = ifo[:, hidden:2 * hidden] * c + ifo[:, :hidden] * z
+        ifo = rec(gates[..., :3 * hidden])
+        z = cell_act(gates[..., 3 * hidden:])
+        c = ifo[..., hidden:2 * hidden] * c + ifo[..., :hidden] * z
         if clip is not None:
             c = np.clip(c, -clip, clip)
         if half:
             c = c.astype(np.float16).astype(np.float32)
-        h = ifo[:, 2 * hidden:] * out_act(c)
+        h = ifo[..., 2 * hidden:] * out_act(c)
         if half:
             h = h.astype(np.float16).astype(np.float32)
         outputs[t] = h
@@ -198,12 +208,19 @@ def _axes(value):
     return None if value is None else tuple(int(a) for a in np.atleast_1d(value))
 
 
+_BLAS_CONTROLLER = None
+
+
 def _one_blas_thread():
     """The interpreter's matmuls are tiny (1 x 256 by 256 x 1024 per LSTM step): BLAS threads only add
-    hand-off cost, and on a loaded machine their spin-waits made a frame ~15x slower (950 vs 64 ms)."""
+    hand-off cost, and on a loaded machine their spin-waits made a frame ~15x slower (950 vs 64 ms).
+    The controller is made once: finding the loaded BLAS libraries cost ~1 ms a call."""
+    global _BLAS_CONTROLLER
     if threadpoolctl is None:
         return contextlib.nullcontext()
-    return threadpoolctl.threadpool_limits(1, user_api="blas")
+    if _BLAS_CONTROLLER is None:
+        _BLAS_CONTROLLER = threadpoolctl.ThreadpoolController()
+    return _BLAS_CONTROLLER.limit(limits=1, user_api="blas")
 
 
 class MILProgram:
@@ -232,6 +249,8 @@ class MILProgram:
         self.output_names = list(self.block.outputs)
         self._blobs = _Blobs(self.package / MODEL_FILE.parent)
         self.constants: dict[str, object] = {}
+        self._transposed: dict[tuple[int, ...], np.ndarray] = {}
+        self._constant_ids: set[int] = set()
         self.plan = []
         self._prepare()
 
@@ -305,6 +324,21 @@ class MILProgram:
                 self._execute(step, self.constants, None)
             else:
                 self.plan.append(step)
+        # constants live as long as the program, so their ids name them
+        self._constant_ids = {id(v) for v in self.constants.values()} | {
+            id(value) for _, _, args, _ in self.plan for bindings in args.values() for kind, value in bindings
+            if kind == "const"}
+
+    def _weights_t(self, *weights) -> np.ndarray:
+        """weight^T in float32 (several: stacked), made once for constant weights: transposing,
+        widening and stacking the LSTM weights on every call was a fifth of a frame's time."""
+        key = tuple(id(w) for w in weights)
+        if key in self._transposed:
+            return self._transposed[key]
+        value = np.stack([_f32(w).T for w in weights]) if len(weights) > 1 else np.ascontiguousarray(_f32(weights[0]).T)
+        if all(k in self._constant_ids for k in key):
+            self._transposed[key] = value
+        return value
 
     # --- running ---------------------------------------------------------------------------------
     def run(self, inputs: dict[str, np.ndarray], states: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
@@ -423,7 +457,7 @@ class MILProgram:
         return np.full(tuple(int(s) for s in shape), value)
 
     def _op_linear(self, x, weight, bias=None):
-        out = _f32(x) @ _f32(weight).T
+        out = _f32(x) @ self._weights_t(weight)
         return out if bias is None else out + _f32(bias)
 
     def _op_matmul(self, x, y, transpose_x=False, transpose_y=False):
@@ -448,21 +482,27 @@ class MILProgram:
         h0, c0 = _f32(initial_h), _f32(initial_c)
 
         def project(w_ih, b):
-            proj = x @ _f32(w_ih).T
+            # one (steps * batch, in) GEMM: a stacked (steps, batch, in) matmul runs one GEMV per step
+            proj = (x.reshape(-1, x.shape[-1]) @ self._weights_t(w_ih)).reshape(x.shape[:-1] + (-1,))
             return proj if b is None else proj + _f32(b)
 
         if direction == "bidirectional":
-            fwd, hf, cf = _lstm_direction(project(weight_ih, bias), _f32(weight_hh), h0[:, :hidden], c0[:, :hidden],
-                                          False, acts, half, clip)
-            bwd, hb, cb = _lstm_direction(project(weight_ih_back, bias_back), _f32(weight_hh_back),
-                                          h0[:, hidden:], c0[:, hidden:], True, acts, half, clip)
+            # the backward direction runs over the reversed sequence; its outputs are put back in order
+            x_proj = np.stack((project(weight_ih, bias), project(weight_ih_back, bias_back)[::-1]))
+            w_hh_t = self._weights_t(weight_hh, weight_hh_back)
+            h_pair, c_pair = np.stack((h0[:, :hidden], h0[:, hidden:])), np.stack((c0[:, :hidden], c0[:, hidden:]))
+            out, h_last, c_last = _lstm_directions(x_proj, w_hh_t, h_pair, c_pair, acts, half, clip)
+            fwd, bwd = out[:, 0], out[::-1, 1]
             seq = np.concatenate((fwd, bwd), axis=-1)
-            h, c = np.concatenate((hf, hb), -1), np.concatenate((cf, cb), -1)
+            h, c = np.concatenate((h_last[0], h_last[1]), -1), np.concatenate((c_last[0], c_last[1]), -1)
             last = np.concatenate((fwd[-1], bwd[0]), axis=-1)[None]
         elif direction in ("forward", "reverse"):
-            seq, h, c = _lstm_direction(project(weight_ih, bias), _f32(weight_hh), h0, c0, direction == "reverse",
-                                        acts, half, clip)
-            last = seq[0 if direction == "reverse" else -1][None]
+            reverse = direction == "reverse"
+            proj = project(weight_ih, bias)
+            out, h_last, c_last = _lstm_directions((proj[::-1] if reverse else proj)[None], self._weights_t(weight_hh)[None],
+                                                   h0[None], c0[None], acts, half, clip)
+            seq, h, c = (out[::-1, 0] if reverse else out[:, 0]), h_last[0], c_last[0]
+            last = seq[0 if reverse else -1][None]
         else:
             raise NotImplementedError(f"lstm direction {direction!r} is not implemented in the MIL interpreter")
         return (seq if output_sequence else last), h, c
