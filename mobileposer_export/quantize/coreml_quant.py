@@ -1,7 +1,8 @@
 """Core ML weight compression with coremltools.optimize.coreml, applied to a converted .mlpackage.
 
-- coreml-w8: weight-only int8, linear symmetric, per output channel (constexpr_affine_dequantize on
-  iOS17, constexpr_blockwise_shift_scale on iOS18).
+- coreml-w8: weight-only int8 of the LSTMs, linear symmetric, per output channel
+  (constexpr_affine_dequantize on iOS17, constexpr_blockwise_shift_scale on iOS18); the linear
+  projections keep float weights, the rule that fixed ONNX int8 (see quantize_int8_dynamic).
 - coreml-p6 / coreml-p4: 6- and 4-bit k-means palettization per tensor (constexpr_lut_to_dense).
 Compute stays as converted (fp32 or fp16); the Linux MIL interpreter executes the constexpr ops.
 """
@@ -31,7 +32,10 @@ def compress_mlpackage(src, dst, precision: str) -> Path:
 
         model = ct.models.MLModel(str(src), skip_model_load=True)
         if precision == "coreml-w8":
-            config = OptimizationConfig(global_config=OpLinearQuantizerConfig(mode="linear_symmetric", granularity="per_channel"))
+            # linear1/linear2 of every net (3% of the weights) in int8 drift 2.9 cm per 10 s over the
+            # demo checkpoint's 13 golden sequences; the LSTMs alone in int8 drift 0.26-0.29 cm
+            config = OptimizationConfig(global_config=OpLinearQuantizerConfig(mode="linear_symmetric", granularity="per_channel"),
+                                        op_type_configs={"linear": None})
             compressed = linear_quantize_weights(model, config)
         else:
             nbits = int(precision[-1])
