@@ -3,7 +3,8 @@
 - coreml-w8: weight-only int8 of the LSTMs, linear symmetric, per output channel
   (constexpr_affine_dequantize on iOS17, constexpr_blockwise_shift_scale on iOS18); the linear
   projections keep float weights, the rule that fixed ONNX int8 (see quantize_int8_dynamic).
-- coreml-p6 / coreml-p4: 6- and 4-bit k-means palettization per tensor (constexpr_lut_to_dense).
+- coreml-p6 / coreml-p4: 6- and 4-bit k-means palettization per tensor (constexpr_lut_to_dense) of
+  the LSTMs, projections float as for w8; p4 keeps more bits where translation is made (NET_BITS).
 Compute stays as converted (fp32 or fp16); the Linux MIL interpreter executes the constexpr ops.
 """
 
@@ -18,6 +19,42 @@ from ..export.card import CARD_KEY
 from ..export.coreml_export import _quiet
 
 COREML_COMPRESSIONS = ("coreml-w8", "coreml-p6", "coreml-p4")
+
+
+# Bits per network where a palettization keeps more than its own. Measured on the demo checkpoint's 13
+# golden sequences (stream): every LSTM at 4 bits drifts 10.8 cm per 10 s (the joints net places the
+# feet that carry translation); the joints net at 6 bits 1.0 cm with contact and velocity at 8.
+NET_BITS = {"coreml-p6": {}, "coreml-p4": {"joints_net": 6, "contact_net": 8, "velocity_net": 8}}
+
+
+def lstm_networks(package) -> tuple[dict[str, str], set[str]]:
+    """Op name -> network ("joints_net", ...) of every LSTM in a package, found by following its input
+    back to the network's first linear layer (weights named <net>_linear1_weight by the converter); and
+    the names of the constants that feed LSTM initial states."""
+    from ..coreml_mil import load_model_proto
+
+    function = load_model_proto(package).mlProgram.functions["main"]
+    ops = function.block_specializations[function.opset].operations
+    producer = {out.name: op for op in ops for out in op.outputs}
+
+    def operands(op, key):
+        return [b.name for b in op.inputs[key].arguments if b.name] if key in op.inputs else []
+
+    def network(value):
+        op = producer.get(value)
+        if op is None:
+            return None
+        if op.type == "linear":
+            weight = operands(op, "weight")[0]
+            return weight[:weight.index("_net_") + 4].removeprefix("step_") if "_net_" in weight else None
+        return next((net for name in operands(op, "x") if (net := network(name))), None)
+
+    nets, states = {}, set()
+    for op in ops:
+        if op.type == "lstm":
+            nets[op.attributes["name"].immediateValue.tensor.strings.values[0]] = network(operands(op, "x")[0])
+            states.update(operands(op, "initial_h") + operands(op, "initial_c"))
+    return nets, states
 
 
 def compress_mlpackage(src, dst, precision: str) -> Path:
@@ -39,7 +76,15 @@ def compress_mlpackage(src, dst, precision: str) -> Path:
             compressed = linear_quantize_weights(model, config)
         else:
             nbits = int(precision[-1])
-            config = OptimizationConfig(global_config=OpPalettizerConfig(nbits=nbits, mode="kmeans", granularity="per_tensor"))
+
+            def palette(bits):
+                return OpPalettizerConfig(nbits=bits, mode="kmeans", granularity="per_tensor")
+            nets, state_constants = lstm_networks(src)
+            by_name = {op: palette(NET_BITS[precision][net]) for op, net in nets.items() if net in NET_BITS[precision]}
+            if by_name:  # LSTM initial states share one zero constant across nets: it is left alone
+                by_name.update({name: None for name in state_constants})
+            config = OptimizationConfig(global_config=palette(nbits), op_type_configs={"linear": None},
+                                        op_name_configs=by_name)
             compressed = palettize_weights(model, config)
     card = json.loads(model.user_defined_metadata[CARD_KEY])
     card["precision"] = precision
