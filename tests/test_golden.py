@@ -24,8 +24,8 @@ from mobileposer_export.export.pipeline import export_artifacts  # noqa: E402
 from mobileposer_export.golden import check_manifest, verify_artifact, write_files  # noqa: E402
 
 PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
-# The Core ML interpreter runs ~40 ms a frame: check Core ML on three sequences (one per device count).
-COREML_SEQUENCES = ["walk_lw_rp_h", "box_lw_lp", "squat_rp"]
+# Core ML, like ONNX, on every golden sequence (None: all); the interpreter runs ~20 ms a frame.
+COREML_SEQUENCES = None
 
 
 @pytest.fixture(scope="module")
