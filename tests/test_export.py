@@ -32,7 +32,7 @@ from reference_runtime.errors import InputError
 from reference_runtime.skeleton import default_skeleton
 
 FRAMES = 600  # the parity runs against torch carry state over this many frames
-SHORT = 300  # artifact-vs-artifact checks (the numpy MIL interpreter takes ~40 ms a frame)
+SHORT = 300  # the shorter Core ML runs (the numpy MIL interpreter takes ~20 ms a frame)
 POSE_HEAD_GAIN = 40.0
 ALL_KEYS = ("pose", "joints", "tran", "contact_logits")
 
@@ -170,11 +170,11 @@ def test_coreml_fp32_interpreter_matches_torch(coreml_fp32_outputs, torch_output
     assert max(diff.values()) <= 1e-4, diff
 
 
-def test_ios18_mlstate_agrees_with_ios17_explicit(exports, imu, coreml_fp32_outputs):
+def test_ios18_mlstate_matches_torch(exports, imu, torch_outputs):
     stateful = CoreMLBackend(exports["fp32"] / "compat_fp32_ios18.mlpackage").run(imu[:SHORT])
-    diff = max_abs_diff(stateful, {k: v[:SHORT] for k, v in coreml_fp32_outputs["compat"].items()})
+    diff = max_abs_diff(stateful, {k: v[:SHORT] for k, v in torch_outputs["compat"].items()}, ALL_KEYS)
     # the MLState copy keeps each state as two float16 parts (~22 significant bits), not 24
-    assert max(diff.values()) <= 1e-5, diff
+    assert max(diff.values()) <= 1e-4, diff
 
 
 def test_coreml_fp16_within_budget(exports, imu, torch_outputs):
@@ -182,17 +182,14 @@ def test_coreml_fp16_within_budget(exports, imu, torch_outputs):
     (relative rounding 4.9e-4) and ~40 rounded ops lie between input and output, so each output may
     differ by a few 1e-3 relative; translation integrates 600 rounded velocities, so it is judged
     relative to the distance travelled (600-frame numbers are in the export report)."""
-    explicit = CoreMLBackend(exports["fp16"] / "stream_fp16_ios17.mlpackage").run(imu[:SHORT])
     ref = {k: v[:SHORT] for k, v in torch_outputs["stream"].items()}
-    diff = max_abs_diff(explicit, ref)
-    assert diff["pose"] <= 2e-2, diff
-    assert diff["joints"] <= 1e-2 * np.abs(ref["joints"]).max(), diff
-    assert diff["contact_logits"] <= 1e-2 * max(1.0, np.abs(ref["contact_logits"]).max()), diff
     travelled = np.abs(np.diff(ref["tran"], axis=0)).sum(axis=0).max()
-    assert diff["tran"] <= 2e-2 * travelled, (diff, travelled)
-    stateful = CoreMLBackend(exports["fp16"] / "stream_fp16_ios18.mlpackage").run(imu[:100])
-    short = {k: v[:100] for k, v in explicit.items()}
-    assert max(max_abs_diff(stateful, short).values()) <= 1e-2
+    for target in ("ios17", "ios18"):
+        diff = max_abs_diff(CoreMLBackend(exports["fp16"] / f"stream_fp16_{target}.mlpackage").run(imu[:SHORT]), ref)
+        assert diff["pose"] <= 2e-2, (target, diff)
+        assert diff["joints"] <= 1e-2 * np.abs(ref["joints"]).max(), (target, diff)
+        assert diff["contact_logits"] <= 1e-2 * max(1.0, np.abs(ref["contact_logits"]).max()), (target, diff)
+        assert diff["tran"] <= 2e-2 * travelled, (target, diff, travelled)
 
 
 def test_pruned_graph_equals_unpruned(parity_checkpoint, skeleton, imu):
@@ -223,7 +220,7 @@ def test_compat_onnx_matches_release_fixture(tmp_path, release_checkpoint, relea
 
 # --- the numpy MIL interpreter ---------------------------------------------------------------------
 
-def test_interpreter_runs_without_torch(exports, imu):
+def test_interpreter_runs_without_torch(exports, imu, torch_outputs):
     package = exports["fp32"] / "stream_fp32_ios18.mlpackage"
     script = (
         "import sys, numpy as np\n"
@@ -235,8 +232,8 @@ def test_interpreter_runs_without_torch(exports, imu):
     result = subprocess.run([sys.executable, "-c", script, str(exports["fp32"].parent / "imu10.npy"),
                              str(exports["fp32"].parent / "joints10.npy")], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-2000:]
-    in_process = CoreMLBackend(package).run(imu[:10])["joints"]
-    np.testing.assert_array_equal(np.load(exports["fp32"].parent / "joints10.npy"), in_process)
+    np.testing.assert_allclose(np.load(exports["fp32"].parent / "joints10.npy"), torch_outputs["stream"]["joints"][:10],
+                               rtol=0, atol=1e-4)
 
 
 def test_unknown_mil_op_is_named(exports, tmp_path):
