@@ -75,22 +75,20 @@ def pose_decode_nodes(model: onnx.ModelProto) -> list[str]:
         for name in node.input:
             consumers.setdefault(name, []).append(node)
 
-    def walk(tensors, step):
+    def walk(tensors, upward: bool) -> set[str]:
         seen, stack = set(), list(tensors)
         while stack:
-            for node in step(stack.pop()):
+            tensor = stack.pop()
+            for node in ([producer[tensor]] if tensor in producer else []) if upward else consumers.get(tensor, ()):
                 if node.name not in seen:
                     seen.add(node.name)
-                    stack.extend(node.input if step is upstream else node.output)
+                    stack.extend(node.input if upward else node.output)
         return seen
 
-    def upstream(tensor):
-        return [producer[tensor]] if tensor in producer else []
-
     weighted = [n for n in model.graph.node if n.name in set(quantizable_nodes(model))]
-    after_weights = walk([t for n in weighted for t in n.output], lambda t: consumers.get(t, ()))
-    before_weights = walk([t for n in weighted for t in n.input], upstream)
-    decode = (walk(["pose"], upstream) & after_weights) - before_weights - {n.name for n in weighted}
+    after_weights = walk([t for n in weighted for t in n.output], upward=False)
+    before_weights = walk([t for n in weighted for t in n.input], upward=True)
+    decode = (walk(["pose"], upward=True) & after_weights) - before_weights - {n.name for n in weighted}
     return [n.name for n in model.graph.node if n.name in decode]
 
 
