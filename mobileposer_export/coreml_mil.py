@@ -706,16 +706,35 @@ def measure_precision(package) -> MeasuredProgram:
         if out.HasField("tensorType") and dtype_name.get(out.tensorType.dataType) in ("FLOAT32", "FLOAT16"):
             compute[op.outputs[0].name] = "fp32" if out.tensorType.dataType == mil_pb2.DataType.FLOAT32 else "fp16"
     compressions = {s for s in weights.values() if s.startswith("coreml-")}
+    palettes = {s for s in compressions if s.startswith("coreml-p") and s != "coreml-p?"}
+    stored = set(weights.values())
     if len(compressions) == 1:
         precision = compressions.pop()
-    elif compressions or any("+" in s for s in weights.values()):
+    elif compressions and palettes == compressions:
+        # coreml_quant keeps the sensitive nets at more bits: the scheme is named by its fewest
+        precision = min(palettes, key=lambda s: int(s[len("coreml-p"):]))
+    elif compressions or any("+" in s for s in stored):
         precision = "mixed"
-    elif not compute:
-        precision = "none"
     else:
-        kinds = set(compute.values())
-        precision = kinds.pop() if len(kinds) == 1 else "mixed"
+        # weightless ops that feed only the `pose` output (the 6D decode, kept fp32 so rotations stay
+        # orthonormal) do not make a program mixed
+        decode = {name for name, reached in _outputs_reached(block).items()
+                  if reached == {"pose"} and name not in weights}
+        kinds = stored | {kind for name, kind in compute.items() if name not in decode}
+        precision = "none" if not kinds else (kinds.pop() if len(kinds) == 1 else "mixed")
     return MeasuredProgram(precision, compute, weights)
+
+
+def _outputs_reached(block) -> dict[str, set[str]]:
+    """For every value of the block, the block outputs it feeds (MIL ops are in topological order)."""
+    reached: dict[str, set[str]] = {name: {name} for name in block.outputs}
+    for op in reversed(block.operations):
+        feeds = set().union(*(reached.get(o.name, set()) for o in op.outputs))
+        for argument in op.inputs.values():
+            for binding in argument.arguments:
+                if binding.name:
+                    reached.setdefault(binding.name, set()).update(feeds)
+    return reached
 
 
 def check_card_precision(package, card: dict, measured: MeasuredProgram) -> None:
