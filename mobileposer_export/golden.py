@@ -112,14 +112,11 @@ def make_raw_sequence(out_dir: Path) -> dict[str, np.ndarray]:
 
 
 def physics_optimizer(skeleton):
-    """The physics step with no wall-clock cap (OSQP's own default), so golden outputs do not depend on
-    machine load; the iteration cap still bounds it."""
-    from dataclasses import replace
-
+    """The physics step as the CLIs run it (its defaults stop on iterations, never on the clock)."""
     from reference_runtime.constants import FPS
-    from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
+    from reference_runtime.physics.optimizer import PhysicsOptimizer
 
-    return PhysicsOptimizer(skeleton, fps=FPS, settings=replace(PhysicsSettings(), time_limit_s=1e10))
+    return PhysicsOptimizer(skeleton, fps=FPS)
 
 
 def reference_outputs(checkpoint: Checkpoint, skeleton, imu: np.ndarray, mode: str, physics: bool) -> dict:

@@ -10,7 +10,8 @@ from .results import FrameResult, stack_results
 
 def refine_result(result: FrameResult, optimizer) -> FrameResult:
     """Physics on a frame's network output, in place: the velocity output x VEL_SCALE is m/s and the
-    kinematic translation places the body; a fallback frame is flagged."""
+    kinematic translation places the body; a fallback frame is flagged, and so is one that ran past
+    the optimizer's deadline (when it has one)."""
     probability = result.contact_prob
     if probability is None:
         probability = 1.0 / (1.0 + np.exp(-np.asarray(result.contact_logits, dtype=np.float64)))
@@ -19,6 +20,8 @@ def refine_result(result: FrameResult, optimizer) -> FrameResult:
     result.tran = refined.tran.astype(np.float32)
     if refined.fell_back:
         result.flags.append("physics_fallback")
+    if refined.deadline_missed:
+        result.flags.append("physics_deadline")
     return result
 
 

@@ -180,13 +180,25 @@ class _LevelFK:
         return pos
 
 
-def _load_physics(card: ModelCard):
-    """The physics helper's per-frame optimizer at the model rate, on the card's skeleton and floor."""
+def _load_physics(card: ModelCard, deadline_ms: float | None = None):
+    """The physics helper's per-frame optimizer at the model rate, on the card's skeleton and floor;
+    deadline_ms (None: none) caps each frame's QP wall time, at the cost of load-dependent results."""
     try:
-        from .physics.optimizer import PhysicsOptimizer
+        from .physics.optimizer import PhysicsOptimizer, PhysicsSettings
     except ImportError:
         raise InputError(None, "--physics", "physics not available in this build") from None
-    return PhysicsOptimizer(card.skeleton, fps=FPS, floor_y=card.floor_y)
+    settings = PhysicsSettings(deadline_s=None if deadline_ms is None else deadline_ms / 1e3)
+    return PhysicsOptimizer(card.skeleton, fps=FPS, floor_y=card.floor_y, settings=settings)
+
+
+def check_physics_deadline(deadline_ms: float | None, physics: bool) -> None:
+    """--physics-deadline-ms: a positive number of milliseconds, and only with --physics."""
+    if deadline_ms is None:
+        return
+    if not physics:
+        raise InputError(None, "--physics-deadline-ms", "needs --physics")
+    if not (np.isfinite(deadline_ms) and deadline_ms > 0):
+        raise InputError(None, "--physics-deadline-ms", f"expected a positive number of milliseconds, got {deadline_ms}")
 
 
 def _limit_blas_threads(threads: int) -> None:
@@ -205,9 +217,10 @@ class Runner:
     backend = "onnxruntime"
 
     def __init__(self, artifact, mode: str | None = None, precision: str = "fp32", threads: int = 1,
-                 physics: bool = False, warmup_frames: int = 3):
+                 physics: bool = False, warmup_frames: int = 3, physics_deadline_ms: float | None = None):
         if mode is not None and mode not in ONLINE_MODES:
             raise InputError(None, "--mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
+        check_physics_deadline(physics_deadline_ms, physics)
         self.ref = resolve_artifact(artifact, mode, precision)
         self.session = self._open_session(self.ref.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
@@ -222,7 +235,7 @@ class Runner:
         self._allocate()
         self._fk = _LevelFK(self.skeleton)
         self.guard = FrameGuard()
-        self.physics = _load_physics(self.card) if physics else None
+        self.physics = _load_physics(self.card, physics_deadline_ms) if physics else None
         if physics:
             _limit_blas_threads(threads)
         self.stage_seconds = dict.fromkeys(STAGES, 0.0)  # cumulative, for benchmarks

@@ -12,8 +12,8 @@ from reference_runtime.physics.gait import global_joints, noisy_estimate, walkin
 from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
 from reference_runtime.skeleton import default_skeleton
 
-# a generous time cap: what is tested here is the physics, not this shared machine's speed
-UNTIMED = PhysicsSettings(time_limit_s=1.0, max_iter=4000)
+# a generous iteration cap: what is tested here is the physics, and no clock decides it
+UNTIMED = PhysicsSettings(max_iter=4000)
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +88,7 @@ def test_standing_still_settles_on_planted_feet(skeleton):
 def test_without_support_the_body_falls_at_g(skeleton):
     # no velocity tracking and no contact: only the (penalised) virtual root force could hold the
     # body up, so it falls freely; semi-implicit Euler gives y_n = y_0 - g dt^2 n (n + 1) / 2
-    settings = PhysicsSettings(velocity_weight=0.0, time_limit_s=1.0, max_iter=4000, eps_abs=1e-6, eps_rel=1e-6)
+    settings = PhysicsSettings(velocity_weight=0.0, max_iter=4000, eps_abs=1e-6, eps_rel=1e-6)
     optimizer = PhysicsOptimizer(skeleton, fps=60, settings=settings)
     rest = np.broadcast_to(np.eye(3), (24, 3, 3))
     start = np.array([0.0, 1.0, 0.0])
@@ -115,15 +115,78 @@ def test_first_frame_is_the_input_lifted_out_of_the_floor(skeleton):
     assert again.tran == pytest.approx([1.0, 0.2, 0.0])
 
 
-def test_a_frame_over_the_time_cap_falls_back_to_the_kinematic_pose(skeleton, walk):
+def test_a_frame_past_its_deadline_falls_back_to_the_kinematic_pose(skeleton, walk):
     estimate = walk[1]
-    optimizer = PhysicsOptimizer(skeleton, settings=PhysicsSettings(time_limit_s=1e-9))
+    optimizer = PhysicsOptimizer(skeleton, settings=PhysicsSettings(deadline_s=1e-9))
     for i in range(6):
         result = optimizer.step(estimate.pose[i], estimate.joint_velocity[i], estimate.contact_prob[i],
                                 estimate.tran[i])
     assert optimizer.fallbacks == 5 and optimizer.frames == 6
-    assert result.fell_back and result.status == "run time limit reached"
+    assert result.fell_back and result.deadline_missed and result.status == "deadline missed"
     np.testing.assert_allclose(result.pose, estimate.pose[5])
+    with pytest.raises(ValueError, match="deadline_s"):
+        PhysicsOptimizer(skeleton, settings=PhysicsSettings(deadline_s=0.0))
+
+
+def test_default_settings_stop_on_iterations_not_the_clock(skeleton, walk):
+    # OSQP 1.x refuses time_limit 0, so "no clock" is its 1e10 s default; adaptive_rho 1 adapts every
+    # adaptive_rho_interval iterations (2 would adapt on a fraction of the setup time); no polishing
+    estimate = walk[1]
+    optimizer = PhysicsOptimizer(skeleton)
+    assert optimizer.settings.deadline_s is None
+    for i in range(3):
+        optimizer.step(estimate.pose[i], estimate.joint_velocity[i], estimate.contact_prob[i], estimate.tran[i])
+    osqp_settings = optimizer.solver.settings
+    assert osqp_settings.time_limit >= 1e9  # over 30 years per frame
+    assert osqp_settings.adaptive_rho == 1 and osqp_settings.adaptive_rho_interval > 0
+    assert osqp_settings.polishing == 0
+    assert osqp_settings.max_iter == optimizer.settings.max_iter
+
+
+def test_same_input_same_physics_under_cpu_load(skeleton, walk):
+    # the default settings on a loaded CPU: busy processes beside it change no bit of the result
+    import subprocess
+    import sys
+    estimate = walk[1]
+
+    def run():
+        optimizer = PhysicsOptimizer(skeleton)
+        results = [optimizer.step(estimate.pose[i], estimate.joint_velocity[i], estimate.contact_prob[i],
+                                  estimate.tran[i]) for i in range(len(estimate.pose))]
+        return np.array([r.pose for r in results]), np.array([r.tran for r in results]), optimizer.fallbacks
+
+    quiet = run()
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(3)]
+    try:
+        loaded = run()
+    finally:
+        for proc in busy:
+            proc.kill()
+            proc.wait()
+    assert quiet[2] == loaded[2] == 0
+    np.testing.assert_array_equal(quiet[0], loaded[0])
+    np.testing.assert_array_equal(quiet[1], loaded[1])
+
+
+def test_a_degenerate_skeleton_is_refused_and_a_degenerate_frame_falls_back(skeleton, walk):
+    from reference_runtime.skeleton import Skeleton
+    flat = Skeleton(skeleton.parents, np.zeros_like(skeleton.rest_joints), "all zero")
+    with pytest.raises(InputError, match="skeleton.: degenerate"):
+        PhysicsOptimizer(flat)
+    one_short_bone = skeleton.rest_joints.copy()
+    one_short_bone[20] = one_short_bone[18]  # left wrist on the left elbow: the forearm has no length
+    with pytest.raises(InputError, match=r"segments \[18\]"):
+        PhysicsOptimizer(Skeleton(skeleton.parents, one_short_bone, "short forearm"))
+    # finite but absurd velocities (1e20 m/s, a broken network) make OSQP refuse its data (an
+    # OSQPException before): each such frame is a fallback, never an exception
+    from reference_runtime.physics.dynamics import exp_so3
+    rng = np.random.default_rng(0)
+    optimizer = PhysicsOptimizer(skeleton)
+    with np.errstate(over="ignore", invalid="ignore"):
+        results = [optimizer.step(exp_so3(rng.normal(0, 1.5, (24, 3))), rng.normal(0, 1e20, (24, 3)),
+                                  rng.uniform(0, 1, 2), rng.normal(0, 1e20, 3)) for _ in range(10)]
+    assert all(r.fell_back for r in results[1:])
+    assert optimizer.statuses.get("degenerate problem", 0) > 0
 
 
 def test_bad_inputs_name_the_field(skeleton):
@@ -165,7 +228,7 @@ def test_timing_repeats_leave_the_results_unchanged(skeleton, walk):
 
 def test_pip_contact_candidates_and_leaf_choice(skeleton):
     from reference_runtime.physics.optimizer import PIP_CONTACT_JOINTS
-    settings = PhysicsSettings(force_joints=PIP_CONTACT_JOINTS, time_limit_s=1.0, max_iter=4000)
+    settings = PhysicsSettings(force_joints=PIP_CONTACT_JOINTS, max_iter=4000)
     optimizer = PhysicsOptimizer(skeleton, settings=settings)
     assert optimizer.problem_size["variables"] == 63 + 16 * 16
     rest = np.broadcast_to(np.eye(3), (24, 3, 3))

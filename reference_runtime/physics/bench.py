@@ -120,13 +120,14 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument("--no-release-comparison", action="store_true")
     parser.add_argument("--repeats", type=int, default=5, help="identical solves per frame for the fastest time")
-    parser.add_argument("--time-limit-ms", type=float, default=None, help="OSQP time cap (default: the settings')")
+    parser.add_argument("--deadline-ms", type=float, default=None,
+                        help="per-frame QP deadline (default: none; results then depend on the input alone)")
     args = parser.parse_args(argv)
 
     def progress(done, total):
         print(f"\rphysics {done}/{total} frames", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    settings = None if args.time_limit_ms is None else PhysicsSettings(time_limit_s=args.time_limit_ms / 1e3)
+    settings = None if args.deadline_ms is None else PhysicsSettings(deadline_s=args.deadline_ms / 1e3)
     report = run_benchmark(args.seconds, args.seed, settings=settings,
                            compare_release_velocity=not args.no_release_comparison, progress=progress,
                            timing_repeats=args.repeats)

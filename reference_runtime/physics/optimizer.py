@@ -21,8 +21,11 @@ How the QP handed to OSQP is built (sizes for the defaults: 95 variables, 80 con
     torques (63 of the 75 accelerations stay in the QP);
   * 3 rows per guard joint bound its next velocity (infinite bounds when inactive).
   The pattern is the largest the problem can need, fixed: OSQP is set up once and each frame only
-  updated (q, l, u, Px, Ax) and warm-started from the last frame's solution. If OSQP fails or runs
-  past its time limit, the frame falls back to the kinematic pose and the physics state takes it.
+  updated (q, l, u, Px, Ax) and warm-started from the last frame's solution. If OSQP fails, reaches
+  its iteration cap or (only when a deadline is asked for) runs past the frame's deadline, the frame
+  falls back to the kinematic pose and the physics state takes it.
+  Results are a function of the input alone: OSQP stops on iterations, never on the clock (no time
+  limit, rho adapted every fixed number of iterations, no polishing), unless `deadline_s` is set.
 
 Facts taken from PIP's optimiser (Yi et al. 2022, read, not copied) and kept here:
   kp_a 2400, kd_a 60; kp_v 3600, kd_v 60, weight 1, target a_des = kp_v (v_ref dt_v) - kd_v v_cur with
@@ -80,6 +83,15 @@ _RECOVERABLE = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INA
                 osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED}
 VELOCITY_FRAMES = ("root_relative", "world")
 _SOLVED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
+_TIME_LIMIT = int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
+ADAPTIVE_RHO_ITERATIONS = 1    # OSQP 1.x OSQP_ADAPTIVE_RHO_UPDATE_ITERATIONS: deterministic
+# OSQP 1.x refuses time_limit 0 ("must be positive"); its default, 1e10 s, is a clock that never fires
+NO_TIME_LIMIT_S = 1e10
+# errors that bad problem values (not bad settings) make OSQP raise; such a frame falls back
+_DATA_ERRORS = {int(osqp.SolverError.OSQP_DATA_VALIDATION_ERROR), int(osqp.SolverError.OSQP_NONCVX_ERROR),
+                int(osqp.SolverError.OSQP_LINSYS_SOLVER_INIT_ERROR)}
+DEADLINE_STATUS = "deadline missed"  # OSQP hit the time limit, or no time was left for this substep
+DEGENERATE_STATUS = "degenerate problem"
 
 
 @dataclass(frozen=True)
@@ -108,12 +120,16 @@ class PhysicsSettings:
     # leaf bodies so light (toes 0.13 kg, fingertips 0.08 kg of 75 kg) that they follow their PD law
     # outside the QP with free torques; this takes 12 of the 75 accelerations out of the dense QP
     kinematic_leaves: tuple[int, ...] = (10, 11, 22, 23)
-    # OSQP: a frame that needs longer than time_limit_s (or max_iter iterations) falls back
-    time_limit_s: float = 0.005
+    # OSQP: a frame whose QP needs more than max_iter iterations falls back. No wall-clock limit by
+    # default, so the same input gives the same bytes however loaded the machine is.
     max_iter: int = 400
+    # optional per-frame wall-clock budget (s) for the frame's QP updates and solves, all substeps
+    # together; a frame that runs past it falls back and is flagged. Makes results load-dependent.
+    deadline_s: float | None = None
     eps_abs: float = 1e-2   # accelerations in rad/s^2 and m/s^2, forces in body weight / 16
     eps_rel: float = 1e-2
     rho: float = 10.0       # fewest iterations on the walking benchmark among 0.1 .. 30
+    # OSQP 1.x adaptive_rho 1 = "every adaptive_rho_interval iterations" (2 would be time-based)
     adaptive_rho_interval: int = 25
     scaling: int = 2        # Ruiz passes; re-run on every matrix update, and 2 also converge fastest here
     check_termination: int = 5
@@ -124,10 +140,11 @@ class PhysicsSettings:
 class PhysicsResult:
     pose: np.ndarray      # (24, 3, 3) local rotations, root = global root rotation
     tran: np.ndarray      # (3,) root position
-    fell_back: bool       # True when this frame is the kinematic pose (QP failed or timed out)
+    fell_back: bool       # True when this frame is the kinematic pose (QP failed, or ran past the deadline)
     solve_ms: float       # wall time of this frame's OSQP update + solve (all its substeps), ms
     status: str           # OSQP status, or "initialised" on the first frame
     contacts: tuple[int, ...] = field(default_factory=tuple)  # joints that received contact forces
+    deadline_missed: bool = False  # fell back because the frame ran past settings.deadline_s
 
 
 def _plausible(qdot: np.ndarray) -> bool:
@@ -174,7 +191,17 @@ class PhysicsOptimizer:
         # and also record the fastest (the others' load only ever adds time); results are unchanged
         # to rounding
         self.timing_repeats = max(1, int(timing_repeats))
-        self.body = ArticulatedBody(skeleton, segment_inertia(skeleton, self.settings.body_mass_kg))
+        if self.settings.deadline_s is not None and not self.settings.deadline_s > 0:
+            raise ValueError(f"deadline_s must be positive or None, got {self.settings.deadline_s}")
+        with np.errstate(invalid="ignore", divide="ignore"):  # checked just below
+            inertia = segment_inertia(skeleton, self.settings.body_mass_kg)
+        bad = [i for i in range(N_JOINTS) if not (np.isfinite(inertia.inertia[i]).all()
+                                                  and np.isfinite(inertia.com_offset[i]).all())]
+        if bad or not np.isfinite(inertia.mass).all():
+            # zero-length segments have no inertia; the mass matrix would be singular
+            raise InputError(None, "skeleton", f"degenerate for physics: body segments {bad} have zero length "
+                                               "(joints at the same position)")
+        self.body = ArticulatedBody(skeleton, inertia)
         self._build_problem()
         self.reset()
 
@@ -260,10 +287,13 @@ class PhysicsOptimizer:
         P.data = self._P.data()
         A.data = self._A.data()
         n = self.n_con
+        # no clock by default; the deadline, when asked for, is set before each solve to what is
+        # left of the frame's budget
         solver.setup(P, np.zeros(self.n_var), A, -np.ones(n), np.ones(n), verbose=False, polishing=False,
                      warm_starting=True, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
-                     time_limit=s.time_limit_s, check_termination=s.check_termination, rho=s.rho, alpha=s.alpha,
-                     adaptive_rho_interval=s.adaptive_rho_interval, scaling=s.scaling)
+                     time_limit=NO_TIME_LIMIT_S, check_termination=s.check_termination, rho=s.rho, alpha=s.alpha,
+                     adaptive_rho=ADAPTIVE_RHO_ITERATIONS, adaptive_rho_interval=s.adaptive_rho_interval,
+                     scaling=s.scaling)
         return solver
 
     # -- state ------------------------------------------------------------------------------
@@ -311,8 +341,10 @@ class PhysicsOptimizer:
         if self.velocity_frame == "root_relative":
             targets[1:] += velocity_ref[0]
         frame_ms = 0.0
+        deadline_ms = None if self.settings.deadline_s is None else self.settings.deadline_s * 1e3
         for _ in range(self.substeps):
-            x, status, solve_ms, contacts = self._solve(pose_ref, targets, contact)
+            budget_ms = None if deadline_ms is None else deadline_ms - frame_ms
+            x, status, solve_ms, contacts = self._solve(pose_ref, targets, contact, budget_ms)
             frame_ms += solve_ms
             if x is not None:
                 qdot = self.qdot + self.dt * x
@@ -328,13 +360,28 @@ class PhysicsOptimizer:
                 self.fallbacks += 1
                 self._sync_to(pose_ref, self.root + self.dt * self.substeps * velocity_ref[0], velocity_ref[0])
                 self.qdot[3:] = 0.0
-                return PhysicsResult(pose_ref.copy(), self.root.copy(), True, frame_ms, status)
+                missed = status == DEADLINE_STATUS
+                return PhysicsResult(pose_ref.copy(), self.root.copy(), True, frame_ms, status, deadline_missed=missed)
             self.qdot = qdot
             self.rotations, self.root = integrate(self.rotations, self.root, self.qdot, self.dt)
         return PhysicsResult(self.rotations.copy(), self.root.copy(), False, frame_ms, status, contacts)
 
-    def _solve(self, pose_ref, velocity_targets, contact):
-        """Build this frame's QP values, solve; returns (qddot (75,) or None, status, wall ms, contacts)."""
+    def _solve(self, pose_ref, velocity_targets, contact, budget_ms=None):
+        """Build this frame's QP values, solve; returns (qddot (75,) or None, status, wall ms, contacts).
+        budget_ms: wall time left for this solve (None: no deadline)."""
+        if budget_ms is not None and budget_ms <= 0:
+            return None, DEADLINE_STATUS, 0.0, ()
+        try:
+            return self._build_and_solve(pose_ref, velocity_targets, contact, budget_ms)
+        except (np.linalg.LinAlgError, osqp.OSQPException) as exc:
+            # values OSQP refuses (e.g. non-convex after overflow) or a singular factorisation: this
+            # frame falls back, and the solver is set up afresh from the next frame's values
+            if isinstance(exc, osqp.OSQPException) and not (exc.args and exc.args[0] in _DATA_ERRORS):
+                raise
+            self.solver, self._warm_x, self._warm_y = None, None, None
+            return None, DEGENERATE_STATUS, 0.0, ()
+
+    def _build_and_solve(self, pose_ref, velocity_targets, contact, budget_ms):
         s = self.settings
         dt = self.dt
         state = self.body.state(self.rotations, self.root, self.qdot)
@@ -427,6 +474,8 @@ class PhysicsOptimizer:
         fastest = np.inf
         for repeat in range(self.timing_repeats):
             start, start_cpu = time.perf_counter(), time.thread_time()
+            if budget_ms is not None:  # OSQP's clock covers the update and the solve
+                self.solver.update_settings(time_limit=budget_ms / 1e3)
             self.solver.update(**values)
             # always from the last frame's solution (zeros after a reset), so repeats are identical
             if self._warm_x is None:
@@ -444,6 +493,8 @@ class PhysicsOptimizer:
         self.solve_cpu_times_ms.append(cpu_ms)
         self.solve_fastest_ms.append(fastest)
         self.iterations.append(iterations)
+        if status_val == _TIME_LIMIT:
+            status = DEADLINE_STATUS
         if status_val not in {int(v) for v in _RECOVERABLE}:
             self.solver, self._warm_x, self._warm_y = None, None, None
         ok = status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))
