@@ -13,6 +13,10 @@ which enables gap handling. A recording (format in frontend.py) goes through the
 first; calibration periods come from the options or from the recording itself.
 OUT.npz: pose, joints, tran, contact_logits, frame_index (as `mpx replay`) plus `flags` (T,) strings,
 each frame's flags joined by commas. Exit codes: 0 ok, 2 bad input (one line naming file and field).
+The same input gives the same OUT.npz bytes (physics stops on iterations, not on the clock, unless
+--physics-deadline-ms asks for a deadline; frames that miss it are flagged physics_deadline).
+Long inputs stream: IN.npz is read in chunks and OUT.npz written as it goes, so memory stays flat
+with length; progress goes to stderr (a line per tenth off a terminal).
 """
 
 from __future__ import annotations
@@ -22,15 +26,18 @@ import json
 import sys
 import time
 from collections import Counter
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 
 from .constants import IMU_DIM, ONLINE_MODES
 from .errors import InputError
-from .io import load_npz, require_array, save_npz
+from .io import require_array, save_npz
 
-PROGRESS_EVERY = 300
+# per-frame outputs of replay: row shape and dtype (flags are written as text)
+REPLAY_FIELDS = {"pose": ((24, 3, 3), np.float32), "joints": ((24, 3), np.float32), "tran": ((3,), np.float32),
+                 "contact_logits": ((2,), np.float32), "frame_index": ((), np.int64)}
 
 
 def _window_arg(text: str, option: str, with_device: bool):
@@ -56,18 +63,30 @@ def _placement_arg(items) -> dict[str, str]:
     return out
 
 
-def _load_imu_input(path: Path):
-    """imu (T, 60) float32 allowing NaN/Inf (the runtime flags them), and optional timestamps."""
-    data = load_npz(path)
-    imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2, finite=False)
+def _load_imu_input(path: Path, stack: ExitStack):
+    """(frames, chunks of imu (n, 60) float32 allowing NaN/Inf (the runtime flags them), optional
+    timestamps). imu is read chunk by chunk while `stack` is open; timestamps (8 bytes a frame) whole."""
+    from .streaming import NpzArray, checked_chunks
+
+    imu = stack.enter_context(NpzArray(path, "imu"))
+    # the header's shape, before any row is read (require_array checks each chunk's values)
+    if len(imu.shape) != 2:
+        raise InputError(path, "imu", f"expected 2 dimensions, got shape {imu.shape}")
+    if imu.shape[1] != IMU_DIM:
+        raise InputError(path, "imu", f"expected shape (T, {IMU_DIM}), got {imu.shape}")
     if imu.shape[0] == 0:
         raise InputError(path, "imu", "expected at least one frame, got 0")
     timestamps = None
-    if "timestamps" in data:
-        timestamps = require_array(data, "timestamps", path, ndim=1).astype(np.float64)
-        if timestamps.shape[0] != imu.shape[0]:
-            raise InputError(path, "timestamps", f"expected {imu.shape[0]} values (one per frame), got {timestamps.shape[0]}")
-    return imu.astype(np.float32), timestamps
+    try:
+        with NpzArray(path, "timestamps") as stamps:
+            timestamps = require_array({"timestamps": stamps.read_all()}, "timestamps", path, ndim=1).astype(np.float64)
+    except InputError as exc:
+        if not (exc.field == "timestamps" and exc.problem.startswith("missing")):
+            raise
+    if timestamps is not None and timestamps.shape[0] != imu.shape[0]:
+        raise InputError(path, "timestamps", f"expected {imu.shape[0]} values (one per frame), got {timestamps.shape[0]}")
+    chunks = (chunk.astype(np.float32) for chunk in checked_chunks(imu, shape_tail=(IMU_DIM,), ndim=2, finite=False))
+    return imu.shape[0], chunks, timestamps
 
 
 def _frontend_input(args):
@@ -95,41 +114,41 @@ def _frontend_input(args):
     return frontend.imu, None, frontend.flags, {k: round(v, 6) for k, v in offsets.items()}
 
 
-def _progress(i: int, total: int, label: str) -> None:
-    if sys.stderr.isatty() and (i % PROGRESS_EVERY == 0 or i == total):
-        sys.stderr.write(f"\r{label}: {i}/{total} frames")
-        if i == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-
 def replay(args) -> dict:
-    from .results import stack_flags, stack_results
+    from .results import FLAG_SEPARATOR
     from .runner import STAGES, Runner
+    from .streaming import NpzStreamWriter, Progress
 
     if (args.input is None) == (args.recording is None):
         raise InputError(None, "IN.npz", "give exactly one input: IN.npz (model input) or --recording REC")
-    runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics)
-    if args.recording is not None:
-        imu, timestamps, input_flags, clock_offsets = _frontend_input(args)
-    else:
-        clock_offsets = {}
-        imu, timestamps = _load_imu_input(args.input)
-        input_flags = [[] for _ in range(len(imu))]
-    runner.reset()
-    results = []
-    for i, frame in enumerate(imu):
-        result = runner.step(frame, None if timestamps is None else timestamps[i])
-        result.flags = input_flags[i] + result.flags
-        results.append(result)
-        _progress(i + 1, len(imu), f"replay {runner.mode}")
-    outputs = stack_results(results)
-    outputs["flags"] = stack_flags(results)
-    save_npz(args.out, outputs)
-    counts = Counter(flag.split(":")[0] for r in results for flag in r.flags)
-    return {"out": str(args.out), "frames": len(imu), "mode": runner.mode, "artifact": str(runner.ref.path),
+    runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics,
+                    physics_deadline_ms=args.physics_deadline_ms)
+    with ExitStack() as stack:
+        if args.recording is not None:  # the front end works on the whole recording
+            imu, timestamps, input_flags, clock_offsets = _frontend_input(args)
+            frames, chunks = len(imu), [imu]
+        else:
+            clock_offsets, input_flags = {}, None
+            frames, chunks, timestamps = _load_imu_input(args.input, stack)
+        runner.reset()
+        counts: Counter = Counter()
+        progress = Progress(frames, f"replay {runner.mode}")
+        out = stack.enter_context(NpzStreamWriter(args.out, frames, REPLAY_FIELDS, text_fields=("flags",)))
+        i = 0
+        for chunk in chunks:
+            for frame in chunk:
+                result = runner.step(frame, None if timestamps is None else timestamps[i])
+                flags = (input_flags[i] if input_flags is not None else []) + result.flags
+                for key in REPLAY_FIELDS:
+                    out.add(key, getattr(result, key))
+                out.add_text("flags", FLAG_SEPARATOR.join(flags))
+                counts.update(flag.split(":")[0] for flag in flags)
+                i += 1
+                progress.update(i)
+        out.finish()
+    return {"out": str(args.out), "frames": frames, "mode": runner.mode, "artifact": str(runner.ref.path),
             "threads": args.threads, "physics": bool(args.physics),
-            "ms_per_frame": {s: round(runner.stage_seconds[s] / len(imu) * 1000, 4) for s in STAGES},
+            "ms_per_frame": {s: round(runner.stage_seconds[s] / frames * 1000, 4) for s in STAGES},
             "flag_counts": dict(sorted(counts.items())), "estimated_clock_offsets_s": clock_offsets}
 
 
@@ -160,6 +179,7 @@ def bench_sequence(frames: int) -> np.ndarray:
 def bench(args) -> dict:
     """Per-stage milliseconds per frame of the runner (mean and percentiles), after warm-up."""
     from .runner import STAGES, Runner
+    from .streaming import Progress
 
     if args.frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {args.frames}")
@@ -167,12 +187,13 @@ def bench(args) -> dict:
     imu = bench_sequence(args.frames)
     runner.reset()
     per_stage = {s: np.zeros(args.frames) for s in STAGES}
+    progress = Progress(args.frames, f"bench {runner.mode}")
     cpu_start = time.process_time()
     for i, frame in enumerate(imu):
         timings = runner.step(frame).timings
         for s in STAGES:
             per_stage[s][i] = timings[s] * 1000
-        _progress(i + 1, args.frames, f"bench {runner.mode}")
+        progress.update(i + 1)
     cpu_ms = (time.process_time() - cpu_start) / args.frames * 1000
     return {"artifact": str(runner.ref.path), "mode": runner.mode, "frames": args.frames, "threads": args.threads,
             "physics": bool(args.physics), "cpu_ms_per_frame": round(cpu_ms, 3),
@@ -192,6 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which graph of an export directory (default stream); checked against a file's card")
     rp.add_argument("--out", required=True, type=Path, help="OUT.npz")
     rp.add_argument("--physics", action=argparse.BooleanOptionalAction, default=False, help="physics refinement")
+    rp.add_argument("--physics-deadline-ms", type=float, default=None, metavar="MS",
+                    help="with --physics: each frame's QP gets at most MS ms of wall time, else that frame falls "
+                         "back (flag physics_deadline); makes results depend on machine load (default: no deadline)")
     rp.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
     rp.add_argument("--recording", type=Path, help="raw device recording, REC.npz or REC.csv (see frontend.py)")
     rp.add_argument("--placement", action="append", metavar="DEV=SITE", help="override a device's body site")

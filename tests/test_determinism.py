@@ -1,0 +1,68 @@
+"""The same input gives the same bytes: physics replays through the runtime CLI, three times.
+
+Physics used to stop OSQP at a 5 ms wall-clock limit, so identical runs on a loaded machine fell back
+on different frames; and the output .npz carried the time of writing in its zip entries.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from reference_runtime.results import split_flags
+
+from test_runtime_support import REPO, exported_artifacts
+
+SEQUENCES = ("walk_lw_rp_h", "run_rp_h", "box_lw_lp")  # 3 x 120 frames of the golden model inputs
+
+
+@pytest.fixture(scope="module")
+def export_dir(tmp_path_factory, release_dir):
+    return exported_artifacts(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="module")
+def long_input(tmp_path_factory):
+    imu = np.concatenate([np.load(REPO / "golden" / "sequences" / f"{name}.npz")["imu"] for name in SEQUENCES])
+    path = tmp_path_factory.mktemp("determinism") / "in.npz"
+    np.savez(path, imu=imu)
+    return path
+
+
+def _replay(*args):
+    return subprocess.run([sys.executable, "-m", "reference_runtime", "replay", *map(str, args)],
+                          capture_output=True, text=True, cwd=REPO, timeout=600)
+
+
+def test_three_physics_replays_write_identical_bytes(tmp_path, export_dir, long_input):
+    hashes = []
+    for run in range(3):
+        out = tmp_path / f"out{run}.npz"
+        proc = _replay(long_input, "--artifact", export_dir, "--physics", "--out", out)
+        assert proc.returncode == 0, proc.stderr
+        hashes.append(hashlib.sha256(out.read_bytes()).hexdigest())
+    print("\nsha256 of the three outputs:", *hashes, sep="\n  ")
+    assert len(set(hashes)) == 1, hashes
+    with np.load(tmp_path / "out0.npz") as data:
+        assert len(data["pose"]) == 360 >= 300
+        assert not any("physics_deadline" in f for f in split_flags(data["flags"]))
+
+
+def test_a_deadline_only_when_asked_and_flagged_per_frame(tmp_path, export_dir, long_input):
+    out = tmp_path / "deadline.npz"
+    proc = _replay(long_input, "--artifact", export_dir, "--physics", "--physics-deadline-ms", "0.000001",
+                   "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    with np.load(out) as data:
+        flags = split_flags(data["flags"])
+    missed = [f for f in flags if "physics_deadline" in f]
+    assert len(missed) >= len(flags) - 2          # every frame but the first (which has no QP)
+    assert all("physics_fallback" in f for f in missed)
+    for bad in (["--physics-deadline-ms", "5"], ["--physics", "--physics-deadline-ms", "-1"]):
+        proc = _replay(long_input, "--artifact", export_dir, *bad, "--out", tmp_path / "x.npz")
+        assert proc.returncode == 2 and "--physics-deadline-ms" in proc.stderr and "Traceback" not in proc.stderr
+        assert not (tmp_path / "x.npz").exists()
