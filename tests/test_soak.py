@@ -1,5 +1,10 @@
 """Soak: a long replay through front end and runner with injected faults; no exception, no
-non-finite output, bounded memory, every injected fault flagged.
+non-finite output, flat memory, every injected fault flagged.
+
+Memory is judged relative to the run itself, not against a number of bytes that depends on the
+machine's allocator: after a warm-up, the second half of the run may grow by no more than half what
+the first half grew (caches fill once; a leak grows the same in both halves), with a floor of an
+eighth of a frame's result bytes per frame (a leak of far less than one result a frame fails).
 
 The suite runs SUITE_FRAMES (50 s at 30 fps). The full 10-minute soak is the same code as a script:
 
@@ -17,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -28,9 +34,10 @@ from reference_runtime.runner import Runner  # noqa: E402
 from test_runtime_support import REFERENCE, TPOSE, exported_artifacts, rss_bytes, synthetic_session  # noqa: E402
 
 SUITE_FRAMES = 1500
-FULL_RSS_LIMIT = 5 * 2**20        # over 18,000 frames
-SUITE_RSS_LIMIT = 2 * 2**20       # over 1,500 frames (scaled 5 MB would be 0.4 MB, under allocator noise)
+LEAK_FRAMES = 400
 WARMUP_FRACTION = 0.1             # RSS is measured from here on: first-touch allocations are not growth
+SECOND_HALF_FRACTION = 0.5        # second-half growth allowed, as a fraction of the first half's
+FLOOR_RESULT_FRACTION = 1 / 8     # ... or this fraction of one frame's result bytes per frame
 
 
 @dataclass
@@ -101,23 +108,35 @@ class SoakReport:
     ms_per_frame: float
     rss_warm_mb: float
     rss_end_mb: float
-    rss_growth_mb: float
+    growth_first_half_kb: float
+    growth_second_half_kb: float
+    growth_floor_kb: float      # FLOOR_RESULT_FRACTION x result bytes x frames in the second half
     nonfinite_outputs: int
     flag_counts: dict
 
 
-def soak(runner: Runner, plan: SoakPlan) -> SoakReport:
-    """Step through the plan keeping only counters: a device runtime does not keep its results."""
+def soak(runner: Runner, plan: SoakPlan, keep_results: bool = False) -> SoakReport:
+    """Step through the plan keeping only counters: a device runtime does not keep its results.
+    keep_results=True keeps every result, a real leak, to show the memory check catches one."""
     runner.reset()
     counts: Counter = Counter()
     nonfinite = 0
-    warm_at = int(len(plan.imu) * WARMUP_FRACTION)
-    rss_warm = rss_bytes()
+    kept = []
+    frames = len(plan.imu)
+    warm_at, half_at = int(frames * WARMUP_FRACTION), int(frames * (1 + WARMUP_FRACTION) / 2)
+    rss_warm = rss_half = rss_bytes()
+    result_bytes = 0
     start = time.perf_counter()
     for i, (frame, t) in enumerate(zip(plan.imu, plan.times)):
         if i == warm_at:
             rss_warm = rss_bytes()
+        if i == half_at:
+            rss_half = rss_bytes()
         result = runner.step(frame, t)
+        if keep_results:
+            kept.append(result)
+        result_bytes = sum(a.nbytes for a in (result.pose, result.tran, result.joints, result.global_joints,
+                                              result.contact_logits, result.joint_velocity, result.contact_prob))
         total = float(result.pose.sum() + result.tran.sum() + result.joints.sum() + result.global_joints.sum()
                       + result.contact_logits.sum() + result.joint_velocity.sum())
         nonfinite += not np.isfinite(total)
@@ -125,13 +144,22 @@ def soak(runner: Runner, plan: SoakPlan) -> SoakReport:
             counts[flag.split(":")[0]] += 1
     seconds = time.perf_counter() - start
     rss_end = rss_bytes()
-    return SoakReport(len(plan.imu), seconds, seconds / len(plan.imu) * 1000, rss_warm / 2**20, rss_end / 2**20,
-                      (rss_end - rss_warm) / 2**20, nonfinite, dict(sorted(counts.items())))
+    floor = FLOOR_RESULT_FRACTION * result_bytes * (frames - half_at)
+    return SoakReport(frames, seconds, seconds / frames * 1000, rss_warm / 2**20, rss_end / 2**20,
+                      (rss_half - rss_warm) / 2**10, (rss_end - rss_half) / 2**10, floor / 2**10,
+                      nonfinite, dict(sorted(counts.items())))
 
 
-def check(report: SoakReport, plan: SoakPlan, rss_limit: int) -> None:
+def check_memory(report: SoakReport) -> None:
+    allowed = max(SECOND_HALF_FRACTION * report.growth_first_half_kb, report.growth_floor_kb)
+    assert report.growth_second_half_kb <= allowed, (
+        f"memory grows: {report.growth_second_half_kb:.0f} KB in the second half after "
+        f"{report.growth_first_half_kb:.0f} KB in the first (allowed {allowed:.0f} KB)", report)
+
+
+def check(report: SoakReport, plan: SoakPlan) -> None:
     assert report.nonfinite_outputs == 0
-    assert report.rss_growth_mb * 2**20 <= rss_limit, report
+    check_memory(report)
     c = report.flag_counts
     assert c.get("held", 0) + c.get("masked", 0) == plan.nonfinite_frames, c
     assert c.get("masked", 0) == plan.masked_frames > 0, c
@@ -144,7 +172,17 @@ def test_soak_with_faults(tmp_path_factory, release_dir):
     export_dir = exported_artifacts(tmp_path_factory.getbasetemp())
     plan = make_plan(SUITE_FRAMES, tmp_path_factory.mktemp("soak"))
     report = soak(Runner(export_dir, mode="stream"), plan)
-    check(report, plan, SUITE_RSS_LIMIT)
+    print(report)
+    check(report, plan)
+
+
+def test_the_memory_check_catches_a_leak(tmp_path_factory, release_dir):
+    export_dir = exported_artifacts(tmp_path_factory.getbasetemp())
+    plan = make_plan(LEAK_FRAMES, tmp_path_factory.mktemp("leak"))
+    report = soak(Runner(export_dir, mode="stream"), plan, keep_results=True)
+    print(report)
+    with pytest.raises(AssertionError, match="memory grows"):
+        check_memory(report)
 
 
 def main(argv=None) -> None:
@@ -161,7 +199,7 @@ def main(argv=None) -> None:
         plan = make_plan(args.frames, Path(tmp))
         runner = Runner(artifact, mode=args.mode, threads=args.threads)
         report = soak(runner, plan)
-        check(report, plan, FULL_RSS_LIMIT if args.frames >= 18000 else SUITE_RSS_LIMIT)
+        check(report, plan)
     summary = {**report.__dict__, "mode": args.mode, "threads": args.threads,
                "injected": {"nonfinite_site_frames": plan.nonfinite_frames, "short_gaps": plan.short_gaps,
                             "long_gaps": plan.long_gaps, "empty_runs": plan.empty_runs},
