@@ -66,3 +66,27 @@ def test_a_deadline_only_when_asked_and_flagged_per_frame(tmp_path, export_dir, 
         proc = _replay(long_input, "--artifact", export_dir, *bad, "--out", tmp_path / "x.npz")
         assert proc.returncode == 2 and "--physics-deadline-ms" in proc.stderr and "Traceback" not in proc.stderr
         assert not (tmp_path / "x.npz").exists()
+
+
+def test_mpx_replay_physics_is_reproducible_and_flags_a_deadline(tmp_path, export_dir, long_input):
+    def mpx(*args):
+        return subprocess.run([sys.executable, "-m", "mobileposer_export", "replay", *map(str, args)],
+                              capture_output=True, text=True, cwd=REPO, timeout=600)
+
+    imu = np.load(long_input)["imu"][:150]
+    short = tmp_path / "in.npz"
+    np.savez(short, imu=imu)
+    artifact = export_dir / "stream_fp32.onnx"
+    hashes = []
+    for run in range(2):
+        out = tmp_path / f"mpx{run}.npz"
+        proc = mpx(short, "--artifact", artifact, "--physics", "--out", out)
+        assert proc.returncode == 0, proc.stderr
+        hashes.append(hashlib.sha256(out.read_bytes()).hexdigest())
+    assert hashes[0] == hashes[1]
+    proc = mpx(short, "--artifact", artifact, "--physics", "--physics-deadline-ms", "0.000001", "--out", tmp_path / "d.npz")
+    assert proc.returncode == 0, proc.stderr
+    with np.load(tmp_path / "d.npz") as data:
+        assert sum("physics_deadline" in f for f in split_flags(data["flags"])) >= len(imu) - 2
+    proc = mpx(short, "--artifact", artifact, "--physics-deadline-ms", "5", "--out", tmp_path / "x.npz")
+    assert proc.returncode == 2 and "--physics-deadline-ms" in proc.stderr and not (tmp_path / "x.npz").exists()

@@ -9,8 +9,8 @@ import typer
 
 from reference_runtime.constants import MODES
 from reference_runtime.errors import InputError
-from reference_runtime.io import load_imu_sequence, save_npz
-from reference_runtime.results import stack_results
+from reference_runtime.io import load_imu_sequence, save_npz_deterministic
+from reference_runtime.results import stack_flags, stack_results
 from reference_runtime.skeleton import load_skeleton
 
 from ..backends import backend_for_artifact, make_backend
@@ -20,13 +20,17 @@ from ..progress import frame_progress
 
 def replay(
     input_npz: Path = typer.Argument(..., help="IN.npz with key `imu`: (T, 60) float32, normalised and masked."),
-    out: Path = typer.Option(..., "--out", help="OUT.npz: pose, joints, tran, contact_logits, frame_index."),
+    out: Path = typer.Option(..., "--out", help="OUT.npz: pose, joints, tran, contact_logits, frame_index (and flags with --physics); the same input writes the same bytes."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint (release, Lightning or ours); default: the bundled demo."),
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON with `parents` and 24 `rest_joints` (with --artifact: must match the baked-in one)."),
     mode: Optional[str] = typer.Option(None, "--mode", help="stream (default), compat (the release's online code) or offline; an artifact has its own mode."),
     backend: Optional[str] = typer.Option(None, "--backend", help="torch (default), onnx or coreml (these two run --artifact)."),
     artifact: Optional[Path] = typer.Option(None, "--artifact", help="Exported step graph: .onnx, .ort or .mlpackage (from mpx export)."),
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Physics refinement of pose and translation."),
+    physics_deadline_ms: Optional[float] = typer.Option(
+        None, "--physics-deadline-ms", metavar="MS",
+        help="With --physics: each frame's QP gets at most MS ms of wall time, else that frame falls back "
+             "(flag physics_deadline); makes results depend on machine load. Default: no deadline."),
 ):
     """Replay an IMU sequence through the model.
 
@@ -38,6 +42,8 @@ def replay(
         raise InputError(None, "--mode", f"expected one of {', '.join(MODES)}, got {mode!r}")
     if physics and mode == "offline":
         raise InputError(None, "--physics", "physics refines frame by frame; use --mode stream or compat")
+    from reference_runtime.runner import check_physics_deadline
+    check_physics_deadline(physics_deadline_ms, physics)
     imu = load_imu_sequence(input_npz)
     if artifact is not None:
         backend = backend or backend_for_artifact(artifact)
@@ -56,15 +62,19 @@ def replay(
     mode = runner.mode
     if physics:
         from reference_runtime.constants import FPS
-        from reference_runtime.physics.optimizer import PhysicsOptimizer
+        from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
         from reference_runtime.refine import PhysicsRefined
-        runner = PhysicsRefined(runner, PhysicsOptimizer(runner.skeleton, fps=FPS))
+        settings = PhysicsSettings(deadline_s=None if physics_deadline_ms is None else physics_deadline_ms / 1e3)
+        runner = PhysicsRefined(runner, PhysicsOptimizer(runner.skeleton, fps=FPS, settings=settings))
     if mode == "offline":
         outputs = runner.run(imu)
     else:
         runner.reset()
-        outputs = stack_results([runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")])
-    save_npz(out, outputs)
+        results = [runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")]
+        outputs = stack_results(results)
+        if physics:  # physics_fallback / physics_deadline per frame, as the runtime writes them
+            outputs["flags"] = stack_flags(results)
+    save_npz_deterministic(out, outputs)
     typer.echo(f"wrote {out} ({len(imu)} frames, mode {mode}, backend {backend}{', physics' if physics else ''})")
 
 
