@@ -2,11 +2,12 @@
 frame, progress that shows off a terminal.
 
 An hour at 30 fps is 108,000 frames. Holding the input, every per-frame result object and the stacked
-outputs at once took about 5 KB a frame (a 466 KB all-zero .npz of 200,000 frames grew to 1 GB RSS:
-np.load inflates the compressed array whole, and the results list holds seven small arrays per
-frame). Here the input is decompressed CHUNK_ROWS rows at a time, each output row is buffered into a
-fixed chunk of CHUNK_ROWS rows and appended to a temporary .npy file beside the output, and the .npy files are zipped
-into the output at the end. Memory then grows only by the 4-byte flag index per frame.
+outputs at once took 5-7 KB a frame (a 466 KB all-zero .npz of 200,000 frames grew to 1 GB RSS):
+np.load inflates the compressed input whole (240 bytes a frame, 48 MB there), but most of it was
+the list of results, seven small arrays a frame, and their stacked copies at the end. Here the
+input is decompressed CHUNK_ROWS rows at a time, output rows are buffered CHUNK_ROWS at a time and
+appended to temporary .npy files beside the output, and those are zipped into the output at the
+end. Memory then grows only by the 4-byte flag index per frame.
 
 The output .npz is deflated like np.savez_compressed but with fixed entry timestamps and sorted
 keys, so the same outputs give the same bytes.
