@@ -9,8 +9,8 @@ input is decompressed CHUNK_ROWS rows at a time, output rows are buffered CHUNK_
 appended to temporary .npy files beside the output, and those are zipped into the output at the
 end. Memory then grows only by the 4-byte flag index per frame.
 
-The output .npz is deflated like np.savez_compressed but with fixed entry timestamps and sorted
-keys, so the same outputs give the same bytes.
+The output .npz is deflated like np.savez_compressed, with fixed entry timestamps (as numpy 2
+writes them) and sorted keys, so the same outputs give the same bytes.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """The same input gives the same bytes: physics replays through the runtime CLI, three times.
 
 Physics used to stop OSQP at a 5 ms wall-clock limit, so identical runs on a loaded machine fell back
-on different frames; and the output .npz carried the time of writing in its zip entries.
+on different frames (three runs gave three different hashes). numpy 2's savez already writes fixed
+zip timestamps; the streamed writer keeps them fixed.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ import typer
 
 from reference_runtime.constants import MODES
 from reference_runtime.errors import InputError
-from reference_runtime.io import load_imu_sequence, save_npz_deterministic
+from reference_runtime.io import load_imu_sequence, save_npz
 from reference_runtime.results import stack_flags, stack_results
 from reference_runtime.skeleton import load_skeleton
 
@@ -74,7 +74,7 @@ def replay(
         outputs = stack_results(results)
         if physics:  # physics_fallback / physics_deadline per frame, as the runtime writes them
             outputs["flags"] = stack_flags(results)
-    save_npz_deterministic(out, outputs)
+    save_npz(out, outputs)
     typer.echo(f"wrote {out} ({len(imu)} frames, mode {mode}, backend {backend}{', physics' if physics else ''})")
 
 
