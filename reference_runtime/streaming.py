@@ -128,8 +128,11 @@ class NpzStreamWriter:
                  text_fields: tuple[str, ...] = ()):
         self.path = Path(path)
         self.frames = frames
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._dir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".parts", dir=self.path.parent))
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._dir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".parts", dir=self.path.parent))
+        except OSError as exc:  # before any frame is computed
+            raise InputError(self.path, None, f"cannot write the output here ({exc.strerror or exc})") from None
         self._files, self._buffers, self._fill, self._rows = {}, {}, {}, {}
         try:
             for key, (shape, dtype) in fields.items():
