@@ -8,7 +8,6 @@ import platform
 import shutil
 import sys
 from importlib import metadata
-from pathlib import Path
 
 import typer
 

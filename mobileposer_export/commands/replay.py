@@ -22,7 +22,7 @@ from ..progress import frame_progress
 
 def replay(
     input_npz: Path = typer.Argument(..., help="IN.npz with key `imu`: (T, 60) float32, normalised and masked."),
-    out: Path = typer.Option(..., "--out", help="OUT.npz: pose, joints, tran, contact_logits, frame_index."),
+    out: Path = typer.Option(..., "--out", help="OUT.npz: pose, joints, tran, contact_logits, frame_index (and flags with --physics); the same input writes the same bytes."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint (release, Lightning or ours); default: the bundled demo."),
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON with `parents` and 24 `rest_joints` (with --artifact: must match the baked-in one)."),
     mode: Optional[str] = typer.Option(None, "--mode", help="stream (default), compat (the release's online code) or offline; an artifact has its own mode."),
@@ -31,6 +31,10 @@ def replay(
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Physics refinement of pose and translation."),
     nan: str = typer.Option("refuse", "--nan", help="NaN/Inf in IN.npz: refuse (exit 2 naming the first) or hold "
                                                      "(each bad site keeps its last good values, as the runtime does; OUT.npz gets `flags`)."),
+    physics_deadline_ms: Optional[float] = typer.Option(
+        None, "--physics-deadline-ms", metavar="MS",
+        help="With --physics: each frame's QP gets at most MS ms of wall time, else that frame falls back "
+             "(flag physics_deadline); makes results depend on machine load. Default: no deadline."),
 ):
     """Replay an IMU sequence through the model.
 
@@ -44,6 +48,8 @@ def replay(
         raise InputError(None, "--physics", "physics refines frame by frame; use --mode stream or compat")
     if nan not in NAN_POLICIES:
         raise InputError(None, "--nan", f"expected one of {', '.join(NAN_POLICIES)}, got {nan!r}")
+    from reference_runtime.runner import check_physics_deadline
+    check_physics_deadline(physics_deadline_ms, physics)
     check_output_path(out, (input_npz, checkpoint, artifact, skeleton))
     imu = load_imu_sequence(input_npz, finite=nan == "refuse")
     flags = None
@@ -66,16 +72,22 @@ def replay(
     mode = runner.mode
     if physics:
         from reference_runtime.constants import FPS
-        from reference_runtime.physics.optimizer import PhysicsOptimizer
+        from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
         from reference_runtime.refine import PhysicsRefined
-        runner = PhysicsRefined(runner, PhysicsOptimizer(runner.skeleton, fps=FPS))
+        settings = PhysicsSettings(deadline_s=None if physics_deadline_ms is None else physics_deadline_ms / 1e3)
+        runner = PhysicsRefined(runner, PhysicsOptimizer(runner.skeleton, fps=FPS, settings=settings))
+    step_flags = None
     if mode == "offline":
         outputs = runner.run(imu)
     else:
         runner.reset()
-        outputs = stack_results([runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")])
-    if flags is not None:
-        outputs["flags"] = flags_array(flags)
+        results = [runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")]
+        outputs = stack_results(results)
+        step_flags = [r.flags for r in results] if physics else None
+    if flags is not None or step_flags is not None:
+        # the input guard's flags (--nan hold), then physics_fallback / physics_deadline, as the runtime writes them
+        outputs["flags"] = flags_array([(flags[i] if flags else []) + (step_flags[i] if step_flags else [])
+                                        for i in range(len(imu))])
     save_npz(out, outputs)
     typer.echo(f"wrote {out} ({len(imu)} frames, mode {mode}, backend {backend}{', physics' if physics else ''})")
 
