@@ -154,7 +154,7 @@ def test_onnx_fp32_matches_torch(exports, imu, torch_outputs, mode):
     got = _with_velocity(OnnxBackend(exports["fp32"] / f"{mode}_fp32.onnx"), imu)
     diff = max_abs_diff(got, torch_outputs[mode], ALL_KEYS + ("joint_velocity",))
     assert max(diff.values()) <= 1e-5, diff
-    np.testing.assert_array_equal(got["frame_index"], np.maximum(0, np.arange(FRAMES) - 5))
+    np.testing.assert_array_equal(got["frame_index"], np.maximum(0, np.arange(FRAMES) - 4))  # facts page: frame i - 4
 
 
 def test_ort_form_loads_and_matches_onnx(exports, imu):

@@ -217,7 +217,8 @@ def test_reference_matches_release_outputs(mode, prefix, release_checkpoint, rel
         err = float(np.abs(out[key] - expected).max())
         assert err <= tol, f"{mode} {key}: max abs error {err:.3g} > {tol}"
     n = len(release_outputs["imu"])
-    expected_index = np.maximum(0, np.arange(n) - 5) if mode == "compat" else np.arange(n)
+    # facts page: the call fed frame i describes frame i - 4
+    expected_index = np.maximum(0, np.arange(n) - 4) if mode == "compat" else np.arange(n)
     np.testing.assert_array_equal(out["frame_index"], expected_index)
 
 
@@ -306,7 +307,7 @@ def test_replay_cli_matches_reference(tmp_path, release_dir, release_outputs):
         assert sorted(data.files) == ["contact_logits", "frame_index", "joints", "pose", "tran"]
         assert data["pose"].shape == (40, 24, 3, 3) and data["pose"].dtype == np.float32
         np.testing.assert_allclose(data["tran"], release_outputs["online_tran"][:40], atol=1e-4)
-        np.testing.assert_array_equal(data["frame_index"], np.maximum(0, np.arange(40) - 5))
+        np.testing.assert_array_equal(data["frame_index"], np.maximum(0, np.arange(40) - 4))
 
 
 @pytest.mark.parametrize("payload, field", [

@@ -102,7 +102,7 @@ def test_matches_torch_reference(runners, release_checkpoint, release_skeleton, 
     assert stable.mean() > 0.3
     assert pose_error[stable].max() <= TOLERANCE
     assert np.all(pose_error <= np.maximum(kappa * R6D_TOLERANCE, 1e-7))
-    np.testing.assert_array_equal(got["frame_index"], np.maximum(0, np.arange(PARITY_FRAMES) - 5))
+    np.testing.assert_array_equal(got["frame_index"], np.maximum(0, np.arange(PARITY_FRAMES) - 4))  # facts page: frame i - 4
     assert set(got["flags"]) == {""}
     assert np.abs(np.diff(got["tran"], axis=0)).max() > 1e-4  # the translation loop really runs
 
