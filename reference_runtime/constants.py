@@ -44,6 +44,13 @@ CONTACT_LABEL_THRESHOLD_M = 0.008
 
 MODES = ("stream", "compat", "offline")
 ONLINE_MODES = ("stream", "compat")
+# incremental: the bidirectional nets carry their forward state and look L frames ahead (issue 15). Kept
+# out of MODES for now because goldens, step graphs and the runtime iterate MODES / ONLINE_MODES and have
+# nothing for it yet; the torch reference, replay and evaluate accept REFERENCE_MODES.
+INCREMENTAL = "incremental"
+REFERENCE_MODES = MODES + (INCREMENTAL,)
+LOOKAHEADS = (0, 1, 2, 3, 4)
+DEFAULT_LOOKAHEAD = OUTPUT_LAG_FRAMES  # the release's latency
 
 
 def site_mask(sites) -> np.ndarray:

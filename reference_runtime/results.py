@@ -59,7 +59,10 @@ def split_flags(flags: np.ndarray) -> list[list[str]]:
     return [[f for f in str(s).split(FLAG_SEPARATOR) if f] for s in np.asarray(flags).reshape(-1)]
 
 
-def online_frame_index(call_index: int) -> int:
-    """Input frame that call `call_index` (fed that frame) describes; the warm-up calls all describe frame 0."""
+def online_frame_index(call_index: int, lookahead: int | None = None) -> int:
+    """Input frame that call `call_index` (fed that frame) describes; the warm-up calls all describe frame 0.
+
+    lookahead: frames between the newest input and the output; None is the window modes' fixed lag.
+    """
     from .constants import OUTPUT_LAG_FRAMES
-    return max(0, call_index - OUTPUT_LAG_FRAMES)
+    return max(0, call_index - (OUTPUT_LAG_FRAMES if lookahead is None else lookahead))
