@@ -24,15 +24,17 @@ def backend_for_artifact(artifact) -> str:
 
 
 def make_backend(backend: str, mode: str | None, checkpoint: Checkpoint | None = None,
-                 skeleton: Skeleton | None = None, artifact=None):
+                 skeleton: Skeleton | None = None, artifact=None, lookahead: int | None = None):
     """mode None: the torch backend's default (stream) or the artifact's own mode.
+
+    lookahead: frames of look-ahead of the torch backend's incremental mode (None: its default).
 
     With an artifact, `skeleton` (when given) must be the one baked into the artifact.
     """
     if backend == "torch":
         if checkpoint is None:
             raise InputError(None, "--checkpoint", "the torch backend needs a checkpoint")
-        return TorchReference(checkpoint.build_model(), skeleton, mode or "stream")
+        return TorchReference(checkpoint.build_model(), skeleton, mode or "stream", lookahead)
     if backend not in BACKENDS:
         raise InputError(None, "--backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
     if artifact is None:

@@ -8,7 +8,7 @@ from typing import Optional
 import numpy as np
 import typer
 
-from reference_runtime.constants import MODES
+from reference_runtime.constants import INCREMENTAL, LOOKAHEADS, REFERENCE_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.faults import NAN_POLICIES, FrameGuard
 from reference_runtime.io import load_imu_sequence, save_npz
@@ -25,7 +25,10 @@ def replay(
     out: Path = typer.Option(..., "--out", help="OUT.npz: pose, joints, tran, contact_logits, frame_index."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint (release, Lightning or ours); default: the bundled demo."),
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON with `parents` and 24 `rest_joints` (with --artifact: must match the baked-in one)."),
-    mode: Optional[str] = typer.Option(None, "--mode", help="stream (default), compat (the release's online code) or offline; an artifact has its own mode."),
+    mode: Optional[str] = typer.Option(None, "--mode", help="stream (default), compat (the release's online code), offline or incremental "
+                                                            "(torch only for now: carried forward state, --lookahead frames ahead); an artifact has its own mode."),
+    lookahead: Optional[int] = typer.Option(None, "--lookahead", help="incremental only: frames between the newest input and the output, 0-4 (default 4, "
+                                                                      "the release's latency); each costs 33.3 ms of latency."),
     backend: Optional[str] = typer.Option(None, "--backend", help="torch (default), onnx or coreml (these two run --artifact)."),
     artifact: Optional[Path] = typer.Option(None, "--artifact", help="Exported step graph: .onnx, .ort or .mlpackage (from mpx export)."),
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Physics refinement of pose and translation."),
@@ -37,9 +40,14 @@ def replay(
     Examples:
       mpx replay walk.npz --checkpoint golden/checkpoints/demo.pt --mode compat --out walk_out.npz
       mpx replay walk.npz --artifact exports/demo/compat_fp32.onnx --out walk_onnx.npz
+      mpx replay walk.npz --mode incremental --lookahead 2 --out walk_inc2.npz
     """
-    if mode is not None and mode not in MODES:
-        raise InputError(None, "--mode", f"expected one of {', '.join(MODES)}, got {mode!r}")
+    if mode is not None and mode not in REFERENCE_MODES:
+        raise InputError(None, "--mode", f"expected one of {', '.join(REFERENCE_MODES)}, got {mode!r}")
+    if lookahead is not None and mode != INCREMENTAL:
+        raise InputError(None, "--lookahead", "applies to --mode incremental only (the other modes look 4 frames ahead)")
+    if lookahead is not None and lookahead not in LOOKAHEADS:
+        raise InputError(None, "--lookahead", f"expected one of {', '.join(map(str, LOOKAHEADS))}, got {lookahead}")
     if physics and mode == "offline":
         raise InputError(None, "--physics", "physics refines frame by frame; use --mode stream or compat")
     if nan not in NAN_POLICIES:
@@ -54,6 +62,8 @@ def replay(
             raise InputError(None, "--backend", "the torch backend runs a checkpoint, not --artifact; use onnx or coreml")
         if mode == "offline":
             raise InputError(None, "--mode", "exported step graphs are online (stream or compat); offline has no step graph")
+        if mode == INCREMENTAL:
+            raise InputError(artifact, "--mode", "no incremental step graph exported yet; run it with the torch backend (--checkpoint)")
         runner = make_backend(backend, mode, skeleton=load_skeleton(skeleton) if skeleton is not None else None,
                               artifact=artifact)
     else:
@@ -61,8 +71,10 @@ def replay(
         if backend != "torch":
             raise InputError(None, "--artifact", f"the {backend} backend needs --artifact PATH (an exported step graph)")
         ckpt = resolve_checkpoint(checkpoint)
-        runner = make_backend(backend, mode or "stream", checkpoint=ckpt, skeleton=resolve_skeleton_for(ckpt, skeleton))
+        runner = make_backend(backend, mode or "stream", checkpoint=ckpt, skeleton=resolve_skeleton_for(ckpt, skeleton),
+                              lookahead=lookahead)
     mode = runner.mode
+    label = f"{mode}, lookahead {runner.lookahead}" if mode == INCREMENTAL else mode
     if physics:
         from reference_runtime.constants import FPS
         from reference_runtime.physics.optimizer import PhysicsOptimizer
@@ -76,7 +88,7 @@ def replay(
     if flags is not None:
         outputs["flags"] = flags_array(flags)
     save_npz(out, outputs)
-    typer.echo(f"wrote {out} ({len(imu)} frames, mode {mode}, backend {backend}{', physics' if physics else ''})")
+    typer.echo(f"wrote {out} ({len(imu)} frames, mode {label}, backend {backend}{', physics' if physics else ''})")
 
 
 def _hold_bad_sites(imu: np.ndarray):
