@@ -9,21 +9,28 @@ the release is used. Metrics, each beside a trivial baseline computed on the sam
 - 1 s root translation error (cm): |predicted - true displacement| over every 30-frame window;
   baseline: zero velocity (no displacement);
 - foot-contact accuracy (%): logit > 0 against the synthesis labels; baseline: always "in contact".
-Online outputs lag the input by 4 frames; they are matched to the frame they describe.
+Online outputs lag the input by their lookahead (4 frames in the window modes, L in incremental);
+they are matched to the frame they describe. Each online configuration also gets its latency: the
+lookahead (L frames at 30 fps) plus the measured eager compute per frame of the float reference on one
+thread (thread CPU time), and its multiply-adds per frame (compute_cost; the pruned count, what a step graph needs).
 MPJPE and the translation error are reference_runtime.metrics' definitions.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
 from reference_runtime import metrics
-from reference_runtime.constants import COMBOS, FPS, OUTPUT_LAG_FRAMES, SMPL_PARENTS, site_mask
+from reference_runtime.constants import (
+    COMBOS, DEFAULT_LOOKAHEAD, FPS, INCREMENTAL, OUTPUT_LAG_FRAMES, SMPL_PARENTS, site_mask,
+)
 from reference_runtime.rotations import forward_kinematics
 
+from .compute_cost import multiply_adds_per_frame
 from .models import MobilePoserNetworks
 from .reference import TorchReference
 from .synth.imu import synthesize
@@ -72,17 +79,27 @@ class SequenceScore:
     tran_baseline: float
     contact: float
     contact_baseline: float
+    compute_ms: float  # CPU time per frame of the float reference over the sequence (one thread)
+
+
+def config_label(mode: str, lookahead: int | None = None) -> str:
+    """Name of an evaluated configuration: the mode, with its lookahead for incremental."""
+    return f"{mode}_L{DEFAULT_LOOKAHEAD if lookahead is None else lookahead}" if mode == INCREMENTAL else mode
 
 
 def score_sequence(model: MobilePoserNetworks, kind: str, seed: int, seconds: float, combo: str,
-                   mode: str) -> SequenceScore:
+                   mode: str, lookahead: int | None = None) -> SequenceScore:
     motion = generate(kind, seconds, seed)
     s = synthesize(motion.pose, motion.tran, motion.skeleton)
     imu = s["imu"] * site_mask(COMBOS[combo])
-    out = TorchReference(model, motion.skeleton, mode).run(imu)
+    reference = TorchReference(model, motion.skeleton, mode, lookahead)
+    # CPU time of this thread (torch runs on one): wall time on a shared machine measures the other load
+    start = time.thread_time()
+    out = reference.run(imu)
+    compute_ms = 1000 * (time.thread_time() - start) / len(imu)
     keep = np.arange(len(out["frame_index"]))
-    if mode != "offline":  # the first outputs all describe frame 0 (window warm-up): keep one per frame
-        keep = keep[OUTPUT_LAG_FRAMES:]
+    if mode != "offline":  # the first outputs all describe frame 0 (warm-up): keep one per frame
+        keep = keep[reference.lookahead:]
     frames = out["frame_index"][keep]
     rest = motion.skeleton.rest_joints
     true_root = s["joints_root"][frames]
@@ -91,28 +108,36 @@ def score_sequence(model: MobilePoserNetworks, kind: str, seed: int, seconds: fl
     tran, tran_base = translation_error_cm(out["tran"][keep], s["tran"][frames])
     labels = s["contact"][frames] > 0.5
     contact = float(((out["contact_logits"][keep] > 0) == labels).mean() * 100)
-    return SequenceScore(kind, combo, len(frames), mpjpe, base, tran, tran_base, contact, float(labels.mean() * 100))
+    return SequenceScore(kind, combo, len(frames), mpjpe, base, tran, tran_base, contact, float(labels.mean() * 100),
+                         compute_ms)
 
 
 def evaluate(model: MobilePoserNetworks, modes=("stream", "compat"), sequences: int = 12, seconds: float = 20.0,
-             progress=None) -> dict:
-    """Scores per mode and device-count group, averaged over sequences (frame-weighted)."""
+             progress=None, lookaheads=(DEFAULT_LOOKAHEAD,)) -> dict:
+    """Scores per configuration (mode; incremental once per lookahead in `lookaheads`) and device-count
+    group, averaged over sequences (frame-weighted); `latency` gives each online configuration's cost."""
     torch.set_num_threads(1)
     model = model.eval()
+    configs = [(mode, lookahead) for mode in modes
+               for lookahead in (lookaheads if mode == INCREMENTAL else (None,))]
     jobs = []
-    for mode in modes:
+    for mode, lookahead in configs:
         for n, combos in GROUPS.items():
             for i in range(sequences):
-                jobs.append((mode, n, EVAL_KINDS[i % len(EVAL_KINDS)], eval_seed(i), combos[i % len(combos)]))
+                jobs.append((mode, lookahead, n, EVAL_KINDS[i % len(EVAL_KINDS)], eval_seed(i), combos[i % len(combos)]))
     iterator = jobs if progress is None else progress(jobs, "evaluating")
-    scores: dict[str, dict[int, list[SequenceScore]]] = {m: {n: [] for n in GROUPS} for m in modes}
-    for mode, n, kind, seed, combo in iterator:
-        scores[mode][n].append(score_sequence(model, kind, seed, seconds, combo, mode))
+    labels = [config_label(mode, lookahead) for mode, lookahead in configs]
+    scores: dict[str, dict[int, list[SequenceScore]]] = {label: {n: [] for n in GROUPS} for label in labels}
+    for mode, lookahead, n, kind, seed, combo in iterator:
+        scores[config_label(mode, lookahead)][n].append(
+            score_sequence(model, kind, seed, seconds, combo, mode, lookahead))
     result = {"sequences": sequences, "seconds": seconds, "seeds": [eval_seed(i) for i in range(sequences)],
-              "modes": {}}
-    for mode in modes:
-        result["modes"][mode] = {}
-        for n, items in scores[mode].items():
+              "modes": {}, "latency": {}}
+    for (mode, lookahead), label in zip(configs, labels):
+        if mode != "offline":
+            result["latency"][label] = _latency(model, mode, lookahead, scores[label])
+        result["modes"][label] = {}
+        for n, items in scores[label].items():
             w = np.array([s.frames for s in items], dtype=np.float64)
             avg = {f: float(np.average([getattr(s, f) for s in items], weights=w))
                    for f in ("mpjpe", "mpjpe_baseline", "tran", "tran_baseline", "contact", "contact_baseline")}
@@ -122,5 +147,19 @@ def evaluate(model: MobilePoserNetworks, modes=("stream", "compat"), sequences: 
             avg["combos"] = sorted({s.combo for s in items})
             avg["sequences"] = [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in asdict(s).items()}
                                 for s in items]
-            result["modes"][mode][str(n)] = avg
+            result["modes"][label][str(n)] = avg
     return result
+
+
+def _latency(model: MobilePoserNetworks, mode: str, lookahead: int | None, scores) -> dict:
+    """Lookahead (frames and ms), measured eager compute per frame (median over the sequences) and their
+    sum, the output's delay behind the newest input; and the multiply-adds per frame."""
+    if mode != INCREMENTAL:
+        lookahead = OUTPUT_LAG_FRAMES
+    elif lookahead is None:
+        lookahead = DEFAULT_LOOKAHEAD
+    compute_ms = float(np.median([s.compute_ms for group in scores.values() for s in group]))
+    lookahead_ms = 1000 * lookahead / FPS
+    return {"mode": mode, "lookahead": lookahead, "lookahead_ms": lookahead_ms, "compute_ms": compute_ms,
+            "total_ms": lookahead_ms + compute_ms,
+            "multiply_adds": multiply_adds_per_frame(model, mode, lookahead)["total"]}
