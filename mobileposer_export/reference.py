@@ -130,10 +130,13 @@ class TorchReference:
         """The bidirectional nets over frames o..i (L+1, 60), advancing the carried forward states."""
         x = frames.unsqueeze(1)
         states = self.forward_states
-        joints, states["joints"] = self.blocks["joints"](x, states["joints"])
-        features = torch.cat((joints, x), dim=-1)
-        r6d, states["pose"] = self.blocks["pose"](features, states["pose"])
-        logits, states["contact"] = self.blocks["contact"](features, states["contact"])
+        # oneDNN's LSTM kernel sets itself up on every call, which dominates these runs of 1-5 steps:
+        # ATen's own LSTM is about twice as fast here (the window modes keep oneDNN, faster over 45 steps)
+        with torch.backends.mkldnn.flags(enabled=False, deterministic=None, allow_tf32=None, fp32_precision=None):
+            joints, states["joints"] = self.blocks["joints"](x, states["joints"])
+            features = torch.cat((joints, x), dim=-1)
+            r6d, states["pose"] = self.blocks["pose"](features, states["pose"])
+            logits, states["contact"] = self.blocks["contact"](features, states["contact"])
         return joints[:, 0], r6d[:, 0], logits[:, 0], features
 
     @torch.no_grad()
