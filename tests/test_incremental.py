@@ -300,3 +300,33 @@ def test_evaluate_reports_each_lookahead_with_its_latency(tmp_path):
 def test_evaluate_refuses_lookahead_without_incremental(capsys):
     assert _cli(["evaluate", "--modes", "stream", "--lookahead", "2"]) == 2
     assert "incremental only" in capsys.readouterr().err
+
+
+# --- ONNX step graph ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("lookahead", [0, 4])
+def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo, imu, lookahead):
+    """The exported incremental step graph, run by onnxruntime with its states fed back as its model card
+    lists them, gives the torch reference's outputs; the card names the mode and the lookahead."""
+    import json
+
+    import onnxruntime as ort
+
+    from mobileposer_export.export.card import CARD_KEY
+    from mobileposer_export.export.incremental_graph import export_incremental_onnx
+    model, skeleton = demo
+    path = export_incremental_onnx(model, skeleton, tmp_path / "incremental.onnx", "demo", lookahead)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    card = json.loads(session.get_modelmeta().custom_metadata_map[CARD_KEY])
+    assert (card["mode"], card["lookahead"], card["output_lag_frames"]) == ("incremental", lookahead, lookahead)
+    states = {s["input"]: np.asarray(s["initial"], dtype=np.float32) for s in card["states"]}
+    assert [i.name for i in session.get_inputs()] == card["input_order"]
+    names = [o.name for o in session.get_outputs()]
+    expected = TorchReference(model, skeleton, "incremental", lookahead).run(imu)
+    for t, frame in enumerate(imu):
+        out = dict(zip(names, session.run(None, {"imu": frame.reshape(1, -1), **states})))
+        states = {s["input"]: out[s["output"]] for s in card["states"]}
+        for key in ("pose", "joints", "tran", "contact_logits"):
+            np.testing.assert_allclose(out[key], expected[key][t], **TOL, err_msg=f"{key} at frame {t}")
