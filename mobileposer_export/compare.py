@@ -60,10 +60,15 @@ def load_sequence(path) -> Sequence:
 
 
 def default_sequences() -> list[Path]:
-    paths = sorted((GOLDEN_DIR / "sequences").glob("*.npz"))
-    if not paths:
+    """The golden model-input sequences, as MANIFEST.json lists them (sequences/ also holds the raw
+    device recording the front end turns into one of them)."""
+    from reference_runtime.io import read_json
+
+    manifest_path = GOLDEN_DIR / "MANIFEST.json"
+    if not manifest_path.is_file():
         raise InputError(GOLDEN_DIR / "sequences", None, "no golden sequences found; pass --sequences FILE.npz ...")
-    return paths
+    entries = read_json(manifest_path, "golden manifest").get("sequences", [])
+    return [GOLDEN_DIR / "sequences" / f"{entry['name']}.npz" for entry in entries]
 
 
 def resolve_manifest_entry(spec: str) -> Path:

@@ -84,8 +84,7 @@ def test_coreml_artifacts_meet_golden_budgets(exports, rel):
 
 
 def test_fp32_with_physics_meets_its_budget(exports):
-    report = verify_artifact(_resolve(exports, "both/stream_fp32.onnx"), physics=True,
-                             sequences=["walk_lw_rp_h", "run_rp_h", "sit_stand_lp_h"])
+    report = verify_artifact(_resolve(exports, "both/stream_fp32.onnx"), physics=True)
     assert report["budget_section"] == "accuracy.fp32-physics"
     assert report["passed"], _report_text(report)
 
@@ -96,7 +95,7 @@ def _mpx(*args):
 
 def test_cli_verify_passes_then_a_perturbed_artifact_fails_on_the_right_row(exports, tmp_path):
     fp32 = _resolve(exports, "both/stream_fp32.onnx")
-    proc = _mpx("golden", "verify", fp32, "--sequences", "walk_lw_rp_h,idle_lp", "--json")
+    proc = _mpx("golden", "verify", fp32, "--json")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr
     assert json.loads(proc.stdout)["passed"]
     model = onnx.load(str(fp32))
@@ -106,12 +105,12 @@ def test_cli_verify_passes_then_a_perturbed_artifact_fails_on_the_right_row(expo
     weight.CopyFrom(onnx.numpy_helper.from_array(values, weight.name))
     perturbed = tmp_path / "perturbed.onnx"
     onnx.save(model, str(perturbed))
-    proc = _mpx("golden", "verify", perturbed, "--sequences", "walk_lw_rp_h,idle_lp", "--json")
+    proc = _mpx("golden", "verify", perturbed, "--json")
     assert proc.returncode == 1
     checks = {c["metric"]: c for c in json.loads(proc.stdout)["reports"][0]["checks"]}
     assert not checks["pose_max_abs"]["passed"] and not checks["mean_angle_deg"]["passed"]
     assert checks["joints_max_abs"]["passed"] and checks["contact_logits_max_abs"]["passed"]  # only the pose head moved
-    table = _mpx("golden", "verify", perturbed, "--sequences", "walk_lw_rp_h").stdout
+    table = _mpx("golden", "verify", perturbed).stdout
     assert "pose_max_abs" in table and "FAIL" in table
 
 

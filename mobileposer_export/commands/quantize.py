@@ -85,7 +85,7 @@ def _check_onnx_source(source: Path) -> None:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(source, None, f"not a readable ONNX model (truncated or corrupt?): {first}") from None
     try:
-        _card(model)
+        _card(model, source)
     except InputError as exc:
         raise InputError(source, exc.field, exc.problem) from None
 
