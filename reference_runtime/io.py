@@ -42,26 +42,14 @@ def load_npz(path) -> dict[str, np.ndarray]:
     """Every array of an .npz; each member's header is checked against its stored size before
     anything is allocated, so a corrupt or hostile header is refused instead of exhausting memory."""
     path = Path(path)
-    if not path.exists():
-        raise InputError(path, None, "file not found")
-    if path.is_dir():
-        raise InputError(path, None, "is a directory, expected an .npz file")
-    try:
-        archive = zipfile.ZipFile(path)
-    except zipfile.BadZipFile:
-        with open(path, "rb") as fh:
-            npy = fh.read(6) == b"\x93NUMPY"
-        raise InputError(path, None, "not a zip/npz archive" + (" (it is a single .npy array; write it with np.savez)"
-                                                                 if npy else "")) from None
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read ({exc.strerror})") from None
+    archive = open_npz_archive(path)
     arrays = {}
     try:
         with archive:
             for info in archive.infolist():
                 key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
                 with archive.open(info) as fh:
-                    _check_npy_header(fh, info.file_size, path, key)
+                    read_npy_header(fh, info.file_size, path, key)
                 with archive.open(info) as fh:
                     arrays[key] = np.lib.format.read_array(fh, allow_pickle=False)
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
@@ -71,17 +59,36 @@ def load_npz(path) -> dict[str, np.ndarray]:
     return arrays
 
 
+def open_npz_archive(path: Path) -> zipfile.ZipFile:
+    """The .npz as an open zip archive; anything else is an InputError saying what it is instead."""
+    if not path.exists():
+        raise InputError(path, None, "file not found")
+    if path.is_dir():
+        raise InputError(path, None, "is a directory, expected an .npz file")
+    try:
+        return zipfile.ZipFile(path)
+    except zipfile.BadZipFile:
+        with open(path, "rb") as fh:
+            npy = fh.read(6) == b"\x93NUMPY"
+        raise InputError(path, None, "not a zip/npz archive" + (" (it is a single .npy array; write it with np.savez)"
+                                                                 if npy else "")) from None
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read ({exc.strerror})") from None
+
+
 _NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 
 
-def _check_npy_header(fh, member_bytes: int, path, key: str) -> None:
+def read_npy_header(fh, member_bytes: int, path, key: str) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """(shape, fortran order, dtype) of an archive member's .npy header, refused when it claims more
+    than the member holds (so nothing is allocated for a hostile header) or holds objects."""
     try:
         version = np.lib.format.read_magic(fh)
     except ValueError:
         raise InputError(path, key, "not a .npy array (the archive member has no numpy header)") from None
     if version not in _NPY_HEADER_READERS:
         raise InputError(path, key, f"unsupported .npy format version {version}")
-    shape, _, dtype = _NPY_HEADER_READERS[version](fh)
+    shape, fortran, dtype = _NPY_HEADER_READERS[version](fh)
     if dtype.hasobject:
         raise InputError(path, key, "holds pickled (object) data, which is never loaded; expected numbers")
     claimed = int(np.prod(shape, dtype=object)) * dtype.itemsize
@@ -89,6 +96,7 @@ def _check_npy_header(fh, member_bytes: int, path, key: str) -> None:
     if claimed > stored:
         raise InputError(path, key, f"header claims shape {tuple(shape)} of {dtype} ({claimed} bytes) but the archive "
                                     f"holds {stored} bytes (corrupt or truncated)")
+    return tuple(shape), fortran, dtype
 
 
 def require_array(data: dict, key: str, source, shape_tail=None, ndim=None, finite=True) -> np.ndarray:

@@ -25,10 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .io import atomic_write, require_array
+from .io import atomic_write, open_npz_archive, read_npy_header, require_array
 
 CHUNK_ROWS = 256  # rows per read and per write: 221 KB of poses; buffers stay small
-_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 COPY_BYTES = 1 << 16
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
@@ -39,32 +38,23 @@ class NpzArray:
 
     def __init__(self, path, key: str):
         self.path, self.key = Path(path), key
-        if not self.path.is_file():
-            raise InputError(self.path, None, "file not found")
-        try:
-            self._zip = zipfile.ZipFile(self.path)
-            names = self._zip.namelist()
-        except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
-            raise InputError(self.path, None, f"not a readable .npz archive ({exc})") from None
+        self._zip = open_npz_archive(self.path)
+        names = self._zip.namelist()
         keys = sorted(n[:-4] for n in names if n.endswith(".npy"))
         if f"{key}.npy" not in names:
             self._zip.close()
             raise InputError(self.path, key, f"missing; found keys {keys}")
+        info = self._zip.getinfo(f"{key}.npy")
         try:
-            info = self._zip.getinfo(f"{key}.npy")
             self._fh = self._zip.open(info)
-            version = np.lib.format.read_magic(self._fh)
-            if version not in _HEADER_READERS:
-                raise ValueError(f"unsupported .npy format version {version}")
-            self.shape, fortran, self.dtype = _HEADER_READERS[version](self._fh)
-            header_bytes = self._fh.tell()
-        except (zipfile.BadZipFile, OSError, EOFError, ValueError, RuntimeError) as exc:
+            self.shape, fortran, self.dtype = read_npy_header(self._fh, info.file_size, self.path, key)
+        except (InputError, zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
             self.close()
+            if isinstance(exc, InputError):
+                raise
             raise InputError(self.path, key, f"not a readable .npy array ({exc})") from None
-        if self.dtype.hasobject:
-            self.close()
-            raise InputError(self.path, key, "pickled (object) data; refused (only numeric arrays are read)")
-        # a header may claim any shape: believe it only if the member holds exactly that many bytes
+        header_bytes = self._fh.tell()
+        # rows are read straight from the member: it must hold exactly the claimed bytes
         expected = header_bytes + int(np.prod(self.shape, dtype=object)) * self.dtype.itemsize
         if expected != info.file_size:
             self.close()

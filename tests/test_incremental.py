@@ -312,7 +312,7 @@ def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo, imu, lookah
 
     import onnxruntime as ort
 
-    from mobileposer_export.export.card import CARD_KEY
+    from reference_runtime.artifacts import CARD_KEY
     from mobileposer_export.export.incremental_graph import export_incremental_onnx
     model, skeleton = demo
     path = export_incremental_onnx(model, skeleton, tmp_path / "incremental.onnx", "demo", lookahead)

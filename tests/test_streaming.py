@@ -68,12 +68,12 @@ def test_memory_does_not_grow_with_length(tmp_path, export_dir, capsys):
 
 def test_streamed_output_equals_the_runner_in_memory(tmp_path, export_dir):
     imu = _imu(700)  # more than two read/write chunks
-    imu[100:103] = np.nan  # flagged, not refused
+    imu[100:103] = np.nan  # held and flagged (--nan hold), not refused
     timestamps = np.arange(len(imu)) / 30.0
     timestamps[400:] += 0.2  # a short gap: gap_filled
     path = tmp_path / "in.npz"
     np.savez(path, imu=imu, timestamps=timestamps)
-    assert _replay(path, "--artifact", export_dir, "--out", tmp_path / "out.npz") == 0
+    assert _replay(path, "--artifact", export_dir, "--out", tmp_path / "out.npz", "--nan", "hold") == 0
     expected = Runner(export_dir).run(imu, timestamps)
     with np.load(tmp_path / "out.npz") as data:
         assert sorted(data.files) == ["contact_logits", "flags", "frame_index", "joints", "pose", "tran"]
@@ -101,5 +101,5 @@ def test_a_header_that_lies_is_one_line_not_a_memory_error(tmp_path, export_dir,
         capsys.readouterr()
         assert _replay(tmp_path / name, "--artifact", export_dir, "--out", tmp_path / "out.npz") == 2
         err = capsys.readouterr().err.strip()
-        assert err.count("\n") == 0 and name in err and "'imu'" in err and "header says shape" in err, err
+        assert err.count("\n") == 0 and name in err and "'imu'" in err and "header claims shape" in err, err
         assert not (tmp_path / "out.npz").exists()

@@ -127,7 +127,9 @@ def export_incremental_onnx(model: MobilePoserNetworks, skeleton: Skeleton, path
 
     import onnx
 
-    from .card import CARD_KEY, card_json
+    from reference_runtime.artifacts import CARD_KEY
+
+    from .card import card_json
     from .onnx_export import OPSET, check_static
 
     path = Path(path)
