@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import time
 from collections import Counter
@@ -22,7 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -177,12 +177,12 @@ def test_soak_with_faults(tmp_path_factory, release_dir):
 
 
 def test_the_memory_check_catches_a_leak(tmp_path_factory, release_dir):
+    """In a fresh process: inside the suite's long-lived one, memory freed by earlier tests absorbs a
+    small leak and RSS does not move, so the check could not fail there."""
     export_dir = exported_artifacts(tmp_path_factory.getbasetemp())
-    plan = make_plan(LEAK_FRAMES, tmp_path_factory.mktemp("leak"))
-    report = soak(Runner(export_dir, mode="stream"), plan, keep_results=True)
-    print(report)
-    with pytest.raises(AssertionError, match="memory grows"):
-        check_memory(report)
+    proc = subprocess.run([sys.executable, __file__, "--artifact", str(export_dir), "--frames", str(LEAK_FRAMES),
+                           "--keep-results", "--memory-only"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode != 0 and "memory grows" in proc.stderr, proc.stdout[-2000:] + proc.stderr[-2000:]
 
 
 def main(argv=None) -> None:
@@ -192,14 +192,19 @@ def main(argv=None) -> None:
     parser.add_argument("--mode", default="stream")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--keep-results", action="store_true", help="keep every result: a real leak, for the check's test")
+    parser.add_argument("--memory-only", action="store_true", help="check memory growth only")
     args = parser.parse_args(argv)
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
         artifact = args.artifact or exported_artifacts(Path(tmp))
         plan = make_plan(args.frames, Path(tmp))
         runner = Runner(artifact, mode=args.mode, threads=args.threads)
-        report = soak(runner, plan)
-        check(report, plan)
+        report = soak(runner, plan, keep_results=args.keep_results)
+        if args.memory_only:
+            check_memory(report)
+        else:
+            check(report, plan)
     summary = {**report.__dict__, "mode": args.mode, "threads": args.threads,
                "injected": {"nonfinite_site_frames": plan.nonfinite_frames, "short_gaps": plan.short_gaps,
                             "long_gaps": plan.long_gaps, "empty_runs": plan.empty_runs},
