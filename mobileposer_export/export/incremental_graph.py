@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from reference_runtime.constants import DEFAULT_LOOKAHEAD, IMU_DIM, INCREMENTAL, LOOKAHEADS, N_JOINTS, VEL_TO_METRES_PER_FRAME
+from reference_runtime.io import atomic_write
 from reference_runtime.skeleton import Skeleton
 
 from ..kinematics import online_translation_step, reduced_r6d_to_local_pose
@@ -125,12 +126,7 @@ def export_incremental_onnx(model: MobilePoserNetworks, skeleton: Skeleton, path
     """Trace the incremental step graph to an fp32 ONNX file at `path` (written beside it, then renamed)."""
     import warnings
 
-    import onnx
-
-    from reference_runtime.artifacts import CARD_KEY
-
-    from .card import card_json
-    from .onnx_export import OPSET, check_static
+    from .onnx_export import OPSET, finish_traced
 
     path = Path(path)
     step = IncrementalStepGraph(model, skeleton, lookahead).eval()
@@ -138,19 +134,12 @@ def export_incremental_onnx(model: MobilePoserNetworks, skeleton: Skeleton, path
     inputs, outputs = incremental_names(lookahead)
     example = (torch.zeros(1, IMU_DIM),) + tuple(torch.from_numpy(initial[name].copy()) for name in inputs[1:])
     card = build_incremental_card(checkpoint_sha256, skeleton, lookahead)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notes; shapes are static
-        torch.onnx.export(step, example, str(tmp), input_names=list(inputs), output_names=list(outputs),
-                          opset_version=OPSET, dynamo=False, do_constant_folding=True)
-    graph = onnx.shape_inference.infer_shapes(onnx.load(str(tmp)), check_type=True, strict_mode=True, data_prop=True)
-    graph.producer_name = "mobileposer-export"
-    graph.doc_string = f"MobilePoser incremental step graph (fp32, lookahead {lookahead}): one call per IMU frame"
-    del graph.metadata_props[:]
-    entry = graph.metadata_props.add()
-    entry.key, entry.value = CARD_KEY, card_json(card)
-    check_static(graph)
-    onnx.checker.check_model(graph, full_check=True)
-    onnx.save(graph, str(tmp))
-    tmp.replace(path)
-    return path
+
+    def write(tmp: Path) -> None:
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notes; shapes are static
+            torch.onnx.export(step, example, str(tmp), input_names=list(inputs), output_names=list(outputs),
+                              opset_version=OPSET, dynamo=False, do_constant_folding=True)
+        finish_traced(tmp, card, f"MobilePoser incremental step graph (fp32, lookahead {lookahead}): "
+                                 "one call per IMU frame")
+    return atomic_write(path, write)  # a failed export leaves nothing half-written

@@ -33,10 +33,16 @@ def export_onnx(step: StepGraph, initial: dict, path: Path, card: dict) -> Path:
         torch.onnx.export(step.eval(), example_inputs(initial), str(path), input_names=list(INPUT_NAMES),
                           output_names=list(OUTPUT_NAMES), opset_version=OPSET, dynamo=False,
                           do_constant_folding=True)
+    return finish_traced(path, card, f"MobilePoser {card['mode']} step graph ({card['precision']}): one call per IMU frame")
+
+
+def finish_traced(path: Path, card: dict, description: str) -> Path:
+    """A traced step graph made whole: shapes inferred, the model card embedded, static shapes and
+    the full ONNX checker required, saved in place."""
     model = onnx.load(str(path))
     model = onnx.shape_inference.infer_shapes(model, check_type=True, strict_mode=True, data_prop=True)
     model.producer_name = "mobileposer-export"
-    model.doc_string = f"MobilePoser {card['mode']} step graph ({card['precision']}): one call per IMU frame"
+    model.doc_string = description
     del model.metadata_props[:]
     entry = model.metadata_props.add()
     entry.key, entry.value = CARD_KEY, card_json(card)
