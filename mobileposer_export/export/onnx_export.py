@@ -133,6 +133,14 @@ def convert_to_ort(onnx_path: Path, ort_path: Path) -> tuple[Path, Path]:
     return ort_path, config_path
 
 
+def _table_vector(builder, start_vector, offsets) -> int:
+    """A flatbuffer vector of the tables at `offsets`, in order (flatbuffers build back to front)."""
+    start_vector(builder, len(offsets))
+    for offset in reversed(offsets):
+        builder.PrependUOffsetTRelative(offset)
+    return builder.EndVector()
+
+
 def _canonical_ort(data: bytes) -> bytes:
     """The same ORT model with its kernel type string resolver written in sorted order.
 
@@ -183,28 +191,20 @@ def _canonical_ort(data: bytes) -> bytes:
                 fbs.ArgTypeAndIndex.AddArgType(builder, arg_type)
                 fbs.ArgTypeAndIndex.AddIndex(builder, index)
                 arg_offsets.append(fbs.ArgTypeAndIndex.End(builder))
-            fbs.KernelTypeStrArgsEntry.StartArgsVector(builder, len(arg_offsets))
-            for offset in reversed(arg_offsets):
-                builder.PrependUOffsetTRelative(offset)
-            args_vector = builder.EndVector()
+            args_vector = _table_vector(builder, fbs.KernelTypeStrArgsEntry.StartArgsVector, arg_offsets)
             name = builder.CreateString(type_str)
             fbs.KernelTypeStrArgsEntry.Start(builder)
             fbs.KernelTypeStrArgsEntry.AddKernelTypeStr(builder, name)
             fbs.KernelTypeStrArgsEntry.AddArgs(builder, args_vector)
             entry_offsets.append(fbs.KernelTypeStrArgsEntry.End(builder))
-        fbs.OpIdKernelTypeStrArgsEntry.StartKernelTypeStrArgsVector(builder, len(entry_offsets))
-        for offset in reversed(entry_offsets):
-            builder.PrependUOffsetTRelative(offset)
-        entries_vector = builder.EndVector()
+        entries_vector = _table_vector(builder, fbs.OpIdKernelTypeStrArgsEntry.StartKernelTypeStrArgsVector,
+                                       entry_offsets)
         name = builder.CreateString(op_id)
         fbs.OpIdKernelTypeStrArgsEntry.Start(builder)
         fbs.OpIdKernelTypeStrArgsEntry.AddOpId(builder, name)
         fbs.OpIdKernelTypeStrArgsEntry.AddKernelTypeStrArgs(builder, entries_vector)
         op_offsets.append(fbs.OpIdKernelTypeStrArgsEntry.End(builder))
-    fbs.KernelTypeStrResolver.StartOpKernelTypeStrArgsVector(builder, len(op_offsets))
-    for offset in reversed(op_offsets):
-        builder.PrependUOffsetTRelative(offset)
-    ops_vector = builder.EndVector()
+    ops_vector = _table_vector(builder, fbs.KernelTypeStrResolver.StartOpKernelTypeStrArgsVector, op_offsets)
     fbs.KernelTypeStrResolver.Start(builder)
     fbs.KernelTypeStrResolver.AddOpKernelTypeStrArgs(builder, ops_vector)
     resolver_offset = fbs.KernelTypeStrResolver.End(builder)
