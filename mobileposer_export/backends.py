@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from reference_runtime.errors import InputError
-from reference_runtime.skeleton import Skeleton, skeleton_from_dict
+from reference_runtime.body.skeleton import Skeleton, skeleton_from_dict
 
-from .checkpoints import Checkpoint
-from .reference import TorchReference
+from mobileposer_export.model.checkpoints import Checkpoint
+from mobileposer_export.model.torch_backend import TorchReference
 
 BACKENDS = ("torch", "onnx", "coreml")
 
@@ -47,7 +47,7 @@ def make_backend(backend: str, mode: str | None, checkpoint: Checkpoint | None =
         runner = Runner(artifact)
         card = runner.card.raw
     else:
-        from .coreml_mil import CoreMLBackend
+        from reference_runtime.backends.coreml_mil import CoreMLBackend
         runner = CoreMLBackend(artifact)
         card = runner.card
     if mode is not None and mode != runner.mode:

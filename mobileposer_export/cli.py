@@ -9,9 +9,9 @@ import sys
 import typer
 
 from reference_runtime.errors import InputError
-from reference_runtime.interrupts import INTERRUPTS, exit_code, sigterm_raises
+from reference_runtime.io.interrupts import INTERRUPTS, exit_code, sigterm_raises
 
-from . import commands
+from mobileposer_export import commands
 
 app = typer.Typer(
     name="mpx",

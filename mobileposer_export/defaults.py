@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from reference_runtime.skeleton import Skeleton, load_skeleton, default_skeleton
+from reference_runtime.body.skeleton import Skeleton, load_skeleton, default_skeleton
 
-from .checkpoints import Checkpoint, load_checkpoint
+from mobileposer_export.model.checkpoints import Checkpoint, load_checkpoint
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 GOLDEN_DIR = REPO_ROOT / "golden"

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.artifacts import CARD_KEY
+from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.constants import IMU_DIM
 from reference_runtime.errors import InputError
-from reference_runtime.precision import check_card, measure_artifact
-from reference_runtime.results import FrameResult, result_from_outputs, stack_results
+from reference_runtime.artifacts.precision import check_card, measure_artifact
+from reference_runtime.backends.results import FrameResult, result_from_outputs, stack_results
 from reference_runtime.runner import parse_model_card
 
 

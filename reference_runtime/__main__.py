@@ -1,5 +1,5 @@
 """`python -m reference_runtime ...`: the torch-free command line (see cli.py)."""
 
-from .cli import main
+from reference_runtime.cli import main
 
 main()

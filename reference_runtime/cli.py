@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .constants import IMU_DIM, ONLINE_MODES
-from .errors import InputError
-from .faults import NAN_POLICIES
-from .interrupts import INTERRUPTS, exit_code, sigterm_raises
-from .io import check_output_path, require_array, save_npz
+from reference_runtime.constants import IMU_DIM, ONLINE_MODES
+from reference_runtime.errors import InputError
+from reference_runtime.frontend.faults import NAN_POLICIES
+from reference_runtime.io.interrupts import INTERRUPTS, exit_code, sigterm_raises
+from reference_runtime.io.files import check_output_path, require_array, save_npz
 
 # per-frame outputs of replay: row shape and dtype (flags are written as text)
 REPLAY_FIELDS = {"pose": ((24, 3, 3), np.float32), "joints": ((24, 3), np.float32), "tran": ((3,), np.float32),
@@ -70,7 +70,7 @@ def _load_imu_input(path: Path, stack: ExitStack, nan: str):
     """(frames, chunks of imu (n, 60) float32, optional timestamps). NaN/Inf are refused with
     nan="refuse" (checked in a first pass, before any frame is computed), held and flagged by the
     runtime with nan="hold". imu is read chunk by chunk while `stack` is open; timestamps whole."""
-    from .streaming import NpzArray, checked_chunks
+    from reference_runtime.io.streaming import NpzArray, checked_chunks
 
     imu = stack.enter_context(NpzArray(path, "imu"))
     # the header's shape, before any row is read (require_array checks each chunk's values)
@@ -104,7 +104,7 @@ def _load_imu_input(path: Path, stack: ExitStack, nan: str):
 
 
 def _frontend_input(args):
-    from .frontend import (
+    from reference_runtime.frontend.recording import (
         calibrate, estimate_clock_offsets, load_calibration, load_recording, shift_clocks, to_model_input,
     )
 
@@ -129,9 +129,9 @@ def _frontend_input(args):
 
 
 def replay(args) -> dict:
-    from .results import FLAG_SEPARATOR
-    from .runner import STAGES, Runner
-    from .streaming import NpzStreamWriter, Progress
+    from reference_runtime.backends.results import FLAG_SEPARATOR
+    from reference_runtime.runner import STAGES, Runner
+    from reference_runtime.io.streaming import NpzStreamWriter, Progress
 
     if (args.input is None) == (args.recording is None):
         raise InputError(None, "IN.npz", "give exactly one input: IN.npz (model input) or --recording REC")
@@ -172,7 +172,7 @@ def replay(args) -> dict:
 
 
 def info(args) -> dict:
-    from .runner import Runner
+    from reference_runtime.runner import Runner
 
     runner = Runner(args.artifact, mode=args.mode, warmup_frames=0)
     card = runner.card.raw
@@ -185,7 +185,7 @@ def info(args) -> dict:
 
 def bench_sequence(frames: int) -> np.ndarray:
     """Model input of a smooth swinging motion on all five sites (timing only; not a pose test)."""
-    from .rotations import axis_angle_to_matrix
+    from reference_runtime.body.rotations import axis_angle_to_matrix
 
     t = np.arange(frames)[:, None] / 30.0
     phase = np.arange(5)[None, :]
@@ -197,8 +197,8 @@ def bench_sequence(frames: int) -> np.ndarray:
 
 def bench(args) -> dict:
     """Per-stage milliseconds per frame of the runner (mean and percentiles), after warm-up."""
-    from .runner import STAGES, Runner
-    from .streaming import Progress
+    from reference_runtime.runner import STAGES, Runner
+    from reference_runtime.io.streaming import Progress
 
     if args.frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {args.frames}")

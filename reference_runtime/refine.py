@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import VEL_SCALE
-from .results import FrameResult, stack_results
+from reference_runtime.constants import VEL_SCALE
+from reference_runtime.backends.results import FrameResult, stack_results
 
 
 def refine_result(result: FrameResult, optimizer) -> FrameResult:

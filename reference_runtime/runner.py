@@ -21,16 +21,16 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from .artifacts import CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest
-from .constants import ACC_SCALE, FPS, IMU_DIM, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
-from .errors import InputError
-from .precision import check_card, check_claim, measure_artifact, plan_nodes
-from .refine import refine_result
-from .faults import (
+from reference_runtime.artifacts.manifest import CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest
+from reference_runtime.constants import ACC_SCALE, FPS, IMU_DIM, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
+from reference_runtime.errors import InputError
+from reference_runtime.artifacts.precision import check_card, check_claim, measure_artifact, plan_nodes
+from reference_runtime.refine import refine_result
+from reference_runtime.frontend.faults import (
     MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, FrameGuard, interpolate_frames, missing_frames, present_sites,
 )
-from .results import FrameResult, online_frame_index, stack_flags, stack_results
-from .skeleton import Skeleton, skeleton_from_dict
+from reference_runtime.backends.results import FrameResult, online_frame_index, stack_flags, stack_results
+from reference_runtime.body.skeleton import Skeleton, skeleton_from_dict
 
 RESULT_NAMES = ("pose", "joints", "tran", "contact_logits", "joint_velocity")
 STAGES = ("frontend", "network", "translation", "physics", "total")
@@ -177,7 +177,7 @@ def _load_physics(card: ModelCard, deadline_ms: float | None = None):
     """The physics helper's per-frame optimizer at the model rate, on the card's skeleton and floor;
     deadline_ms (None: none) caps each frame's QP wall time, at the cost of load-dependent results."""
     try:
-        from .physics.optimizer import PhysicsOptimizer, PhysicsSettings
+        from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
     except ImportError:
         raise InputError(None, "--physics", "physics not available in this build") from None
     settings = PhysicsSettings(deadline_s=None if deadline_ms is None else deadline_ms / 1e3)

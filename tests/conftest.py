@@ -25,13 +25,13 @@ def release_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def release_checkpoint(release_dir):
-    from mobileposer_export.checkpoints import load_checkpoint
+    from mobileposer_export.model.checkpoints import load_checkpoint
     return load_checkpoint(release_dir / "release_layout_seed1234.pt")
 
 
 @pytest.fixture(scope="session")
 def release_skeleton(release_dir):
-    from reference_runtime.skeleton import load_skeleton
+    from reference_runtime.body.skeleton import load_skeleton
     return load_skeleton(release_dir / "rest_joints.json")
 
 
@@ -44,7 +44,7 @@ def release_outputs(release_dir):
 @pytest.fixture(scope="session")
 def seeded_checkpoint():
     """A release-layout model that needs nothing from ../shared."""
-    from mobileposer_export.checkpoints import Checkpoint, seeded_model
+    from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
     return Checkpoint(seeded_model(7).state_dict(), "seeded")
 
 

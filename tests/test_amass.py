@@ -12,7 +12,7 @@ import pytest
 import scipy.sparse
 from scipy.spatial.transform import Rotation
 
-from mobileposer_export.amass import AMASS_TO_YUP, SafeUnpickler, load_body_model, load_motion, read_model_file
+from mobileposer_export.motion.amass import AMASS_TO_YUP, SafeUnpickler, load_body_model, load_motion, read_model_file
 from mobileposer_export.synth.imu import SENSOR_VERTICES
 from reference_runtime.constants import SMPL_PARENTS
 from reference_runtime.errors import InputError

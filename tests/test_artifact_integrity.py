@@ -24,7 +24,7 @@ if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file()
 
 @pytest.fixture(scope="module")
 def export_dir(tmp_path_factory):
-    from mobileposer_export.checkpoints import load_checkpoint
+    from mobileposer_export.model.checkpoints import load_checkpoint
     from mobileposer_export.defaults import resolve_skeleton_for
     from mobileposer_export.export.pipeline import export_artifacts
 
@@ -116,7 +116,7 @@ def test_a_swapped_ort_twin_is_refused_too(export_dir, tmp_path):
 
 def _escaping_exports(export_dir: Path, root: Path) -> dict[str, Path]:
     """Export directories whose stream fp32 entry leads outside the directory, the file there intact."""
-    from reference_runtime.io import file_sha256
+    from reference_runtime.io.files import file_sha256
 
     other = root / "other"
     other.mkdir()

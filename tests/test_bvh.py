@@ -18,8 +18,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from mobileposer_export.cli import main
 from mobileposer_export.synth.motion import generate
 from reference_runtime.constants import JOINT_NAMES, SMPL_PARENTS
-from reference_runtime.rotations import forward_kinematics, local_to_global
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.rotations import forward_kinematics, local_to_global
+from reference_runtime.body.skeleton import default_skeleton
 
 DEMO = Path(__file__).resolve().parent.parent / "golden" / "checkpoints" / "demo.pt"
 SKEL = default_skeleton()
@@ -213,7 +213,7 @@ JOINT_TOL_M = {"cmu": 1e-5, "mixamo": 1e-5, "mvn": 1e-5, "mvn-chest": 1e-5, "rok
 def test_bvh_of_each_rig_recovers_the_motion_and_replays(tmp_path, capsys, monkeypatch, walk, rig):
     spec = RIGS[rig]
     # frames are converted in blocks; small blocks put block boundaries all through this short file
-    monkeypatch.setattr("mobileposer_export.bvh.CHUNK_FRAMES", 7)
+    monkeypatch.setattr("mobileposer_export.motion.bvh.CHUNK_FRAMES", 7)
     pose, tran = walk
     bvh, out, replayed = tmp_path / f"{rig}.bvh", tmp_path / f"{rig}_imu.npz", tmp_path / f"{rig}_out.npz"
     write_bvh(bvh, spec, pose, tran)

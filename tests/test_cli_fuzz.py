@@ -162,7 +162,7 @@ def build_resources(root: Path) -> Path:
     checkpoint and a small export."""
     from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
     from mobileposer_export.export.pipeline import export_artifacts
-    from reference_runtime.skeleton import default_skeleton
+    from reference_runtime.body.skeleton import default_skeleton
 
     with np.load(SEQUENCE) as data:
         np.savez(root / "seq.npz", **{k: data[k][:20] if data[k].ndim and k != "seed" else data[k] for k in data.files})
@@ -205,7 +205,7 @@ def complete(out: Path, directory: bool) -> bool:
     """A finished output: an export or report directory with its index, or a readable file."""
     if directory:
         if (out / "manifest.json").is_file():
-            from reference_runtime.artifacts import load_manifest
+            from reference_runtime.artifacts.manifest import load_manifest
             try:
                 load_manifest(out).verify_all()
             except InputError:

@@ -10,14 +10,14 @@ import sys
 import numpy as np
 import pytest
 
-from mobileposer_export.budgets import budget_section, check_budgets, load_budgets
+from mobileposer_export.validation.budgets import budget_section, check_budgets, load_budgets
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
-from reference_runtime.comparison import (
+from reference_runtime.comparator.comparison import (
     jitter, pose_differences, summarize, tensor_errors, translation_drift_per_10s,
 )
 from reference_runtime.errors import InputError
-from reference_runtime.rotations import axis_angle_to_matrix
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.rotations import axis_angle_to_matrix
+from reference_runtime.body.skeleton import default_skeleton
 
 # Feet often off the ground, so translation leans on the velocity head (on a walk it barely does)
 SEQUENCES = [GOLDEN_DIR / "sequences" / f"{name}.npz" for name in ("run_rp_h", "jumping_jacks_lw_lp_h")]
@@ -50,7 +50,7 @@ def test_root_rotation_error_shows_at_every_joint_in_degrees():
     np.testing.assert_allclose(d["angle_deg"], 10.0, atol=1e-6)  # global rotations all turn by 10 deg
     # root-aligned positions rotate by 10 deg about the root: |p| * 2 sin(5 deg)
     sk = default_skeleton()
-    from reference_runtime.rotations import forward_kinematics
+    from reference_runtime.body.rotations import forward_kinematics
     _, pos = forward_kinematics(a["pose"], sk.rest_joints)
     expected = np.linalg.norm(pos[..., [0, 2]], axis=-1) * 2 * np.sin(np.radians(5)) * 100
     np.testing.assert_allclose(d["position_cm"], expected, atol=1e-6)
@@ -91,7 +91,7 @@ def test_budgets(tmp_path):
 @pytest.fixture(scope="module")
 def demo_exports(tmp_path_factory):
     """The demo checkpoint's stream fp32 graph exported twice, into two directories."""
-    from mobileposer_export.checkpoints import load_checkpoint
+    from mobileposer_export.model.checkpoints import load_checkpoint
     from mobileposer_export.defaults import resolve_skeleton_for
     from mobileposer_export.export.pipeline import export_artifacts
 

@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-from reference_runtime.results import split_flags
+from reference_runtime.backends.results import split_flags
 
 from test_runtime_support import REPO, exported_artifacts
 

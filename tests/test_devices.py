@@ -18,9 +18,9 @@ from mobileposer_export.synth.imu import synthesize
 from mobileposer_export.synth.motion import generate
 from reference_runtime.constants import ACC_SCALE, SITES
 from reference_runtime.errors import InputError
-from reference_runtime.faults import SITE_SLOTS
-from reference_runtime.frontend import calibrate, frame_times, load_recording, to_model_input
-from reference_runtime.rotations import angle_between
+from reference_runtime.frontend.faults import SITE_SLOTS
+from reference_runtime.frontend.recording import calibrate, frame_times, load_recording, to_model_input
+from reference_runtime.body.rotations import angle_between
 
 WITH_NOISE = dict(ori_mean=1.0, ori_max=2.5, acc_mean=0.3, acc_max=1.5)
 NOISE_FREE = dict(ori_mean=0.3, ori_max=2.0, acc_mean=0.15, acc_max=1.5)

@@ -19,16 +19,16 @@ import onnx
 import pytest
 import torch
 
-from mobileposer_export.checkpoints import Checkpoint, save_release_state_dict, seeded_model
-from mobileposer_export.coreml_mil import CoreMLBackend, MILProgram
+from mobileposer_export.model.checkpoints import Checkpoint, save_release_state_dict, seeded_model
+from reference_runtime.backends.coreml_mil import CoreMLBackend, MILProgram
 from mobileposer_export.export.parity import max_abs_diff, plausible_imu
 from mobileposer_export.export.pipeline import export_artifacts
 from mobileposer_export.export.step_graph import INPUT_NAMES, OUTPUT_NAMES, STATE_SPECS, StepGraph, initial_states
 from mobileposer_export.onnx_backend import OnnxBackend
-from mobileposer_export.reference import TorchReference
-from reference_runtime.artifacts import CARD_KEY, artifact_digest, load_manifest
+from mobileposer_export.model.torch_backend import TorchReference
+from reference_runtime.artifacts.manifest import CARD_KEY, artifact_digest, load_manifest
 from reference_runtime.errors import InputError
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.skeleton import default_skeleton
 
 FRAMES = 600  # the parity runs against torch carry state over this many frames
 SHORT = 300  # the shorter Core ML runs (the numpy MIL interpreter takes ~20 ms a frame)
@@ -81,7 +81,7 @@ def _with_velocity(backend, imu) -> dict:
     """run() plus the per-frame joint_velocity, which stack_results leaves out."""
     backend.reset()
     results = [backend.step(frame) for frame in imu]
-    from reference_runtime.results import stack_results
+    from reference_runtime.backends.results import stack_results
     out = stack_results(results)
     out["joint_velocity"] = np.stack([r.joint_velocity for r in results])
     return out
@@ -225,7 +225,7 @@ def test_interpreter_runs_without_torch(exports, imu, torch_outputs):
     package = exports["fp32"] / "stream_fp32_ios18.mlpackage"
     script = (
         "import sys, numpy as np\n"
-        "from mobileposer_export.coreml_mil import CoreMLBackend\n"
+        "from reference_runtime.backends.coreml_mil import CoreMLBackend\n"
         f"out = CoreMLBackend({str(package)!r}).run(np.load(sys.argv[1]))\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
         "np.save(sys.argv[2], out['joints'])\n")
@@ -238,7 +238,7 @@ def test_interpreter_runs_without_torch(exports, imu, torch_outputs):
 
 
 def test_unknown_mil_op_is_named(exports, tmp_path):
-    from mobileposer_export.coreml_mil import MODEL_FILE, _proto_modules
+    from reference_runtime.backends.coreml_mil import MODEL_FILE, _proto_modules
     package = tmp_path / "bad.mlpackage"
     shutil.copytree(exports["fp32"] / "stream_fp32_ios17.mlpackage", package)
     model_pb2, _ = _proto_modules()

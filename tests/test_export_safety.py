@@ -17,7 +17,7 @@ import pytest
 
 from mobileposer_export.cli import main as mpx_main
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
-from reference_runtime.artifacts import load_manifest
+from reference_runtime.artifacts.manifest import load_manifest
 from reference_runtime.cli import main as runtime_main
 from test_robustness import assert_input_error, run_cli
 

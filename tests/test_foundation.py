@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from mobileposer_export.checkpoints import load_checkpoint, save_checkpoint, save_release_state_dict
-from mobileposer_export.kinematics import r6d_to_matrix as torch_r6d_to_matrix
-from mobileposer_export.models import MobilePoserNetworks, parameter_count
-from mobileposer_export.reference import TorchReference
-from reference_runtime import rotations as rot
+from mobileposer_export.model.checkpoints import load_checkpoint, save_checkpoint, save_release_state_dict
+from mobileposer_export.model.kinematics import r6d_to_matrix as torch_r6d_to_matrix
+from mobileposer_export.model.networks import MobilePoserNetworks, parameter_count
+from mobileposer_export.model.torch_backend import TorchReference
+from reference_runtime.body import rotations as rot
 from reference_runtime.constants import COMBOS, SMPL_PARENTS, site_mask
 from reference_runtime.errors import InputError
-from reference_runtime.skeleton import default_skeleton, load_skeleton, skeleton_from_dict
+from reference_runtime.body.skeleton import default_skeleton, load_skeleton, skeleton_from_dict
 
 
 def random_rotations(rng, n):

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mobileposer_export.checkpoints import load_checkpoint
-from mobileposer_export.compare import load_sequence
+from mobileposer_export.model.checkpoints import load_checkpoint
+from mobileposer_export.validation.compare import load_sequence
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
-from mobileposer_export.reference import TorchReference
+from mobileposer_export.model.torch_backend import TorchReference
 
 if not DEMO_CHECKPOINT.is_file() or not (GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").is_file():
     pytest.skip("needs the bundled demo checkpoint and golden sequences", allow_module_level=True)

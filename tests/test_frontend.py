@@ -13,12 +13,12 @@ import pytest
 
 from reference_runtime.constants import ACC_SCALE, N_SITES, SITES
 from reference_runtime.errors import InputError
-from reference_runtime.faults import SITE_SLOTS
-from reference_runtime.frontend import (
+from reference_runtime.frontend.faults import SITE_SLOTS
+from reference_runtime.frontend.recording import (
     DEFAULT_MAX_GAP_S, Calibration, StreamingFrontend, calibrate, estimate_clock_offsets, load_calibration,
     load_recording, save_recording_csv, save_recording_npz, shift_clocks, to_model_input,
 )
-from reference_runtime.rotations import angle_between
+from reference_runtime.body.rotations import angle_between
 
 from test_runtime_support import DEVICES, MOTION_FROM, REFERENCE, TPOSE, synthetic_session, truth_at
 

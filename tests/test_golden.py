@@ -18,10 +18,10 @@ from reference_runtime.errors import InputError
 if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file():
     pytest.skip("needs golden/MANIFEST.json and golden/checkpoints/demo.pt (mpx golden generate)", allow_module_level=True)
 
-from mobileposer_export.checkpoints import load_checkpoint  # noqa: E402
+from mobileposer_export.model.checkpoints import load_checkpoint  # noqa: E402
 from mobileposer_export.defaults import resolve_skeleton_for  # noqa: E402
 from mobileposer_export.export.pipeline import export_artifacts  # noqa: E402
-from mobileposer_export.golden import check_manifest, verify_artifact, write_files  # noqa: E402
+from mobileposer_export.validation.golden import check_manifest, verify_artifact, write_files  # noqa: E402
 
 PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
 # Core ML, like ONNX, on every golden sequence (None: all); the interpreter runs ~20 ms a frame.
@@ -149,8 +149,8 @@ def test_a_perturbed_head_fails_verify_on_its_own_rows(exports, tmp_path, head):
 def test_a_consistently_forged_golden_file_is_caught_by_the_comparison(tmp_path, exports):
     """An expected output edited together with its manifest hash passes the stale check; the honest
     artifact must then fail verify on the edited quantity."""
-    from mobileposer_export.checkpoints import file_sha256
-    from reference_runtime.io import save_npz_deterministic
+    from mobileposer_export.model.checkpoints import file_sha256
+    from reference_runtime.io.files import save_npz_deterministic
 
     copy = tmp_path / "golden"
     shutil.copytree(GOLDEN_DIR, copy, ignore=shutil.ignore_patterns("checkpoints"))
@@ -185,9 +185,9 @@ def test_edited_golden_file_is_reported_stale(tmp_path, exports):
 def test_regeneration_reproduces_the_golden_files(tmp_path, demo):
     """On the machine (CPU vector units, versions) that made the goldens: the same bytes. Anywhere else
     float kernels differ by instruction set, so the same values within budgets.toml [regeneration]."""
-    from mobileposer_export.budgets import budget_section, load_budgets
-    from mobileposer_export.checkpoints import file_sha256
-    from mobileposer_export.golden import regeneration_differences, same_float_machine
+    from mobileposer_export.validation.budgets import budget_section, load_budgets
+    from mobileposer_export.model.checkpoints import file_sha256
+    from mobileposer_export.validation.golden import regeneration_differences, same_float_machine
 
     checkpoint, _ = demo
     manifest = check_manifest()
@@ -206,9 +206,9 @@ def test_regeneration_reproduces_the_golden_files(tmp_path, demo):
 
 def test_regeneration_check_catches_a_changed_golden_value(tmp_path):
     """The tolerance path is not blind: one joint moved by a millimetre more than allowed is reported."""
-    from mobileposer_export.budgets import budget_section, load_budgets
-    from mobileposer_export.golden import regeneration_differences
-    from reference_runtime.io import load_npz, save_npz_deterministic
+    from mobileposer_export.validation.budgets import budget_section, load_budgets
+    from mobileposer_export.validation.golden import regeneration_differences
+    from reference_runtime.io.files import load_npz, save_npz_deterministic
 
     tolerances = budget_section(load_budgets(GOLDEN_DIR / "budgets.toml"), "regeneration", GOLDEN_DIR / "budgets.toml")
     committed = GOLDEN_DIR / "expected" / "squat_rp_stream.npz"
@@ -248,7 +248,7 @@ def _gate_verdict(measured, load, limit_ms):
 
 @pytest.fixture(scope="module")
 def gate_measurement(exports):
-    from mobileposer_export.compare import load_sequence
+    from mobileposer_export.validation.compare import load_sequence
     from reference_runtime.runner import Runner
 
     runner = Runner(_resolve(exports, "quantized/stream_int8.onnx"), threads=1, physics=True)

@@ -21,11 +21,11 @@ import pytest
 import torch
 from torch import nn
 
-from mobileposer_export.checkpoints import load_checkpoint
-from mobileposer_export.compare import load_sequence
+from mobileposer_export.model.checkpoints import load_checkpoint
+from mobileposer_export.validation.compare import load_sequence
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
-from mobileposer_export.kinematics import reduced_r6d_to_local_pose
-from mobileposer_export.reference import TorchReference
+from mobileposer_export.model.kinematics import reduced_r6d_to_local_pose
+from mobileposer_export.model.torch_backend import TorchReference
 from reference_runtime.constants import LOOKAHEADS
 
 SEQUENCE = GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz"
@@ -262,9 +262,9 @@ def test_replay_refuses_a_bad_lookahead(tmp_path, imu_file, capsys, extra, probl
 
 
 def test_replay_refuses_incremental_for_an_exported_step_graph(tmp_path, imu_file, capsys):
-    from mobileposer_export.checkpoints import Checkpoint, seeded_model
+    from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
     from mobileposer_export.export.pipeline import export_artifacts
-    from reference_runtime.skeleton import default_skeleton
+    from reference_runtime.body.skeleton import default_skeleton
     export_artifacts(Checkpoint(seeded_model(3).state_dict(), "seeded"), default_skeleton(), tmp_path / "exp",
                      modes=("stream",), formats=("onnx",), progress=False)
     artifact = tmp_path / "exp" / "stream_fp32.onnx"
@@ -312,7 +312,7 @@ def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo, imu, lookah
 
     import onnxruntime as ort
 
-    from reference_runtime.artifacts import CARD_KEY
+    from reference_runtime.artifacts.manifest import CARD_KEY
     from mobileposer_export.export.incremental_graph import export_incremental_onnx
     model, skeleton = demo
     path = export_incremental_onnx(model, skeleton, tmp_path / "incremental.onnx", "demo", lookahead)

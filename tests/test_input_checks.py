@@ -16,9 +16,9 @@ from mobileposer_export.synth.devices import STANDARD_GRAVITY, record_devices
 from mobileposer_export.synth.motion import generate
 from reference_runtime.cli import main as runtime_main
 from reference_runtime.errors import InputError
-from reference_runtime.faults import SITE_SLOTS
-from reference_runtime.frontend import calibrate, load_recording, save_recording_csv, save_recording_npz
-from reference_runtime.io import load_imu_sequence
+from reference_runtime.frontend.faults import SITE_SLOTS
+from reference_runtime.frontend.recording import calibrate, load_recording, save_recording_csv, save_recording_npz
+from reference_runtime.io.files import load_imu_sequence
 
 from test_robustness import assert_input_error, run_cli
 

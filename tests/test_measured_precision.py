@@ -21,7 +21,7 @@ from mobileposer_export.export.pipeline import export_artifacts
 from mobileposer_export.quantize import onnx_quant
 from reference_runtime.errors import InputError
 from reference_runtime.runner import Runner
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.skeleton import default_skeleton
 from test_foundation import plausible_imu
 
 REPO = Path(__file__).resolve().parent.parent
@@ -82,7 +82,7 @@ def test_fp32_graph_relabelled_int8_is_refused_by_verify(tmp_path):
     """An fp32 graph whose card and manifest say int8 (a velocity-head weight nudged so it is not the
     fp32 file) used to pass every int8 budget. Its budget now follows what the graph measures, and the
     card that disagrees with it is refused, naming a node."""
-    from mobileposer_export.checkpoints import load_checkpoint
+    from mobileposer_export.model.checkpoints import load_checkpoint
     from mobileposer_export.defaults import resolve_skeleton_for
 
     checkpoint = load_checkpoint(DEMO_CHECKPOINT)
@@ -251,7 +251,7 @@ def coreml_exports(tmp_path_factory, seeded_checkpoint):
 
 
 def relabel_package(src: Path, dst: Path, precision: str) -> Path:
-    from mobileposer_export.coreml_mil import MODEL_FILE, _proto_modules
+    from reference_runtime.backends.coreml_mil import MODEL_FILE, _proto_modules
 
     shutil.copytree(src, dst)
     model_pb2, _ = _proto_modules()
@@ -264,7 +264,7 @@ def relabel_package(src: Path, dst: Path, precision: str) -> Path:
 
 
 def test_coreml_precision_is_measured_from_the_program(coreml_exports, tmp_path):
-    from mobileposer_export.coreml_mil import CoreMLBackend, measure_precision
+    from reference_runtime.backends.coreml_mil import CoreMLBackend, measure_precision
 
     for target in ("ios17", "ios18"):
         fp32 = coreml_exports / f"stream_fp32_{target}.mlpackage"

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reference_runtime import metrics
-from reference_runtime.rotations import axis_angle_to_matrix
+from reference_runtime.comparator import metrics
+from reference_runtime.body.rotations import axis_angle_to_matrix
 
 
 def _identity(t, j=24):

@@ -1,16 +1,16 @@
 """Body segment table and floating-base dynamics, checked against independent paths:
-finite differences of reference_runtime.rotations.forward_kinematics and the laws of motion."""
+finite differences of reference_runtime.body.rotations.forward_kinematics and the laws of motion."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from reference_runtime.body import segment_inertia
+from reference_runtime.physics.inertia import segment_inertia
 from reference_runtime.constants import N_JOINTS
 from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, exp_so3, integrate, log_so3
-from reference_runtime.rotations import forward_kinematics
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.rotations import forward_kinematics
+from reference_runtime.body.skeleton import default_skeleton
 
 
 @pytest.fixture(scope="module")

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reference_runtime import metrics
+from reference_runtime.comparator import metrics
 from reference_runtime.errors import InputError
 from reference_runtime.physics.bench import evaluate, run_benchmark, run_physics
 from reference_runtime.physics.gait import global_joints, noisy_estimate, walking_sequence
 from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.skeleton import default_skeleton
 
 # a generous iteration cap: what is tested here is the physics, and no clock decides it
 UNTIMED = PhysicsSettings(max_iter=4000)
@@ -169,7 +169,7 @@ def test_same_input_same_physics_under_cpu_load(skeleton, walk):
 
 
 def test_a_degenerate_skeleton_is_refused_and_a_degenerate_frame_falls_back(skeleton, walk):
-    from reference_runtime.skeleton import Skeleton
+    from reference_runtime.body.skeleton import Skeleton
     flat = Skeleton(skeleton.parents, np.zeros_like(skeleton.rest_joints), "all zero")
     with pytest.raises(InputError, match="skeleton.: degenerate"):
         PhysicsOptimizer(flat)

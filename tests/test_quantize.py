@@ -11,15 +11,15 @@ import numpy as np
 import onnx
 import pytest
 
-from mobileposer_export.compare import Sequence
+from mobileposer_export.validation.compare import Sequence
 from mobileposer_export.export.pipeline import export_artifacts
-from mobileposer_export.golden import GOLDEN_DIR
+from mobileposer_export.validation.golden import GOLDEN_DIR
 from mobileposer_export.quantize import onnx_quant
 from mobileposer_export.quantize.auto_plan import build_auto_plan, load_plan
-from reference_runtime.comparison import pose_differences, summarize
+from reference_runtime.comparator.comparison import pose_differences, summarize
 from reference_runtime.errors import InputError
 from reference_runtime.runner import Runner
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.skeleton import default_skeleton
 from test_foundation import plausible_imu
 
 

@@ -69,7 +69,7 @@ def test_report_is_one_self_contained_file(report_dir, report_html):
 
 def test_summary_matches_mpx_compare(report_dir):
     """The report's drift figures are exactly what `mpx compare` computes on its own for the same inputs."""
-    from mobileposer_export.compare import compare
+    from mobileposer_export.validation.compare import compare
 
     data = json.loads((report_dir / "report.json").read_text())
     names = [a["name"] for a in data["artifacts"]]
@@ -95,9 +95,9 @@ def test_summary_angle_matches_an_independent_computation(report_dir):
     global rotations chained by hand, geodesic angles by scipy."""
     from scipy.spatial.transform import Rotation
 
-    from mobileposer_export.checkpoints import load_checkpoint
-    from mobileposer_export.compare import load_sequence
-    from mobileposer_export.reference import TorchReference
+    from mobileposer_export.model.checkpoints import load_checkpoint
+    from mobileposer_export.validation.compare import load_sequence
+    from mobileposer_export.model.torch_backend import TorchReference
     from reference_runtime.constants import SMPL_PARENTS
     from reference_runtime.runner import Runner
 
@@ -123,7 +123,7 @@ def test_summary_angle_matches_an_independent_computation(report_dir):
 
 def test_player_figures_keep_the_skeletons_bone_lengths(report_html):
     """Every embedded figure is a rigid skeleton: each bone's length equals the rest skeleton's (to mm)."""
-    from reference_runtime.skeleton import default_skeleton
+    from reference_runtime.body.skeleton import default_skeleton
 
     player = _player(report_html)
     skeleton = default_skeleton()

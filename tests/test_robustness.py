@@ -323,7 +323,7 @@ def test_usage_errors_exit_2_without_a_traceback(tmp_path):
 # ----- mpx report's own inputs -----
 
 def test_report_refuses_artifacts_of_another_checkpoint_and_bad_options(export_dir, tmp_path):
-    from mobileposer_export.checkpoints import save_checkpoint, seeded_model
+    from mobileposer_export.model.checkpoints import save_checkpoint, seeded_model
 
     other = save_checkpoint(tmp_path / "other.pt", seeded_model(7))
     out = tmp_path / "report"
@@ -404,7 +404,7 @@ def test_empty_checkpoint_says_it_is_empty(tmp_path):
     ("upside-down", lambda r: r * np.array([1.0, -1.0, 1.0])),
 ])
 def test_degenerate_skeleton_is_refused_at_load(tmp_path, name, rest):
-    from reference_runtime.skeleton import default_skeleton
+    from reference_runtime.body.skeleton import default_skeleton
 
     base = default_skeleton()
     path = tmp_path / f"{name}.json"

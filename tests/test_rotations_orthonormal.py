@@ -16,8 +16,8 @@ if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file()
     pytest.skip("needs golden/MANIFEST.json and golden/checkpoints/demo.pt (mpx golden generate)", allow_module_level=True)
 
 from mobileposer_export.backends import backend_for_artifact, make_backend  # noqa: E402
-from mobileposer_export.checkpoints import load_checkpoint  # noqa: E402
-from mobileposer_export.compare import load_sequence  # noqa: E402
+from mobileposer_export.model.checkpoints import load_checkpoint  # noqa: E402
+from mobileposer_export.validation.compare import load_sequence  # noqa: E402
 from mobileposer_export.defaults import resolve_skeleton_for  # noqa: E402
 from mobileposer_export.export.pipeline import export_artifacts  # noqa: E402
 

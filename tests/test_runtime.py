@@ -15,11 +15,11 @@ from reference_runtime.constants import (
     COMBOS, IMU_DIM, N_JOINTS, OUTPUT_INDEX, REDUCED_JOINTS, SMPL_PARENTS, site_mask,
 )
 from reference_runtime.errors import InputError
-from reference_runtime.faults import (
+from reference_runtime.frontend.faults import (
     HOLD_LIMIT_FRAMES, MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, SITE_SLOTS, interpolate_frames,
 )
-from reference_runtime.results import split_flags
-from reference_runtime.rotations import axis_angle_to_matrix, forward_kinematics
+from reference_runtime.backends.results import split_flags
+from reference_runtime.body.rotations import axis_angle_to_matrix, forward_kinematics
 from reference_runtime.runner import Runner, resolve_artifact
 
 from test_runtime_support import REPO, exported_artifacts
@@ -76,7 +76,7 @@ def decode_amplification(r6d: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("mode", ["stream", "compat"])
 def test_matches_torch_reference(runners, release_checkpoint, release_skeleton, mode):
-    from mobileposer_export.reference import TorchReference
+    from mobileposer_export.model.torch_backend import TorchReference
 
     class CapturingReference(TorchReference):
         """The reference itself, also keeping the pose network's r6d at the output frame."""
@@ -292,7 +292,8 @@ TORCH_FREE = textwrap.dedent("""
     import numpy as np
     from reference_runtime.cli import main
     from reference_runtime.runner import Runner
-    from reference_runtime import frontend, faults  # noqa: F401
+    from reference_runtime.frontend import recording as frontend
+    from reference_runtime.frontend import faults  # noqa: F401
     from reference_runtime.physics import optimizer  # noqa: F401  (what --physics loads)
     export_dir, inp, out = sys.argv[1:4]
     runner = Runner(export_dir, mode="compat")
@@ -349,7 +350,7 @@ def test_cli_bad_input_is_one_line_and_exit_2(export_dir, tmp_path):
 
 def test_cli_replays_a_recording_through_the_front_end(export_dir, runners, tmp_path, capsys):
     from reference_runtime.cli import main
-    from reference_runtime.frontend import load_calibration, save_recording_csv
+    from reference_runtime.frontend.recording import load_calibration, save_recording_csv
 
     from test_runtime_support import REFERENCE, TPOSE, synthetic_session
 
@@ -385,7 +386,7 @@ def test_cli_replays_a_recording_through_the_front_end(export_dir, runners, tmp_
 
 def test_cli_estimates_clock_offsets_with_sync(export_dir, tmp_path, capsys):
     from reference_runtime.cli import main
-    from reference_runtime.frontend import save_recording_npz
+    from reference_runtime.frontend.recording import save_recording_npz
 
     from test_runtime_support import REFERENCE, TPOSE, synthetic_session
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from reference_runtime.constants import SITES
-from reference_runtime.rotations import axis_angle_to_matrix, matrix_to_quaternion
+from reference_runtime.body.rotations import axis_angle_to_matrix, matrix_to_quaternion
 
 REPO = Path(__file__).resolve().parent.parent
 RELEASE_DIR = REPO.parent / "shared" / "fixtures" / "release_layout"

@@ -27,8 +27,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from reference_runtime.constants import FPS, N_SITES  # noqa: E402
-from reference_runtime.faults import HOLD_LIMIT_FRAMES, MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, SITE_SLOTS  # noqa: E402
-from reference_runtime.frontend import calibrate, load_recording, save_recording_npz, to_model_input  # noqa: E402
+from reference_runtime.frontend.faults import HOLD_LIMIT_FRAMES, MAX_FILL_FRAMES, RESET_AFTER_EMPTY_FRAMES, SITE_SLOTS  # noqa: E402
+from reference_runtime.frontend.recording import calibrate, load_recording, save_recording_npz, to_model_input  # noqa: E402
 from reference_runtime.runner import Runner  # noqa: E402
 
 from test_runtime_support import REFERENCE, TPOSE, exported_artifacts, rss_bytes, synthetic_session  # noqa: E402

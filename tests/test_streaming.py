@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from reference_runtime.cli import main
-from reference_runtime.results import split_flags
+from reference_runtime.backends.results import split_flags
 from reference_runtime.runner import Runner
 
 from test_runtime_support import REPO, exported_artifacts

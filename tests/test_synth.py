@@ -14,8 +14,8 @@ from mobileposer_export.synth.motion import KINDS, generate, scaled_skeleton
 from mobileposer_export.synth.noise import NoiseModel, apply_noise
 from mobileposer_export.synth.rig import KNEE_LIMITS
 from reference_runtime.constants import ACC_SCALE, COMBOS, FPS, LEFT_FOOT, RIGHT_FOOT, site_mask
-from reference_runtime.rotations import axis_angle_to_matrix, local_to_global, matrix_to_axis_angle
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.rotations import axis_angle_to_matrix, local_to_global, matrix_to_axis_angle
+from reference_runtime.body.skeleton import default_skeleton
 
 
 @pytest.fixture(scope="module")

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from mobileposer_export.checkpoints import load_checkpoint, seeded_model
-from mobileposer_export.evaluation import score_sequence, standing_pose, translation_error_cm
-from mobileposer_export.training import (
+from mobileposer_export.model.checkpoints import load_checkpoint, seeded_model
+from mobileposer_export.validation.evaluation import score_sequence, standing_pose, translation_error_cm
+from mobileposer_export.training.train import (
     TrainConfig, WindowSampler, forward_kinematics_torch, make_sequence, module_losses, train, velocity_loss,
 )
 from reference_runtime.constants import COMBOS, site_mask
-from reference_runtime.rotations import forward_kinematics
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.rotations import forward_kinematics
+from reference_runtime.body.skeleton import default_skeleton
 
 WINDOW = 40  # short windows keep these tests fast; the release's 125 is the default
 
@@ -40,7 +40,7 @@ def test_velocity_loss_is_the_releases_chunked_mse():
 
 def test_torch_forward_kinematics_matches_numpy():
     rng = np.random.default_rng(0)
-    from reference_runtime.rotations import axis_angle_to_matrix
+    from reference_runtime.body.rotations import axis_angle_to_matrix
     local = axis_angle_to_matrix(rng.normal(0, 0.5, (4, 24, 3)))
     rest = default_skeleton().rest_joints
     _, want = forward_kinematics(local, rest)
@@ -126,7 +126,7 @@ def test_translation_metric_and_zero_velocity_baseline():
 
 
 def test_standing_baseline_keeps_the_true_root_rotation():
-    from reference_runtime.rotations import axis_angle_to_matrix
+    from reference_runtime.body.rotations import axis_angle_to_matrix
     root = axis_angle_to_matrix(np.array([[0.0, 1.0, 0.0]]))
     pose = standing_pose(root)
     np.testing.assert_allclose(pose[0, 0], root[0])
@@ -151,7 +151,7 @@ def test_score_sequence_scores_each_described_frame_once():
 
 
 def test_evaluate_command_reports_every_device_group(tmp_path):
-    from mobileposer_export.checkpoints import save_checkpoint
+    from mobileposer_export.model.checkpoints import save_checkpoint
     from mobileposer_export.cli import main
     ckpt, out = tmp_path / "seeded.pt", tmp_path / "eval.json"
     save_checkpoint(ckpt, seeded_model(4))
@@ -166,7 +166,7 @@ def test_evaluate_command_reports_every_device_group(tmp_path):
 
 
 def test_finetune_changes_only_joints_and_pose(tmp_path):
-    from mobileposer_export.checkpoints import save_checkpoint
+    from mobileposer_export.model.checkpoints import save_checkpoint
     from mobileposer_export.cli import main
     base, out = tmp_path / "base.pt", tmp_path / "tuned.pt"
     save_checkpoint(base, seeded_model(6))

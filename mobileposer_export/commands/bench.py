@@ -8,11 +8,11 @@ from typing import Optional
 
 import typer
 
-from reference_runtime.io import atomic_write, check_output_path
+from reference_runtime.io.files import atomic_write, check_output_path
 
-from ..bench import bench_workdir, format_table, prepare_artifacts, run_bench, select_artifacts
-from ..defaults import GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
-from ..progress import frame_progress
+from mobileposer_export.bench.latency import bench_workdir, format_table, prepare_artifacts, run_bench, select_artifacts
+from mobileposer_export.defaults import GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
+from mobileposer_export.progress import frame_progress
 
 DEMO_PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
 

@@ -10,11 +10,11 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from reference_runtime.comparison import budget_figures
+from reference_runtime.comparator.comparison import budget_figures
 
-from ..budgets import budget_section, check_budgets, load_budgets
-from ..compare import compare, default_sequences
-from ..progress import frame_progress
+from mobileposer_export.validation.budgets import budget_section, check_budgets, load_budgets
+from mobileposer_export.validation.compare import compare, default_sequences
+from mobileposer_export.progress import frame_progress
 
 
 def compare_command(
@@ -38,7 +38,7 @@ def compare_command(
                      progress=lambda seqs: frame_progress(seqs, "comparing"))
     failed = False
     if budget is not None:
-        from ..compare import open_spec
+        from mobileposer_export.validation.compare import open_spec
         section = budget_section_name or f"accuracy.{getattr(open_spec(b, report['mode']), 'precision', 'fp32')}"
         checks = check_budgets(budget_section(budgets, section, budget),
                                budget_figures(report["overall"], report["tensor"]))

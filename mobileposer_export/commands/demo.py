@@ -9,13 +9,13 @@ import torch
 import typer
 
 from reference_runtime.constants import COMBOS, FPS, MODES, site_mask
-from reference_runtime.skeleton import default_skeleton
+from reference_runtime.body.skeleton import default_skeleton
 
-from ..checkpoints import Checkpoint, seeded_model
-from ..defaults import DEMO_CHECKPOINT, resolve_checkpoint, resolve_skeleton_for
-from ..reference import TorchReference
-from ..synth.imu import synthesize
-from ..synth.motion import generate
+from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
+from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_checkpoint, resolve_skeleton_for
+from mobileposer_export.model.torch_backend import TorchReference
+from mobileposer_export.synth.imu import synthesize
+from mobileposer_export.synth.motion import generate
 
 
 DEMO_MOTION_SEED = 3  # not a training seed: those are data_seed * 1_000_003 + i with data_seed >= 1

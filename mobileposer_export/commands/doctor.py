@@ -13,7 +13,7 @@ import typer
 
 from reference_runtime.machine import cpu_info
 
-from ..defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
 
 # (import name, distribution, needed for); every one of these is a dependency in pyproject.toml
 REQUIRED = (("torch", "torch", "everything on the torch side"), ("numpy", "numpy", "everything"),

@@ -11,11 +11,11 @@ from typing import Optional
 
 from reference_runtime.constants import DEFAULT_LOOKAHEAD, INCREMENTAL, LOOKAHEADS, REFERENCE_MODES
 from reference_runtime.errors import InputError
-from reference_runtime.io import atomic_write
+from reference_runtime.io.files import atomic_write
 
-from ..defaults import resolve_checkpoint
-from ..evaluation import evaluate as run_evaluation
-from ..progress import frame_progress
+from mobileposer_export.defaults import resolve_checkpoint
+from mobileposer_export.validation.evaluation import evaluate as run_evaluation
+from mobileposer_export.progress import frame_progress
 
 
 def format_table(result: dict) -> str:

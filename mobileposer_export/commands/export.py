@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from ..defaults import resolve_checkpoint, resolve_skeleton_for
+from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
 
 
 def export(
@@ -36,7 +36,7 @@ def export(
 
     from reference_runtime.constants import ONLINE_MODES
 
-    from ..export.pipeline import FORMATS, PRECISIONS, export_artifacts, parse_list
+    from mobileposer_export.export.pipeline import FORMATS, PRECISIONS, export_artifacts, parse_list
 
     torch.set_num_threads(1)
     modes = parse_list(mode, ONLINE_MODES, "--mode")

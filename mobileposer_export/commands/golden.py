@@ -10,8 +10,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from ..defaults import DEMO_CHECKPOINT, GOLDEN_DIR
-from ..progress import frame_progress
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
+from mobileposer_export.progress import frame_progress
 
 golden_app = typer.Typer(help="Golden inputs, expected outputs and budgets.", no_args_is_help=True)
 
@@ -27,7 +27,7 @@ def generate_command(
     """
     import torch
 
-    from ..golden import generate
+    from mobileposer_export.validation.golden import generate
 
     torch.set_num_threads(1)
     manifest = generate(out, checkpoint, progress=lambda work: frame_progress(work, "golden"))
@@ -48,7 +48,7 @@ def verify_command(
     """
     import torch
 
-    from ..golden import artifacts_in, check_manifest, verify_artifact
+    from mobileposer_export.validation.golden import artifacts_in, check_manifest, verify_artifact
 
     torch.set_num_threads(1)
     manifest = check_manifest(golden)

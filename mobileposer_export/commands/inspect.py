@@ -20,9 +20,9 @@ def inspect(
 
     Example: mpx inspect exports/demo/stream_fp32_ios18.mlpackage
     """
-    from reference_runtime.artifacts import verify_listed
+    from reference_runtime.artifacts.manifest import verify_listed
 
-    from ..export.inspection import inspect_artifact
+    from mobileposer_export.export.inspection import inspect_artifact
 
     info = inspect_artifact(verify_listed(artifact))
     if as_json:

@@ -10,11 +10,11 @@ from typing import List, Optional
 import typer
 
 from reference_runtime.errors import InputError
-from reference_runtime.io import atomic_write, check_output_path
+from reference_runtime.io.files import atomic_write, check_output_path
 
-from ..budgets import budget_section, load_budgets
-from ..defaults import GOLDEN_DIR
-from ..progress import frame_progress
+from mobileposer_export.validation.budgets import budget_section, load_budgets
+from mobileposer_export.defaults import GOLDEN_DIR
+from mobileposer_export.progress import frame_progress
 
 ONNX_PRECISIONS = ("fp16", "int8", "int8-static", "mixed")
 COREML_PRECISIONS = ("coreml-w8", "coreml-p6", "coreml-p4")
@@ -37,7 +37,7 @@ def quantize_command(
       mpx quantize out/stream_fp32.onnx --precision mixed --plan plan.json --out out/stream_mixed.onnx
       mpx quantize out/stream_fp32_ios18.mlpackage --precision coreml-p6 --out out/stream_p6_ios18.mlpackage
     """
-    from ..quantize.calibration import sequences_from
+    from mobileposer_export.quantize.calibration import sequences_from
 
     if not source.exists():
         raise InputError(source, None, "artifact not found")
@@ -49,7 +49,7 @@ def quantize_command(
     if source.is_dir() and out.exists() and not (out.suffix == ".mlpackage" and (out / "Manifest.json").is_file()):
         raise InputError(out, "--out", "exists and is not an .mlpackage; refusing to replace it")
     if auto:
-        from ..quantize.auto_plan import build_auto_plan
+        from mobileposer_export.quantize.auto_plan import build_auto_plan
 
         if source.suffix != ".onnx":
             raise InputError(source, None, "--auto works on an fp32 .onnx step graph")
@@ -77,7 +77,7 @@ def _check_onnx_source(source: Path) -> None:
     """A readable ONNX step graph with its model card, before any quantizer sees it."""
     import onnx
 
-    from ..quantize.onnx_quant import _card
+    from mobileposer_export.quantize.onnx_quant import _card
 
     try:
         model = onnx.load(str(source), load_external_data=False)
@@ -93,7 +93,7 @@ def _check_onnx_source(source: Path) -> None:
 def quantize_artifact(source: Path, out: Path, precision: str, plan_path=None, sequence_paths=None) -> Path:
     """One quantized artifact from an fp32 one; shared by `mpx quantize` and `mpx export`."""
     if precision in COREML_PRECISIONS:
-        from ..quantize.coreml_quant import compress_mlpackage
+        from mobileposer_export.quantize.coreml_quant import compress_mlpackage
 
         if source.suffix != ".mlpackage":
             raise InputError(source, None, f"{precision} needs an fp32 .mlpackage")
@@ -103,7 +103,7 @@ def quantize_artifact(source: Path, out: Path, precision: str, plan_path=None, s
         raise InputError(None, "--precision", f"expected one of {', '.join(ONNX_PRECISIONS + COREML_PRECISIONS)}, got {precision!r}")
     if source.suffix != ".onnx":
         raise InputError(source, None, f"{precision} needs an fp32 .onnx step graph")
-    from ..quantize import onnx_quant
+    from mobileposer_export.quantize import onnx_quant
 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=Path(out).resolve().parent) as tmp:
@@ -113,12 +113,12 @@ def quantize_artifact(source: Path, out: Path, precision: str, plan_path=None, s
         elif precision == "int8":
             onnx_quant.quantize_int8_dynamic(source, staged)
         elif precision == "int8-static":
-            from ..quantize.calibration import sequences_from
+            from mobileposer_export.quantize.calibration import sequences_from
             onnx_quant.quantize_int8_static(source, staged, sequences_from(sequence_paths))
         else:
             if plan_path is None:
                 raise InputError(None, "--plan", "--precision mixed needs --plan PLAN.json (write one with --auto)")
-            from ..quantize.auto_plan import load_plan
+            from mobileposer_export.quantize.auto_plan import load_plan
             onnx_quant.apply_plan(source, staged, load_plan(plan_path))
         staged.replace(out)
     return Path(out)

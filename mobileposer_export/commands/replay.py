@@ -10,14 +10,14 @@ import typer
 
 from reference_runtime.constants import INCREMENTAL, LOOKAHEADS, REFERENCE_MODES
 from reference_runtime.errors import InputError
-from reference_runtime.faults import NAN_POLICIES, FrameGuard
-from reference_runtime.io import check_output_path, load_imu_sequence, save_npz
-from reference_runtime.results import flags_array, stack_results
-from reference_runtime.skeleton import load_skeleton
+from reference_runtime.frontend.faults import NAN_POLICIES, FrameGuard
+from reference_runtime.io.files import check_output_path, load_imu_sequence, save_npz
+from reference_runtime.backends.results import flags_array, stack_results
+from reference_runtime.body.skeleton import load_skeleton
 
-from ..backends import backend_for_artifact, make_backend
-from ..defaults import resolve_checkpoint, resolve_skeleton_for
-from ..progress import frame_progress
+from mobileposer_export.backends import backend_for_artifact, make_backend
+from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
+from mobileposer_export.progress import frame_progress
 
 
 def replay(

@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from ..export.pipeline import PRECISIONS, parse_list
+from mobileposer_export.export.pipeline import PRECISIONS, parse_list
 
 
 def report_command(
@@ -35,9 +35,9 @@ def report_command(
     """
     from reference_runtime.constants import ONLINE_MODES
     from reference_runtime.errors import InputError
-    from reference_runtime.io import check_output_path
+    from reference_runtime.io.files import check_output_path
 
-    from ..report import build_report
+    from mobileposer_export.report import build_report
 
     if mode not in ONLINE_MODES:
         raise InputError(None, "--mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")

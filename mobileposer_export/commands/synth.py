@@ -10,14 +10,14 @@ import typer
 
 from reference_runtime.constants import FPS
 from reference_runtime.errors import InputError
-from reference_runtime.io import atomic_write, check_output_path, save_npz
-from reference_runtime.rotations import matrix_to_axis_angle
-from reference_runtime.skeleton import load_skeleton, resolve_skeleton
+from reference_runtime.io.files import atomic_write, check_output_path, save_npz
+from reference_runtime.body.rotations import matrix_to_axis_angle
+from reference_runtime.body.skeleton import load_skeleton, resolve_skeleton
 
-from ..amass import FRAMES, load_body_model, load_motion
-from ..bvh import UNITS, UPS, load_bvh_motion
-from ..synth.imu import synthesize
-from ..synth.motion import KINDS, generate, scaled_skeleton
+from mobileposer_export.motion.amass import FRAMES, load_body_model, load_motion
+from mobileposer_export.motion.bvh import UNITS, UPS, load_bvh_motion
+from mobileposer_export.synth.imu import synthesize
+from mobileposer_export.synth.motion import KINDS, generate, scaled_skeleton
 
 
 def synth_motion(

@@ -13,12 +13,12 @@ import torch
 import typer
 
 from reference_runtime.errors import InputError
-from reference_runtime.io import atomic_write
+from reference_runtime.io.files import atomic_write
 
-from ..checkpoints import file_sha256, save_checkpoint
-from ..models import parameter_count
-from ..progress import frame_progress
-from ..training import MODULES, TrainConfig, checkpoint_metadata, train as run_training
+from mobileposer_export.model.checkpoints import file_sha256, save_checkpoint
+from mobileposer_export.model.networks import parameter_count
+from mobileposer_export.progress import frame_progress
+from mobileposer_export.training.train import MODULES, TrainConfig, checkpoint_metadata, train as run_training
 
 FINETUNE_LR, FINETUNE_BATCH = 5e-5, 32
 FINETUNE_MODULES = ("joints", "pose")  # the release does not fine-tune the translation modules

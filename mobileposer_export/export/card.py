@@ -5,13 +5,13 @@ from __future__ import annotations
 import json
 from importlib import metadata
 
-from reference_runtime.artifacts import CARD_FORMAT_VERSION
+from reference_runtime.artifacts.manifest import CARD_FORMAT_VERSION
 from reference_runtime.constants import (
     ACC_SCALE, COMBOS, FPS, OUTPUT_INDEX, OUTPUT_LAG_FRAMES, SITES, VEL_SCALE, WINDOW,
 )
-from reference_runtime.skeleton import Skeleton
+from reference_runtime.body.skeleton import Skeleton
 
-from .step_graph import INPUT_NAMES, OUTPUT_NAMES, RESULT_SHAPES, STATE_SPECS, initial_states
+from mobileposer_export.export.step_graph import INPUT_NAMES, OUTPUT_NAMES, RESULT_SHAPES, STATE_SPECS, initial_states
 
 
 def _version(dist: str) -> str:

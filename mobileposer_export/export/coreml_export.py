@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reference_runtime.artifacts import CARD_KEY
+from reference_runtime.artifacts.manifest import CARD_KEY
 
-from .card import card_json
-from .step_graph import (
+from mobileposer_export.export.card import card_json
+from mobileposer_export.export.step_graph import (
     INPUT_NAMES, OUTPUT_NAMES, RESULT_OUTPUTS, StatefulStepGraph, StepGraph, example_inputs, stateful_states_entry,
 )
 

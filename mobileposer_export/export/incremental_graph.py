@@ -18,13 +18,13 @@ import torch
 from torch import nn
 
 from reference_runtime.constants import DEFAULT_LOOKAHEAD, IMU_DIM, INCREMENTAL, LOOKAHEADS, N_JOINTS, VEL_TO_METRES_PER_FRAME
-from reference_runtime.io import atomic_write
-from reference_runtime.skeleton import Skeleton
+from reference_runtime.io.files import atomic_write
+from reference_runtime.body.skeleton import Skeleton
 
-from ..kinematics import online_translation_step, reduced_r6d_to_local_pose
-from ..models import MobilePoserNetworks
-from ..reference import INCREMENTAL_BLOCKS, IncrementalBlock
-from .step_graph import RESULT_OUTPUTS, RESULT_SHAPES, StateSpec
+from mobileposer_export.model.kinematics import online_translation_step, reduced_r6d_to_local_pose
+from mobileposer_export.model.networks import MobilePoserNetworks
+from mobileposer_export.model.torch_backend import INCREMENTAL_BLOCKS, IncrementalBlock
+from mobileposer_export.export.step_graph import RESULT_OUTPUTS, RESULT_SHAPES, StateSpec
 
 _HIDDEN = {"joints": 256, "pose": 256, "contact": 64}
 
@@ -101,7 +101,7 @@ class IncrementalStepGraph(nn.Module):
 
 def build_incremental_card(checkpoint_sha256: str, skeleton: Skeleton, lookahead: int) -> dict:
     """The window modes' card with this graph's mode, lookahead, inputs, outputs and states."""
-    from .card import build_model_card
+    from mobileposer_export.export.card import build_model_card
     card = build_model_card(mode=INCREMENTAL, precision="fp32", checkpoint_sha256=checkpoint_sha256,
                             skeleton=skeleton, pruned=False)
     specs = incremental_state_specs(lookahead)
@@ -126,7 +126,7 @@ def export_incremental_onnx(model: MobilePoserNetworks, skeleton: Skeleton, path
     """Trace the incremental step graph to an fp32 ONNX file at `path` (written beside it, then renamed)."""
     import warnings
 
-    from .onnx_export import OPSET, finish_traced
+    from mobileposer_export.export.onnx_export import OPSET, finish_traced
 
     path = Path(path)
     step = IncrementalStepGraph(model, skeleton, lookahead).eval()

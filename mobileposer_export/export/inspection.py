@@ -7,10 +7,10 @@ from pathlib import Path
 
 from reference_runtime.constants import IMU_DIM
 from reference_runtime.errors import InputError
-from reference_runtime.precision import check_card, measure_artifact
+from reference_runtime.artifacts.precision import check_card, measure_artifact
 from reference_runtime.runner import RESULT_NAMES, parse_model_card
 
-from .manifest import artifact_digest
+from mobileposer_export.export.manifest import artifact_digest
 
 _ONNX_DTYPES = {1: "fp32", 10: "fp16", 11: "fp64", 3: "int8", 2: "uint8", 6: "int32", 7: "int64", 9: "bool", 16: "bf16",
                 12: "uint32", 13: "uint64", 5: "int16", 4: "uint16", 22: "int4", 21: "uint4"}
@@ -49,7 +49,7 @@ def _inspect_onnx(path: Path) -> dict:
 
 
 def _inspect_ort(path: Path) -> dict:
-    from ..onnx_backend import _session
+    from mobileposer_export.onnx_backend import _session
 
     session = _session(path, 1)
     ops: Counter = Counter()
@@ -71,7 +71,7 @@ def _inspect_ort(path: Path) -> dict:
 
 
 def _inspect_coreml(path: Path) -> dict:
-    from ..coreml_mil import _proto_modules, load_model_proto, user_metadata
+    from reference_runtime.backends.coreml_mil import _proto_modules, load_model_proto, user_metadata
 
     model = load_model_proto(path)
     _, mil_pb2 = _proto_modules()
@@ -130,7 +130,7 @@ def inspect_artifact(path) -> dict:
     _check_step_graph(path, info, parsed)
     # the precision shown is the graph's own; a card claiming another is refused
     if suffix == ".mlpackage":
-        from ..coreml_mil import check_card_precision, measure_precision
+        from reference_runtime.backends.coreml_mil import check_card_precision, measure_precision
 
         measured = measure_precision(path)
         check_card_precision(path, card, measured)

@@ -1,11 +1,11 @@
 """Writing DIR/manifest.json entries: each artifact with its hash and size. Reading and checking a
-manifest is reference_runtime.artifacts' job (the runtime and every mpx command share that reader)."""
+manifest is reference_runtime.artifacts.manifest' job (the runtime and every mpx command share that reader)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from reference_runtime.artifacts import MANIFEST_NAME, artifact_digest
+from reference_runtime.artifacts.manifest import MANIFEST_NAME, artifact_digest
 from reference_runtime.errors import InputError
 
 # What marks a manifest.json as ours (another tool's manifest.json must never be taken for an export).

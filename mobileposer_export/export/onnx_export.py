@@ -14,10 +14,10 @@ from pathlib import Path
 import onnx
 import torch
 
-from reference_runtime.artifacts import CARD_KEY
+from reference_runtime.artifacts.manifest import CARD_KEY
 
-from .card import card_json
-from .step_graph import INPUT_NAMES, OUTPUT_NAMES, StepGraph, example_inputs
+from mobileposer_export.export.card import card_json
+from mobileposer_export.export.step_graph import INPUT_NAMES, OUTPUT_NAMES, StepGraph, example_inputs
 
 OPSET = 18
 REQUIRED_OPERATORS_SUFFIX = ".required_operators.config"
@@ -102,7 +102,7 @@ def convert_to_ort(onnx_path: Path, ort_path: Path) -> tuple[Path, Path]:
     """
     from onnxruntime.tools.convert_onnx_models_to_ort import OptimizationStyle, convert_onnx_models_to_ort
 
-    from reference_runtime.precision import measure_artifact
+    from reference_runtime.artifacts.precision import measure_artifact
 
     ort_path = Path(ort_path)
     config_path = ort_path.with_name(ort_path.stem + REQUIRED_OPERATORS_SUFFIX)
@@ -153,7 +153,7 @@ def _canonical_ort(data: bytes) -> bytes:
     """
     import flatbuffers
 
-    from reference_runtime.precision import ort_schema
+    from reference_runtime.artifacts.precision import ort_schema
 
     fbs = ort_schema()
 

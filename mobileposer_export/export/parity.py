@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from reference_runtime.constants import ACC_SCALE, COMBOS, N_SITES, site_mask
-from reference_runtime.rotations import axis_angle_to_matrix
+from reference_runtime.body.rotations import axis_angle_to_matrix
 
 PARITY_KEYS = ("pose", "joints", "tran", "contact_logits")
 

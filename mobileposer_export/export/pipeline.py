@@ -15,16 +15,16 @@ from typing import Callable
 
 from reference_runtime.constants import ONLINE_MODES
 from reference_runtime.errors import InputError
-from reference_runtime.io import check_output_path, read_json
-from reference_runtime.skeleton import Skeleton
+from reference_runtime.io.files import check_output_path, read_json
+from reference_runtime.body.skeleton import Skeleton
 
-from ..checkpoints import Checkpoint
-from ..progress import frame_progress
-from .card import build_model_card
-from .manifest import (
+from mobileposer_export.model.checkpoints import Checkpoint
+from mobileposer_export.progress import frame_progress
+from mobileposer_export.export.card import build_model_card
+from mobileposer_export.export.manifest import (
     GENERATOR, MANIFEST_FORMAT, MANIFEST_FORMAT_VERSION, MANIFEST_NAME, artifact_entry, is_export_manifest, owned_files,
 )
-from .step_graph import StepGraph, initial_states
+from mobileposer_export.export.step_graph import StepGraph, initial_states
 
 FORMATS = ("onnx", "coreml")
 # What each --precision value produces per format (None: not made in that format).
@@ -78,7 +78,7 @@ def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=
     if not any((f == "onnx" and p in ONNX_FORM) or (f == "coreml" and p in COREML_FORM) for f in formats for p in precisions):
         raise InputError(None, "--precision", f"none of {', '.join(precisions)} exists in format(s) {', '.join(formats)}")
     if plan_path is not None and "mixed" in precisions:
-        from ..quantize.auto_plan import load_plan
+        from mobileposer_export.quantize.auto_plan import load_plan
         load_plan(plan_path)  # a bad plan is refused before anything is built
     check_output_path(out_dir, (checkpoint.path, plan_path, *(calibration_paths or ())), directory=True)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -112,7 +112,7 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
         return (staging if "fp32" in precisions else base_dir) / f"{mode}_fp32{suffix}"
 
     def onnx_task(mode, precision):
-        from .onnx_export import convert_to_ort, export_onnx
+        from mobileposer_export.export.onnx_export import convert_to_ort, export_onnx
         entries = []
         source = fp32_path(mode, ".onnx")
         if not source.exists():
@@ -120,7 +120,7 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
             export_onnx(steps[mode], initial, source, card_for(mode, "fp32"))
         path = staging / f"{mode}_{precision}.onnx"
         if precision != "fp32":
-            from ..commands.quantize import quantize_artifact
+            from mobileposer_export.commands.quantize import quantize_artifact
             quantize_artifact(source, path, precision, plan_path=plan_path, sequence_paths=calibration_paths)
         ort_path, config = convert_to_ort(path, staging / f"{mode}_{precision}.ort")
         entries.append(artifact_entry(staging, path, "onnx", precision, mode, "explicit"))
@@ -128,12 +128,12 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
         return entries
 
     def coreml_task(mode, precision, target, state):
-        from .coreml_export import convert_coreml
+        from mobileposer_export.export.coreml_export import convert_coreml
         path = staging / f"{mode}_{precision}_{target}.mlpackage"
         if precision in COREML_CONVERTED:
             convert_coreml(steps[mode], initial, skeleton, path, card_for(mode, precision), target, precision)
         else:
-            from ..quantize.coreml_quant import compress_mlpackage
+            from mobileposer_export.quantize.coreml_quant import compress_mlpackage
             source = fp32_path(mode, f"_{target}.mlpackage")
             if not source.exists():
                 source.parent.mkdir(exist_ok=True)

@@ -21,10 +21,10 @@ import torch
 from torch import nn
 
 from reference_runtime.constants import IMU_DIM, N_JOINTS, ONLINE_MODES, OUTPUT_INDEX, VEL_TO_METRES_PER_FRAME, WINDOW
-from reference_runtime.skeleton import Skeleton
+from reference_runtime.body.skeleton import Skeleton
 
-from ..kinematics import online_translation_step, reduced_r6d_to_local_pose
-from ..models import MobilePoserNetworks, RNNBlock
+from mobileposer_export.model.kinematics import online_translation_step, reduced_r6d_to_local_pose
+from mobileposer_export.model.networks import MobilePoserNetworks, RNNBlock
 
 PAST = WINDOW - 1  # frames the window state keeps between calls
 

@@ -22,14 +22,14 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from reference_runtime.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
+from reference_runtime.comparator.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
 from reference_runtime.errors import InputError
-from reference_runtime.io import read_json
+from reference_runtime.io.files import read_json
 from reference_runtime.runner import Runner, stack_runtime_results
 
-from ..budgets import check_budgets
-from ..checkpoints import file_sha256
-from .onnx_quant import apply_plan, quantizable_nodes
+from mobileposer_export.validation.budgets import check_budgets
+from mobileposer_export.model.checkpoints import file_sha256
+from mobileposer_export.quantize.onnx_quant import apply_plan, quantizable_nodes
 
 PLAN_FORMAT = "mpx-precision-plan"
 PLAN_FORMAT_VERSION = 2  # 2: int8 nodes get per-channel weights (1: per tensor), so v1 plans would not reproduce

@@ -8,7 +8,7 @@ import numpy as np
 
 from reference_runtime.constants import COMBOS, site_mask
 
-from ..compare import Sequence, load_sequence
+from mobileposer_export.validation.compare import Sequence, load_sequence
 
 CALIBRATION_KINDS = ("walk", "run", "squat", "box", "sit_stand", "jumping_jacks")
 CALIBRATION_COMBOS = ("lw_rp_h", "rp_h", "lw_lp", "rp")
@@ -17,8 +17,8 @@ CALIBRATION_COMBOS = ("lw_rp_h", "rp_h", "lw_lp", "rp")
 def procedural_sequences(seconds: float = 8.0, seed: int = 9000, kinds=CALIBRATION_KINDS,
                          combos=CALIBRATION_COMBOS) -> list[Sequence]:
     """Deterministic calibration set; seeds from 9000 on are never used for training."""
-    from ..synth.imu import synthesize
-    from ..synth.motion import generate
+    from mobileposer_export.synth.imu import synthesize
+    from mobileposer_export.synth.motion import generate
 
     sequences = []
     for i, kind in enumerate(kinds):

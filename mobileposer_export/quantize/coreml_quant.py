@@ -15,10 +15,10 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from reference_runtime.artifacts import CARD_KEY
+from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.runner import parse_model_card
 
-from ..export.coreml_export import _quiet
+from mobileposer_export.export.coreml_export import _quiet
 
 COREML_COMPRESSIONS = ("coreml-w8", "coreml-p6", "coreml-p4")
 
@@ -33,7 +33,7 @@ def lstm_networks(package) -> tuple[dict[str, str], set[str]]:
     """Op name -> network ("joints_net", ...) of every LSTM in a package, found by following its input
     back to the network's first linear layer (weights named <net>_linear1_weight by the converter); and
     the names of the constants that feed LSTM initial states."""
-    from ..coreml_mil import load_model_proto
+    from reference_runtime.backends.coreml_mil import load_model_proto
 
     function = load_model_proto(package).mlProgram.functions["main"]
     ops = function.block_specializations[function.opset].operations

@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from reference_runtime.artifacts import CARD_KEY
+from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.errors import InputError
-from reference_runtime.precision import measure_graph, parse_onnx
+from reference_runtime.artifacts.precision import measure_graph, parse_onnx
 from reference_runtime.runner import parse_model_card
 
 QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")

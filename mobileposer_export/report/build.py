@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 
 from reference_runtime.errors import InputError
-from reference_runtime.io import atomic_write
+from reference_runtime.io.files import atomic_write
 
-from ..budgets import check_budgets, load_budgets
-from ..defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
-from ..progress import frame_progress
-from . import collect
-from .page import render
+from mobileposer_export.validation.budgets import check_budgets, load_budgets
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
+from mobileposer_export.progress import frame_progress
+from mobileposer_export.report import collect
+from mobileposer_export.report.page import render
 
 REPORT_NAME = "report.html"
 DATA_NAME = "report.json"
@@ -45,9 +45,9 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
     """Everything the page shows, as a JSON-ready dict; writes OUT/report.html and OUT/report.json."""
     import torch
 
-    from ..backends import make_backend
-    from ..bench import FRAME_BUDGET_MS, machine_info
-    from ..export.inspection import inspect_artifact
+    from mobileposer_export.backends import make_backend
+    from mobileposer_export.bench.latency import FRAME_BUDGET_MS, machine_info
+    from mobileposer_export.export.inspection import inspect_artifact
 
     started = time.perf_counter()
     seconds: dict[str, float] = {}
@@ -73,7 +73,7 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
 
     t0 = time.perf_counter()
     if artifacts_dir is None:
-        from ..export.pipeline import export_artifacts
+        from mobileposer_export.export.pipeline import export_artifacts
         is_demo = checkpoint_path is None or Path(checkpoint_path).resolve() == DEMO_CHECKPOINT.resolve()
         plan = plan_path if plan_path is not None else (DEMO_PLAN if is_demo and DEMO_PLAN.is_file() else None)
         wanted = list(precisions) + (["mixed"] if plan is not None and "mixed" not in precisions else [])

@@ -9,16 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.artifacts import load_manifest
-from reference_runtime.comparison import budget_figures, global_positions, pose_differences, summarize, tensor_errors
+from reference_runtime.artifacts.manifest import load_manifest
+from reference_runtime.comparator.comparison import budget_figures, global_positions, pose_differences, summarize, tensor_errors
 from reference_runtime.constants import COMBOS, FPS, JOINT_NAMES, SITES, site_mask
 from reference_runtime.errors import InputError
-from reference_runtime.io import load_npz, require_array
-from reference_runtime.rotations import axis_angle_to_matrix, forward_kinematics
-from reference_runtime.skeleton import Skeleton
+from reference_runtime.io.files import load_npz, require_array
+from reference_runtime.body.rotations import axis_angle_to_matrix, forward_kinematics
+from reference_runtime.body.skeleton import Skeleton
 
-from ..budgets import budget_section, check_budgets
-from ..compare import Sequence, load_sequence
+from mobileposer_export.validation.budgets import budget_section, check_budgets
+from mobileposer_export.validation.compare import Sequence, load_sequence
 
 # 3, 3, 2 and 1 devices, every motion kind but one in the mix: enough to see where a precision breaks, fast
 DEFAULT_SEQUENCES = ("walk_lw_rp_h", "jumping_jacks_lw_lp_h", "mixed_rw_rp", "squat_rp")
@@ -136,7 +136,7 @@ def accuracy(reference, artifacts: list[Artifact], runners: dict, sequences: lis
     Returns the per-artifact summaries (what `mpx compare` reports, plus budget checks) and the raw
     outputs per (sequence, artifact name | "reference") for the player and the time series.
     """
-    from ..golden import budget_name
+    from mobileposer_export.validation.golden import budget_name
 
     outputs: dict = {}
     diffs = {a.name: [] for a in artifacts}
@@ -250,7 +250,7 @@ def latency(artifacts: list[Artifact], frames: int, threads: int = 1, progress=N
     machine slows them alike; the first WARMUP_FRAMES are not timed."""
     from reference_runtime.runner import Runner
 
-    from ..bench import WARMUP_FRAMES, bench_sequence
+    from mobileposer_export.bench.latency import WARMUP_FRAMES, bench_sequence
 
     if frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {frames}")

@@ -9,8 +9,8 @@ import numpy as np
 
 from reference_runtime.constants import JOINT_NAMES
 
-from . import charts
-from .player import PLAYER_HTML, PLAYER_JS
+from mobileposer_export.report import charts
+from mobileposer_export.report.player import PLAYER_HTML, PLAYER_JS
 
 CSS = """
 body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; margin: 24px auto; max-width: 1360px;

@@ -20,7 +20,7 @@ orientation) and reports, like the release's demo receives them:
 - acc: specific force in the world frame, WORLD_FROM_BODY (a_body + g_body), m/s²,
 - t: device-clock seconds = common-clock seconds + the device's clock offset.
 
-`reference_runtime.frontend.calibrate` on the stored periods then recovers smpl2imu =
+`reference_runtime.frontend.recording.calibrate` on the stored periods then recovers smpl2imu =
 WORLD_FROM_BODY^T and device2bone = mount, and `to_model_input` the synthesised model input.
 """
 
@@ -32,12 +32,12 @@ import numpy as np
 
 from reference_runtime.constants import FPS, N_JOINTS, SITES
 from reference_runtime.errors import InputError
-from reference_runtime.faults import slerp
-from reference_runtime.frontend import save_recording_npz
-from reference_runtime.rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix
+from reference_runtime.frontend.faults import slerp
+from reference_runtime.frontend.recording import save_recording_npz
+from reference_runtime.body.rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix
 
-from .imu import synthesize
-from .motion import Motion, smoothstep
+from mobileposer_export.synth.imu import synthesize
+from mobileposer_export.synth.motion import Motion, smoothstep
 
 STANDARD_GRAVITY = 9.80665
 GRAVITY_BODY = np.array([0.0, STANDARD_GRAVITY, 0.0])  # what a resting accelerometer reads, body frame
@@ -94,7 +94,7 @@ class DeviceRecording:
         return self.motion_start + np.arange(self.motion_frames) / self.fps
 
     def save(self, path):
-        """Write the reference_runtime.frontend NPZ recording format (atomically)."""
+        """Write the reference_runtime.frontend.recording NPZ recording format (atomically)."""
         return save_recording_npz(path, self.streams, self.placement, "m/s2", "world",
                                   clock_offset=self.clock_offset, calib_reference=self.calib_reference,
                                   calib_tpose=self.calib_tpose)

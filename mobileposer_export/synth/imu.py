@@ -22,8 +22,8 @@ from reference_runtime.constants import (
     ACC_SCALE, CONTACT_LABEL_THRESHOLD_M, FPS, LEFT_FOOT, N_SITES, RIGHT_FOOT, SITE_JOINTS, SMPL_PARENTS,
     VEL_SCALE,
 )
-from reference_runtime.rotations import forward_kinematics, local_to_global
-from reference_runtime.skeleton import Skeleton
+from reference_runtime.body.rotations import forward_kinematics, local_to_global
+from reference_runtime.body.skeleton import Skeleton
 
 SENSOR_JOINTS: tuple[int, ...] = SITE_JOINTS + (0,)  # five sites, then the pelvis
 SENSOR_VERTICES: tuple[int, ...] = (1961, 5424, 876, 4362, 411, 3021)

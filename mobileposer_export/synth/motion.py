@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from reference_runtime.constants import FPS, LEFT_FOOT, N_JOINTS, RIGHT_FOOT, SMPL_PARENTS
-from reference_runtime.rotations import forward_kinematics
-from reference_runtime.skeleton import Skeleton, default_skeleton
+from reference_runtime.body.rotations import forward_kinematics
+from reference_runtime.body.skeleton import Skeleton, default_skeleton
 
-from .rig import LEGS, angles_to_local, euler_yxz, foot_rotation, leg_ik, max_pelvis_height, mirror_angles, rot_y
+from mobileposer_export.synth.rig import LEGS, angles_to_local, euler_yxz, foot_rotation, leg_ik, max_pelvis_height, mirror_angles, rot_y
 
 KINDS = ("walk", "run", "jumping_jacks", "squat", "lunge", "wave", "box", "reach", "sit_stand", "idle", "mixed")
 DEFAULT_HEIGHT_M = 1.75  # body height the default skeleton stands for

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from reference_runtime.constants import ACC_SCALE, FPS, N_SITES
-from reference_runtime.rotations import axis_angle_to_matrix
+from reference_runtime.body.rotations import axis_angle_to_matrix
 
 HEAD_SITE = 4
 

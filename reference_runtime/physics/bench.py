@@ -22,10 +22,10 @@ import time
 
 import numpy as np
 
-from .. import metrics
-from ..skeleton import Skeleton, default_skeleton
-from .gait import global_joints, noisy_estimate, walking_sequence
-from .optimizer import PhysicsOptimizer, PhysicsSettings
+from reference_runtime.comparator import metrics
+from reference_runtime.body.skeleton import Skeleton, default_skeleton
+from reference_runtime.physics.gait import global_joints, noisy_estimate, walking_sequence
+from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
 
 
 def evaluate(pose, tran, truth, skeleton: Skeleton) -> dict:

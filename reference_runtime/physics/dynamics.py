@@ -26,10 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..body import BodyInertia
-from ..constants import N_JOINTS
-from ..rotations import matrix_to_axis_angle
-from ..skeleton import Skeleton
+from reference_runtime.physics.inertia import BodyInertia
+from reference_runtime.constants import N_JOINTS
+from reference_runtime.body.rotations import matrix_to_axis_angle
+from reference_runtime.body.skeleton import Skeleton
 
 N_DOF = 3 + 3 * N_JOINTS
 GRAVITY = np.array([0.0, -9.81, 0.0])
@@ -69,7 +69,7 @@ def log_so3(r: np.ndarray) -> np.ndarray:
     """Rotation vector of rotation matrices (inverse of exp_so3), batched; stable near 0 and pi.
 
     From the skew part where that is well conditioned; rotations within 0.01 rad of a half turn go
-    through the quaternion route of reference_runtime.rotations.
+    through the quaternion route of reference_runtime.body.rotations.
     """
     r = np.asarray(r, dtype=np.float64)
     vee = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)

@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
-from ..rotations import forward_kinematics
-from ..skeleton import Skeleton
-from .dynamics import exp_so3
+from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
+from reference_runtime.body.rotations import forward_kinematics
+from reference_runtime.body.skeleton import Skeleton
+from reference_runtime.physics.dynamics import exp_so3
 
 L_HIP, R_HIP, L_KNEE, R_KNEE, L_ANKLE, R_ANKLE = 1, 2, 4, 5, 7, 8
 L_SHOULDER, R_SHOULDER, L_ELBOW, R_ELBOW = 16, 17, 18, 19

@@ -63,12 +63,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import osqp
 
-from ..body import DEFAULT_BODY_MASS_KG, segment_inertia
-from ..constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
-from ..errors import InputError
-from ..skeleton import Skeleton
-from .dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, joint_dofs, log_so3
-from .sparse import BlockPattern
+from reference_runtime.physics.inertia import DEFAULT_BODY_MASS_KG, segment_inertia
+from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
+from reference_runtime.errors import InputError
+from reference_runtime.body.skeleton import Skeleton
+from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, joint_dofs, log_so3
+from reference_runtime.physics.sparse import BlockPattern
 
 # PIP's contact candidates (test_contact_joints), as SMPL indices; the feet come last.
 PIP_CONTACT_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 16, 17, 15, 18, 19, 22, 23, LEFT_FOOT, RIGHT_FOOT)

@@ -1,0 +1,1 @@
+"""Latency benchmarks (mpx bench)."""

@@ -1,0 +1,1 @@
+"""Motion in: AMASS .npz and BVH readers, retargeted to the 24 SMPL joints."""

@@ -1,0 +1,308 @@
+"""Training the four MobilePoser networks on synthesised data, with the release's losses.
+
+Facts followed (release train.py / data.py / models/*.py):
+- every module is trained on its own: joints from the IMU; pose, contact and velocity from the
+  ground-truth joints plus Gaussian noise (0.04, 0.04, 0.025) concatenated with the IMU;
+- each training window (125 frames) is shown under a device combination, the absent sites zeroed;
+- joints: MSE + 1e-5 x temporal smoothness (L1 of second differences, summed over time);
+  pose: MSE on r6d + 1e-5 x jerk (L1 of third differences) + MSE of forward-kinematics joints
+  (ignored joints identity, root global); contact: BCE on logits; velocity: sum over n in
+  {1, 3, 9} of the MSE of every consecutive n-frame chunk;
+- AdamW (joints) / Adam (others), lr 1e-3, gradient norm clipped at 1; fine-tuning lr 5e-5,
+  batch 32, translation modules (contact, velocity) left alone.
+The release trains batch 256 on a GPU; the CPU default here is a smaller batch (--batch-size).
+
+Determinism: the batch, the joint noise and dropout of step k are drawn from generators seeded
+by (seed, k), so a run resumed from its saved state continues exactly as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from reference_runtime.constants import COMBOS, N_JOINTS, REDUCED_JOINTS, SMPL_PARENTS, site_mask
+from reference_runtime.io.files import atomic_write
+from reference_runtime.body.rotations import matrix_to_r6d
+from reference_runtime.body.skeleton import default_skeleton
+
+from mobileposer_export.model.checkpoints import load_checkpoint
+from mobileposer_export.model.kinematics import reduced_r6d_to_local_pose
+from mobileposer_export.model.networks import MobilePoserNetworks
+from mobileposer_export.synth.imu import synthesize
+from mobileposer_export.synth.motion import generate
+from mobileposer_export.synth.noise import NoiseModel, apply_noise
+
+MODULES = ("joints", "pose", "contact", "velocity")
+WINDOW_FRAMES = 125
+JOINT_NOISE = {"pose": 0.04, "contact": 0.04, "velocity": 0.025}
+SMOOTH_WEIGHT = 1e-5
+VELOCITY_CHUNKS = (1, 3, 9)
+TRAIN_SEED_STRIDE = 1_000_003  # sequence i of data seed s is generated with seed s * stride + i
+# Sequence kinds of the training set, in turn; mixed sequences carry the transitions.
+TRAIN_KINDS = ("mixed", "walk", "run", "mixed", "jumping_jacks", "squat", "lunge", "mixed", "wave", "box",
+               "reach", "sit_stand", "idle", "walk")
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-3
+    data_seed: int = 1
+    seed: int = 0
+    sequences: int = 140
+    seconds: float = 45.0
+    window: int = WINDOW_FRAMES
+    modules: tuple[str, ...] = MODULES
+    threads: int = 1
+    checkpoint_every: int = 100
+    log_every: int = 10
+    grad_clip: float = 1.0
+    noise: float = 0.0  # probability that a window gets the consumer-IMU noise model
+    finetune: bool = False
+    init_from: str | None = None
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["modules"] = list(self.modules)
+        return out
+
+
+def train_sequence_seed(data_seed: int, index: int) -> int:
+    return data_seed * TRAIN_SEED_STRIDE + index
+
+
+def sequence_kind(index: int) -> str:
+    return TRAIN_KINDS[index % len(TRAIN_KINDS)]
+
+
+@dataclass
+class Sequence:
+    imu: np.ndarray         # (T, 60) all five sites
+    joints: np.ndarray      # (T, 72) root at the origin, world axes
+    r6d: np.ndarray         # (T, 96) global rotations of the 16 reduced joints
+    contact: np.ndarray     # (T, 2)
+    velocity: np.ndarray    # (T, 72)
+    rest: np.ndarray        # (24, 3) the body's rest joints
+    kind: str = ""
+    seed: int = 0
+
+
+def make_sequence(kind: str, seconds: float, seed: int) -> Sequence:
+    motion = generate(kind, seconds, seed)
+    s = synthesize(motion.pose, motion.tran, motion.skeleton)
+    t = motion.frames
+    r6d = matrix_to_r6d(s["global_pose"][:, list(REDUCED_JOINTS)]).reshape(t, -1)
+    return Sequence(s["imu"], s["joints_root"].reshape(t, -1), r6d.astype(np.float32), s["contact"],
+                    s["velocity"].reshape(t, -1), motion.skeleton.rest_joints.astype(np.float32), kind, seed)
+
+
+def build_dataset(data_seed: int, sequences: int, seconds: float, progress=None) -> list[Sequence]:
+    out = []
+    indices = range(sequences) if progress is None else progress(range(sequences), "synthesising motions")
+    for i in indices:
+        out.append(make_sequence(sequence_kind(i), seconds, train_sequence_seed(data_seed, i)))
+    return out
+
+
+class WindowSampler:
+    """Random windows of `window` frames, each under a random device combination (12 masks)."""
+
+    def __init__(self, data: list[Sequence], window: int, noise: float = 0.0,
+                 noise_model: NoiseModel = NoiseModel()):
+        self.data = [d for d in data if d.imu.shape[0] >= window]
+        if not self.data:
+            raise ValueError(f"no training sequence has {window} frames")
+        self.window = window
+        self.noise, self.noise_model = noise, noise_model
+        lengths = np.array([d.imu.shape[0] - window + 1 for d in self.data], dtype=np.float64)
+        self.weights = lengths / lengths.sum()
+        self.masks = np.stack([site_mask(c) for c in COMBOS.values()]).astype(np.float32)
+
+    def batch(self, rng: np.random.Generator, size: int) -> dict[str, torch.Tensor]:
+        seqs = rng.choice(len(self.data), size=size, p=self.weights)
+        parts = {k: [] for k in ("imu", "joints", "r6d", "contact", "velocity", "rest")}
+        combos = rng.integers(0, len(self.masks), size=size)
+        for b, si in enumerate(seqs):
+            d = self.data[si]
+            start = int(rng.integers(0, d.imu.shape[0] - self.window + 1))
+            sl = slice(start, start + self.window)
+            imu = d.imu[sl]
+            if self.noise > 0 and rng.random() < self.noise:
+                imu = apply_noise(imu, rng, self.noise_model)
+            parts["imu"].append(imu * self.masks[combos[b]])
+            for k in ("joints", "r6d", "contact", "velocity"):
+                parts[k].append(getattr(d, k)[sl])
+            parts["rest"].append(d.rest)
+        out = {k: torch.from_numpy(np.stack(v, axis=1 if k != "rest" else 0)) for k, v in parts.items()}
+        return out  # time-major: (T, B, F); rest (B, 24, 3)
+
+
+def forward_kinematics_torch(local: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+    """Joint positions (N, 24, 3), root at the origin, from local rotations (N, 24, 3, 3) and rest (N, 24, 3)."""
+    glob = [local[:, 0]]
+    pos = [torch.zeros_like(rest[:, 0])]
+    for i in range(1, N_JOINTS):
+        p = SMPL_PARENTS[i]
+        glob.append(glob[p] @ local[:, i])
+        pos.append(pos[p] + (glob[p] @ (rest[:, i] - rest[:, p]).unsqueeze(-1)).squeeze(-1))
+    return torch.stack(pos, dim=1)
+
+
+def smoothness_l1(x: torch.Tensor) -> torch.Tensor:
+    """Release's temporal loss: L1 norm of second differences over features, summed over time, mean over batch."""
+    acc = x[2:] + x[:-2] - 2 * x[1:-1]
+    return acc.abs().sum(dim=2).sum(dim=0).mean()
+
+
+def jerk_l1(x: torch.Tensor) -> torch.Tensor:
+    jerk = x[3:] - 3 * x[2:-1] + 3 * x[1:-2] - x[:-3]
+    return jerk.abs().sum(dim=2).sum(dim=0).mean()
+
+
+def velocity_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Sum over n of the MSE of each whole n-frame chunk (frames past the last whole chunk unused)."""
+    t = pred.shape[0]
+    total = pred.new_zeros(())
+    for n in VELOCITY_CHUNKS:
+        covered = (t // n) * n
+        sq = (pred[:covered] - target[:covered]).square()
+        # every chunk has n frames, so the sum of the chunks' means is the covered sum over n * B * F
+        total = total + sq.sum() / (n * pred.shape[1] * pred.shape[2])
+    return total
+
+
+def module_losses(model: MobilePoserNetworks, batch: dict[str, torch.Tensor], modules, generator: torch.Generator):
+    """The release's loss of each requested module on one batch (time-major tensors)."""
+    mse = nn.functional.mse_loss
+    imu, joints = batch["imu"], batch["joints"]
+    t, b, _ = imu.shape
+    losses = {}
+
+    def noisy(sigma):
+        return joints + torch.randn(joints.shape, generator=generator, device=joints.device) * sigma
+
+    if "joints" in modules:
+        pred, _ = model.joints_net(imu)
+        losses["joints"] = mse(pred, joints) + SMOOTH_WEIGHT * smoothness_l1(pred)
+    if "pose" in modules:
+        pred, _ = model.pose_net(torch.cat((noisy(JOINT_NOISE["pose"]), imu), dim=-1))
+        loss = mse(pred, batch["r6d"]) + SMOOTH_WEIGHT * jerk_l1(pred)
+        local = reduced_r6d_to_local_pose(pred.reshape(t * b, -1))
+        rest = batch["rest"].unsqueeze(0).expand(t, -1, -1, -1).reshape(t * b, N_JOINTS, 3)
+        fk = forward_kinematics_torch(local, rest).reshape(t, b, -1)
+        losses["pose"] = loss + mse(fk, joints)
+    if "contact" in modules:
+        pred, _ = model.contact_net(torch.cat((noisy(JOINT_NOISE["contact"]), imu), dim=-1))
+        losses["contact"] = nn.functional.binary_cross_entropy_with_logits(pred, batch["contact"])
+    if "velocity" in modules:
+        pred, _ = model.velocity_net(torch.cat((noisy(JOINT_NOISE["velocity"]), imu), dim=-1))
+        losses["velocity"] = velocity_loss(pred, batch["velocity"])
+    return losses
+
+
+def module_parameters(model: MobilePoserNetworks, name: str):
+    return {"joints": model.joints_net, "pose": model.pose_net, "contact": model.contact_net,
+            "velocity": model.velocity_net}[name].parameters()
+
+
+def make_optimizers(model: MobilePoserNetworks, modules, lr: float) -> dict[str, torch.optim.Optimizer]:
+    out = {}
+    for name in modules:
+        cls = torch.optim.AdamW if name == "joints" else torch.optim.Adam
+        out[name] = cls(module_parameters(model, name), lr=lr)
+    return out
+
+
+def pick_device(device: str = "auto") -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+@dataclass
+class TrainResult:
+    model: MobilePoserNetworks
+    step: int
+    history: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+    resumed_from: int = 0  # step the run continued from (0: from scratch)
+
+
+def checkpoint_metadata(config: TrainConfig, step: int, history: list[dict], seconds: float) -> dict:
+    return {"training": {"config": config.to_dict(), "step": step, "seconds": round(seconds, 1),
+                         "last_losses": history[-1] if history else {},
+                         "data": {"generator": "mobileposer_export.synth.motion (procedural)",
+                                  "sequence_seeds": f"data_seed * {TRAIN_SEED_STRIDE} + i, i < {config.sequences}",
+                                  "kinds": list(TRAIN_KINDS)}},
+            "skeleton": default_skeleton().to_dict()}
+
+
+def save_training_state(path: Path, model, optimizers, step: int, config: TrainConfig, history, seconds: float):
+    """Everything needed to resume: fp32 weights, optimiser state, step, config and loss history."""
+    state = {"model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+             "optimizers": {k: o.state_dict() for k, o in optimizers.items()}, "step": step,
+             "config": json.dumps(config.to_dict()), "history": json.dumps(history), "seconds": seconds}
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def train(config: TrainConfig, state_path: Path | None = None, device: str = "auto", resume: bool = False,
+          data: list[Sequence] | None = None, progress=None, log=None) -> TrainResult:
+    """Train (or fine-tune) for config.steps steps; saves the resumable state every checkpoint_every steps."""
+    torch.set_num_threads(config.threads)
+    dev = pick_device(device)
+    torch.manual_seed(config.seed)  # the initial weights
+    model = MobilePoserNetworks()
+    if config.init_from:
+        model.load_state_dict(load_checkpoint(config.init_from).state_dict)
+    model.to(dev).train()
+    optimizers = make_optimizers(model, config.modules, config.lr)
+    start, history, seconds_before = 0, [], 0.0
+    if resume and state_path is not None and Path(state_path).is_file():
+        state = torch.load(state_path, map_location=dev, weights_only=True)
+        model.load_state_dict(state["model"])
+        saved = json.loads(state["config"])
+        for key in ("data_seed", "seed", "batch_size", "window", "sequences", "seconds", "noise"):
+            if saved[key] != getattr(config, key):
+                raise ValueError(f"cannot resume: {key} was {saved[key]} in the saved run, now {getattr(config, key)}")
+        for name, opt in optimizers.items():
+            opt.load_state_dict(state["optimizers"][name])
+        start, history, seconds_before = int(state["step"]), json.loads(state["history"]), float(state["seconds"])
+    if data is None:
+        data = build_dataset(config.data_seed, config.sequences, config.seconds, progress)
+    sampler = WindowSampler(data, config.window, config.noise)
+    began = time.perf_counter()
+    steps = range(start, config.steps)
+    if progress is not None:
+        steps = progress(steps, "training", total=config.steps - start)
+    for step in steps:
+        rng = np.random.default_rng([config.seed, step])
+        torch.manual_seed(config.seed * 1_000_003 + step)  # dropout of this step
+        noise_gen = torch.Generator(device=dev).manual_seed(config.seed * 7_919 + step)
+        batch = {k: v.to(dev) for k, v in sampler.batch(rng, config.batch_size).items()}
+        losses = module_losses(model, batch, config.modules, noise_gen)
+        for opt in optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        sum(losses.values()).backward()
+        for name in config.modules:
+            nn.utils.clip_grad_norm_(module_parameters(model, name), config.grad_clip)
+            optimizers[name].step()
+        done = step + 1
+        if done % config.log_every == 0 or done == config.steps:
+            entry = {"step": done, **{k: round(v.item(), 6) for k, v in losses.items()},
+                     "seconds": round(seconds_before + time.perf_counter() - began, 1)}
+            history.append(entry)
+            if log is not None:
+                log(entry)
+        if state_path is not None and (done % config.checkpoint_every == 0 or done == config.steps):
+            save_training_state(state_path, model, optimizers, done, config, history,
+                                seconds_before + time.perf_counter() - began)
+    model.eval()
+    return TrainResult(model.cpu(), config.steps, history, seconds_before + time.perf_counter() - began, start)

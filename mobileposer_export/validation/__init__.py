@@ -1,0 +1,1 @@
+"""Judging artifacts: compare, goldens, evaluation against ground truth, budgets."""

@@ -1,0 +1,335 @@
+"""Golden files: inputs, the float reference's expected outputs, budgets and a manifest of hashes.
+
+`generate` rebuilds golden/sequences and golden/expected deterministically (same bytes on a re-run
+on the same versions) from procedural motions and the demo checkpoint; `verify` runs an exported
+artifact through the runtime on the golden sequences and checks it against the expected outputs and
+golden/budgets.toml.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from reference_runtime.comparator.comparison import budget_figures, pose_differences, summarize, tensor_errors
+from reference_runtime.constants import COMBOS, MODES, site_mask
+from reference_runtime.errors import InputError
+from reference_runtime.io.files import atomic_write, load_npz, save_npz_deterministic
+from reference_runtime.body.rotations import matrix_to_axis_angle
+
+from mobileposer_export.validation.budgets import budget_section, check_budgets, load_budgets
+from mobileposer_export.model.checkpoints import Checkpoint, file_sha256
+from mobileposer_export.validation.compare import load_sequence
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
+
+MANIFEST_NAME = "MANIFEST.json"
+GENERATE_COMMAND = "mpx golden generate"
+SECONDS = 4.0  # 120 frames a sequence keeps golden/ lean and CI fast
+
+
+@dataclass(frozen=True)
+class GoldenSpec:
+    kind: str
+    combo: str
+    seed: int  # from 5000 on: never used for training or calibration
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind}_{self.combo}"
+
+
+# Every motion kind, and 1-, 2- and 3-device combinations.
+SPECS: tuple[GoldenSpec, ...] = (
+    GoldenSpec("walk", "lw_rp_h", 5001), GoldenSpec("run", "rp_h", 5002), GoldenSpec("jumping_jacks", "lw_lp_h", 5003),
+    GoldenSpec("squat", "rp", 5004), GoldenSpec("lunge", "lw_rp", 5005), GoldenSpec("wave", "rw_rp_h", 5006),
+    GoldenSpec("box", "lw_lp", 5007), GoldenSpec("reach", "rw_lp", 5008), GoldenSpec("sit_stand", "lp_h", 5009),
+    GoldenSpec("idle", "lp", 5010), GoldenSpec("mixed", "rw_rp", 5011), GoldenSpec("walk", "rp", 5012),
+)
+# A procedural walk recorded by phone (right pocket), watch (left wrist) and earbuds (head) at their
+# own rates and clocks, calibrated and resampled by the device front end.
+RAW_SPEC = GoldenSpec("walk", "lw_rp_h", 5013)
+RAW_NAME = "raw_walk_lw_rp_h"
+RAW_RECORDING = "raw_walk_recording.npz"
+PLAN_PATH = "plans/demo_stream_mixed.json"
+EXPECTED_CONFIGS = tuple((mode, False) for mode in MODES) + (("stream", True),)
+
+
+def expected_name(sequence: str, mode: str, physics: bool) -> str:
+    return f"{sequence}_{mode}{'_physics' if physics else ''}.npz"
+
+
+def _versions() -> dict:
+    import numpy
+    import onnxruntime
+    import osqp
+    import torch
+    return {"python": platform.python_version(), "numpy": numpy.__version__, "torch": torch.__version__,
+            "onnxruntime": onnxruntime.__version__, "osqp": getattr(osqp, "__version__", "unknown")}
+
+
+def float_fingerprint() -> dict:
+    """Where float results are reproducible to the bit: the CPU's vector units (reference_runtime.machine)
+    and the kernel family torch dispatches to on it."""
+    import torch
+
+    from reference_runtime.machine import float_fingerprint as cpu_fingerprint
+
+    return {**cpu_fingerprint(), "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
+def same_float_machine(manifest: dict) -> bool:
+    """True when this machine and these versions are the ones the goldens were made with, so a
+    regeneration must give the same bytes; elsewhere it agrees only within [regeneration]."""
+    return manifest.get("made_on") == float_fingerprint() and manifest.get("versions") == _versions()
+
+
+def regeneration_differences(regenerated: Path, committed: Path, tolerances: dict[str, float]) -> list[str]:
+    """How a regenerated golden file departs from the committed one beyond the stated tolerances:
+    keys, shapes and dtypes must match, integers and strings exactly, floats within the
+    `<key>_abs_max` tolerance (or `float_abs_max` for keys without their own)."""
+    new, old = load_npz(regenerated), load_npz(committed)
+    if sorted(new) != sorted(old):
+        return [f"keys {sorted(new)} != {sorted(old)}"]
+    problems = []
+    for key in sorted(new):
+        a, b = new[key], old[key]
+        if a.shape != b.shape or a.dtype != b.dtype:
+            problems.append(f"{key}: {a.dtype}{a.shape} != {b.dtype}{b.shape}")
+        elif not np.issubdtype(a.dtype, np.floating):
+            if not np.array_equal(a, b):
+                problems.append(f"{key}: {int(np.sum(a != b))} values differ")
+        else:
+            limit = tolerances.get(f"{key}_abs_max", tolerances["float_abs_max"])
+            worst = float(np.max(np.abs(a.astype(np.float64) - b), initial=0.0))
+            if not worst <= limit:
+                problems.append(f"{key}: max |difference| {worst:.3g} > {limit:g}")
+    return problems
+
+
+def make_sequence(spec: GoldenSpec) -> dict[str, np.ndarray]:
+    """Model input and ground truth of one golden sequence."""
+    from mobileposer_export.synth.imu import synthesize
+    from mobileposer_export.synth.motion import generate
+
+    motion = generate(spec.kind, SECONDS, spec.seed)
+    frames = int(round(SECONDS * 30))
+    synth = synthesize(motion.pose[:frames], motion.tran[:frames], motion.skeleton)
+    imu = (synth["imu"] * site_mask(COMBOS[spec.combo])).astype(np.float32)
+    kinds = np.asarray(motion.kinds[:frames] if len(motion.kinds) >= frames else [spec.kind] * frames).astype(str)
+    return {"imu": imu, "kind": kinds, "combo": np.array(spec.combo), "seed": np.array(spec.seed),
+            "gt_pose_aa": matrix_to_axis_angle(synth["pose"]).astype(np.float32),
+            "gt_tran": synth["tran"], "gt_contact": synth["contact"].astype(np.uint8)}
+
+
+def make_raw_sequence(out_dir: Path) -> dict[str, np.ndarray]:
+    """The raw recording (written to sequences/) and the model input the front end makes of it."""
+    import tempfile
+
+    from reference_runtime.frontend.recording import calibrate, load_recording, to_model_input
+
+    from mobileposer_export.synth.devices import record_devices
+    from mobileposer_export.synth.imu import synthesize
+    from mobileposer_export.synth.motion import generate
+
+    motion = generate(RAW_SPEC.kind, SECONDS, RAW_SPEC.seed)
+    frames = int(round(SECONDS * 30))
+    recording = record_devices(motion, seed=RAW_SPEC.seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        raw_path = recording.save(Path(tmp) / RAW_RECORDING)
+        save_npz_deterministic(out_dir / "sequences" / RAW_RECORDING, load_npz(raw_path))
+    loaded = load_recording(out_dir / "sequences" / RAW_RECORDING)
+    imu = to_model_input(loaded, calibrate(loaded), recording.motion_times()).imu[:frames]
+    synth = synthesize(motion.pose[:frames], motion.tran[:frames], motion.skeleton)
+    return {"imu": imu.astype(np.float32), "kind": np.array([RAW_SPEC.kind] * frames), "combo": np.array(RAW_SPEC.combo),
+            "seed": np.array(RAW_SPEC.seed), "recording": np.array(RAW_RECORDING),
+            "gt_pose_aa": matrix_to_axis_angle(synth["pose"]).astype(np.float32),
+            "gt_tran": synth["tran"], "gt_contact": synth["contact"].astype(np.uint8)}
+
+
+def physics_optimizer(skeleton):
+    """The physics step as the CLIs run it (its defaults stop on iterations, never on the clock)."""
+    from reference_runtime.constants import FPS
+    from reference_runtime.physics.optimizer import PhysicsOptimizer
+
+    return PhysicsOptimizer(skeleton, fps=FPS)
+
+
+def reference_outputs(checkpoint: Checkpoint, skeleton, imu: np.ndarray, mode: str, physics: bool) -> dict:
+    from reference_runtime.refine import PhysicsRefined
+
+    from mobileposer_export.model.torch_backend import TorchReference
+
+    backend = TorchReference(checkpoint.build_model(), skeleton, mode)
+    if physics:
+        backend = PhysicsRefined(backend, physics_optimizer(skeleton))
+    return backend.run(imu)
+
+
+def sequence_names() -> list[str]:
+    return [s.name for s in SPECS] + [RAW_NAME]
+
+
+def write_files(out_dir: Path, checkpoint: Checkpoint, names=None, progress=None) -> list[Path]:
+    """Write the sequences and expected outputs of `names` (default: all) under out_dir."""
+    skeleton = resolve_skeleton_for(checkpoint)
+    names = list(names or sequence_names())
+    specs = {s.name: s for s in SPECS}
+    work = [(name, cfg) for name in names for cfg in [None, *EXPECTED_CONFIGS]]
+    written = []
+    imu: dict[str, np.ndarray] = {}
+    for name, cfg in (progress(work) if progress else work):
+        if cfg is None:
+            data = make_raw_sequence(out_dir) if name == RAW_NAME else make_sequence(specs[name])
+            imu[name] = data["imu"]
+            written.append(save_npz_deterministic(out_dir / "sequences" / f"{name}.npz", data))
+            if name == RAW_NAME:
+                written.append(out_dir / "sequences" / RAW_RECORDING)
+        else:
+            mode, physics = cfg
+            outputs = reference_outputs(checkpoint, skeleton, imu[name], mode, physics)
+            written.append(save_npz_deterministic(out_dir / "expected" / expected_name(name, mode, physics), outputs))
+    return written
+
+
+def write_plan(out_dir: Path, checkpoint: Checkpoint, progress=None) -> Path:
+    """The automatic precision plan of the checkpoint's stream graph, within budget accuracy.mixed."""
+    import tempfile
+
+    from mobileposer_export.export.pipeline import export_artifacts
+    from mobileposer_export.quantize.auto_plan import build_auto_plan
+    from mobileposer_export.quantize.calibration import procedural_sequences
+
+    budgets_path = out_dir / "budgets.toml"
+    limits = budget_section(load_budgets(budgets_path), "accuracy.mixed", budgets_path)
+    with tempfile.TemporaryDirectory() as tmp:
+        export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), Path(tmp) / "x", modes=("stream",),
+                         formats=("onnx",), progress=False)
+        plan, _ = build_auto_plan(Path(tmp) / "x" / "stream_fp32.onnx", procedural_sequences(), limits,
+                                  progress=(lambda items, label: progress(items)) if progress else (lambda i, label: i))
+    path = out_dir / PLAN_PATH
+    atomic_write(path, lambda tmp_path: tmp_path.write_text(json.dumps(plan, indent=1) + "\n"))
+    return path
+
+
+def generate(out_dir: Path = GOLDEN_DIR, checkpoint_path: Path = DEMO_CHECKPOINT, progress=None) -> dict:
+    """Rebuild sequences/, expected/, the mixed-precision plan and MANIFEST.json under out_dir."""
+    from mobileposer_export.model.checkpoints import load_checkpoint
+
+    checkpoint = load_checkpoint(checkpoint_path)
+    out_dir = Path(out_dir)
+    files = sorted(write_files(out_dir, checkpoint, progress=progress))
+    files.append(write_plan(out_dir, checkpoint, progress))
+    files.append(out_dir / "budgets.toml")
+    manifest = {
+        "generator": GENERATE_COMMAND,
+        "checkpoint": {"path": _relative(checkpoint_path, out_dir.parent), "sha256": checkpoint.sha256},
+        "skeleton": resolve_skeleton_for(checkpoint).name,
+        "versions": _versions(),
+        "made_on": float_fingerprint(),
+        "sequences": [{"name": s.name, "kind": s.kind, "combo": s.combo, "seed": s.seed, "frames": int(SECONDS * 30)}
+                      for s in SPECS] + [{"name": RAW_NAME, "kind": RAW_SPEC.kind, "combo": RAW_SPEC.combo,
+                                          "seed": RAW_SPEC.seed, "frames": int(SECONDS * 30), "recording": RAW_RECORDING}],
+        "expected": [{"mode": m, "physics": p} for m, p in EXPECTED_CONFIGS],
+        "files": {_relative(p, out_dir): file_sha256(p) for p in files},
+    }
+    atomic_write(out_dir / MANIFEST_NAME, lambda tmp: tmp.write_text(json.dumps(manifest, indent=1) + "\n"))
+    return manifest
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return str(path)
+
+
+def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
+    """The manifest, after checking every listed file's hash; stale or edited goldens are an error."""
+    path = Path(golden_dir) / MANIFEST_NAME
+    try:
+        manifest = json.loads(path.read_text())
+    except OSError:
+        raise InputError(path, None, f"no golden manifest; run `{GENERATE_COMMAND}`") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, None, f"not valid JSON ({exc.msg})") from None
+    stale = []
+    for rel, sha in manifest.get("files", {}).items():
+        file = Path(golden_dir) / rel
+        if not file.is_file():
+            stale.append(f"{rel} (missing)")
+        elif file_sha256(file) != sha:
+            stale.append(f"{rel} (sha256 differs)")
+    if stale:
+        raise InputError(path, "files", f"stale golden files: {', '.join(stale[:5])}"
+                                        f"{' ...' if len(stale) > 5 else ''}; regenerate with `{GENERATE_COMMAND}`")
+    return manifest
+
+
+def budget_name(backend: str, measured_precision: str) -> str:
+    """The budget section of an artifact whose graph measures `measured_precision` (the backend's
+    `precision`: the runtime and the Core ML backend measure it, a card's claim does not count)."""
+    if backend == "coreml":
+        name = measured_precision if measured_precision.startswith("coreml-") else "coreml-" + measured_precision
+        return f"accuracy.{name}"
+    return f"accuracy.{measured_precision}"
+
+
+def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[str] | None = None,
+                    physics: bool = False, manifest: dict | None = None) -> dict:
+    """Run one artifact over the golden sequences; every budget of its precision with its measured value."""
+    from reference_runtime.refine import PhysicsRefined
+
+    from mobileposer_export.backends import backend_for_artifact, make_backend
+
+    manifest = manifest or check_manifest(golden_dir)
+    backend_kind = backend_for_artifact(path)
+    backend = make_backend(backend_kind, None, artifact=path)
+    card_sha = backend.card.raw.get("source_checkpoint_sha256") if backend_kind == "onnx" else backend.card.get("source_checkpoint_sha256")
+    if card_sha and card_sha != manifest["checkpoint"]["sha256"]:
+        raise InputError(path, "model_card.source_checkpoint_sha256",
+                         f"exported from checkpoint {card_sha[:12]}…, but the goldens are of {manifest['checkpoint']['sha256'][:12]}… "
+                         f"({manifest['checkpoint']['path']})")
+    if physics:
+        backend = PhysicsRefined(backend, physics_optimizer(backend.skeleton))
+    names = sequences or [s["name"] for s in manifest["sequences"]]
+    known = {s["name"] for s in manifest["sequences"]}
+    unknown = sorted(set(names) - known)
+    if unknown:
+        raise InputError(None, "--sequences", f"no golden sequence {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    diffs, produced, expected = [], [], []
+    for name in names:
+        seq = load_sequence(Path(golden_dir) / "sequences" / f"{name}.npz")
+        exp = load_npz(Path(golden_dir) / "expected" / expected_name(name, backend.mode, physics))
+        out = backend.run(seq.imu)
+        produced.append(out)
+        expected.append(exp)
+        diffs.append(pose_differences(exp, out, backend.skeleton))
+    keys = ("pose", "joints", "tran", "contact_logits")
+    tensors = tensor_errors({k: np.concatenate([e[k] for e in expected]) for k in keys},
+                            {k: np.concatenate([o[k] for o in produced]) for k in keys})
+    measured = budget_figures(summarize(diffs), tensors)
+    section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")  # measured, not the card's
+    budgets_path = Path(golden_dir) / "budgets.toml"
+    checks = check_budgets(budget_section(load_budgets(budgets_path), section, budgets_path), measured)
+    return {"artifact": str(path), "backend": backend_kind, "precision": backend.precision, "mode": backend.mode,
+            "physics": physics, "sequences": names, "budget_section": section,
+            "checks": [c.to_dict() for c in checks], "passed": all(c.passed for c in checks),
+            "tensor": tensors}
+
+
+def artifacts_in(target: Path) -> list[Path]:
+    """An artifact itself, or every artifact listed in an export directory's manifest; whatever a
+    manifest lists is checked against it first (sha256, bytes, inside the directory)."""
+    from reference_runtime.artifacts.manifest import load_manifest, verify_listed
+
+    target = Path(target)
+    if target.is_dir() and target.suffix != ".mlpackage":
+        manifest = load_manifest(target)
+        return [manifest.verified(entry) for entry in manifest.entries]
+    if not target.exists():
+        raise InputError(target, None, "artifact not found")
+    return [verify_listed(target)]

@@ -1,0 +1,1 @@
+"""Reading artifacts: the hash-checked manifest, model cards, measured precision."""

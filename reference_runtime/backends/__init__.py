@@ -1,0 +1,1 @@
+"""Step backends (onnxruntime, the Core ML interpreter) and their per-frame results."""

@@ -1,0 +1,1 @@
+"""The skeleton, rotations and forward kinematics."""

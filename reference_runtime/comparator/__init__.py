@@ -1,0 +1,1 @@
+"""Comparing two runs: pose-space differences, metrics against ground truth."""

@@ -1,0 +1,1 @@
+"""Device recordings to model input, and the per-frame fault guard."""

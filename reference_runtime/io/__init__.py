@@ -1,0 +1,1 @@
+"""Files: npz/json reading and atomic writing, streamed arrays, signal handling."""
