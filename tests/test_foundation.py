@@ -24,8 +24,9 @@ def random_rotations(rng, n):
     return rot.axis_angle_to_matrix(rng.normal(size=(n, 3)) * 1.2)
 
 
-def plausible_imu(frames: int, seed: int = 0, combo: str = "lw_rp_h") -> np.ndarray:
-    """Smoothly varying orientations and small accelerations, masked to a device combination."""
+def sinusoid_imu(frames: int, seed: int = 0, combo: str = "lw_rp_h") -> np.ndarray:
+    """Smoothly varying orientations and small accelerations, masked to a device combination (the tests'
+    own motion; export.parity.plausible_imu is the parity checks' random smooth one)."""
     rng = np.random.default_rng(seed)
     t = np.arange(frames)[:, None, None] / 30.0
     freq = rng.uniform(0.3, 1.5, size=(1, 5, 3))
@@ -228,14 +229,14 @@ def test_stream_advances_velocity_lstm_one_step_per_frame(seeded_checkpoint):
     lengths = []
     hook = model.velocity_net.rnn.register_forward_hook(lambda mod, inputs, output: lengths.append(inputs[0].shape[0]))
     try:
-        ref.run(plausible_imu(12))
+        ref.run(sinusoid_imu(12))
     finally:
         hook.remove()
     assert lengths == [1] * 12
     compat_lengths = []
     hook = model.velocity_net.rnn.register_forward_hook(lambda mod, inputs, output: compat_lengths.append(inputs[0].shape[0]))
     try:
-        TorchReference(model, default_skeleton(), "compat").run(plausible_imu(3))
+        TorchReference(model, default_skeleton(), "compat").run(sinusoid_imu(3))
     finally:
         hook.remove()
     assert compat_lengths == [45] * 3
@@ -245,7 +246,7 @@ def test_stream_velocity_state_is_the_lstm_over_output_frames(seeded_checkpoint)
     """After N calls the stream state equals one LSTM pass over the N output-frame inputs."""
     model = seeded_checkpoint.build_model()
     ref = TorchReference(model, default_skeleton(), "stream")
-    imu = plausible_imu(20, seed=5)
+    imu = sinusoid_imu(20, seed=5)
     features = []
     for frame in imu:
         ref.step(frame)
@@ -260,7 +261,7 @@ def test_stream_velocity_state_is_the_lstm_over_output_frames(seeded_checkpoint)
 @pytest.mark.parametrize("mode", ["stream", "compat"])
 def test_reset_restores_first_call_result(mode, seeded_checkpoint):
     ref = TorchReference(seeded_checkpoint.build_model(), default_skeleton(), mode)
-    imu = plausible_imu(30, seed=1)
+    imu = sinusoid_imu(30, seed=1)
     first = ref.step(imu[0])
     for frame in imu[1:]:
         ref.step(frame)
@@ -272,7 +273,7 @@ def test_reset_restores_first_call_result(mode, seeded_checkpoint):
 
 
 def test_stream_differs_from_compat_only_in_translation_path(seeded_checkpoint):
-    imu = plausible_imu(60, seed=2)
+    imu = sinusoid_imu(60, seed=2)
     model = seeded_checkpoint.build_model()
     stream = TorchReference(model, default_skeleton(), "stream").run(imu)
     compat = TorchReference(model, default_skeleton(), "compat").run(imu)
@@ -330,7 +331,7 @@ def test_replay_bad_input_exits_2(tmp_path, seeded_checkpoint, payload, field):
 def test_replay_with_physics_refines_and_offline_refuses(tmp_path, seeded_checkpoint):
     ckpt = save_release_state_dict(tmp_path / "m.pt", seeded_checkpoint.build_model())
     inp = tmp_path / "in.npz"
-    np.savez(inp, imu=plausible_imu(20, seed=4))
+    np.savez(inp, imu=sinusoid_imu(20, seed=4))
     plain, refined = tmp_path / "plain.npz", tmp_path / "physics.npz"
     assert _mpx("replay", inp, "--checkpoint", ckpt, "--out", plain).returncode == 0
     proc = _mpx("replay", inp, "--checkpoint", ckpt, "--physics", "--out", refined)

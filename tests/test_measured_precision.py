@@ -19,10 +19,11 @@ from onnx import helper, numpy_helper
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from mobileposer_export.export.pipeline import export_artifacts
 from mobileposer_export.quantize import onnx_quant
+from reference_runtime.artifacts.config import load_plan
 from reference_runtime.errors import InputError
 from reference_runtime.runner import Runner
 from reference_runtime.body.skeleton import default_skeleton
-from test_foundation import plausible_imu
+from test_foundation import sinusoid_imu
 
 REPO = Path(__file__).resolve().parent.parent
 VELOCITY_WEIGHT = "velocity_net.linear2.weight"  # the velocity head's output projection (a Gemm)
@@ -148,7 +149,7 @@ def test_a_gemm_planned_int8_is_int8_in_the_written_graph(fp32_onnx, tmp_path):
     card = card_of(model)
     assert card["node_precision"][GEMM] == "int8"
     assert sum(p == "int8" for p in card["node_precision"].values()) == 1
-    imu = plausible_imu(40, seed=3, combo="lw_rp_h")
+    imu = sinusoid_imu(40, seed=3, combo="lw_rp_h")
     base, quantized = Runner(fp32_onnx).run(imu), Runner(out).run(imu)
     assert np.abs(base["pose"] - quantized["pose"]).max() > 1e-5  # the pose head's output layer changed
 
@@ -168,7 +169,7 @@ def test_a_plan_entry_that_cannot_be_applied_fails_naming_the_node(fp32_onnx, tm
     plan_path = tmp_path / "plan.json"
     plan_path.write_text(json.dumps(plan))
     with pytest.raises(InputError, match=f"nodes.{GEMM}.*planned int8.*fp32"):
-        onnx_quant.apply_plan(source, tmp_path / "direct.onnx", dict(plan, _source=str(plan_path)))
+        onnx_quant.apply_plan(source, tmp_path / "direct.onnx", load_plan(plan_path))
     result = mpx("quantize", source, "--precision", "mixed", "--plan", plan_path, "--out", tmp_path / "mixed.onnx")
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr and GEMM in result.stderr and str(plan_path) in result.stderr
@@ -198,7 +199,7 @@ def test_fp16_ort_holds_fp16_weights(seeded_exports):
     assert fp16["FLOAT16"] >= 0.99 * fp32["FLOAT"], (fp16, fp32)
     assert fp16["FLOAT"] < 0.01 * fp32["FLOAT"], fp16
     assert (a / "stream_fp16.ort").stat().st_size < 0.55 * (a / "stream_fp32.ort").stat().st_size
-    imu = plausible_imu(40, seed=4, combo="rp")
+    imu = sinusoid_imu(40, seed=4, combo="rp")
     got, want = Runner(a / "stream_fp16.ort").run(imu), Runner(a / "stream_fp16.onnx").run(imu)
     assert np.abs(got["pose"] - want["pose"]).max() < 5e-3
 

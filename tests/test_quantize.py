@@ -15,12 +15,13 @@ from mobileposer_export.validation.compare import Sequence
 from mobileposer_export.export.pipeline import export_artifacts
 from mobileposer_export.validation.golden import GOLDEN_DIR
 from mobileposer_export.quantize import onnx_quant
-from mobileposer_export.quantize.auto_plan import build_auto_plan, load_plan
+from mobileposer_export.quantize.auto_plan import build_auto_plan
+from reference_runtime.artifacts.config import load_plan, write_plan
 from reference_runtime.comparator.comparison import pose_differences, summarize
 from reference_runtime.errors import InputError
 from reference_runtime.runner import Runner
 from reference_runtime.body.skeleton import default_skeleton
-from test_foundation import plausible_imu
+from test_foundation import sinusoid_imu
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +33,8 @@ def fp32_onnx(tmp_path_factory, seeded_checkpoint):
 
 @pytest.fixture(scope="module")
 def sequences():
-    return [Sequence("a", plausible_imu(60, seed=21, combo="lw_rp_h"), "walk", "lw_rp_h"),
-            Sequence("b", plausible_imu(60, seed=22, combo="rp"), "box", "rp")]
+    return [Sequence("a", sinusoid_imu(60, seed=21, combo="lw_rp_h"), "walk", "lw_rp_h"),
+            Sequence("b", sinusoid_imu(60, seed=22, combo="rp"), "box", "rp")]
 
 
 def drift(fp32_path, candidate_path, sequences) -> dict:
@@ -111,6 +112,19 @@ def test_plan_applies_per_node_and_rejects_bad_plans(fp32_onnx, tmp_path):
     assert not (tmp_path / "x.onnx").exists()
 
 
+def test_plan_op_type_and_default_rules_reach_the_graph_and_its_card(fp32_onnx, tmp_path):
+    """Node name, then op type, then the global default, as coremltools' OptimizationConfig resolves."""
+    nodes = onnx_quant.quantizable_nodes(onnx.load(str(fp32_onnx)))
+    lstm = [n for n in nodes if "LSTM" in n]
+    kept = lstm[0]
+    out = onnx_quant.apply_plan(fp32_onnx, tmp_path / "rules.onnx",
+                                {"nodes": {kept: "fp32"}, "op_types": {"LSTM": "int8"}, "default": "fp32"})
+    runner = Runner(out)  # opening checks the card's plan against the measured graph
+    assert {n for n, p in runner.measured.nodes.items() if p == "int8"} == set(lstm) - {kept}
+    assert runner.measured.nodes[kept] == "fp32" and runner.precision == "mixed"
+    assert runner.card.raw["precision_plan"]["nodes"] == {kept: "fp32", **{n: "int8" for n in lstm if n != kept}}
+
+
 def test_plan_mixes_fp16_and_int8_in_one_graph(fp32_onnx, sequences, tmp_path):
     nodes = onnx_quant.quantizable_nodes(onnx.load(str(fp32_onnx)))
     plan = {n: ("fp16" if n.startswith("/pose_net") else "int8" if "LSTM" in n else "fp32") for n in nodes}
@@ -131,17 +145,17 @@ def test_plan_mixes_fp16_and_int8_in_one_graph(fp32_onnx, sequences, tmp_path):
 
 
 def test_auto_plan_meets_budget_and_reapplies_deterministically(fp32_onnx, tmp_path):
-    calib = [Sequence("c", plausible_imu(30, seed=31, combo="lw_rp_h"), "walk", "lw_rp_h")]
+    calib = [Sequence("c", sinusoid_imu(30, seed=31, combo="lw_rp_h"), "walk", "lw_rp_h")]
     limits = {"mean_angle_deg_max": 0.3, "contact_agreement_min": 0.99, "contact_logits_mean_abs_max": 0.05}
-    plan, timing = build_auto_plan(fp32_onnx, calib, limits)
+    built, timing = build_auto_plan(fp32_onnx, calib, limits)
+    path = write_plan(tmp_path / "plan.json", built)
+    plan = json.loads(path.read_text())
     assert all("contact_logits_mean_abs" in s for s in plan["sensitivity"].values())  # tensor budgets are measured
     assert plan["measured"]["contact_logits_mean_abs"] <= 0.05 * plan["margin"]
     assert set(timing["network_p50_ms"]) == set(plan["search"]) and timing["chosen"] in plan["search"]
     assert set(plan["nodes"].values()) <= {"int8", "fp32"}
     assert any(p == "int8" for p in plan["nodes"].values())
     assert plan["measured"]["mean_angle_deg"] <= 0.3
-    path = tmp_path / "plan.json"
-    path.write_text(json.dumps(plan))
     first = onnx_quant.apply_plan(fp32_onnx, tmp_path / "m1.onnx", load_plan(path))
     second = onnx_quant.apply_plan(fp32_onnx, tmp_path / "m2.onnx", load_plan(path))
     assert hashlib.sha256(first.read_bytes()).digest() == hashlib.sha256(second.read_bytes()).digest()
@@ -184,7 +198,7 @@ def test_compare_cli_exit_codes_against_a_perturbed_artifact(fp32_onnx, sequence
 
 def test_quantize_cli_auto_plan_then_mixed_export(fp32_onnx, tmp_path):
     seq = tmp_path / "calib.npz"
-    np.savez(seq, imu=plausible_imu(30, seed=41, combo="rp_h"), kind=np.array("walk"))
+    np.savez(seq, imu=sinusoid_imu(30, seed=41, combo="rp_h"), kind=np.array("walk"))
     budget = tmp_path / "budgets.toml"
     budget.write_text("[accuracy.mixed]\nmean_angle_deg_max = 0.3\ncontact_logits_mean_abs_max = 0.05\n")
     plan, mixed = tmp_path / "plan.json", tmp_path / "stream_mixed.onnx"
@@ -195,9 +209,9 @@ def test_quantize_cli_auto_plan_then_mixed_export(fp32_onnx, tmp_path):
 
     proc = mpx("--auto", "--budget", budget, "--sequences", seq, "--out", plan)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "layers int8" in proc.stdout and load_plan(plan)["budget"]["contact_logits_mean_abs_max"] == 0.05
+    assert "layers int8" in proc.stdout and load_plan(plan).provenance["budget"]["contact_logits_mean_abs_max"] == 0.05
     proc = mpx("--precision", "mixed", "--plan", plan, "--out", mixed)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert Runner(mixed).card.raw["precision_plan"]["nodes"] == load_plan(plan)["nodes"]
+    assert Runner(mixed).card.raw["precision_plan"]["nodes"] == load_plan(plan).nodes
     proc = mpx("--precision", "mixed", "--out", tmp_path / "none.onnx")
     assert proc.returncode == 2 and "--plan" in proc.stderr and not (tmp_path / "none.onnx").exists()

@@ -81,7 +81,7 @@ def prepare_artifacts(checkpoint, skeleton, workdir: Path, plan_path=None) -> di
               "onnx-fp32-compat": (workdir / "export" / "compat_fp32.onnx", "fp32", "compat"),
               "onnx-int8-stream": (onnx_quant.quantize_int8_dynamic(fp32, workdir / "stream_int8.onnx"), "int8", "stream")}
     if plan_path is not None:
-        from mobileposer_export.quantize.auto_plan import load_plan
+        from reference_runtime.artifacts.config import load_plan
         chosen["onnx-mixed-stream"] = (onnx_quant.apply_plan(fp32, workdir / "stream_mixed.onnx", load_plan(plan_path)),
                                        "mixed", "stream")
     return chosen

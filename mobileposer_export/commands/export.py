@@ -34,14 +34,15 @@ def export(
     """
     import torch
 
+    from reference_runtime.artifacts.config import EXPORT_PRECISIONS
     from reference_runtime.constants import ONLINE_MODES
 
-    from mobileposer_export.export.pipeline import FORMATS, PRECISIONS, export_artifacts, parse_list
+    from mobileposer_export.export.pipeline import FORMATS, export_artifacts, parse_list
 
     torch.set_num_threads(1)
     modes = parse_list(mode, ONLINE_MODES, "--mode")
     formats = parse_list(fmt, FORMATS, "--format")
-    precisions = parse_list(precision, PRECISIONS, "--precision")
+    precisions = parse_list(precision, EXPORT_PRECISIONS, "--precision")
     ckpt = resolve_checkpoint(checkpoint)
     skel = resolve_skeleton_for(ckpt, skeleton)
     report = export_artifacts(ckpt, skel, out, modes, formats, precisions, progress=not as_json, plan_path=plan,

@@ -2,28 +2,24 @@
 
 from __future__ import annotations
 
-import json
-import tempfile
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
+from reference_runtime.artifacts.config import QUANTIZE_PRECISIONS, write_plan
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import atomic_write, check_output_path
+from reference_runtime.io.files import check_output_path
 
 from mobileposer_export.validation.budgets import budget_section, load_budgets
 from mobileposer_export.defaults import GOLDEN_DIR
 from mobileposer_export.progress import frame_progress
 
-ONNX_PRECISIONS = ("fp16", "int8", "int8-static", "mixed")
-COREML_PRECISIONS = ("coreml-w8", "coreml-p6", "coreml-p4")
-
 
 def quantize_command(
     source: Path = typer.Argument(..., help="An fp32 artifact: stream_fp32.onnx (ONNX precisions, --auto) or an .mlpackage (coreml-*)."),
     out: Path = typer.Option(..., "--out", help="The quantized artifact, or with --auto the plan JSON."),
-    precision: Optional[str] = typer.Option(None, "--precision", help=f"One of {', '.join(ONNX_PRECISIONS + COREML_PRECISIONS)}."),
+    precision: Optional[str] = typer.Option(None, "--precision", help=f"One of {', '.join(QUANTIZE_PRECISIONS)}."),
     plan: Optional[Path] = typer.Option(None, "--plan", help="PLAN.json from --auto, for --precision mixed."),
     auto: bool = typer.Option(False, "--auto", help="Measure per-layer sensitivity and write the cheapest plan within --budget."),
     budget: Path = typer.Option(GOLDEN_DIR / "budgets.toml", "--budget", help="Budget file for --auto."),
@@ -37,6 +33,7 @@ def quantize_command(
       mpx quantize out/stream_fp32.onnx --precision mixed --plan plan.json --out out/stream_mixed.onnx
       mpx quantize out/stream_fp32_ios18.mlpackage --precision coreml-p6 --out out/stream_p6_ios18.mlpackage
     """
+    from mobileposer_export.quantize.artifact import check_onnx_source, quantize_artifact
     from mobileposer_export.quantize.calibration import sequences_from
 
     if not source.exists():
@@ -45,7 +42,7 @@ def quantize_command(
     if source.is_dir() and source.suffix != ".mlpackage":
         raise InputError(source, None, "is a directory; expected an fp32 .onnx step graph or an .mlpackage")
     if not source.is_dir():
-        _check_onnx_source(source)
+        check_onnx_source(source)
     if source.is_dir() and out.exists() and not (out.suffix == ".mlpackage" and (out / "Manifest.json").is_file()):
         raise InputError(out, "--out", "exists and is not an .mlpackage; refusing to replace it")
     if auto:
@@ -57,10 +54,10 @@ def quantize_command(
         calibration = sequences_from(sequences)
         result, timing = build_auto_plan(source, calibration, limits,
                                          progress=lambda items, label: frame_progress(items, label))
-        atomic_write(out, lambda tmp: tmp.write_text(json.dumps(result, indent=1) + "\n"))
-        m = result["measured"]
-        n_int8 = sum(1 for p in result["nodes"].values() if p == "int8")
-        typer.echo(f"plan: {n_int8}/{len(result['nodes'])} layers int8; mean angle drift {m['mean_angle_deg']:.3f}°, "
+        write_plan(out, result)
+        m = result.results["measured"]
+        n_int8 = sum(1 for p in result.nodes.values() if p == "int8")
+        typer.echo(f"plan: {n_int8}/{len(result.nodes)} layers int8; mean angle drift {m['mean_angle_deg']:.3f}°, "
                    f"p99 {m['p99_angle_deg']:.3f}°, translation drift {m['tran_drift_cm_per_10s']:.2f} cm/10 s, "
                    f"contact agreement {m['contact_agreement'] * 100:.2f} %; network p50 "
                    f"{timing['network_p50_ms'][timing['chosen']]:.2f} ms (fp32 {timing['network_p50_ms']['0']:.2f} ms, "
@@ -71,57 +68,6 @@ def quantize_command(
         raise InputError(None, "--precision", "give --precision (or --auto)")
     quantize_artifact(source, out, precision, plan_path=plan, sequence_paths=sequences)
     typer.echo(f"wrote {out} ({precision})")
-
-
-def _check_onnx_source(source: Path) -> None:
-    """A readable ONNX step graph with its model card, before any quantizer sees it."""
-    import onnx
-
-    from mobileposer_export.quantize.onnx_quant import _card
-
-    try:
-        model = onnx.load(str(source), load_external_data=False)
-    except Exception as exc:  # onnx raises DecodeError and friends
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(source, None, f"not a readable ONNX model (truncated or corrupt?): {first}") from None
-    try:
-        _card(model, source)
-    except InputError as exc:
-        raise InputError(source, exc.field, exc.problem) from None
-
-
-def quantize_artifact(source: Path, out: Path, precision: str, plan_path=None, sequence_paths=None) -> Path:
-    """One quantized artifact from an fp32 one; shared by `mpx quantize` and `mpx export`."""
-    if precision in COREML_PRECISIONS:
-        from mobileposer_export.quantize.coreml_quant import compress_mlpackage
-
-        if source.suffix != ".mlpackage":
-            raise InputError(source, None, f"{precision} needs an fp32 .mlpackage")
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        return compress_mlpackage(source, out, precision)
-    if precision not in ONNX_PRECISIONS:
-        raise InputError(None, "--precision", f"expected one of {', '.join(ONNX_PRECISIONS + COREML_PRECISIONS)}, got {precision!r}")
-    if source.suffix != ".onnx":
-        raise InputError(source, None, f"{precision} needs an fp32 .onnx step graph")
-    from mobileposer_export.quantize import onnx_quant
-
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=Path(out).resolve().parent) as tmp:
-        staged = Path(tmp) / Path(out).name
-        if precision == "fp16":
-            onnx_quant.convert_fp16(source, staged)
-        elif precision == "int8":
-            onnx_quant.quantize_int8_dynamic(source, staged)
-        elif precision == "int8-static":
-            from mobileposer_export.quantize.calibration import sequences_from
-            onnx_quant.quantize_int8_static(source, staged, sequences_from(sequence_paths))
-        else:
-            if plan_path is None:
-                raise InputError(None, "--plan", "--precision mixed needs --plan PLAN.json (write one with --auto)")
-            from mobileposer_export.quantize.auto_plan import load_plan
-            onnx_quant.apply_plan(source, staged, load_plan(plan_path))
-        staged.replace(out)
-    return Path(out)
 
 
 def register(app: typer.Typer) -> None:

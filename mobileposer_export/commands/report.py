@@ -7,7 +7,9 @@ from typing import List, Optional
 
 import typer
 
-from mobileposer_export.export.pipeline import PRECISIONS, parse_list
+from reference_runtime.artifacts.config import EXPORT_PRECISIONS
+
+from mobileposer_export.export.pipeline import parse_list
 
 
 def report_command(
@@ -41,7 +43,7 @@ def report_command(
 
     if mode not in ONLINE_MODES:
         raise InputError(None, "--mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
-    precisions = parse_list(precision, PRECISIONS, "--precision")
+    precisions = parse_list(precision, EXPORT_PRECISIONS, "--precision")
     check_output_path(out, (checkpoint, artifacts, plan, budget, skeleton, *(sequences or ())), directory=True)
     if "fp32" not in precisions:
         precisions.insert(0, "fp32")

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from reference_runtime.artifacts.config import COREML_CONVERTED, Precision, load_plan
 from reference_runtime.constants import ONLINE_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import check_output_path, read_json
@@ -27,12 +28,6 @@ from mobileposer_export.export.manifest import (
 from mobileposer_export.export.step_graph import StepGraph, initial_states
 
 FORMATS = ("onnx", "coreml")
-# What each --precision value produces per format (None: not made in that format).
-PRECISIONS = ("fp32", "fp16", "int8", "int8-static", "mixed", "coreml-w8", "coreml-p6", "coreml-p4")
-ONNX_FORM = {"fp32": "fp32", "fp16": "fp16", "int8": "int8", "int8-static": "int8-static", "mixed": "mixed"}
-COREML_FORM = {"fp32": "fp32", "fp16": "fp16", "int8": "coreml-w8", "mixed": "mixed", "coreml-w8": "coreml-w8",
-               "coreml-p6": "coreml-p6", "coreml-p4": "coreml-p4"}
-COREML_CONVERTED = ("fp32", "fp16", "mixed")  # by ct.convert's compute precision; the rest compress fp32
 
 
 def parse_list(value: str, allowed: tuple[str, ...], option: str) -> list[str]:
@@ -73,12 +68,12 @@ def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=
     for ONNX `mixed`.
     """
     out_dir = Path(out_dir)
+    precisions = [Precision(p) for p in precisions]
     if "onnx" in formats and "mixed" in precisions and plan_path is None:
         raise InputError(None, "--plan", "--precision mixed needs --plan PLAN.json for ONNX (write one with mpx quantize --auto)")
-    if not any((f == "onnx" and p in ONNX_FORM) or (f == "coreml" and p in COREML_FORM) for f in formats for p in precisions):
+    if not any((p.onnx_form if f == "onnx" else p.coreml_form) for f in formats for p in precisions):
         raise InputError(None, "--precision", f"none of {', '.join(precisions)} exists in format(s) {', '.join(formats)}")
     if plan_path is not None and "mixed" in precisions:
-        from mobileposer_export.quantize.auto_plan import load_plan
         load_plan(plan_path)  # a bad plan is refused before anything is built
     check_output_path(out_dir, (checkpoint.path, plan_path, *(calibration_paths or ())), directory=True)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -120,7 +115,7 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
             export_onnx(steps[mode], initial, source, card_for(mode, "fp32"))
         path = staging / f"{mode}_{precision}.onnx"
         if precision != "fp32":
-            from mobileposer_export.commands.quantize import quantize_artifact
+            from mobileposer_export.quantize.artifact import quantize_artifact
             quantize_artifact(source, path, precision, plan_path=plan_path, sequence_paths=calibration_paths)
         ort_path, config = convert_to_ort(path, staging / f"{mode}_{precision}.ort")
         entries.append(artifact_entry(staging, path, "onnx", precision, mode, "explicit"))
@@ -143,11 +138,11 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
 
     for mode in modes:
         for requested in precisions:
-            if "onnx" in formats and requested in ONNX_FORM:
-                precision = ONNX_FORM[requested]
+            if "onnx" in formats and requested.onnx_form:
+                precision = requested.onnx_form
                 tasks.append((f"{mode}_{precision}.onnx + .ort", lambda m=mode, p=precision: onnx_task(m, p)))
-            if "coreml" in formats and requested in COREML_FORM:
-                precision = COREML_FORM[requested]
+            if "coreml" in formats and requested.coreml_form:
+                precision = requested.coreml_form
                 for target, state in (("ios17", "explicit"), ("ios18", "mlstate")):
                     tasks.append((f"{mode}_{precision}_{target}.mlpackage",
                                   lambda m=mode, p=precision, t=target, st=state: coreml_task(m, p, t, st)))

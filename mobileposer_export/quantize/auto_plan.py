@@ -23,17 +23,12 @@ import numpy as np
 import onnx
 
 from reference_runtime.comparator.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
-from reference_runtime.errors import InputError
-from reference_runtime.io.files import read_json
+from reference_runtime.artifacts.config import Precision, QuantizationPlan
 from reference_runtime.runner import Runner, stack_runtime_results
 
 from mobileposer_export.validation.budgets import check_budgets
 from mobileposer_export.model.checkpoints import file_sha256
 from mobileposer_export.quantize.onnx_quant import apply_plan, quantizable_nodes
-
-PLAN_FORMAT = "mpx-precision-plan"
-PLAN_FORMAT_VERSION = 2  # 2: int8 nodes get per-channel weights (1: per tensor), so v1 plans would not reproduce
-
 
 def _evaluate(path: Path, sequences, baselines) -> dict:
     """Budget figures of the artifact at `path` against the fp32 outputs, and its median network time."""
@@ -75,8 +70,8 @@ def budget_share(measured: dict, limits: dict[str, float]) -> float:
 
 def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lambda items, label: items,
                     margin: float = DEFAULT_MARGIN):
-    """Measure sensitivities and search the plan. Returns (plan, timing): the plan is JSON-ready and
-    re-applied by apply_plan; timing holds the measured network p50 (ms) of each candidate."""
+    """Measure sensitivities and search the plan. Returns (plan, timing): the QuantizationPlan, which
+    write_plan saves and apply_plan re-applies; timing holds the measured network p50 (ms) of each candidate."""
     fp32_path = Path(fp32_path)
     budget, limits = limits, tightened(limits, margin)
     metrics = list(dict.fromkeys(REPORTED_METRICS + tuple(k.rsplit("_", 1)[0] for k in limits)))
@@ -87,7 +82,7 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
     with tempfile.TemporaryDirectory() as tmp:
         def measure(int8_nodes) -> dict:
             path = Path(tmp) / f"candidate{len(list(Path(tmp).iterdir()))}.onnx"
-            apply_plan(fp32_path, path, {"nodes": {n: "int8" for n in int8_nodes}})
+            apply_plan(fp32_path, path, QuantizationPlan({n: Precision.INT8 for n in int8_nodes}))
             return _evaluate(path, sequences, baselines)
 
         sensitivity = {}
@@ -112,32 +107,17 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
     chosen = passing[best]
     timing = {"network_p50_ms": {str(k): s["network_p50_ms"] for k, s in sorted(evaluated.items())},
               "chosen": str(best)}
-    plan = {
-        "format": PLAN_FORMAT, "format_version": PLAN_FORMAT_VERSION,
-        "source_sha256": file_sha256(fp32_path),
-        "budget": budget,
-        "margin": margin,
-        "search_limits": limits,
-        "nodes": {n: ("int8" if n in order[:best] else "fp32") for n in nodes},
-        "measured": {
-            **{m: chosen[m] for m in metrics},
-            "bytes": chosen["bytes"], "fp32_bytes": fp32["bytes"],
-            "sequences": [s.name for s in sequences], "frames": chosen["frames"],
-        },
-        "sensitivity": sensitivity,
-        "search": {str(k): {"int8_nodes": k, **{m: s[m] for m in metrics}, "bytes": s["bytes"], "passed": k in passing}
-                   for k, s in sorted(evaluated.items())},
-    }
+    plan = QuantizationPlan(
+        nodes={n: (Precision.INT8 if n in order[:best] else Precision.FP32) for n in nodes},
+        provenance={"source_sha256": file_sha256(fp32_path), "budget": budget, "margin": margin, "search_limits": limits},
+        results={
+            "measured": {
+                **{m: chosen[m] for m in metrics},
+                "bytes": chosen["bytes"], "fp32_bytes": fp32["bytes"],
+                "sequences": [s.name for s in sequences], "frames": chosen["frames"],
+            },
+            "sensitivity": sensitivity,
+            "search": {str(k): {"int8_nodes": k, **{m: s[m] for m in metrics}, "bytes": s["bytes"], "passed": k in passing}
+                       for k, s in sorted(evaluated.items())},
+        })
     return plan, timing
-
-
-def load_plan(path) -> dict:
-    path = Path(path)
-    plan = read_json(path, "plan")
-    if not isinstance(plan, dict) or plan.get("format") != PLAN_FORMAT:
-        raise InputError(path, "format", f"expected {PLAN_FORMAT!r}: a plan written by mpx quantize --auto")
-    if plan.get("format_version") != PLAN_FORMAT_VERSION:
-        raise InputError(path, "format_version", f"expected {PLAN_FORMAT_VERSION}, got {plan.get('format_version')!r}; "
-                                                  "write the plan again with mpx quantize --auto")
-    plan["_source"] = str(path)
-    return plan

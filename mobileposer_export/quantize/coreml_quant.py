@@ -15,18 +15,17 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from reference_runtime.artifacts.config import COREML_COMPRESSIONS, Precision
 from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.runner import parse_model_card
 
 from mobileposer_export.export.coreml_export import _quiet
 
-COREML_COMPRESSIONS = ("coreml-w8", "coreml-p6", "coreml-p4")
-
-
 # Bits per network where a palettization keeps more than its own. Measured on the demo checkpoint's 13
 # golden sequences (stream): every LSTM at 4 bits drifts 10.8 cm per 10 s (the joints net places the
 # feet that carry translation); the joints net at 6 bits 1.0 cm with contact and velocity at 8.
-NET_BITS = {"coreml-p6": {}, "coreml-p4": {"joints_net": 6, "contact_net": 8, "velocity_net": 8}}
+PALETTE_BITS = {Precision.COREML_P6: 6, Precision.COREML_P4: 4}
+NET_BITS = {Precision.COREML_P6: {}, Precision.COREML_P4: {"joints_net": 6, "contact_net": 8, "velocity_net": 8}}
 
 
 def lstm_networks(package) -> tuple[dict[str, str], set[str]]:
@@ -59,10 +58,11 @@ def lstm_networks(package) -> tuple[dict[str, str], set[str]]:
     return nets, states
 
 
-def compress_mlpackage(src, dst, precision: str) -> Path:
+def compress_mlpackage(src, dst, precision: Precision) -> Path:
     """Write `dst` (.mlpackage) as `src` with weights compressed per `precision`; atomic."""
     if precision not in COREML_COMPRESSIONS:
         raise ValueError(f"unknown Core ML compression {precision!r}; expected one of {COREML_COMPRESSIONS}")
+    precision = Precision(precision)
     with _quiet():
         import coremltools as ct
         from coremltools.optimize.coreml import (
@@ -70,14 +70,14 @@ def compress_mlpackage(src, dst, precision: str) -> Path:
         )
 
         model = ct.models.MLModel(str(src), skip_model_load=True)
-        if precision == "coreml-w8":
+        if precision is Precision.COREML_W8:
             # linear1/linear2 of every net (3% of the weights) in int8 drift 2.9 cm per 10 s over the
             # demo checkpoint's 13 golden sequences; the LSTMs alone in int8 drift 0.26-0.29 cm
             config = OptimizationConfig(global_config=OpLinearQuantizerConfig(mode="linear_symmetric", granularity="per_channel"),
                                         op_type_configs={"linear": None})
             compressed = linear_quantize_weights(model, config)
         else:
-            nbits = int(precision[-1])
+            nbits = PALETTE_BITS[precision]
 
             def palette(bits):
                 return OpPalettizerConfig(nbits=bits, mode="kmeans", granularity="per_tensor")

@@ -7,7 +7,7 @@
   int8 per output channel; the input/output projections stay fp32 (see quantize_int8_dynamic).
 - int8 static QDQ: quantize_static of the LSTMs, per-channel, calibrated by a CalibrationDataReader
   that streams sequences through the fp32 step graph carrying its state.
-- mixed: a per-node plan: fp32 / fp16 / int8 per node.
+- mixed: a per-node plan (QuantizationPlan: by node name, op type, default): fp32 / fp16 / int8 per node.
 """
 
 from __future__ import annotations
@@ -23,13 +23,13 @@ from pathlib import Path
 import numpy as np
 import onnx
 
+from reference_runtime.artifacts.config import Precision, QuantizationPlan
 from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.errors import InputError
 from reference_runtime.artifacts.precision import measure_graph, parse_onnx
 from reference_runtime.runner import parse_model_card
 
 QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")
-PRECISIONS = ("fp32", "fp16", "int8", "int8-static", "mixed")
 
 
 def quantizable_nodes(model: onnx.ModelProto) -> list[str]:
@@ -241,22 +241,19 @@ def quantize_int8_static(src, dst, sequences) -> Path:
     return _finish(model, dict(card, int8_scheme=INT8_STATIC_SCHEME), "int8-static", None, Path(dst))
 
 
-def apply_plan(src, dst, plan: dict) -> Path:
+def apply_plan(src, dst, plan: QuantizationPlan | dict) -> Path:
     """Per-node precisions: int8 nodes by dynamic quantization, then fp16 nodes, the rest fp32."""
+    plan = QuantizationPlan.of(plan)
     model = onnx.load(str(src))
     card = _card(model, src)
-    nodes = plan.get("nodes")
-    if not isinstance(nodes, dict):
-        raise InputError(plan.get("_source"), "nodes", "expected an object mapping node names to fp32 / fp16 / int8")
     known = set(quantizable_nodes(model))
-    unknown = sorted(set(nodes) - known)
+    unknown = sorted(set(plan.nodes) - known)
     if unknown:
-        raise InputError(plan.get("_source"), "nodes", f"not quantizable nodes of this graph: {', '.join(unknown[:5])}")
-    bad = sorted({v for v in nodes.values() if v not in ("fp32", "fp16", "int8")})
-    if bad:
-        raise InputError(plan.get("_source"), "nodes", f"unknown precisions {bad}; expected fp32, fp16 or int8")
-    int8 = [n for n, p in nodes.items() if p == "int8"]
-    fp16 = {n for n, p in nodes.items() if p == "fp16"}
+        raise InputError(plan.source, "nodes", f"not quantizable nodes of this graph: {', '.join(unknown[:5])}")
+    op_types = {n.name: n.op_type for n in model.graph.node}
+    nodes = plan.resolved((name, op_types[name]) for name in quantizable_nodes(model))
+    int8 = [n for n, p in nodes.items() if p is Precision.INT8]
+    fp16 = {n for n, p in nodes.items() if p is Precision.FP16}
     with tempfile.TemporaryDirectory() as tmp:
         stage = Path(tmp) / "stage.onnx"
         if int8:
@@ -278,8 +275,9 @@ def apply_plan(src, dst, plan: dict) -> Path:
     for name in sorted(set(nodes) | set(measured)):
         planned, got = nodes.get(name, "fp32"), measured.get(name, "removed")
         if got != planned:
-            raise InputError(plan.get("_source"), f"nodes.{name}",
+            raise InputError(plan.source, f"nodes.{name}",
                              f"planned {planned}{'' if name in nodes else ' (unlisted)'}, but the quantized graph has "
                              f"that node {got}: this plan entry cannot be applied")
-    clean_plan = {k: v for k, v in plan.items() if not k.startswith("_")}
-    return _finish(staged, card, "mixed", clean_plan, Path(dst), node_precision=measured)
+    # the card holds the plan node by node (its op-type and default rules resolved), as the runtime checks it
+    recorded = QuantizationPlan(nodes, provenance=plan.provenance, results=plan.results)
+    return _finish(staged, card, "mixed", recorded.to_json(), Path(dst), node_precision=measured)

@@ -199,6 +199,8 @@ def write_plan(out_dir: Path, checkpoint: Checkpoint, progress=None) -> Path:
     """The automatic precision plan of the checkpoint's stream graph, within budget accuracy.mixed."""
     import tempfile
 
+    from reference_runtime.artifacts.config import plan_bytes
+
     from mobileposer_export.export.pipeline import export_artifacts
     from mobileposer_export.quantize.auto_plan import build_auto_plan
     from mobileposer_export.quantize.calibration import procedural_sequences
@@ -211,7 +213,7 @@ def write_plan(out_dir: Path, checkpoint: Checkpoint, progress=None) -> Path:
         plan, _ = build_auto_plan(Path(tmp) / "x" / "stream_fp32.onnx", procedural_sequences(), limits,
                                   progress=(lambda items, label: progress(items)) if progress else (lambda i, label: i))
     path = out_dir / PLAN_PATH
-    atomic_write(path, lambda tmp_path: tmp_path.write_text(json.dumps(plan, indent=1) + "\n"))
+    atomic_write(path, lambda tmp_path: tmp_path.write_bytes(plan_bytes(plan)))
     return path
 
 

@@ -26,7 +26,6 @@ from pathlib import Path
 
 from reference_runtime.errors import InputError
 
-ONNX_PRECISIONS = ("fp32", "fp16", "int8", "int8-static", "mixed")
 # TensorProto.DataType, which the ORT format's TensorDataType mirrors
 DTYPES = {1: "fp32", 2: "uint8", 3: "int8", 4: "uint16", 5: "int16", 6: "int32", 7: "int64", 8: "string", 9: "bool",
           10: "fp16", 11: "fp64", 12: "uint32", 13: "uint64", 16: "bf16", 21: "uint4", 22: "int4"}

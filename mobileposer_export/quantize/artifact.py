@@ -1,0 +1,62 @@
+"""One quantized artifact from an fp32 one, by its Precision; used by `mpx quantize` and `mpx export`."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from reference_runtime.artifacts.config import COREML_COMPRESSIONS, QUANTIZE_PRECISIONS, Precision, load_plan
+from reference_runtime.errors import InputError
+
+
+def check_onnx_source(source: Path) -> None:
+    """A readable ONNX step graph with its model card, before any quantizer sees it."""
+    import onnx
+
+    from mobileposer_export.quantize.onnx_quant import _card
+
+    try:
+        model = onnx.load(str(source), load_external_data=False)
+    except Exception as exc:  # onnx raises DecodeError and friends
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(source, None, f"not a readable ONNX model (truncated or corrupt?): {first}") from None
+    try:
+        _card(model, source)
+    except InputError as exc:
+        raise InputError(source, exc.field, exc.problem) from None
+
+
+def _onnx_quantizer(precision: Precision, plan_path, sequence_paths):
+    """The function writing `precision` from an fp32 .onnx (src, dst)."""
+    from mobileposer_export.quantize import onnx_quant
+
+    if precision is Precision.INT8_STATIC:
+        from mobileposer_export.quantize.calibration import sequences_from
+        return lambda src, dst: onnx_quant.quantize_int8_static(src, dst, sequences_from(sequence_paths))
+    if precision is Precision.MIXED:
+        if plan_path is None:
+            raise InputError(None, "--plan", "--precision mixed needs --plan PLAN.json (write one with --auto)")
+        plan = load_plan(plan_path)
+        return lambda src, dst: onnx_quant.apply_plan(src, dst, plan)
+    return {Precision.FP16: onnx_quant.convert_fp16, Precision.INT8: onnx_quant.quantize_int8_dynamic}[precision]
+
+
+def quantize_artifact(source: Path, out: Path, precision, plan_path=None, sequence_paths=None) -> Path:
+    """`out` as `source` (fp32 .onnx or .mlpackage) in `precision`, written whole or not at all."""
+    precision = Precision.parse(precision, QUANTIZE_PRECISIONS)
+    if precision in COREML_COMPRESSIONS:
+        from mobileposer_export.quantize.coreml_quant import compress_mlpackage
+
+        if source.suffix != ".mlpackage":
+            raise InputError(source, None, f"{precision} needs an fp32 .mlpackage")
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        return compress_mlpackage(source, out, precision)
+    if source.suffix != ".onnx":
+        raise InputError(source, None, f"{precision} needs an fp32 .onnx step graph")
+    quantize = _onnx_quantizer(precision, plan_path, sequence_paths)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=Path(out).resolve().parent) as tmp:
+        staged = Path(tmp) / Path(out).name
+        quantize(source, staged)
+        staged.replace(out)
+    return Path(out)
