@@ -1,11 +1,16 @@
 """Torch-free command line of the runtime: numpy + onnxruntime only.
 
-  python -m reference_runtime replay IN.npz --artifact DIR_OR_ONNX [--mode stream|compat] --out OUT.npz
+  python -m reference_runtime replay IN.npz --artifact DIR_OR_ONNX [--mode stream|compat] [--precision P]
+      [--format onnx|ort] --out OUT.npz
   python -m reference_runtime replay --recording REC.npz|REC.csv --artifact DIR --out OUT.npz \\
       [--calib-reference DEV:START:END --calib-tpose START:END | --calibration CALIB.json] \\
       [--placement DEV=SITE ...] [--sync START:END] [--save-calibration CALIB.json] [--save-input IMU.npz]
-  python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat]
-  python -m reference_runtime bench --artifact DIR_OR_ONNX [--mode] [--frames 600] [--threads 1] [--physics]
+  python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat] [--precision P] [--format onnx|ort]
+  python -m reference_runtime bench --artifact DIR_OR_ONNX [--mode] [--precision] [--format] [--frames 600]
+      [--threads 1] [--physics]
+
+An export directory's artifact is picked by --mode (default stream), --precision (default fp32) and
+--format (default .onnx, else .ort), by runner.resolve_artifact; a file must be what they name.
 
 IN.npz holds `imu` (T, 60) float32 (normalised, masked model input) and optionally `timestamps`
 (T,) seconds, which enables gap handling. NaN/Inf values are refused (exit 2, first bad index), as
@@ -23,7 +28,6 @@ with length; progress goes to stderr (a line per tenth off a terminal).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections import Counter
@@ -36,7 +40,7 @@ from reference_runtime.constants import IMU_DIM, ONLINE_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.frontend.faults import NAN_POLICIES
 from reference_runtime.io.interrupts import INTERRUPTS, exit_code, sigterm_raises
-from reference_runtime.io.files import check_output_path, require_array, save_npz
+from reference_runtime.io.files import check_output_path, print_json, require_array, save_npz
 
 # per-frame outputs of replay: row shape and dtype (flags are written as text)
 REPLAY_FIELDS = {"pose": ((24, 3, 3), np.float32), "joints": ((24, 3), np.float32), "tran": ((3,), np.float32),
@@ -128,9 +132,17 @@ def _frontend_input(args):
     return frontend.imu, None, frontend.flags, {k: round(v, 6) for k, v in offsets.items()}
 
 
+def _runner(args, **options):
+    """The Runner of the artifact --artifact, --mode, --precision and --format pick."""
+    from reference_runtime.runner import Runner, resolve_artifact
+
+    picked = resolve_artifact(args.artifact, args.mode, args.precision, args.format)
+    return Runner(picked.path, mode=args.mode, precision=args.precision, **options)
+
+
 def replay(args) -> dict:
     from reference_runtime.backends.results import FLAG_SEPARATOR
-    from reference_runtime.runner import STAGES, Runner
+    from reference_runtime.runner import STAGES
     from reference_runtime.io.streaming import NpzStreamWriter, Progress
 
     if (args.input is None) == (args.recording is None):
@@ -140,8 +152,7 @@ def replay(args) -> dict:
     for option, path in (("--save-calibration", args.save_calibration), ("--save-input", args.save_input)):
         if path is not None:
             check_output_path(path, inputs + (args.out,), option=option)
-    runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics,
-                    physics_deadline_ms=args.physics_deadline_ms)
+    runner = _runner(args, threads=args.threads, physics=args.physics, physics_deadline_ms=args.physics_deadline_ms)
     with ExitStack() as stack:
         if args.recording is not None:  # the front end works on the whole recording
             imu, timestamps, input_flags, clock_offsets = _frontend_input(args)
@@ -172,9 +183,7 @@ def replay(args) -> dict:
 
 
 def info(args) -> dict:
-    from reference_runtime.runner import Runner
-
-    runner = Runner(args.artifact, mode=args.mode, warmup_frames=0)
+    runner = _runner(args, warmup_frames=0)
     card = runner.card.raw
     return {"artifact": str(runner.ref.path), "mode": card["mode"], "precision": card.get("precision"),
             "skeleton": card["skeleton"].get("name"), "floor_y": card["floor_y"],
@@ -197,12 +206,12 @@ def bench_sequence(frames: int) -> np.ndarray:
 
 def bench(args) -> dict:
     """Per-stage milliseconds per frame of the runner (mean and percentiles), after warm-up."""
-    from reference_runtime.runner import STAGES, Runner
+    from reference_runtime.runner import STAGES
     from reference_runtime.io.streaming import Progress
 
     if args.frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {args.frames}")
-    runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics)
+    runner = _runner(args, threads=args.threads, physics=args.physics)
     imu = bench_sequence(args.frames)
     runner.reset()
     per_stage = {s: np.zeros(args.frames) for s in STAGES}
@@ -221,6 +230,18 @@ def bench(args) -> dict:
                                  "p99": round(float(np.percentile(v, 99)), 3)} for s, v in per_stage.items()}}
 
 
+def _picking_args(parser) -> None:
+    from reference_runtime.artifacts.config import ONNX_PRECISIONS
+    from reference_runtime.runner import ONNX_FORMATS
+
+    parser.add_argument("--mode", choices=ONLINE_MODES, default=None,
+                        help="which graph of an export directory (default stream); checked against a file's card")
+    parser.add_argument("--precision", choices=ONNX_PRECISIONS, default=None,
+                        help="which precision of an export directory (default fp32); checked against a file's manifest")
+    parser.add_argument("--format", choices=ONNX_FORMATS, default=None,
+                        help="onnx or ort from an export directory (default: .onnx, else .ort)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m reference_runtime",
                                      description="Torch-free MobilePoser runtime (numpy + onnxruntime).")
@@ -228,8 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp = commands.add_parser("replay", help="run an exported step graph over an IMU sequence or a recording")
     rp.add_argument("input", nargs="?", type=Path, help="IN.npz with `imu` (T, 60) [and `timestamps` (T,)]")
     rp.add_argument("--artifact", required=True, type=Path, help="an .onnx/.ort step graph or an export directory")
-    rp.add_argument("--mode", choices=ONLINE_MODES, default=None,
-                    help="which graph of an export directory (default stream); checked against a file's card")
+    _picking_args(rp)
     rp.add_argument("--out", required=True, type=Path, help="OUT.npz")
     rp.add_argument("--physics", action=argparse.BooleanOptionalAction, default=False, help="physics refinement")
     rp.add_argument("--physics-deadline-ms", type=float, default=None, metavar="MS",
@@ -254,14 +274,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(handler=replay)
     bp = commands.add_parser("bench", help="time the runner per stage on a built-in motion (JSON)")
     bp.add_argument("--artifact", required=True, type=Path)
-    bp.add_argument("--mode", choices=ONLINE_MODES, default=None)
+    _picking_args(bp)
     bp.add_argument("--frames", type=int, default=600)
     bp.add_argument("--threads", type=int, default=1)
     bp.add_argument("--physics", action=argparse.BooleanOptionalAction, default=False)
     bp.set_defaults(handler=bench, json=True)
     ip = commands.add_parser("info", help="print an artifact's model card summary (JSON)")
     ip.add_argument("artifact", type=Path)
-    ip.add_argument("--mode", choices=ONLINE_MODES, default=None)
+    _picking_args(ip)
     ip.set_defaults(handler=info, json=True)
     return parser
 
@@ -281,7 +301,7 @@ def main(argv: list[str] | None = None) -> None:
         print("terminated" if exit_code(exc) == 143 else "interrupted", file=sys.stderr)
         sys.exit(exit_code(exc))
     if args.json:
-        print(json.dumps(summary, indent=1))
+        print_json(summary)
     else:
         flags = ", ".join(f"{k} {v}" for k, v in summary["flag_counts"].items()) or "none"
         print(f"wrote {summary['out']} ({summary['frames']} frames, mode {summary['mode']}, "

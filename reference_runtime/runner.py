@@ -34,7 +34,9 @@ from reference_runtime.body.skeleton import Skeleton, skeleton_from_dict
 
 RESULT_NAMES = ("pose", "joints", "tran", "contact_logits", "joint_velocity")
 STAGES = ("frontend", "network", "translation", "physics", "total")
-ARTIFACT_SUFFIXES = (".onnx", ".ort")
+# the manifest's artifact formats and their file suffixes; a picker lists those its caller can open
+ARTIFACT_FORMATS = {"onnx": ".onnx", "ort": ".ort", "coreml": ".mlpackage"}
+ONNX_FORMATS = ("onnx", "ort")
 
 
 @dataclass(frozen=True)
@@ -64,32 +66,44 @@ class ArtifactRef:
     manifest: Path | None
 
 
-def resolve_artifact(artifact, mode: str | None = None, precision: str = "fp32") -> ArtifactRef:
-    """An .onnx/.ort file; a directory (or its manifest.json) -> the matching manifest entry. Whatever
-    a manifest lists is checked against it (sha256, bytes, inside the directory) before it is opened."""
+def resolve_artifact(artifact, mode: str | None = None, precision: str | None = None, fmt: str | None = None,
+                     formats: tuple[str, ...] = ONNX_FORMATS) -> ArtifactRef:
+    """The one artifact picker of both CLIs. A file (of one of `formats`, the forms the caller can
+    open, in order of preference) is itself; a directory (or its manifest.json) -> the manifest entry
+    of `mode` (default stream), `precision` (default fp32) and format `fmt` (default: the first of
+    `formats` it has). Whatever a manifest lists is checked against it (sha256, bytes, inside the
+    directory) before it is opened, and a file it lists must be the precision and format asked for."""
+    if fmt is not None and fmt not in formats:
+        raise InputError(None, "--format", f"expected one of {', '.join(formats)}, got {fmt!r}")
+    allowed = (fmt,) if fmt else formats
+    suffixes = {ARTIFACT_FORMATS[f] for f in allowed}
     path = Path(artifact)
-    if path.is_dir() or path.name == MANIFEST_NAME:
-        return _from_manifest(path, mode, precision)
-    if not path.is_file():
-        raise InputError(path, None, "artifact not found (expected an .onnx/.ort file or an export directory)")
-    if path.suffix not in ARTIFACT_SUFFIXES:
-        raise InputError(path, None, f"expected an .onnx or .ort file or an export directory, got {path.suffix!r}")
+    if (path.is_dir() and path.suffix != ".mlpackage") or path.name == MANIFEST_NAME:
+        return _from_manifest(path, mode, precision or "fp32", allowed)
+    expected = " or ".join(sorted(suffixes))
+    if not path.exists():
+        raise InputError(path, None, f"artifact not found (expected an {expected} artifact or an export directory)")
+    if path.suffix not in suffixes:
+        raise InputError(path, None, f"expected an {expected} artifact or an export directory, got {path.suffix!r}")
     listed = listed_artifact(path)  # a file of an export directory is checked against its manifest too
     if listed is None:
         return ArtifactRef(path, None, None, None)
     manifest, entry = listed
+    if precision is not None and entry.precision != precision:
+        raise InputError(manifest.path, f"artifacts[{path.name}].precision",
+                         f"is {entry.precision!r}; --precision asked for {precision!r}")
     return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
 
 
-def _from_manifest(target: Path, mode: str | None, precision: str) -> ArtifactRef:
+def _from_manifest(target: Path, mode: str | None, precision: str, formats: tuple[str, ...]) -> ArtifactRef:
     manifest = load_manifest(target)
     mode = mode or "stream"
-    candidates = [e for e in manifest.entries if e.mode == mode and e.precision == precision and e.format in ("onnx", "ort")]
+    candidates = [e for e in manifest.entries if e.mode == mode and e.precision == precision and e.format in formats]
     if not candidates:
         have = sorted({f"{e.mode}/{e.precision}/{e.format}" for e in manifest.entries})
-        raise InputError(manifest.path, "artifacts", f"no ONNX artifact for mode {mode!r}, precision {precision!r}; "
-                                                     f"has {', '.join(have)}")
-    entry = sorted(candidates, key=lambda e: e.format != "onnx")[0]  # prefer .onnx over .ort
+        raise InputError(manifest.path, "artifacts", f"no {'/'.join(formats)} artifact for mode {mode!r}, precision "
+                                                     f"{precision!r}; has {', '.join(have)}")
+    entry = min(candidates, key=lambda e: (formats.index(e.format), e.index))  # the preferred form, first listed
     return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
 
 
@@ -209,7 +223,7 @@ class Runner:
 
     backend = "onnxruntime"
 
-    def __init__(self, artifact, mode: str | None = None, precision: str = "fp32", threads: int = 1,
+    def __init__(self, artifact, mode: str | None = None, precision: str | None = None, threads: int = 1,
                  physics: bool = False, warmup_frames: int = 3, physics_deadline_ms: float | None = None):
         if mode is not None and mode not in ONLINE_MODES:
             raise InputError(None, "--mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from reference_runtime.io.files import atomic_write, check_output_path
+from reference_runtime.errors import InputError
+from reference_runtime.io.files import atomic_write, check_output_path, json_text
 
 from mobileposer_export.bench.latency import bench_workdir, format_table, prepare_artifacts, run_bench, select_artifacts
 from mobileposer_export.defaults import GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
@@ -20,7 +20,10 @@ DEMO_PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
 def bench_command(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint for the torch baseline (and the exports); default: the bundled demo."),
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON."),
-    artifacts: Optional[Path] = typer.Option(None, "--artifacts", help="An export directory (manifest.json); default: export fp32, int8 and the demo's mixed plan now."),
+    artifacts: Optional[Path] = typer.Option(None, "--artifacts", help="An export directory (manifest.json: its fp32, int8 and mixed ONNX graphs, or the one --mode/--precision/--format pick) or one .onnx/.ort; default: export fp32, int8 and the demo's mixed plan now."),
+    mode: Optional[str] = typer.Option(None, "--mode", help="With --artifacts DIR: bench only this mode's graph (default stream when picking)."),
+    precision: Optional[str] = typer.Option(None, "--precision", help="With --artifacts DIR: bench only this precision's graph (default fp32 when picking)."),
+    fmt: Optional[str] = typer.Option(None, "--format", help="With --artifacts DIR: onnx or ort (default .onnx, else .ort)."),
     threads: int = typer.Option(1, "--threads", help="Threads for every engine (torch and onnxruntime)."),
     frames: int = typer.Option(600, "--frames", help="Timed frames per engine, after 30 warm-up frames."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON to this file."),
@@ -33,11 +36,16 @@ def bench_command(
     """
     if json_out is not None:
         check_output_path(json_out, (checkpoint, skeleton, artifacts), option="--json")
+    if artifacts is None and (mode, precision, fmt) != (None, None, None):
+        raise InputError(None, "--mode" if mode else "--precision" if precision else "--format",
+                         "picks from an export; give --artifacts FILE_OR_DIR")
     ckpt = resolve_checkpoint(checkpoint)
     sk = resolve_skeleton_for(ckpt, skeleton)
     with bench_workdir() as tmp:
-        if artifacts is not None:
+        if artifacts is not None and artifacts.is_dir() and (mode, precision, fmt) == (None, None, None):
             chosen = select_artifacts(artifacts)
+        elif artifacts is not None:
+            chosen = _picked(artifacts, mode, precision, fmt)
         else:
             plan = DEMO_PLAN if DEMO_PLAN.exists() and checkpoint is None else None
             chosen = prepare_artifacts(ckpt, sk, Path(tmp), plan)
@@ -45,8 +53,18 @@ def bench_command(
                            progress=lambda it: frame_progress(it, "bench", total=len(it)))
     typer.echo(format_table(report))
     if json_out is not None:
-        atomic_write(json_out, lambda p: p.write_text(json.dumps(report, indent=1) + "\n"))
+        atomic_write(json_out, lambda p: p.write_text(json_text(report)))
         typer.echo(f"wrote {json_out}")
+
+
+def _picked(artifacts: Path, mode, precision, fmt) -> dict[str, tuple[Path, str, str]]:
+    """The one ONNX graph a file is, or --mode/--precision/--format pick from a directory, named as
+    select_artifacts names its configs."""
+    from reference_runtime.runner import Runner, resolve_artifact
+
+    path = resolve_artifact(artifacts, mode, precision, fmt).path
+    runner = Runner(path, warmup_frames=0)  # its mode and measured precision
+    return {f"onnx-{runner.precision}-{runner.mode}": (path, runner.precision, runner.mode)}
 
 
 def register(app: typer.Typer) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import List, Optional
 
@@ -11,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from reference_runtime.comparator.comparison import budget_figures
+from reference_runtime.io.files import print_json
 
 from mobileposer_export.validation.budgets import budget_section, check_budgets, load_budgets
 from mobileposer_export.validation.compare import compare, default_sequences
@@ -18,7 +18,7 @@ from mobileposer_export.progress import frame_progress
 
 
 def compare_command(
-    a: str = typer.Argument(..., help="Reference: torch:CKPT, an artifact (.onnx/.ort/.mlpackage) or DIR/manifest.json#ENTRY."),
+    a: str = typer.Argument(..., help="Reference: torch:CKPT, an artifact (.onnx/.ort/.mlpackage), an export DIR (its --mode fp32 graph), DIR#PRECISION[/FORMAT] or DIR/manifest.json#ENTRY."),
     b: str = typer.Argument(..., help="Candidate, same forms as A."),
     sequences: Optional[List[Path]] = typer.Option(None, "--sequences", help="IMU .npz files (key imu; optional kind, combo). Default: golden/sequences."),
     mode: Optional[str] = typer.Option(None, "--mode", help="stream or compat; default: the artifact's own mode."),
@@ -30,7 +30,9 @@ def compare_command(
     """Compare B against A over IMU sequences: tensor errors, joint-angle and position differences per
     joint, translation drift, contact agreement, jitter change; per device combination and motion kind.
 
-    Example: mpx compare out/stream_fp32.onnx out/stream_int8.onnx --budget golden/budgets.toml
+    Examples:
+      mpx compare out/stream_fp32.onnx out/stream_int8.onnx --budget golden/budgets.toml
+      mpx compare out out#int8/ort --mode compat --json
     """
     paths = list(sequences) if sequences else default_sequences()
     budgets = load_budgets(budget) if budget is not None else None  # a bad file is refused before the work
@@ -46,7 +48,7 @@ def compare_command(
         failed = not all(c.passed for c in checks)
     report["passed"] = not failed
     if as_json:
-        typer.echo(json.dumps(report, indent=2))
+        print_json(report)
     else:
         _print(report)
     raise typer.Exit(1 if failed else 0)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import json
 import platform
 import shutil
 import sys
@@ -11,6 +10,7 @@ from importlib import metadata
 
 import typer
 
+from reference_runtime.io.files import print_json
 from reference_runtime.machine import cpu_info
 
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
@@ -81,7 +81,7 @@ def doctor(as_json: bool = typer.Option(False, "--json", help="Print the diagnos
     """
     report = diagnose()
     if as_json:
-        typer.echo(json.dumps(report, indent=1))
+        print_json(report)
     else:
         lines = [f"python {report['python']} on {report['platform']}"]
         for p in report["required"] + report["optional"]:

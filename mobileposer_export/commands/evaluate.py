@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
@@ -11,7 +10,7 @@ from typing import Optional
 
 from reference_runtime.constants import DEFAULT_LOOKAHEAD, INCREMENTAL, LOOKAHEADS, REFERENCE_MODES
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import atomic_write
+from reference_runtime.io.files import atomic_write, json_text, print_json
 
 from mobileposer_export.defaults import resolve_checkpoint
 from mobileposer_export.validation.evaluation import evaluate as run_evaluation
@@ -73,8 +72,11 @@ def evaluate(
     result["checkpoint"] = str(ckpt.path)
     result["checkpoint_sha256"] = ckpt.sha256
     if out is not None:
-        atomic_write(out, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
-    typer.echo(json.dumps(result, indent=2) if as_json else format_table(result))
+        atomic_write(out, lambda tmp: tmp.write_text(json_text(result)))
+    if as_json:
+        print_json(result)
+    else:
+        typer.echo(format_table(result))
     if check and not all(g["passes"] for groups in result["modes"].values() for g in groups.values()):
         raise typer.Exit(1)
 

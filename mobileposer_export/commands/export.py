@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import List, Optional
 
 import typer
+
+from reference_runtime.io.files import print_json
 
 from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
 
@@ -48,7 +49,7 @@ def export(
     report = export_artifacts(ckpt, skel, out, modes, formats, precisions, progress=not as_json, plan_path=plan,
                               calibration_paths=calibration, force=force)
     if as_json:
-        typer.echo(json.dumps({"out": str(out), "seconds": round(report.total_seconds, 2), **report.manifest}))
+        print_json({"out": str(out), "seconds": round(report.total_seconds, 2), **report.manifest})
         return
     typer.echo(f"{'artifact':36} {'state':9} {'MB':>8} {'s':>6}  sha256")
     for entry in report.manifest["artifacts"]:

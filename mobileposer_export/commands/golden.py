@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
 import typer
 from rich.console import Console
 from rich.table import Table
+
+from reference_runtime.io.files import print_json
 
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from mobileposer_export.progress import frame_progress
@@ -36,7 +37,10 @@ def generate_command(
 
 @golden_app.command("verify")
 def verify_command(
-    target: Path = typer.Argument(..., help="An artifact (.onnx/.ort/.mlpackage) or an export directory."),
+    target: Path = typer.Argument(..., help="An artifact (.onnx/.ort/.mlpackage) or an export directory (all it lists, or the one --mode/--precision/--format pick)."),
+    mode: Optional[str] = typer.Option(None, "--mode", help="Verify only this mode's artifact of an export directory (default stream when picking)."),
+    precision: Optional[str] = typer.Option(None, "--precision", help="Verify only this precision's artifact of an export directory (default fp32 when picking)."),
+    fmt: Optional[str] = typer.Option(None, "--format", help="Verify only this form (onnx, ort, coreml) of an export directory."),
     golden: Path = typer.Option(GOLDEN_DIR, "--golden", help="Golden directory."),
     sequences: Optional[str] = typer.Option(None, "--sequences", help="Comma-separated golden sequence names (default: all)."),
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Also check fp32 ONNX artifacts with physics on."),
@@ -44,7 +48,9 @@ def verify_command(
 ):
     """Check artifacts against the golden outputs and budgets; exit 1 when any budget fails.
 
-    Example: mpx golden verify out/ --json
+    Examples:
+      mpx golden verify out/ --json
+      mpx golden verify out/ --mode stream --precision int8 --format onnx
     """
     import torch
 
@@ -54,14 +60,18 @@ def verify_command(
     manifest = check_manifest(golden)
     names = [s.strip() for s in sequences.split(",")] if sequences else None
     reports = []
-    paths = artifacts_in(target)
+    if mode is None and precision is None and fmt is None:
+        paths = artifacts_in(target)
+    else:
+        from reference_runtime.runner import ARTIFACT_FORMATS, resolve_artifact
+        paths = [resolve_artifact(target, mode, precision, fmt, tuple(ARTIFACT_FORMATS)).path]
     for path in frame_progress(paths, "verify"):
         reports.append(verify_artifact(path, golden, names, manifest=manifest))
         if physics and reports[-1]["backend"] == "onnx" and reports[-1]["precision"] == "fp32" and reports[-1]["mode"] == "stream":
             reports.append(verify_artifact(path, golden, names, physics=True, manifest=manifest))
     passed = all(r["passed"] for r in reports)
     if as_json:
-        typer.echo(json.dumps({"passed": passed, "reports": reports}, indent=1))
+        print_json({"passed": passed, "reports": reports})
     else:
         console = Console(width=max(Console().width, 120))
         table = Table("artifact", "budget section", "metric", "limit", "measured", "result",

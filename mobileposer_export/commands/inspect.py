@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
+from typing import Optional
 
 import typer
+
+from reference_runtime.io.files import print_json
 
 
 def _table(items: list[dict]) -> list[str]:
@@ -13,20 +15,25 @@ def _table(items: list[dict]) -> list[str]:
 
 
 def inspect(
-    artifact: Path = typer.Argument(..., help="A .onnx, .ort or .mlpackage written by mpx export."),
+    artifact: Path = typer.Argument(..., help="A .onnx, .ort or .mlpackage written by mpx export, or an export directory."),
+    mode: Optional[str] = typer.Option(None, "--mode", help="Which graph of an export directory (default stream)."),
+    precision: Optional[str] = typer.Option(None, "--precision", help="Which precision of an export directory (default fp32)."),
+    fmt: Optional[str] = typer.Option(None, "--format", help="onnx, ort or coreml from an export directory (default .onnx, else .ort, else .mlpackage)."),
     as_json: bool = typer.Option(False, "--json", help="Print everything as one JSON object."),
 ):
     """Model card, inputs, outputs, states, op histogram, op precisions, size and sha256 of an artifact.
 
-    Example: mpx inspect exports/demo/stream_fp32_ios18.mlpackage
+    Examples:
+      mpx inspect exports/demo/stream_fp32_ios18.mlpackage
+      mpx inspect exports/demo --mode compat --precision int8 --format ort --json
     """
-    from reference_runtime.artifacts.manifest import verify_listed
+    from reference_runtime.runner import ARTIFACT_FORMATS, resolve_artifact
 
     from mobileposer_export.export.inspection import inspect_artifact
 
-    info = inspect_artifact(verify_listed(artifact))
+    info = inspect_artifact(resolve_artifact(artifact, mode, precision, fmt, tuple(ARTIFACT_FORMATS)).path)
     if as_json:
-        typer.echo(json.dumps(info))
+        print_json(info)
         return
     card = info["model_card"]
     lines = [f"{info['path']}  ({info['format']}, {info['bytes'] / 1e6:.2f} MB)", f"sha256: {info['sha256']}"]

@@ -11,7 +11,7 @@ import typer
 from reference_runtime.constants import INCREMENTAL, LOOKAHEADS, REFERENCE_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.frontend.faults import NAN_POLICIES, FrameGuard
-from reference_runtime.io.files import check_output_path, load_imu_sequence, save_npz
+from reference_runtime.io.files import check_output_path, load_imu_sequence, print_json, save_npz
 from reference_runtime.backends.results import flags_array, stack_results
 from reference_runtime.body.skeleton import load_skeleton
 
@@ -30,7 +30,9 @@ def replay(
     lookahead: Optional[int] = typer.Option(None, "--lookahead", help="incremental only: frames between the newest input and the output, 0-4 (default 4, "
                                                                       "the release's latency); each costs 33.3 ms of latency."),
     backend: Optional[str] = typer.Option(None, "--backend", help="torch (default), onnx or coreml (these two run --artifact)."),
-    artifact: Optional[Path] = typer.Option(None, "--artifact", help="Exported step graph: .onnx, .ort or .mlpackage (from mpx export)."),
+    artifact: Optional[Path] = typer.Option(None, "--artifact", help="Exported step graph: .onnx, .ort or .mlpackage, or an export directory (from mpx export)."),
+    precision: Optional[str] = typer.Option(None, "--precision", help="Which precision of an export directory --artifact (default fp32); checked against a listed file's manifest."),
+    fmt: Optional[str] = typer.Option(None, "--format", help="Which form of an export directory --artifact: onnx, ort or coreml (default .onnx, else .ort, else .mlpackage)."),
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Physics refinement of pose and translation."),
     nan: str = typer.Option("refuse", "--nan", help="NaN/Inf in IN.npz: refuse (exit 2 naming the first) or hold "
                                                      "(each bad site keeps its last good values, as the runtime does; OUT.npz gets `flags`)."),
@@ -38,12 +40,14 @@ def replay(
         None, "--physics-deadline-ms", metavar="MS",
         help="With --physics: each frame's QP gets at most MS ms of wall time, else that frame falls back "
              "(flag physics_deadline); makes results depend on machine load. Default: no deadline."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary instead of one line."),
 ):
     """Replay an IMU sequence through the model.
 
     Examples:
       mpx replay walk.npz --checkpoint golden/checkpoints/demo.pt --mode compat --out walk_out.npz
       mpx replay walk.npz --artifact exports/demo/compat_fp32.onnx --out walk_onnx.npz
+      mpx replay walk.npz --artifact exports/demo --mode stream --precision int8 --out walk_int8.npz
       mpx replay walk.npz --mode incremental --lookahead 2 --out walk_inc2.npz
     """
     if mode is not None and mode not in REFERENCE_MODES:
@@ -63,14 +67,20 @@ def replay(
     flags = None
     if nan == "hold":
         imu, flags = _hold_bad_sites(imu)
+    if artifact is None and (precision is not None or fmt is not None):
+        raise InputError(None, "--precision" if precision is not None else "--format",
+                         "picks an exported artifact; give --artifact FILE_OR_DIR")
     if artifact is not None:
-        backend = backend or backend_for_artifact(artifact)
         if backend == "torch":
             raise InputError(None, "--backend", "the torch backend runs a checkpoint, not --artifact; use onnx or coreml")
         if mode == "offline":
             raise InputError(None, "--mode", "exported step graphs are online (stream or compat); offline has no step graph")
         if mode == INCREMENTAL:
             raise InputError(artifact, "--mode", "no incremental step graph exported yet; run it with the torch backend (--checkpoint)")
+        from reference_runtime.runner import ARTIFACT_FORMATS, ONNX_FORMATS, resolve_artifact
+        formats = {"onnx": ONNX_FORMATS, "coreml": ("coreml",)}.get(backend, tuple(ARTIFACT_FORMATS))
+        artifact = resolve_artifact(artifact, mode, precision, fmt, formats).path
+        backend = backend or backend_for_artifact(artifact)
         runner = make_backend(backend, mode, skeleton=load_skeleton(skeleton) if skeleton is not None else None,
                               artifact=artifact)
     else:
@@ -101,6 +111,12 @@ def replay(
         outputs["flags"] = flags_array([(flags[i] if flags else []) + (step_flags[i] if step_flags else [])
                                         for i in range(len(imu))])
     save_npz(out, outputs)
+    if as_json:
+        print_json({"out": str(out), "frames": len(imu), "mode": mode,
+                    "lookahead": runner.lookahead if mode == INCREMENTAL else None, "backend": backend,
+                    "artifact": None if artifact is None else str(artifact),
+                    "precision": getattr(runner, "precision", None), "physics": physics})
+        return
     typer.echo(f"wrote {out} ({len(imu)} frames, mode {label}, backend {backend}{', physics' if physics else ''})")
 
 

@@ -10,7 +10,7 @@ import typer
 
 from reference_runtime.constants import FPS
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import atomic_write, check_output_path, save_npz
+from reference_runtime.io.files import atomic_write, check_output_path, print_json, save_npz
 from reference_runtime.body.rotations import matrix_to_axis_angle
 from reference_runtime.body.skeleton import load_skeleton, resolve_skeleton
 
@@ -54,9 +54,11 @@ def synth_motion(
                "skeleton": body.name, "distance_m": round(distance, 3),
                "contact_fraction": [round(float(v), 3) for v in motion.contact.mean(axis=0)],
                "lowest_point_m": round(float(joints[..., 1].min()), 4)}
-    typer.echo(json.dumps(summary, indent=2) if as_json else
-               f"wrote {out}: {kind}, {motion.frames} frames at {FPS} fps, {distance:.1f} m travelled, "
-               f"skeleton {body.name}")
+    if as_json:
+        print_json(summary)
+    else:
+        typer.echo(f"wrote {out}: {kind}, {motion.frames} frames at {FPS} fps, {distance:.1f} m travelled, "
+                   f"skeleton {body.name}")
 
 
 def synth_imu(
@@ -120,9 +122,11 @@ def synth_imu(
                "max_acc_ms2": round(float(np.abs(result["acc"][:, :5]).max()), 2)}
     if bvh is not None:
         summary["bvh"] = bvh.summary()
-    typer.echo(json.dumps(summary, indent=2) if as_json else
-               f"wrote {out}: {frames} frames at {FPS} fps (from {data.source_fps:g}), sensors on "
-               f"{summary['sensors']}, skeleton {skel.name}")
+    if as_json:
+        print_json(summary)
+    else:
+        typer.echo(f"wrote {out}: {frames} frames at {FPS} fps (from {data.source_fps:g}), sensors on "
+                   f"{summary['sensors']}, skeleton {skel.name}")
 
 
 def register(app: typer.Typer) -> None:

@@ -13,7 +13,7 @@ import torch
 import typer
 
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import atomic_write
+from reference_runtime.io.files import atomic_write, print_json
 
 from mobileposer_export.model.checkpoints import file_sha256, save_checkpoint
 from mobileposer_export.model.networks import parameter_count
@@ -97,7 +97,7 @@ def train(
         }
         atomic_write(manifest, lambda tmp: tmp.write_text(json.dumps(record, indent=2) + "\n"))
     if as_json:
-        typer.echo(json.dumps(summary, indent=2))
+        print_json(summary)
     else:
         losses = ", ".join(f"{k} {v:.4f}" for k, v in summary["final_losses"].items() if k not in ("step", "seconds"))
         typer.echo(f"wrote {out} after {result.step} steps in {result.seconds:.0f} s ({losses})")

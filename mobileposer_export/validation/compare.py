@@ -10,7 +10,7 @@ import numpy as np
 from reference_runtime.comparator.comparison import pose_differences, summarize, tensor_errors
 from reference_runtime.constants import COMBOS, IMU_DIM, N_SITES
 from reference_runtime.errors import InputError
-from reference_runtime.artifacts.manifest import load_manifest, verify_listed
+from reference_runtime.artifacts.manifest import load_manifest
 from reference_runtime.io.files import load_npz, require_array
 
 from mobileposer_export.backends import make_backend
@@ -82,17 +82,27 @@ def resolve_manifest_entry(spec: str) -> Path:
     return manifest.verified(entry)
 
 
+def spec_artifact(spec: str, mode: str | None) -> Path:
+    """The artifact of a spec: a file; DIR (or DIR/manifest.json) -> its `mode` (default stream) fp32
+    graph; DIR#PRECISION[/FORMAT] -> the one of that precision (and format: onnx, ort, coreml);
+    DIR/manifest.json#ENTRY -> the entry listed at path ENTRY. Picked by runner.resolve_artifact."""
+    from reference_runtime.runner import ARTIFACT_FORMATS, resolve_artifact
+
+    target, _, pick = spec.partition("#")
+    if pick and any(e.raw["path"] == pick for e in load_manifest(target).entries):
+        return resolve_manifest_entry(spec)
+    precision, _, fmt = pick.partition("/")
+    return resolve_artifact(target, mode, precision or None, fmt or None, tuple(ARTIFACT_FORMATS)).path
+
+
 def open_spec(spec: str, mode: str | None, skeleton_path=None):
-    """`torch:CKPT`, an artifact path, or `DIR/manifest.json#ENTRY` -> a backend with step()/run()."""
+    """`torch:CKPT` or an artifact spec (spec_artifact) -> a backend with step()/run()."""
     if spec.startswith("torch:"):
         checkpoint = load_checkpoint(spec[len("torch:"):])
         return make_backend("torch", mode or "stream", checkpoint=checkpoint,
                             skeleton=resolve_skeleton_for(checkpoint, skeleton_path))
-    path = resolve_manifest_entry(spec) if "#" in spec else verify_listed(spec)
-    backend = ARTIFACT_BACKENDS.get(path.suffix)
-    if backend is None:
-        raise InputError(path, None, "expected torch:CKPT, an .onnx/.ort/.mlpackage artifact or DIR/manifest.json#ENTRY")
-    return make_backend(backend, mode, artifact=path)
+    path = spec_artifact(spec, mode)
+    return make_backend(ARTIFACT_BACKENDS[path.suffix], mode, artifact=path)
 
 
 def compare(spec_a: str, spec_b: str, sequence_paths, mode: str | None = None, skeleton_path=None,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
@@ -21,6 +22,17 @@ def file_sha256(path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+def json_text(value) -> str:
+    """The one layout of every --json output and JSON report of both CLIs: 2-space indent, keys in
+    the order given, one trailing newline. (Manifests and plans keep their own, byte-stable layout.)"""
+    return json.dumps(value, indent=2) + "\n"
+
+
+def print_json(value) -> None:
+    sys.stdout.write(json_text(value))
+    sys.stdout.flush()
 
 
 def read_json(path, what: str):
