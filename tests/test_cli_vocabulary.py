@@ -90,6 +90,12 @@ def test_a_precision_the_directory_lacks_is_one_line_naming_manifest_and_field(c
     assert not (tmp_path / "o.npz").exists()
 
 
+def test_a_listed_file_of_another_precision_is_refused_naming_its_entry(export_dir):
+    done = runtime("info", export_dir / "stream_fp32.onnx", "--precision", "int8")
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "field 'artifacts[stream_fp32.onnx].precision'" in done.stderr and "'int8'" in done.stderr
+
+
 JSON_COMMANDS = {
     "mpx doctor": lambda d, i, t: mpx("doctor", "--json"),
     "mpx inspect": lambda d, i, t: mpx("inspect", d, "--precision", "int8", "--json"),
@@ -99,6 +105,8 @@ JSON_COMMANDS = {
                                              "--json"),
     "mpx synth-motion": lambda d, i, t: mpx("synth-motion", "--kind", "walk", "--seconds", "1", "--out", t / "m.npz",
                                             "--json"),
+    "mpx quantize": lambda d, i, t: mpx("quantize", d / "stream_fp32.onnx", "--precision", "fp16", "--out", t / "q.onnx",
+                                        "--json"),
     "runtime replay": lambda d, i, t: runtime("replay", i, "--artifact", d, "--out", t / "o.npz", "--json"),
     "runtime info": lambda d, i, t: runtime("info", d, "--precision", "int8"),
     "runtime bench": lambda d, i, t: runtime("bench", "--artifact", d, "--frames", "3"),

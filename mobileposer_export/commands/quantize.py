@@ -9,7 +9,7 @@ import typer
 
 from reference_runtime.artifacts.config import QUANTIZE_PRECISIONS, write_plan
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import check_output_path
+from reference_runtime.io.files import check_output_path, print_json
 
 from mobileposer_export.validation.budgets import budget_section, load_budgets
 from mobileposer_export.defaults import GOLDEN_DIR
@@ -25,6 +25,7 @@ def quantize_command(
     budget: Path = typer.Option(GOLDEN_DIR / "budgets.toml", "--budget", help="Budget file for --auto."),
     budget_section_name: str = typer.Option("accuracy.mixed", "--budget-section", help="Section of the budget file for --auto."),
     sequences: Optional[List[Path]] = typer.Option(None, "--sequences", help="Calibration .npz files (default: procedural calibration motions)."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary (with --auto: the plan's measurements and timings)."),
 ):
     """Quantize an exported fp32 step graph, judged in pose space.
 
@@ -57,6 +58,10 @@ def quantize_command(
         write_plan(out, result)
         m = result.results["measured"]
         n_int8 = sum(1 for p in result.nodes.values() if p == "int8")
+        if as_json:
+            print_json({"out": str(out), "int8_layers": n_int8, "layers": len(result.nodes), "measured": m,
+                        "network_p50_ms": timing["network_p50_ms"], "chosen": timing["chosen"]})
+            return
         typer.echo(f"plan: {n_int8}/{len(result.nodes)} layers int8; mean angle drift {m['mean_angle_deg']:.3f}°, "
                    f"p99 {m['p99_angle_deg']:.3f}°, translation drift {m['tran_drift_cm_per_10s']:.2f} cm/10 s, "
                    f"contact agreement {m['contact_agreement'] * 100:.2f} %; network p50 "
@@ -67,6 +72,9 @@ def quantize_command(
     if precision is None:
         raise InputError(None, "--precision", "give --precision (or --auto)")
     quantize_artifact(source, out, precision, plan_path=plan, sequence_paths=sequences)
+    if as_json:
+        print_json({"out": str(out), "source": str(source), "precision": precision})
+        return
     typer.echo(f"wrote {out} ({precision})")
 
 

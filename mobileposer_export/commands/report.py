@@ -27,6 +27,7 @@ def report_command(
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON."),
     threads: int = typer.Option(1, "--threads", help="Threads for torch and onnxruntime."),
     check: bool = typer.Option(False, "--check", help="Exit 1 when any artifact misses a budget."),
+    as_json: bool = typer.Option(False, "--json", help="Print the per-artifact summary as JSON (the full data is OUT/report.json)."),
 ):
     """Export, compare and benchmark a checkpoint and write OUT/report.html: a summary per artifact
     (size, latency against 16.67 ms, drift in degrees and cm, budget verdicts), per-joint errors,
@@ -50,13 +51,21 @@ def report_command(
     data = build_report(checkpoint, out, artifacts_dir=artifacts, sequence_paths=sequences, frames=frames,
                         sequence_frames=sequence_frames, precisions=tuple(precisions), plan_path=plan, mode=mode,
                         reference=reference, budgets_path=budget, skeleton_path=skeleton, threads=threads)
+    failed = not all(a["passed"] for a in data["artifacts"])
+    if as_json:
+        from reference_runtime.io.files import print_json
+        print_json({"report": str(data["report_path"]), "passed": not failed, "artifacts": [
+            {"name": a["name"], "bytes": a["bytes"], "p99_ms": a["latency"]["total"]["p99_ms"],
+             "mean_angle_deg": a["accuracy"]["overall"]["mean_angle_deg"],
+             "tran_drift_cm_per_10s": a["accuracy"]["overall"]["tran_drift_cm_per_10s"], "passed": a["passed"]}
+            for a in data["artifacts"]]})
+        raise typer.Exit(1 if check and failed else 0)
     for a in data["artifacts"]:
         o, lat = a["accuracy"]["overall"], a["latency"]
         typer.echo(f"{a['name']:22} {a['bytes'] / 1e6:6.2f} MB  p99 {lat['total']['p99_ms']:6.2f} ms  "
                    f"{o['mean_angle_deg']:.3f}° mean  {o['tran_drift_cm_per_10s']:.2f} cm/10 s  "
                    f"{'pass' if a['passed'] else 'FAIL'}")
     typer.echo(f"wrote {data['report_path']} ({data['report_bytes'] / 1e6:.2f} MB) in {data['seconds']['total']:.0f} s")
-    failed = not all(a["passed"] for a in data["artifacts"])
     raise typer.Exit(1 if check and failed else 0)
 
 

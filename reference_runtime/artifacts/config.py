@@ -86,7 +86,7 @@ class QuantizationPlan:
     def resolved(self, graph_nodes: Iterable[tuple[str, str]]) -> dict[str, Precision]:
         """What the plan gives each (name, op type) of a graph: the nodes it names, in its order,
         then those its op-type and global rules make other than fp32 (unlisted nodes read as fp32)."""
-        out = {n: p for n, p in self.nodes.items()}
+        out = dict(self.nodes)
         for name, op_type in graph_nodes:
             if name not in out and (precision := self.precision_for(name, op_type)) is not Precision.FP32:
                 out[name] = precision
