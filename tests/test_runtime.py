@@ -254,7 +254,7 @@ def test_artifact_resolution_and_its_errors(export_dir, tmp_path):
     ref = resolve_artifact(export_dir, "compat")
     assert ref.path.name == "compat_fp32.onnx" and ref.mode == "compat"
     assert resolve_artifact(export_dir / "manifest.json").path.name == "stream_fp32.onnx"
-    with pytest.raises(InputError, match="no ONNX artifact"):
+    with pytest.raises(InputError, match="no onnx/ort artifact"):
         resolve_artifact(export_dir, "stream", precision="int3")
     with pytest.raises(InputError, match="not found"):
         resolve_artifact(tmp_path / "nothing.onnx")
