@@ -24,6 +24,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from reference_runtime.artifacts.protobuf import _fields, _varint
 from reference_runtime.errors import InputError
 
 ONNX_PRECISIONS = ("fp32", "fp16", "int8", "int8-static", "mixed")
@@ -73,39 +74,7 @@ class MeasuredPrecision:
         return claim
 
 
-# ----- .onnx: protobuf wire format -----
-
-def _varint(buf, pos: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        byte = buf[pos]
-        pos += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, pos
-        shift += 7
-
-
-def _fields(buf):
-    """(field number, value) of one message: ints for varints, memoryview slices for the rest."""
-    pos, end = 0, len(buf)
-    while pos < end:
-        key, pos = _varint(buf, pos)
-        wire = key & 7
-        if wire == 0:
-            value, pos = _varint(buf, pos)
-        elif wire == 2:
-            size, pos = _varint(buf, pos)
-            value, pos = buf[pos:pos + size], pos + size
-        elif wire in (1, 5):
-            size = 8 if wire == 1 else 4
-            value, pos = buf[pos:pos + size], pos + size
-        else:
-            raise ValueError(f"unsupported wire type {wire}")
-        if pos > end:
-            raise ValueError("message runs past its end")
-        yield key >> 3, value
-
+# ----- .onnx: protobuf wire format (artifacts.protobuf) -----
 
 def _text(value) -> str:
     return bytes(value).decode("utf-8")
