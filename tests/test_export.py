@@ -238,11 +238,11 @@ def test_interpreter_runs_without_torch(exports, imu, torch_outputs):
 
 
 def test_unknown_mil_op_is_named(exports, tmp_path):
-    from reference_runtime.backends.coreml_mil import MODEL_FILE, _proto_modules
+    from coremltools.proto import Model_pb2
+    from reference_runtime.backends.coreml_mil import MODEL_FILE
     package = tmp_path / "bad.mlpackage"
     shutil.copytree(exports["fp32"] / "stream_fp32_ios17.mlpackage", package)
-    model_pb2, _ = _proto_modules()
-    model = model_pb2.Model()
+    model = Model_pb2.Model()
     model.ParseFromString((package / MODEL_FILE).read_bytes())
     ops = model.mlProgram.functions["main"].block_specializations["CoreML7"].operations
     next(op for op in ops if op.type == "relu").type = "softsign_plus"

@@ -251,11 +251,11 @@ def coreml_exports(tmp_path_factory, seeded_checkpoint):
 
 
 def relabel_package(src: Path, dst: Path, precision: str) -> Path:
-    from reference_runtime.backends.coreml_mil import MODEL_FILE, _proto_modules
+    from coremltools.proto import Model_pb2
+    from reference_runtime.backends.coreml_mil import MODEL_FILE
 
     shutil.copytree(src, dst)
-    model_pb2, _ = _proto_modules()
-    model = model_pb2.Model()
+    model = Model_pb2.Model()
     model.ParseFromString((dst / MODEL_FILE).read_bytes())
     card = json.loads(model.description.metadata.userDefined["model_card"])
     model.description.metadata.userDefined["model_card"] = json.dumps(dict(card, precision=precision))

@@ -71,11 +71,11 @@ def _inspect_ort(path: Path) -> dict:
 
 
 def _inspect_coreml(path: Path) -> dict:
-    from reference_runtime.backends.coreml_mil import _proto_modules, load_model_proto, user_metadata
+    from reference_runtime.backends.coreml_mil import load_model_proto, user_metadata
+    from reference_runtime.backends.coreml_proto import DATA_TYPES
 
     model = load_model_proto(path)
-    _, mil_pb2 = _proto_modules()
-    names = {v: k.lower().replace("float", "fp") for k, v in mil_pb2.DataType.items()}
+    names = {v: k.lower().replace("float", "fp") for k, v in DATA_TYPES.items()}
     function = model.mlProgram.functions["main"]
     block = function.block_specializations[function.opset]
 

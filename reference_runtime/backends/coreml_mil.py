@@ -1,19 +1,19 @@
 """Run a saved Core ML ML Program (.mlpackage) without Core ML: a numpy interpreter of its MIL ops.
 
-coremltools cannot predict off macOS, so on Linux this reads the package's model.mlmodel protobuf and
-weights/weight.bin blob file and executes the program op by op. On macOS Core ML itself runs it.
+coremltools cannot predict off macOS, so on Linux this reads the package's model.mlmodel protobuf (with
+the wire-format decoder in coreml_proto) and weights/weight.bin blob file and executes the program op by
+op. On macOS Core ML itself runs it.
 
 Numerics: every op computes in float32 (float16 inputs are widened) and its result is rounded to the
 output type the program declares, so a float16 program gets true float16 rounding after every op;
 the LSTM also rounds its hidden and cell state to float16 after every step in a float16 program.
 
-Torch-free on purpose (numpy and coremltools' generated protobuf modules only), so the torch-free
-runtime can use it too.
+Torch-free and coremltools-free on purpose (numpy only), so the torch-free runtime can replay a package
+on a machine without coremltools.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import struct
 import sys
 from dataclasses import dataclass
@@ -24,6 +24,7 @@ import contextlib
 import numpy as np
 
 from reference_runtime.artifacts.manifest import CARD_KEY
+from reference_runtime.backends.coreml_proto import DATA_TYPE_NAMES, DATA_TYPES, Message, read_model
 from reference_runtime.errors import InputError
 from reference_runtime.runner import parse_model_card
 from reference_runtime.body.skeleton import skeleton_from_dict
@@ -38,57 +39,23 @@ BLOB_SENTINEL = 0xDEADBEEF
 BLOB_HEADER_BYTES = 64
 
 
-def _proto_modules():
-    """coremltools' generated Model/MIL protobuf modules, without importing coremltools itself
-    (its package __init__ imports torch)."""
-    if "coremltools.proto.Model_pb2" in sys.modules:
-        return sys.modules["coremltools.proto.Model_pb2"], sys.modules["coremltools.proto.MIL_pb2"]
-    name = "_mpx_coreml_proto"
-    if name + ".Model_pb2" not in sys.modules:
-        spec = importlib.util.find_spec("coremltools")
-        if spec is None or not spec.submodule_search_locations:
-            raise RuntimeError("coremltools is not installed; it provides the Core ML protobuf schema")
-        proto_dir = Path(list(spec.submodule_search_locations)[0]) / "proto"
-        package_spec = importlib.util.spec_from_file_location(
-            name, proto_dir / "__init__.py", submodule_search_locations=[str(proto_dir)])
-        package = importlib.util.module_from_spec(package_spec)
-        sys.modules[name] = package
-        import os
-        previous = os.environ.get("IMPORT_COREMLTOOLS_PROTO")
-        os.environ["IMPORT_COREMLTOOLS_PROTO"] = "0"  # the package imports its modules lazily then
-        try:
-            package_spec.loader.exec_module(package)
-        finally:
-            if previous is None:
-                os.environ.pop("IMPORT_COREMLTOOLS_PROTO", None)
-            else:
-                os.environ["IMPORT_COREMLTOOLS_PROTO"] = previous
-        importlib.import_module(name + ".Model_pb2")
-    return sys.modules[name + ".Model_pb2"], sys.modules[name + ".MIL_pb2"]
-
-
-def _dtype_tables(mil_pb2):
-    t = mil_pb2.DataType
-    numpy_of = {t.FLOAT16: np.float16, t.FLOAT32: np.float32, t.FLOAT64: np.float64, t.INT8: np.int8,
-                t.INT16: np.int16, t.INT32: np.int32, t.INT64: np.int64, t.UINT8: np.uint8, t.UINT16: np.uint16,
-                t.UINT32: np.uint32, t.UINT64: np.uint64, t.BOOL: np.bool_}
+def _dtype_tables():
+    t = DATA_TYPES
+    numpy_of = {t["FLOAT16"]: np.float16, t["FLOAT32"]: np.float32, t["FLOAT64"]: np.float64, t["INT8"]: np.int8,
+                t["INT16"]: np.int16, t["INT32"]: np.int32, t["INT64"]: np.int64, t["UINT8"]: np.uint8,
+                t["UINT16"]: np.uint16, t["UINT32"]: np.uint32, t["UINT64"]: np.uint64, t["BOOL"]: np.bool_}
     # sub-byte types, packed little-endian into bytes: bits per element, signed
-    sub_byte = {t.INT4: (4, True), t.UINT4: (4, False), t.UINT2: (2, False), t.UINT1: (1, False),
-                t.UINT3: (3, False), t.UINT6: (6, False)}
+    sub_byte = {t["INT4"]: (4, True), t["UINT4"]: (4, False), t["UINT2"]: (2, False), t["UINT1"]: (1, False),
+                t["UINT3"]: (3, False), t["UINT6"]: (6, False)}
     return numpy_of, sub_byte
 
 
-def load_model_proto(package) -> object:
+def load_model_proto(package) -> Message:
     package = Path(package)
     model_path = package / MODEL_FILE
     if not model_path.is_file():
         raise InputError(package, None, f"not a Core ML package: {MODEL_FILE} is missing")
-    model_pb2, _ = _proto_modules()
-    model = model_pb2.Model()
-    try:
-        model.ParseFromString(model_path.read_bytes())
-    except Exception as exc:  # protobuf's DecodeError
-        raise InputError(model_path, None, f"not a readable Core ML model protobuf (truncated or corrupt?): {exc}") from None
+    model = read_model(model_path)
     if not model.HasField("mlProgram"):
         raise InputError(model_path, None, "not an ML Program (neural-network models are not supported)")
     return model
@@ -231,9 +198,7 @@ class MILProgram:
     def __init__(self, package):
         self.package = Path(package)
         self.model = load_model_proto(self.package)
-        _, mil_pb2 = _proto_modules()
-        self._numpy_of, self._sub_byte = _dtype_tables(mil_pb2)
-        self._mil = mil_pb2
+        self._numpy_of, self._sub_byte = _dtype_tables()
         program = self.model.mlProgram
         if "main" not in program.functions:
             raise InputError(self.package, "mlProgram", "has no 'main' function")
@@ -655,8 +620,7 @@ def measure_precision(package) -> MeasuredProgram:
     coremltools leaves weights under its size threshold uncompressed, so a compressed program may hold a
     few plain ones; two different compressions measure as mixed."""
     model = load_model_proto(package)
-    _, mil_pb2 = _proto_modules()
-    dtype_name = {v: k for k, v in mil_pb2.DataType.items()}
+    dtype_name = DATA_TYPE_NAMES
     function = model.mlProgram.functions.get("main")
     if function is None:
         raise InputError(package, "mlProgram", "has no 'main' function")
@@ -704,7 +668,7 @@ def measure_precision(package) -> MeasuredProgram:
             continue
         out = op.outputs[0].type
         if out.HasField("tensorType") and dtype_name.get(out.tensorType.dataType) in ("FLOAT32", "FLOAT16"):
-            compute[op.outputs[0].name] = "fp32" if out.tensorType.dataType == mil_pb2.DataType.FLOAT32 else "fp16"
+            compute[op.outputs[0].name] = "fp32" if out.tensorType.dataType == DATA_TYPES["FLOAT32"] else "fp16"
     compressions = {s for s in weights.values() if s.startswith("coreml-")}
     palettes = {s for s in compressions if s.startswith("coreml-p") and s != "coreml-p?"}
     stored = set(weights.values())
