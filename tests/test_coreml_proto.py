@@ -161,7 +161,8 @@ def test_unpacked_repeated_scalars_and_edge_values_match_protobuf():
     tensors = {
         "longInts": (5, 24, b"".join(_key(1, 0) + _varint(v) for v in longs),
                      _message(1, b"".join(_varint(v) for v in longs))),
-        "ints": (2, 23, b"".join(_key(1, 0) + _varint(v) for v in ints),
+        # the last: -7 as a 5-byte varint, which protobuf reads as int32 by its low 32 bits
+        "ints": (2, 23, b"".join(_key(1, 0) + _varint(v) for v in ints + [0xFFFFFFF9]),
                  _message(1, b"".join(_varint(v) for v in ints))),
         "floats": (1, 11, b"".join(_key(1, 5) + struct.pack("<f", v) for v in floats),
                    _message(1, struct.pack("<4f", *floats))),

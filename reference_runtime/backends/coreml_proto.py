@@ -25,7 +25,7 @@ DATA_TYPES = {"UNUSED_TYPE": 0, "BOOL": 1, "STRING": 2, "FLOAT8E4M3FN": 40, "FLO
 DATA_TYPE_NAMES = {number: name for name, number in DATA_TYPES.items()}
 
 # scalar kinds: how the wire value becomes a python value, and the wire type an unpacked element has
-_SIGNED = ("int32", "int64", "enum")
+_SIGNED = {"int32": 32, "int64": 64, "enum": 32}  # bits
 _SCALARS = {"int32": VARINT, "int64": VARINT, "uint64": VARINT, "bool": VARINT, "enum": VARINT,
             "float": FIXED32, "double": FIXED64, "string": LENGTH_DELIMITED, "bytes": LENGTH_DELIMITED}
 _DEFAULTS = {"int32": 0, "int64": 0, "uint64": 0, "bool": False, "enum": 0, "float": 0.0, "double": 0.0,
@@ -166,9 +166,11 @@ class Message:
         return f"{self._type}({fields})"
 
 
-def _signed(value: int) -> int:
-    """int32 / int64 are two's complement on the wire (negative ones as 10-byte varints)."""
-    return value - (1 << 64) if value >= 1 << 63 else value
+def _signed(value: int, bits: int) -> int:
+    """int32 / int64 are two's complement on the wire (negative ones as 10-byte varints); like protobuf,
+    an int32 keeps its low 32 bits."""
+    value &= (1 << bits) - 1
+    return value - (1 << bits) if value >> (bits - 1) else value
 
 
 def _scalar(kind: str, wire: int, value):
@@ -177,14 +179,14 @@ def _scalar(kind: str, wire: int, value):
     if kind == "string":
         return bytes(value).decode("utf-8")
     if kind in _SIGNED:
-        return _signed(value)
+        return _signed(value, _SIGNED[kind])
+    if kind == "uint64":
+        return value & (1 << 64) - 1
     if kind == "bool":
         return value != 0
     if kind in _PACKED_FORMAT:
         return struct.unpack(_PACKED_FORMAT[kind], value)[0]
-    if kind == "bytes":
-        return bytes(value)
-    return value
+    return bytes(value)  # bytes
 
 
 def _packed(kind: str, buf) -> list:
