@@ -10,7 +10,7 @@ import pytest
 from mobileposer_export.synth.imu import (
     ACC_SMOOTH_N, SENSOR_JOINTS, contact_labels, sensor_points, synthesize, synthesize_acc, velocity_targets,
 )
-from mobileposer_export.synth.motion import KINDS, generate, scaled_skeleton
+from mobileposer_export.synth.motion import KINDS, LOCOMOTION_KINDS, TERRAIN_KINDS, generate, scaled_skeleton
 from mobileposer_export.synth.noise import NoiseModel, apply_noise
 from mobileposer_export.synth.rig import KNEE_LIMITS
 from reference_runtime.constants import ACC_SCALE, COMBOS, FPS, LEFT_FOOT, RIGHT_FOOT, site_mask
@@ -105,13 +105,16 @@ def test_planted_feet_stay_put_and_nothing_sinks(motions, kind):
     planted = m.contact[1:] & m.contact[:-1]
     moved = np.linalg.norm(np.diff(feet, axis=0), axis=-1)
     assert moved[planted].max(initial=0.0) < 1e-3
-    assert feet[..., 1][m.contact].max(initial=0.0) < 1e-3  # planted means on the floor
+    if kind in TERRAIN_KINDS:  # planted on the terrain: above the floor, never below it
+        assert feet[..., 1][m.contact].min() > -1e-4 and feet[..., 1][m.contact].max() > 0.1
+    else:
+        assert feet[..., 1][m.contact].max(initial=0.0) < 1e-3  # planted means on the floor
     assert joints[..., 1].min() > -1e-4
     knees = np.linalg.norm(matrix_to_axis_angle(m.pose[:, [4, 5]]), axis=-1)
     assert knees.max() <= KNEE_LIMITS[1] + 1e-6
 
 
-@pytest.mark.parametrize("kind", ["walk", "run", "jumping_jacks", "lunge", "mixed"])
+@pytest.mark.parametrize("kind", ["walk", "run", "jumping_jacks", "lunge", "mixed", *LOCOMOTION_KINDS])
 def test_contact_labels_agree_with_the_generators_schedule(motions, kind):
     m = motions[kind]
     labels = contact_labels(m.joints()).astype(bool)
@@ -120,7 +123,8 @@ def test_contact_labels_agree_with_the_generators_schedule(motions, kind):
     planted = np.zeros_like(m.contact)
     planted[1:] = m.contact[1:] & m.contact[:-1]
     assert labels[planted].mean() > 0.99
-    assert (labels[1:] == m.contact[1:]).mean() > 0.9
+    # stepping in place, a lifted foot slows below the label's 8 mm a frame near the top of its swing
+    assert (labels[1:] == m.contact[1:]).mean() > (0.8 if kind == "march" else 0.9)
 
 
 def test_runs_have_flight_phases_and_walks_do_not(motions):
@@ -208,3 +212,98 @@ def test_cli_synth_bad_input_is_one_line_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["synth-motion", "--kind", "moonwalk", "--out", str(tmp_path / "m.npz")])
     assert exit_info.value.code == 2
+
+
+def _horizontal_speed(m, window_s=0.5):
+    """Pelvis speed over the ground (m/s), averaged over `window_s` so the gait's sway does not count."""
+    k = int(window_s * FPS)
+    return np.linalg.norm(m.tran[k:, [0, 2]] - m.tran[:-k, [0, 2]], axis=1) / window_s
+
+
+def _heading(m):
+    """Unwrapped yaw of the pelvis (rad): where its forward (+z) axis points over the ground."""
+    root = m.pose[:, 0].astype(np.float64)
+    return np.unwrap(np.arctan2(root[:, 0, 2], root[:, 2, 2]))
+
+
+def _turned(m):
+    """Total heading change (rad), the gait's yaw wobble averaged out over 1 s windows."""
+    heading = np.convolve(_heading(m), np.ones(FPS) / FPS, mode="valid")
+    return np.abs(np.diff(heading)).sum()
+
+
+def _facing_displacement(m):
+    """Net pelvis displacement over the ground, split along and across the initial facing (m)."""
+    yaw = _heading(m)[0]
+    d = m.tran[-1, [0, 2]] - m.tran[0, [0, 2]]
+    return d @ np.array([np.sin(yaw), np.cos(yaw)]), d @ np.array([np.cos(yaw), -np.sin(yaw)])
+
+
+def test_varied_walks_change_pace_and_stop_within_a_clip():
+    for seed in (1, 2, 3):
+        m = generate("walk_varied", 30.0, seed)
+        speed = _horizontal_speed(m)
+        walking = np.array([k == "walk_varied" for k in m.kinds[:len(speed)]])
+        moving = speed[walking & (speed > 0.1)]
+        assert np.percentile(moving, 90) > 2.0 * np.percentile(moving, 10)  # slow and fast stretches
+        assert speed.max() < 2.6
+        # a stop between two legs: standing still for a while in the middle of the clip
+        middle = np.array(["idle" == k for k in m.kinds[:len(speed)]]) & (np.arange(len(speed)) > 3 * FPS)
+        assert (speed[middle] < 0.05).sum() > 0.3 * FPS
+
+
+def test_turn_clips_change_heading_by_at_least_a_right_angle():
+    for seed in (1, 2, 3):
+        assert _turned(generate("turn", 15.0, seed)) > np.radians(100)
+    assert _turned(generate("backward", 15.0, 1)) < np.radians(60)  # the measure ignores the gait's wobble
+
+
+def test_marching_steps_in_place():
+    m = generate("march", 10.0, 3)
+    excursion = np.linalg.norm(m.tran[:, [0, 2]] - m.tran[0, [0, 2]], axis=1).max()
+    assert excursion < 0.1
+    joints = m.joints()
+    for s, foot in enumerate((LEFT_FOOT, RIGHT_FOOT)):
+        assert (~m.contact[:, s]).mean() > 0.15  # each foot leaves the floor
+        assert joints[:, foot, 1].max() > 0.03
+
+
+def test_backward_and_side_steps_travel_where_they_say():
+    for seed in (1, 2):
+        along, across = _facing_displacement(generate("backward", 12.0, seed))
+        assert along < -1.0 and abs(across) < 0.3 * abs(along)
+        along, across = _facing_displacement(generate("sidestep", 12.0, seed))
+        assert abs(across) > 0.8 and abs(along) < 0.3 * abs(across)
+
+
+def test_stairs_go_up_whole_steps_and_come_back_down():
+    m = generate("stairs", 16.0, 2)
+    feet = m.joints()[:, [LEFT_FOOT, RIGHT_FOOT], 1][m.contact]
+    levels = np.unique(np.round(feet, 3))
+    riser = levels[levels > 0.05].min()
+    assert 0.1 < riser < 0.2 and len(levels) >= 3
+    np.testing.assert_allclose(levels / riser, np.round(levels / riser), atol=0.02)  # whole steps only
+    assert m.tran[:, 1].max() - m.tran[0, 1] > 2 * riser
+    assert abs(m.tran[-1, 1] - m.tran[0, 1]) < 0.01  # back on the floor
+
+
+def test_crouch_walk_lowers_the_pelvis():
+    walk, crouch = generate("walk", 12.0, 4), generate("crouch_walk", 12.0, 4)
+    assert np.median(crouch.tran[:, 1]) < np.median(walk.tran[:, 1]) - 0.08
+
+
+@pytest.mark.parametrize("kind", LOCOMOTION_KINDS)
+def test_locomotion_kinds_are_deterministic_per_seed(kind):
+    a, b, c = generate(kind, 10.0, 7), generate(kind, 10.0, 7), generate(kind, 10.0, 8)
+    np.testing.assert_array_equal(a.pose, b.pose)
+    np.testing.assert_array_equal(a.tran, b.tran)
+    assert a.tran.shape != c.tran.shape or not np.allclose(a.tran, c.tran)
+
+
+def test_held_out_kinds_are_in_no_training_set():
+    from mobileposer_export.training.train import KIND_SETS as TRAIN_SETS
+    from mobileposer_export.validation.evaluation import KIND_SETS as EVAL_SETS
+
+    trained = {k for kinds in TRAIN_SETS.values() for k in kinds}
+    assert set(EVAL_SETS["novel"]) and not set(EVAL_SETS["novel"]) & trained
+    assert set(EVAL_SETS["novel"]) <= set(KINDS)

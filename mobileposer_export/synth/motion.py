@@ -12,7 +12,7 @@ segments is continuous: that is how `mixed` makes its transitions.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -22,7 +22,13 @@ from reference_runtime.body.skeleton import Skeleton, default_skeleton
 
 from mobileposer_export.synth.rig import LEGS, angles_to_local, euler_yxz, foot_rotation, leg_ik, max_pelvis_height, mirror_angles, rot_y
 
-KINDS = ("walk", "run", "jumping_jacks", "squat", "lunge", "wave", "box", "reach", "sit_stand", "idle", "mixed")
+# Locomotion as real walking has it: pace changes, stops, stepping in place, turns, backward and side
+# steps, stairs, crouching. slope, zigzag and wander are held out of training (validation.evaluation).
+LOCOMOTION_KINDS = ("walk_varied", "march", "turn", "backward", "sidestep", "stairs", "crouch_walk",
+                    "slope", "zigzag", "wander")
+KINDS = ("walk", "run", "jumping_jacks", "squat", "lunge", "wave", "box", "reach", "sit_stand", "idle",
+         "mixed") + LOCOMOTION_KINDS
+TERRAIN_KINDS = ("stairs", "slope")  # planted feet stand above y = 0 on these
 DEFAULT_HEIGHT_M = 1.75  # body height the default skeleton stands for
 
 SPINE = (3, 6, 9)
@@ -208,16 +214,40 @@ def random_gait(rng: np.random.Generator, run: bool, scale: float) -> GaitParams
                       rng.uniform(0.01, 0.03) * scale, rng.uniform(0.0, 0.5))
 
 
-def locomotion(tl: Timeline, seconds: float, run: bool, gait: GaitParams | None = None, turns: int | None = None):
+@dataclass
+class Route:
+    """What a locomotion segment does beyond a plain walk or run (the defaults: nothing more).
+
+    Each profile is a function of the time array t (s) of the segment."""
+    speed: object = None      # t -> pace factor (0 = stepping in place, 1 = the gait's speed)
+    spin: object = None       # t -> extra yaw rate (rad/s) that also turns the body while stepping in place
+    direction: float = 0.0    # travel direction in the body frame: 0 forward, pi backward, +pi/2 to the left
+    ground: object = None     # (path length, segment's total path length) (m) -> ground height (m, >= 0)
+    crouch: float = 0.0       # pelvis lowered by this (m) with the trunk leaning forward
+    kind: str | None = None   # segment label (default walk / run)
+    # settle steps a foot further than this from the stance and slides a nearer one there: the base kinds
+    # keep 0.02 m (a slide of up to 2 cm) so their training data stays reproducible; the others step.
+    settle_tolerance: float = 1e-3
+
+
+def locomotion(tl: Timeline, seconds: float, run: bool, gait: GaitParams | None = None, turns: int | None = None,
+               route: Route | None = None):
     """Walk or run along a curved path with turns, starting and stopping in the neutral stance."""
     rng = tl.rng
     g = gait or random_gait(rng, run, tl.scale)
+    route = route or Route(settle_tolerance=0.02)
     n = max(int(seconds * FPS), 3 * FPS)
     dt = 1.0 / FPS
     t = np.arange(n) * dt
     ramp_up, ramp_down = rng.uniform(0.8, 1.5), rng.uniform(0.8, 1.5)
     speed_profile = smoothstep(t / ramp_up) * smoothstep((t[-1] - 0.6 - t) / ramp_down)
     cadence_profile = smoothstep(t / 0.35) * smoothstep((t[-1] - 0.6 - t) / 0.5)
+    stepping = cadence_profile  # 1 while the feet step, whatever the pace
+    if route.speed is not None:
+        pace = np.clip(route.speed(t), 0.0, None)
+        speed_profile = speed_profile * pace
+        # slower steps at a slower pace, but the feet keep stepping when the pace reaches zero
+        cadence_profile = cadence_profile * (0.6 + 0.4 * np.minimum(pace, 1.25))
     # whole cycles, so the motion ends in the double support it started from
     cycles = max(1, round(g.cadence * cadence_profile.sum() * dt))
     cadence = cycles / (cadence_profile.sum() * dt)
@@ -236,11 +266,22 @@ def locomotion(tl: Timeline, seconds: float, run: bool, gait: GaitParams | None 
         angle = rng.choice([-1, 1]) * rng.uniform(0.6, 1.8)
         bump = np.exp(-0.5 * ((t - center) / (width / 4)) ** 2)
         yaw_rate = yaw_rate + angle * bump / (bump.sum() * dt)
-    heading = tl.heading + np.concatenate([[0.0], np.cumsum(yaw_rate[:-1] * speed_profile[:-1] * dt)])
+    yaw_rate = yaw_rate * speed_profile
+    if route.spin is not None:
+        yaw_rate = yaw_rate + route.spin(t) * stepping
+    heading = tl.heading + np.concatenate([[0.0], np.cumsum(yaw_rate[:-1] * dt)])
     speed = g.speed * speed_profile
     step = speed * dt
+    travel = heading + route.direction
     path = tl.base + np.concatenate([[np.zeros(2)], np.cumsum(
-        np.stack([np.sin(heading[:-1]) * step[:-1], np.cos(heading[:-1]) * step[:-1]], 1), axis=0)])
+        np.stack([np.sin(travel[:-1]) * step[:-1], np.cos(travel[:-1]) * step[:-1]], 1), axis=0)])
+    distance = np.concatenate([[0.0], np.cumsum(step[:-1])])
+    total_distance = float(distance[-1])
+    if route.ground is None:
+        ground = lambda d: np.zeros_like(np.asarray(d, float))  # noqa: E731
+    else:
+        ground = lambda d: route.ground(np.asarray(d, float), total_distance)  # noqa: E731
+    fwd_x, fwd_z = np.sin(route.direction), np.cos(route.direction)
 
     start_feet = tl.neutral_feet()
     in_stance = np.stack([np.mod(phase, 1.0) < duty, np.mod(phase + 0.5, 1.0) < duty], 1)
@@ -262,15 +303,18 @@ def locomotion(tl: Timeline, seconds: float, run: bool, gait: GaitParams | None 
             # plant where the pelvis will be at mid-stance, beside the path
             half_stance = speed[land] * duty[land] / (2 * cadence * max(cadence_profile[land], 0.3))
             r = rot_y(heading[land])
-            off = r @ np.array([tl.foot_offsets[s, 0], 0.0, tl.foot_offsets[s, 1] + half_stance])
-            target = np.array([path[land, 0] + off[0], 0.0, path[land, 1] + off[2]])
+            off = r @ np.array([tl.foot_offsets[s, 0] + half_stance * fwd_x, 0.0,
+                                tl.foot_offsets[s, 1] + half_stance * fwd_z])
+            target = np.array([path[land, 0] + off[0], float(ground(distance[land] + half_stance)),
+                               path[land, 1] + off[2]])
             target_yaw = heading[land]
             span = land - lift_off + 1
+            clearance = g.lift + 0.5 * abs(target[1] - current[1])  # a step up or down lifts the foot higher
             for i in range(lift_off, k):
                 u = (i - lift_off + 1) / span
                 w = smoothstep(u)
                 feet[i, s] = current * (1 - w) + target * w
-                feet[i, s, 1] = g.lift * np.sin(np.pi * u)
+                feet[i, s, 1] = current[1] * (1 - w) + target[1] * w + clearance * np.sin(np.pi * u)
                 feet_yaw[i, s] = current_yaw * (1 - w) + target_yaw * w
             current, current_yaw = target, target_yaw
     contact = in_stance.copy()
@@ -284,8 +328,17 @@ def locomotion(tl: Timeline, seconds: float, run: bool, gait: GaitParams | None 
     bob_phase = 2 * cyc - (np.pi if run else 0.0)
     knee_bend = (0.06 if run else 0.0) * tl.scale * speed_profile
     pelvis_y = tl.stand_height - knee_bend - g.bob * speed_profile * (0.5 - 0.5 * np.cos(bob_phase))
+    # backward and sideways steps lean less; a crouch leans forward (zero for a plain walk or run)
+    crouch = route.crouch * stepping
+    extra_lean = g.lean * speed_profile * (np.cos(route.direction) - 1.0) + 1.2 * crouch / tl.scale
+    if route.ground is not None:  # the pelvis follows the terrain, smoothed over about a step
+        kernel = np.exp(-0.5 * (np.arange(-12, 13) / 5.0) ** 2)
+        lift = np.convolve(np.pad(ground(distance), 12, mode="edge"), kernel / kernel.sum(), mode="valid")
+        pelvis_y = pelvis_y + lift
+    if route.crouch:
+        pelvis_y = pelvis_y - crouch
     pelvis_yaw_osc = -0.08 * np.cos(cyc) * speed_profile
-    pelvis_angles = np.stack([g.lean * 0.5 * speed_profile, heading + pelvis_yaw_osc,
+    pelvis_angles = np.stack([g.lean * 0.5 * speed_profile + 0.5 * extra_lean, heading + pelvis_yaw_osc,
                               0.03 * np.sin(cyc) * speed_profile], 1)
     upper = tl.neutral_upper(n)
     swing = g.arm_swing * np.cos(cyc) * speed_profile
@@ -294,16 +347,140 @@ def locomotion(tl: Timeline, seconds: float, run: bool, gait: GaitParams | None 
     upper[:, L_ELBOW, 1] -= g.elbow * speed_profile + 0.15 * np.maximum(-swing, 0)
     upper[:, R_ELBOW, 1] += g.elbow * speed_profile + 0.15 * np.maximum(swing, 0)
     for j in SPINE:
-        upper[:, j, 0] += g.lean * 0.17 * speed_profile
+        upper[:, j, 0] += g.lean * 0.17 * speed_profile + 0.17 * extra_lean
         upper[:, j, 1] += -pelvis_yaw_osc / 2.5  # thorax counter-rotates the pelvis
-    upper[:, HEAD, 0] -= g.lean * 0.6 * speed_profile  # keep the gaze level
+    upper[:, HEAD, 0] -= g.lean * 0.6 * speed_profile + 0.6 * extra_lean  # keep the gaze level
     tl.heading = float(heading[-1])
     tl.base = pelvis_xz[-1].copy()
-    tl.add("run" if run else "walk", pelvis_xz, pelvis_y, pelvis_angles, feet, feet_yaw, contact, upper)
-    settle(tl, feet[-1])
+    tl.add(route.kind or ("run" if run else "walk"), pelvis_xz, pelvis_y, pelvis_angles, feet, feet_yaw, contact,
+           upper)
+    settle(tl, feet[-1], route.settle_tolerance)
 
 
-def settle(tl: Timeline, feet_now: np.ndarray):
+def pace_profile(rng: np.random.Generator, lo: float, hi: float, freqs=(0.08, 0.3)):
+    """t -> a pace that wanders smoothly over [lo, hi] (reaching both ends within a few seconds)."""
+    f, ph = rng.uniform(*freqs, 3), rng.uniform(0, 2 * np.pi, 3)
+    return lambda t: lo + (hi - lo) * np.clip(
+        0.5 + 0.9 * np.sin(2 * np.pi * f[None] * t[:, None] + ph).sum(1) / 3 * 1.5, 0.0, 1.0)
+
+
+def bumps(t, centers, widths, heights):
+    """Sum of smooth bumps, each integrating to its height over its width (s)."""
+    out = np.zeros_like(t, dtype=np.float64)
+    for c, w, h in zip(centers, widths, heights):
+        b = np.exp(-0.5 * ((t - c) / (w / 4)) ** 2)
+        out += h * b / (b.sum() / FPS)
+    return out
+
+
+def slow_gait(rng: np.random.Generator, scale: float, speed: tuple[float, float]) -> GaitParams:
+    """A walking gait at a speed drawn from `speed` (m/s at full pace), without slow path curvature."""
+    g = random_gait(rng, False, scale)
+    v = rng.uniform(*speed) * scale
+    return replace(g, speed=v, cadence=0.75 + 0.17 * v / scale + rng.uniform(-0.05, 0.05), turn_rate=0.0)
+
+
+def stair_ground(rng: np.random.Generator, scale: float):
+    """Up a flight of stairs, across a landing, down again to the floor before the segment ends."""
+    riser, tread = rng.uniform(0.13, 0.18) * scale, rng.uniform(0.28, 0.34) * scale
+    start = rng.uniform(0.8, 1.4)
+
+    def ground(d, total):
+        steps = max(0, min(8, int((total / 2 - start - 0.5) / tread)))
+        up = np.clip(np.floor((d - start) / tread) + 1, 0, steps)
+        down_from = total - 1.2 - steps * tread  # the last 1.2 m are level again
+        down = np.clip(np.floor((d - down_from) / tread) + 1, 0, steps)
+        return riser * np.maximum(up - down, 0)
+    return ground
+
+
+def slope_ground(rng: np.random.Generator):
+    """A ramp up at a constant grade, level ground on top, a ramp down to the floor."""
+    grade, start = rng.uniform(0.06, 0.15), rng.uniform(0.8, 1.4)
+
+    def ground(d, total):
+        top = grade * max(0.0, (total - 2.4 - start) / 2 * 0.8)
+        return np.clip(np.minimum(grade * (d - start), grade * (total - 1.2 - d)), 0.0, top)
+    return ground
+
+
+def walk_varied(tl: Timeline, seconds: float):
+    """Walks with pace changes, stretches of stepping in place, turns, and stops in between."""
+    rng = tl.rng
+    legs = int(rng.integers(2, 4))
+    for leg in range(legs):
+        n = max(seconds / legs, 4.0)
+        gait = replace(slow_gait(rng, tl.scale, (0.8, 1.3)), turn_rate=float(rng.uniform(0.0, 0.5)))
+        pace = pace_profile(rng, 0.3, 1.45)
+        if rng.random() < 0.5:  # slow down to stepping in place for a while, then walk on
+            c, w = rng.uniform(0.3, 0.7) * n, rng.uniform(1.5, 3.0)
+            pace = (lambda p, c, w: lambda t: p(t) * (1 - smoothstep(1 - np.abs(t - c) / (w / 2))))(pace, c, w)
+        locomotion(tl, n, False, gait, route=Route(speed=pace, kind="walk_varied"))
+        if leg < legs - 1:
+            idle(tl, float(rng.uniform(0.6, 2.0)))
+
+
+def spins(rng: np.random.Generator, seconds: float, count: int, angle: tuple[float, float],
+          width: tuple[float, float], alternate: bool = False):
+    """t -> yaw rate of `count` turns spread over the segment (each `angle` rad over `width` s)."""
+    centers = np.sort(rng.uniform(0.2, 0.8, count)) * seconds
+    signs = rng.choice([-1, 1], count) if not alternate else rng.choice([-1, 1]) * (-1) ** np.arange(count)
+    heights = signs * rng.uniform(*angle, count)
+    widths = rng.uniform(*width, count)
+    return (lambda t: bumps(t, centers, widths, heights)), centers, widths
+
+
+def locomotion_kind(tl: Timeline, kind: str, seconds: float):
+    rng = tl.rng
+    scale = tl.scale
+    seconds = max(seconds, 4.0)
+    if kind == "walk_varied":
+        walk_varied(tl, seconds)
+    elif kind == "march":  # knees up: a low swing would be slower than the contact label's threshold
+        g = replace(slow_gait(rng, scale, (0.8, 1.2)), lift=float(rng.uniform(0.1, 0.16)) * scale)
+        locomotion(tl, seconds, False, g, turns=0, route=Route(speed=lambda t: np.zeros_like(t), kind="march"))
+    elif kind == "turn":  # slow walking with turns on the spot (the pace drops while turning)
+        spin, centers, widths = spins(rng, seconds, int(rng.integers(1, 4)), (np.pi / 2, np.pi), (1.2, 2.2))
+        base = pace_profile(rng, 0.3, 0.9)
+        pace = lambda t: base(t) * (1 - 0.9 * np.clip(bumps(t, centers, widths, np.ones(len(centers)))  # noqa: E731
+                                                      * widths.min() / 2.5, 0, 1))
+        locomotion(tl, seconds, False, slow_gait(rng, scale, (0.8, 1.3)), turns=0,
+                   route=Route(speed=pace, spin=spin, kind="turn"))
+    elif kind == "backward":
+        locomotion(tl, seconds, False, slow_gait(rng, scale, (0.4, 0.9)), turns=0,
+                   route=Route(speed=pace_profile(rng, 0.5, 1.0), direction=np.pi, kind="backward"))
+    elif kind == "sidestep":
+        side = float(rng.choice([-1, 1])) * np.pi / 2
+        locomotion(tl, seconds, False, slow_gait(rng, scale, (0.25, 0.5)), turns=0,
+                   route=Route(speed=pace_profile(rng, 0.5, 1.0), direction=side, kind="sidestep"))
+    elif kind == "stairs":
+        locomotion(tl, max(seconds, 8.0), False, slow_gait(rng, scale, (0.5, 0.8)), turns=0,
+                   route=Route(ground=stair_ground(rng, scale), kind="stairs"))
+    elif kind == "crouch_walk":
+        locomotion(tl, seconds, False, slow_gait(rng, scale, (0.5, 0.9)),
+                   route=Route(speed=pace_profile(rng, 0.5, 1.0), crouch=float(rng.uniform(0.12, 0.25)) * scale,
+                               kind="crouch_walk"))
+    elif kind == "slope":
+        locomotion(tl, max(seconds, 8.0), False, slow_gait(rng, scale, (0.7, 1.2)), turns=0,
+                   route=Route(speed=pace_profile(rng, 0.6, 1.2), ground=slope_ground(rng), kind="slope"))
+    elif kind == "zigzag":
+        spin, _, _ = spins(rng, seconds, max(2, int(seconds / 2.0)), (0.5, 1.3), (0.6, 1.0), alternate=True)
+        locomotion(tl, seconds, False, slow_gait(rng, scale, (0.9, 1.5)), turns=0,
+                   route=Route(speed=pace_profile(rng, 0.5, 1.2), spin=spin, kind="zigzag"))
+    else:  # wander: short legs in any direction (diagonals too), turns on the spot, pauses
+        end = sum(len(c["pelvis_y"]) for c in tl.chunks) / FPS + seconds
+        while sum(len(c["pelvis_y"]) for c in tl.chunks) / FPS < end:
+            leg = float(rng.uniform(3.0, 6.0))
+            direction = float(rng.choice([0.0, 0.0, np.pi / 4, -np.pi / 4, 3 * np.pi / 4, -3 * np.pi / 4, np.pi]))
+            spin, _, _ = spins(rng, leg, int(rng.integers(0, 2)), (0.4, 1.6), (1.0, 2.0))
+            speed = (0.6, 1.3) if direction == 0.0 else (0.35, 0.7)
+            locomotion(tl, leg, False, slow_gait(rng, scale, speed), turns=0,
+                       route=Route(speed=pace_profile(rng, 0.2, 1.0), spin=spin, direction=direction, kind="wander"))
+            if rng.random() < 0.5:
+                idle(tl, float(rng.uniform(0.4, 1.5)))
+
+
+def settle(tl: Timeline, feet_now: np.ndarray, tolerance: float = 0.02):
     """Step the feet, one at a time, back into the neutral stance around their midpoint."""
     mid = feet_now[:, [0, 2]].mean(axis=0)
     rest_mid = tl.foot_offsets.mean(axis=0)
@@ -315,7 +492,7 @@ def settle(tl: Timeline, feet_now: np.ndarray):
     current = feet_now.copy()
     start_base = tl.base.copy()
     for s in order:
-        if np.linalg.norm(current[s] - target[s]) < 0.02:
+        if np.linalg.norm(current[s] - target[s]) < tolerance:
             continue
         n = int(0.45 * FPS)
         u = (np.arange(n) + 1) / n
@@ -592,6 +769,8 @@ def run_kind(tl: Timeline, kind: str, seconds: float):
         sit_stand(tl, max(1, int(seconds / 5.0)))
     elif kind == "idle":
         idle(tl, seconds)
+    elif kind in LOCOMOTION_KINDS:
+        locomotion_kind(tl, kind, seconds)
     else:
         raise ValueError(f"unknown motion kind {kind!r}; expected one of {', '.join(KINDS)}")
 
