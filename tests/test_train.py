@@ -179,3 +179,34 @@ def test_finetune_changes_only_joints_and_pose(tmp_path):
     changed = {k for k, v in after.state_dict.items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith(("joints.", "pose.")) for k in changed)
     assert any(k.startswith("joints.") for k in changed) and any(k.startswith("pose.") for k in changed)
+
+
+def test_locomotion_training_set_holds_its_kinds_and_bad_kinds_exit_2(tmp_path):
+    from mobileposer_export.cli import main
+    from mobileposer_export.training.train import LOCOMOTION_TRAIN_KINDS, build_dataset
+    data = build_dataset(3, len(LOCOMOTION_TRAIN_KINDS), 5.0, kinds="locomotion")
+    assert [d.kind for d in data] == list(LOCOMOTION_TRAIN_KINDS)
+    assert {"stairs", "turn", "march", "walk_varied"} <= {d.kind for d in data}
+    assert [d.kind for d in build_dataset(3, 2, 5.0)] == ["mixed", "walk"]  # the base set is unchanged
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--out", str(tmp_path / "m.pt"), "--kinds", "slope"])
+    assert exit_info.value.code == 2
+
+
+def test_evaluate_novel_kinds_scores_only_kinds_never_trained_on(tmp_path):
+    from mobileposer_export.model.checkpoints import save_checkpoint
+    from mobileposer_export.cli import main
+    from mobileposer_export.training.train import KIND_SETS
+    ckpt, out = tmp_path / "seeded.pt", tmp_path / "eval.json"
+    save_checkpoint(ckpt, seeded_model(4))
+    with pytest.raises(SystemExit) as exit_info:
+        main(["evaluate", "--checkpoint", str(ckpt), "--modes", "offline", "--sequences", "2", "--seconds", "4",
+              "--kinds", "novel", "--out", str(out)])
+    assert exit_info.value.code == 0
+    result = json.loads(out.read_text())
+    kinds = {s["kind"] for g in result["modes"]["offline"].values() for s in g["sequences"]}
+    trained = {k for kinds_ in KIND_SETS.values() for k in kinds_}
+    assert result["kinds"] == "novel" and len(kinds) == 2 and not kinds & trained
+    with pytest.raises(SystemExit) as exit_info:
+        main(["evaluate", "--checkpoint", str(ckpt), "--kinds", "walk"])
+    assert exit_info.value.code == 2

@@ -14,7 +14,7 @@ from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write
 
 from mobileposer_export.defaults import resolve_checkpoint
-from mobileposer_export.validation.evaluation import evaluate as run_evaluation
+from mobileposer_export.validation.evaluation import KIND_SETS, evaluate as run_evaluation
 from mobileposer_export.progress import frame_progress
 
 
@@ -46,6 +46,8 @@ def evaluate(
                                                                       "(frames, 0-4; default 4), one row each."),
     sequences: int = typer.Option(8, min=1, help="Held-out sequences per device-count group."),
     seconds: float = typer.Option(15.0, min=3.0, help="Length of each held-out sequence (s)."),
+    kinds: str = typer.Option("procedural", help="Held-out motion set: procedural (the trained kinds, unseen "
+                                                 "seeds) or novel (locomotion kinds no training set has)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
     out: Path = typer.Option(None, help="Also write the JSON result to this file."),
     check: bool = typer.Option(False, help="Exit 1 unless every group meets the targets "
@@ -67,9 +69,11 @@ def evaluate(
     lookaheads = _lookaheads(lookahead)
     if lookahead is not None and INCREMENTAL not in chosen:
         raise InputError(None, "--lookahead", "applies to --modes incremental only (the other modes look 4 frames ahead)")
+    if kinds not in KIND_SETS:
+        raise InputError(None, "--kinds", f"expected one of {', '.join(KIND_SETS)}, got {kinds!r}")
     ckpt = resolve_checkpoint(checkpoint)
     result = run_evaluation(ckpt.build_model(), chosen, sequences, seconds, progress=frame_progress,
-                            lookaheads=lookaheads)
+                            lookaheads=lookaheads, kinds=kinds)
     result["checkpoint"] = str(ckpt.path)
     result["checkpoint_sha256"] = ckpt.sha256
     if out is not None:

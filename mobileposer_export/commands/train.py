@@ -18,7 +18,7 @@ from reference_runtime.io.files import atomic_write
 from mobileposer_export.model.checkpoints import file_sha256, save_checkpoint
 from mobileposer_export.model.networks import parameter_count
 from mobileposer_export.progress import frame_progress
-from mobileposer_export.training.train import MODULES, TrainConfig, checkpoint_metadata, train as run_training
+from mobileposer_export.training.train import KIND_SETS, MODULES, TrainConfig, checkpoint_metadata, train as run_training
 
 FINETUNE_LR, FINETUNE_BATCH = 5e-5, 32
 FINETUNE_MODULES = ("joints", "pose")  # the release does not fine-tune the translation modules
@@ -43,6 +43,8 @@ def train(
     seconds: float = typer.Option(45.0, min=5.0, help="Length of each training sequence (s)."),
     modules: str = typer.Option(",".join(MODULES), help="Modules to train."),
     noise: float = typer.Option(0.0, min=0.0, max=1.0, help="Probability a window gets consumer-IMU noise."),
+    kinds: str = typer.Option("base", help=f"Motion kinds of the training sequences: {', '.join(KIND_SETS)} "
+                                           "(locomotion: pace changes, stops, turns, stairs, ... beside the base kinds)."),
     threads: int = typer.Option(1, min=1, help="torch CPU threads."),
     device: str = typer.Option("auto", help="auto (GPU when present), cpu or cuda."),
     init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights."),
@@ -61,13 +63,15 @@ def train(
     if finetune and init is None:
         raise InputError(None, "--finetune", "needs --init CHECKPOINT to fine-tune from")
     chosen = _parse_modules(modules)
+    if kinds not in KIND_SETS:
+        raise InputError(None, "--kinds", f"expected one of {', '.join(KIND_SETS)}, got {kinds!r}")
     if finetune:
         chosen = tuple(m for m in chosen if m in FINETUNE_MODULES)
     config = TrainConfig(steps=steps, batch_size=FINETUNE_BATCH if finetune and batch_size == 32 else batch_size,
                          lr=lr if lr is not None else (FINETUNE_LR if finetune else 1e-3), data_seed=data_seed,
                          seed=seed, sequences=sequences, seconds=seconds, modules=chosen, threads=threads,
                          checkpoint_every=checkpoint_every, noise=noise, finetune=finetune,
-                         init_from=str(init) if init else None)
+                         init_from=str(init) if init else None, kinds=kinds)
     state_path = state or out.with_name(out.name + ".state")
 
     def log(entry):

@@ -48,6 +48,13 @@ TRAIN_SEED_STRIDE = 1_000_003  # sequence i of data seed s is generated with see
 # Sequence kinds of the training set, in turn; mixed sequences carry the transitions.
 TRAIN_KINDS = ("mixed", "walk", "run", "mixed", "jumping_jacks", "squat", "lunge", "mixed", "wave", "box",
                "reach", "sit_stand", "idle", "walk")
+# The locomotion fine-tune: real walking's variety (pace changes, stops, stepping in place, turns, backward
+# and side steps, stairs, crouching) beside the base kinds, so these are not forgotten. The held-out
+# locomotion kinds (slope, zigzag, wander: validation.evaluation.NOVEL_KINDS) are never trained on.
+LOCOMOTION_TRAIN_KINDS = ("walk_varied", "mixed", "turn", "march", "walk", "backward", "sidestep", "run", "stairs",
+                          "crouch_walk", "walk_varied", "squat", "sit_stand", "turn", "jumping_jacks", "box", "reach",
+                          "lunge", "wave", "idle")
+KIND_SETS = {"base": TRAIN_KINDS, "locomotion": LOCOMOTION_TRAIN_KINDS}
 
 
 @dataclass
@@ -68,6 +75,7 @@ class TrainConfig:
     noise: float = 0.0  # probability that a window gets the consumer-IMU noise model
     finetune: bool = False
     init_from: str | None = None
+    kinds: str = "base"  # a KIND_SETS name: the kinds of the training sequences, in turn
 
     def to_dict(self) -> dict:
         out = asdict(self)
@@ -79,8 +87,9 @@ def train_sequence_seed(data_seed: int, index: int) -> int:
     return data_seed * TRAIN_SEED_STRIDE + index
 
 
-def sequence_kind(index: int) -> str:
-    return TRAIN_KINDS[index % len(TRAIN_KINDS)]
+def sequence_kind(index: int, kinds: str = "base") -> str:
+    chosen = KIND_SETS[kinds]
+    return chosen[index % len(chosen)]
 
 
 @dataclass
@@ -104,11 +113,11 @@ def make_sequence(kind: str, seconds: float, seed: int) -> Sequence:
                     s["velocity"].reshape(t, -1), motion.skeleton.rest_joints.astype(np.float32), kind, seed)
 
 
-def build_dataset(data_seed: int, sequences: int, seconds: float, progress=None) -> list[Sequence]:
+def build_dataset(data_seed: int, sequences: int, seconds: float, progress=None, kinds: str = "base") -> list[Sequence]:
     out = []
     indices = range(sequences) if progress is None else progress(range(sequences), "synthesising motions")
     for i in indices:
-        out.append(make_sequence(sequence_kind(i), seconds, train_sequence_seed(data_seed, i)))
+        out.append(make_sequence(sequence_kind(i, kinds), seconds, train_sequence_seed(data_seed, i)))
     return out
 
 
@@ -241,7 +250,7 @@ def checkpoint_metadata(config: TrainConfig, step: int, history: list[dict], sec
                          "last_losses": history[-1] if history else {},
                          "data": {"generator": "mobileposer_export.synth.motion (procedural)",
                                   "sequence_seeds": f"data_seed * {TRAIN_SEED_STRIDE} + i, i < {config.sequences}",
-                                  "kinds": list(TRAIN_KINDS)}},
+                                  "kinds": list(KIND_SETS[config.kinds])}},
             "skeleton": default_skeleton().to_dict()}
 
 
@@ -269,14 +278,14 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
         state = torch.load(state_path, map_location=dev, weights_only=True)
         model.load_state_dict(state["model"])
         saved = json.loads(state["config"])
-        for key in ("data_seed", "seed", "batch_size", "window", "sequences", "seconds", "noise"):
-            if saved[key] != getattr(config, key):
+        for key in ("data_seed", "seed", "batch_size", "window", "sequences", "seconds", "noise", "kinds"):
+            if saved.get(key, "base" if key == "kinds" else None) != getattr(config, key):
                 raise ValueError(f"cannot resume: {key} was {saved[key]} in the saved run, now {getattr(config, key)}")
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
         start, history, seconds_before = int(state["step"]), json.loads(state["history"]), float(state["seconds"])
     if data is None:
-        data = build_dataset(config.data_seed, config.sequences, config.seconds, progress)
+        data = build_dataset(config.data_seed, config.sequences, config.seconds, progress, config.kinds)
     sampler = WindowSampler(data, config.window, config.noise)
     began = time.perf_counter()
     steps = range(start, config.steps)

@@ -40,6 +40,10 @@ from mobileposer_export.synth.rig import angles_to_local
 EVAL_SEED_BASE = 900_000_000  # held-out sequences; training seeds are data_seed * 1_000_003 + i, far below
 EVAL_KINDS = ("mixed", "walk", "run", "sit_stand", "jumping_jacks", "reach", "squat", "box", "lunge", "wave",
               "idle", "mixed")
+# Locomotion kinds no training set contains (training.train.KIND_SETS): walking on slopes, zigzags of
+# quick alternating turns, and wandering in any direction (diagonals too) with turns on the spot and pauses.
+NOVEL_KINDS = ("slope", "zigzag", "wander")
+KIND_SETS = {"procedural": EVAL_KINDS, "novel": NOVEL_KINDS}
 GROUPS = {n: [name for name, sites in COMBOS.items() if len(sites) == n] for n in (1, 2, 3)}
 TRANSLATION_WINDOW_S = 1.0
 
@@ -113,9 +117,11 @@ def score_sequence(model: MobilePoserNetworks, kind: str, seed: int, seconds: fl
 
 
 def evaluate(model: MobilePoserNetworks, modes=("stream", "compat"), sequences: int = 12, seconds: float = 20.0,
-             progress=None, lookaheads=(DEFAULT_LOOKAHEAD,)) -> dict:
+             progress=None, lookaheads=(DEFAULT_LOOKAHEAD,), kinds: str = "procedural") -> dict:
     """Scores per configuration (mode; incremental once per lookahead in `lookaheads`) and device-count
-    group, averaged over sequences (frame-weighted); `latency` gives each online configuration's cost."""
+    group, averaged over sequences (frame-weighted); `latency` gives each online configuration's cost.
+    `kinds` names the held-out motion set (KIND_SETS): the trained kinds, or kinds never trained on."""
+    chosen_kinds = KIND_SETS[kinds]
     torch.set_num_threads(1)
     model = model.eval()
     configs = [(mode, lookahead) for mode in modes
@@ -124,14 +130,14 @@ def evaluate(model: MobilePoserNetworks, modes=("stream", "compat"), sequences: 
     for mode, lookahead in configs:
         for n, combos in GROUPS.items():
             for i in range(sequences):
-                jobs.append((mode, lookahead, n, EVAL_KINDS[i % len(EVAL_KINDS)], eval_seed(i), combos[i % len(combos)]))
+                jobs.append((mode, lookahead, n, chosen_kinds[i % len(chosen_kinds)], eval_seed(i), combos[i % len(combos)]))
     iterator = jobs if progress is None else progress(jobs, "evaluating")
     labels = [config_label(mode, lookahead) for mode, lookahead in configs]
     scores: dict[str, dict[int, list[SequenceScore]]] = {label: {n: [] for n in GROUPS} for label in labels}
     for mode, lookahead, n, kind, seed, combo in iterator:
         scores[config_label(mode, lookahead)][n].append(
             score_sequence(model, kind, seed, seconds, combo, mode, lookahead))
-    result = {"sequences": sequences, "seconds": seconds, "seeds": [eval_seed(i) for i in range(sequences)],
+    result = {"kinds": kinds, "sequences": sequences, "seconds": seconds, "seeds": [eval_seed(i) for i in range(sequences)],
               "modes": {}, "latency": {}}
     for (mode, lookahead), label in zip(configs, labels):
         if mode != "offline":
