@@ -28,14 +28,10 @@ test: setup
 bench: setup
 	$(MPX) bench --json bench.json
 
-# Reproduces golden/checkpoints/demo.pt's weights (fixed steps and seeds; the file also records timings):
-# the base run (1800 steps, about 50 min on one shared thread), then the locomotion fine-tune from it (pace
-# changes, stops, turns, stepping in place, backward and side steps, stairs, crouching; 400 steps, about
-# 25 min). Each state file makes an interrupted run resume to the same weights (rerun its line with --resume).
+# Reproduces golden/checkpoints/demo.pt (fixed steps and seeds; ~35 min on one free core). The state
+# file makes an interrupted run resume to the same weights.
 demo-checkpoint: setup
-	mkdir -p build
-	$(MPX) train --out build/demo-base.pt --steps 1800 --batch-size 16 --data-seed 1 --seed 0 --sequences 200 --seconds 45 --noise 0.25 --threads 1 --state build/demo-train.state --checkpoint-every 100 --half --manifest build/demo-base.json
-	$(MPX) train --init build/demo-base.pt --out golden/checkpoints/demo.pt --steps 400 --batch-size 16 --lr 3e-4 --data-seed 2 --seed 1 --sequences 160 --seconds 45 --noise 0.25 --kinds locomotion --threads 1 --state build/demo-finetune.state --checkpoint-every 50 --half --manifest golden/checkpoints/demo.json
+	$(MPX) train --out golden/checkpoints/demo.pt --steps 1800 --batch-size 16 --data-seed 1 --seed 0 --sequences 200 --seconds 45 --noise 0.25 --threads 1 --state build/demo-train.state --checkpoint-every 100 --half --manifest golden/checkpoints/demo.json
 
 # Rebuilds golden/ (sequences, expected outputs, the mixed-precision plan, MANIFEST.json) from the demo checkpoint.
 golden: setup
