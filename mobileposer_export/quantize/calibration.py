@@ -10,9 +10,7 @@ from reference_runtime.constants import COMBOS, site_mask
 
 from mobileposer_export.validation.compare import Sequence, load_sequence
 
-# walking as it really goes (pace changes and stops, turns, stairs, backward steps) after the base kinds
-CALIBRATION_KINDS = ("walk", "run", "squat", "box", "sit_stand", "jumping_jacks", "walk_varied", "turn", "stairs",
-                     "backward")
+CALIBRATION_KINDS = ("walk", "run", "squat", "box", "sit_stand", "jumping_jacks")
 CALIBRATION_COMBOS = ("lw_rp_h", "rp_h", "lw_lp", "rp")
 
 

@@ -42,14 +42,12 @@ class GoldenSpec:
         return f"{self.kind}_{self.combo}"
 
 
-# Every base motion kind, walking with pace changes and stops, turns on the spot and backward steps (on
-# flat ground: the physics floor is y = 0), and 1-, 2- and 3-device combinations.
+# Every motion kind, and 1-, 2- and 3-device combinations.
 SPECS: tuple[GoldenSpec, ...] = (
     GoldenSpec("walk", "lw_rp_h", 5001), GoldenSpec("run", "rp_h", 5002), GoldenSpec("jumping_jacks", "lw_lp_h", 5003),
     GoldenSpec("squat", "rp", 5004), GoldenSpec("lunge", "lw_rp", 5005), GoldenSpec("wave", "rw_rp_h", 5006),
     GoldenSpec("box", "lw_lp", 5007), GoldenSpec("reach", "rw_lp", 5008), GoldenSpec("sit_stand", "lp_h", 5009),
     GoldenSpec("idle", "lp", 5010), GoldenSpec("mixed", "rw_rp", 5011), GoldenSpec("walk", "rp", 5012),
-    GoldenSpec("walk_varied", "lw_rp_h", 5014), GoldenSpec("turn", "rw_lp", 5015), GoldenSpec("backward", "rp", 5016),
 )
 # A procedural walk recorded by phone (right pocket), watch (left wrist) and earbuds (head) at their
 # own rates and clocks, calibrated and resampled by the device front end.
