@@ -65,19 +65,21 @@ def test_qp_is_set_up_once_with_a_fixed_pattern(skeleton, walk):
     assert size["constraints"] == 16 * len(size["force_joints"]) + 3 * len(size["guard_joints"])
 
 
-def test_standing_still_settles_on_planted_feet(skeleton):
-    # PIP's support squares are centred on the SMPL foot joints (the balls of the feet), a little in
-    # front of the centre of mass, so the body settles back by about a centimetre and stays there
+@pytest.mark.parametrize("hinted", [True, False])
+def test_standing_still_settles_on_planted_feet(skeleton, hinted):
+    # the support region runs from heel to toe under each foot: PIP's squares, centred on the SMPL
+    # foot joints (the balls of the feet), left the centre of mass behind them and the body settled
+    # back by a centimetre. Without a translation to follow (hinted False) the feet alone hold it.
     optimizer = PhysicsOptimizer(skeleton, settings=UNTIMED)
     rest = np.broadcast_to(np.eye(3), (24, 3, 3))
     still = np.zeros((24, 3))
     planted = np.array([0.95, 0.95])
-    results = [optimizer.step(rest, still, planted, np.zeros(3)) for _ in range(60)]
+    results = [optimizer.step(rest, still, planted, np.zeros(3) if hinted or i == 0 else None) for i in range(60)]
     trans = np.array([r.tran for r in results])
     _, joints = global_joints(np.array([r.pose for r in results]), trans, skeleton)
     feet = joints[:, [10, 11]]
     assert np.abs(feet - feet[0]).max() < 1e-3                 # planted feet neither slide nor sink
-    assert np.abs(trans).max() < 0.02
+    assert np.abs(trans).max() < 0.002
     assert np.linalg.norm(trans[-1] - trans[-2]) * 60 < 0.02   # at rest by the end
     assert all(set(r.contacts) == {10, 11} for r in results[1:])
     angles = [np.degrees(np.arccos(np.clip((np.trace(r.pose, axis1=1, axis2=2) - 1) / 2, -1, 1))).max()
@@ -88,7 +90,7 @@ def test_standing_still_settles_on_planted_feet(skeleton):
 def test_without_support_the_body_falls_at_g(skeleton):
     # no velocity tracking and no contact: only the (penalised) virtual root force could hold the
     # body up, so it falls freely; semi-implicit Euler gives y_n = y_0 - g dt^2 n (n + 1) / 2
-    settings = PhysicsSettings(velocity_weight=0.0, max_iter=4000, eps_abs=1e-6, eps_rel=1e-6)
+    settings = PhysicsSettings(velocity_weight=0.0, root_velocity_weight=0.0, max_iter=4000, eps_abs=1e-6, eps_rel=1e-6)
     optimizer = PhysicsOptimizer(skeleton, fps=60, settings=settings)
     rest = np.broadcast_to(np.eye(3), (24, 3, 3))
     start = np.array([0.0, 1.0, 0.0])
@@ -210,20 +212,9 @@ def test_benchmark_reports_its_numbers(skeleton):
     qp = report["qp"]
     assert qp["frames"] == 90 and len(qp["wall_ms"]) == 4
     assert qp["wall_ms"]["p50"] > 0 and qp["cpu_ms"]["p99"] >= qp["cpu_ms"]["p50"]
+    stage = report["stage"]  # the whole step per frame, at least its QP
+    assert stage["cpu_ms"]["p50"] >= qp["cpu_ms"]["p50"] and stage["wall_ms"]["p99"] >= stage["wall_ms"]["p50"] > 0
     assert set(report["with_physics"]) == set(report["without_physics"])
-
-
-def test_timing_repeats_leave_the_results_unchanged(skeleton, walk):
-    estimate = walk[1]
-    runs = []
-    for repeats in (1, 3):
-        optimizer = PhysicsOptimizer(skeleton, settings=UNTIMED, timing_repeats=repeats)
-        runs.append([optimizer.step(estimate.pose[i], estimate.joint_velocity[i], estimate.contact_prob[i],
-                                    estimate.tran[i]) for i in range(12)])
-        assert len(optimizer.solve_fastest_ms) == 11
-    for once, thrice in zip(*runs):  # the same solves, to rounding
-        np.testing.assert_allclose(once.pose, thrice.pose, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(once.tran, thrice.tran, rtol=0, atol=1e-12)
 
 
 def test_pip_contact_candidates_and_leaf_choice(skeleton):
@@ -246,12 +237,14 @@ def test_pip_contact_candidates_and_leaf_choice(skeleton):
         PhysicsOptimizer(skeleton, settings=PhysicsSettings(kinematic_leaves=(4,)))
 
 
-def test_a_30_fps_stream_takes_two_stable_steps_per_frame(skeleton):
+def test_a_30_fps_stream_takes_one_stable_step_per_frame(skeleton):
+    # stable PD laws: one 1/30 s step per frame (PIP's explicit laws needed two of 1/60 s)
     truth = walking_sequence(skeleton, seconds=2.0, fps=30.0)
     estimate = noisy_estimate(truth, skeleton, seed=1)
     pose, tran, optimizer, _ = run_physics(estimate, skeleton, UNTIMED)
-    assert optimizer.substeps == 2 and optimizer.dt == pytest.approx(1 / 60)
-    assert len(optimizer.iterations) == 2 * (len(truth.pose) - 1)
+    assert optimizer.substeps == 1 and optimizer.dt == pytest.approx(1 / 30)
+    assert len(optimizer.iterations) == len(truth.pose) - 1
+    assert PhysicsOptimizer(skeleton, fps=30, settings=PhysicsSettings(max_step_hz=60)).substeps == 2
     before = evaluate(estimate.pose, estimate.tran, truth, skeleton)
     after = evaluate(pose, tran, truth, skeleton)
     assert optimizer.fallbacks == 0

@@ -44,9 +44,8 @@ def evaluate(pose, tran, truth, skeleton: Skeleton) -> dict:
 
 
 def run_physics(estimate, skeleton: Skeleton, settings: PhysicsSettings | None = None,
-                velocity_frame: str = "root_relative", progress=None, timing_repeats: int = 1):
-    optimizer = PhysicsOptimizer(skeleton, fps=estimate.fps, settings=settings, velocity_frame=velocity_frame,
-                                 timing_repeats=timing_repeats)
+                velocity_frame: str = "root_relative", progress=None):
+    optimizer = PhysicsOptimizer(skeleton, fps=estimate.fps, settings=settings, velocity_frame=velocity_frame)
     poses, trans = [], []
     n = len(estimate.pose)
     start = time.perf_counter()
@@ -66,23 +65,32 @@ def _percentiles(values) -> dict:
     return {f"p{q}": float(np.percentile(values, q)) for q in (50, 90, 99)} | {"max": float(values.max())}
 
 
+def _loadavg() -> list[float] | None:
+    """The machine's 1, 5 and 15 minute load averages where /proc has them: wall times mean little without."""
+    try:
+        with open("/proc/loadavg") as handle:
+            return [float(v) for v in handle.read().split()[:3]]
+    except OSError:
+        return None
+
+
 def _change(before: float, after: float) -> float | None:
     return None if before == 0 else (after - before) / before * 100.0
 
 
 def run_benchmark(seconds: float = 6.0, seed: int = 0, skeleton: Skeleton | None = None,
                   settings: PhysicsSettings | None = None, compare_release_velocity: bool = True,
-                  progress=None, timing_repeats: int = 5) -> dict:
+                  progress=None) -> dict:
     """Everything the report needs, as a dict of plain numbers.
 
-    qp.wall_ms / cpu_ms time each frame's first (real) update + solve; qp.fastest_ms the fastest of
-    timing_repeats identical solves of that frame, the latency without other processes' load.
+    stage.wall_ms / cpu_ms time each frame's whole physics step (dynamics and QP, every substep);
+    qp.wall_ms / cpu_ms each QP update + solve. CPU time is this thread's, which other processes'
+    load does not inflate (on a shared machine, compare code versions by it, in the same run).
     """
     skeleton = skeleton or default_skeleton()
     truth = walking_sequence(skeleton, seconds=seconds)
     estimate = noisy_estimate(truth, skeleton, seed=seed)
-    pose, tran, optimizer, frame_ms = run_physics(estimate, skeleton, settings, progress=progress,
-                                                  timing_repeats=timing_repeats)
+    pose, tran, optimizer, frame_ms = run_physics(estimate, skeleton, settings, progress=progress)
     without = evaluate(estimate.pose, estimate.tran, truth, skeleton)
     with_physics = evaluate(pose, tran, truth, skeleton)
     report = {
@@ -95,8 +103,6 @@ def run_benchmark(seconds: float = 6.0, seed: int = 0, skeleton: Skeleton | None
             **optimizer.problem_size,
             "wall_ms": _percentiles(optimizer.solve_times_ms),
             "cpu_ms": _percentiles(optimizer.solve_cpu_times_ms),
-            "fastest_ms": _percentiles(optimizer.solve_fastest_ms),
-            "timing_repeats": timing_repeats,
             "iterations": _percentiles(optimizer.iterations),
             "statuses": dict(optimizer.statuses),
             "frames": optimizer.frames,
@@ -104,7 +110,9 @@ def run_benchmark(seconds: float = 6.0, seed: int = 0, skeleton: Skeleton | None
             "fallbacks": optimizer.fallbacks,
             "fallback_rate": optimizer.fallbacks / max(optimizer.frames - 1, 1),
         },
-        "step_wall_ms_mean": frame_ms,  # includes the timing repeats
+        "stage": {"wall_ms": _percentiles(optimizer.stage_ms), "cpu_ms": _percentiles(optimizer.stage_cpu_ms),
+                  "substeps": optimizer.substeps, "loadavg": _loadavg()},
+        "step_wall_ms_mean": frame_ms,
     }
     if compare_release_velocity:
         # what the release does: root-relative velocities taken as world velocities
@@ -119,7 +127,6 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument("--no-release-comparison", action="store_true")
-    parser.add_argument("--repeats", type=int, default=5, help="identical solves per frame for the fastest time")
     parser.add_argument("--deadline-ms", type=float, default=None,
                         help="per-frame QP deadline (default: none; results then depend on the input alone)")
     args = parser.parse_args(argv)
@@ -129,8 +136,7 @@ def main(argv=None) -> int:
 
     settings = None if args.deadline_ms is None else PhysicsSettings(deadline_s=args.deadline_ms / 1e3)
     report = run_benchmark(args.seconds, args.seed, settings=settings,
-                           compare_release_velocity=not args.no_release_comparison, progress=progress,
-                           timing_repeats=args.repeats)
+                           compare_release_velocity=not args.no_release_comparison, progress=progress)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -147,12 +153,15 @@ def main(argv=None) -> int:
               + ", ".join(f"{k} {v:.3f}" for k, v in rel.items()))
     qp = report["qp"]
     print(f"QP: {qp['variables']} variables, {qp['constraints']} constraints, nnz P {qp['P_nnz']} A {qp['A_nnz']}")
-    for name in ("wall_ms", "cpu_ms", "fastest_ms"):
+    for name in ("wall_ms", "cpu_ms"):
         print(f"QP {name:10s} " + " ".join(f"{k} {v:.3f}" for k, v in qp[name].items()))
+    stage = report["stage"]
+    for name in ("wall_ms", "cpu_ms"):
+        print(f"stage {name:7s} " + " ".join(f"{k} {v:.3f}" for k, v in stage[name].items())
+              + f" ({stage['substeps']} step(s) per frame, load average {stage['loadavg']})")
     print("iterations " + " ".join(f"{k} {v:.0f}" for k, v in qp["iterations"].items())
           + f" | fallbacks {qp['fallbacks']} of {qp['frames']} frames | statuses {qp['statuses']}")
-    print(f"whole physics step (dynamics + QP x {qp['timing_repeats']} repeats), mean wall ms: "
-          f"{report['step_wall_ms_mean']:.3f}")
+    print(f"whole physics step, mean wall ms: {report['step_wall_ms_mean']:.3f}")
     return 0
 
 

@@ -2,14 +2,17 @@
 
 The physics problem per frame, over joint accelerations qddot (75), contact forces lambda and
 generalised forces tau (75):
-    minimise  sum_rot |qddot_i - (kp_a log(R_i^T R_ref_i) - kd_a xi_i)|^2        joint-angle PD (root rotation too)
-            + w_v sum_j |J_j qddot + Jdot_j qdot - (kp_v dt_v v_j - kd_v v_cur_j)|^2   joint-velocity tracking
+    minimise  sum_rot |qddot_i - PD(log(R_i^T R_ref_i), xi_i)|^2                joint-angle stable PD (root rotation too)
+            + w_t^2 |qddot_root - PD(tran_ref - p_root, v_root - v_ref)|^2       root towards the input translation
+            + w_v^2 sum_j |J_j qddot + Jdot_j qdot - (kp_v dt_v v_j - kd_v v_cur_j)|^2   joint-velocity tracking
             + sum_c (w_c max(y_c - floor, 0.005))^2 |lambda_c|^2                 contact forces, by height
             + w_virtual^2 |tau_root|^2 + w_tau^2 |tau_joints|^2                  virtual root wrench, torques
     subject to M qddot + h = sum_c J_c^T lambda_c + tau                          equation of motion
                lambda_c in the friction pyramid (mu 0.6), 0 when c does not touch
                v_next = v + dt (J qddot + Jdot qdot) within bounds per guard joint   no sliding / no sinking
-then integrate semi-implicitly: qdot += dt qddot, q += dt qdot.
+then integrate semi-implicitly: qdot += dt qddot, q += dt qdot. PD(e, v) is the stable PD law
+a = (kp (e - dt v) - kd v) / (1 + kd dt + kp dt^2), which holds the law at the step's end, so one
+1/30 s step per frame is stable.
 
 How the QP handed to OSQP is built (sizes for the defaults: 95 variables, 80 constraints):
   * tau is substituted (tau = M qddot + h - J^T lambda) into its cost, so the equation of motion needs
@@ -20,7 +23,8 @@ How the QP handed to OSQP is built (sizes for the defaults: 95 variables, 80 con
   * the four lightest leaf bodies (toes, fingertips) follow their PD law outside the QP with free
     torques (63 of the 75 accelerations stay in the QP);
   * 3 rows per guard joint bound its next velocity (infinite bounds when inactive).
-  The pattern is the largest the problem can need, fixed: OSQP is set up once and each frame only
+  The pattern is the largest the problem can need, fixed: OSQP is set up once per stream (after each
+  reset, since its adaptive rho carries over from frame to frame) and each frame only
   updated (q, l, u, Px, Ax) and warm-started from the last frame's solution. If OSQP fails, reaches
   its iteration cap or (only when a deadline is asked for) runs past the frame's deadline, the frame
   falls back to the kinematic pose and the physics state takes it.
@@ -28,14 +32,32 @@ How the QP handed to OSQP is built (sizes for the defaults: 95 variables, 80 con
   limit, rho adapted every fixed number of iterations, no polishing), unless `deadline_s` is set.
 
 Facts taken from PIP's optimiser (Yi et al. 2022, read, not copied) and kept here:
-  kp_a 2400, kd_a 60; kp_v 3600, kd_v 60, weight 1, target a_des = kp_v (v_ref dt_v) - kd_v v_cur with
-  dt_v = 1/60 s; 20 tracked joints (0..21 without the feet); contact-force weight 10 x height above
+  kp_a 2400, kd_a 60 (explicit); kp_v 3600, kd_v 60, weight 1, target a_des = kp_v (v_ref dt_v) - kd_v v_cur
+  with dt_v = 1/60 s (it reaches v_ref in one 1/60 s step; a longer step scales it down to reach v_ref,
+  not overshoot it); 20 tracked joints (0..21 without the feet); contact-force weight 10 x height above
   the floor (at least 0.005 m); virtual root force/torque weight 0.1 on the 6 root coordinates, 0.01
   on joint torques; four contact points on a 0.2 m square around a touching joint; a foot touches when
   its contact probability > 0.5 and it is within 0.03 m of the floor, any candidate joint touches when
   at or below the floor; a foot may slide at most th = -ln(min(p, 0.84999) / 0.85) m/s; its next
   height may not go below the floor; a non-foot candidate below the floor may slide at most 0.1 m/s.
-Where we differ, and why:
+Where we differ, and why (the golden sequences measure it: tests/test_physics_golden.py):
+  * physics must not cost accuracy: with PIP's gains the body lags the input pose (MPJPE +0.3 to
+    +1.5 cm against ground truth on the golden sequences) and drifts from the input translation.
+    So the joint-angle PD is nearly deadbeat (kp 1e6, kd 2000: 94% of the error closed per step),
+    the root follows the input translation (tran_hint every frame) by a stable PD law whose target
+    velocity is that translation's own, and joint velocities are tracked relative to the root
+    (weight 0.3), the root's velocity on its own. What physics adds then is where the input is
+    implausible: no body point below the floor, touching feet held, and the root's jerk smoothed;
+  * a touching foot may slide foot_slide_fraction (0.8) of the input foot's own speed: held still,
+    two planted feet close a loop that the input's legs do not fit, and the legs bend away from
+    the input pose (+1.9 cm MPJPE on the squat);
+  * the virtual root wrench weighs 0.02 (PIP 0.1): a body that cannot turn its trunk without
+    pushing on the floor lags the input's root rotation (spine/head error doubled);
+  * a touching foot's support is a heel-to-toe rectangle along the foot (foot_heel_m behind the
+    ankle to foot_toe_m in front of the ball, foot_half_width_m either side): PIP's square around
+    the foot joint (the ball of the foot) left the heel and the centre of mass behind the support,
+    and a standing body settled back by a centimetre;
+  * eps 1e-3 (1e-2 left enough error in the solution to double a standing body's jitter);
   * every candidate joint (not only those already under the floor) gets the no-sinking bound on its
     next height, so "no body point below the floor" holds before penetration, not after; a joint
     within 2 mm of the floor counts as touching it (the bound holds it there only to OSQP's tolerance);
@@ -49,9 +71,9 @@ Where we differ, and why:
     pulled towards standing still relative to the world. We add the root velocity back
     (velocity_frame="root_relative", default); velocity_frame="world" reproduces the release.
   * the release steps PIP with dt = 1/60 s while feeding it 30 fps frames (so its body moves at half
-    speed; it discards the physics translation); here each frame takes ceil(fps^-1 * 60) steps of
-    1 / (fps * steps), so time is right and the step never exceeds 1/60 s (at 1/30 s PIP's gains
-    make semi-implicit Euler diverge);
+    speed; it discards the physics translation); here each frame takes ceil(max_step_hz / fps) steps
+    of 1 / (fps * steps), so time is right: one step per 30 fps frame (explicit PD at PIP's gains
+    diverges at 1/30 s; the stable PD does not), half the cost of two;
   * rotations are integrated on SO(3) (local exponential map) instead of Euler angles.
 """
 
@@ -67,7 +89,7 @@ from reference_runtime.physics.inertia import DEFAULT_BODY_MASS_KG, segment_iner
 from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
 from reference_runtime.errors import InputError
 from reference_runtime.body.skeleton import Skeleton
-from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, joint_dofs, log_so3
+from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, chain_dofs, cross, integrate, joint_dofs, log_so3
 from reference_runtime.physics.sparse import BlockPattern
 
 # PIP's contact candidates (test_contact_joints), as SMPL indices; the feet come last.
@@ -75,7 +97,6 @@ PIP_CONTACT_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 16, 17, 15, 18, 19, 
 FEET: tuple[int, ...] = (LEFT_FOOT, RIGHT_FOOT)
 TRACKED_VELOCITY_JOINTS: tuple[int, ...] = tuple(j for j in range(22) if j not in FEET)
 VELOCITY_TARGET_HORIZON_S = 1.0 / 60.0
-MAX_STEP_HZ = 60.0  # the physics never steps longer than 1 / MAX_STEP_HZ
 MAX_ROOT_SPEED = 15.0   # m/s; a faster body state counts as a failed frame
 MAX_JOINT_SPEED = 60.0  # rad/s per axis (about 3400 deg/s)
 # statuses after which the solver may be left unusable: it is set up afresh on the next frame
@@ -92,26 +113,44 @@ _DATA_ERRORS = {int(osqp.SolverError.OSQP_DATA_VALIDATION_ERROR), int(osqp.Solve
                 int(osqp.SolverError.OSQP_LINSYS_SOLVER_INIT_ERROR)}
 DEADLINE_STATUS = "deadline missed"  # OSQP hit the time limit, or no time was left for this substep
 DEGENERATE_STATUS = "degenerate problem"
+MAX_PROBLEM_VALUE = 1e12  # beyond this a QP value can only come from absurd input (1e20 m/s velocities)
 
 
 @dataclass(frozen=True)
 class PhysicsSettings:
-    kp_angle: float = 2400.0
-    kd_angle: float = 60.0
+    kp_angle: float = 1.0e6
+    kd_angle: float = 2000.0
     kp_velocity: float = 3600.0
     kd_velocity: float = 60.0
-    velocity_weight: float = 1.0
+    velocity_weight: float = 0.3
+    root_velocity_weight: float = 1.0  # the root's own velocity term (root_relative velocity frame)
+    root_velocity_from_translation: bool = True  # the root's target velocity: tran_hint's change per frame
     contact_force_weight: float = 10.0
     min_contact_height_m: float = 0.005
-    virtual_root_weight: float = 0.1
+    virtual_root_weight: float = 0.02
     torque_weight: float = 0.01
     friction_mu: float = 0.6
-    contact_square_m: float = 0.2
+    # support region of a touching foot, in the foot's heading: from heel_m behind the ankle to
+    # toe_m in front of the foot joint (the ball), half_width_m either side
+    foot_heel_m: float = 0.04
+    foot_toe_m: float = 0.05
+    foot_half_width_m: float = 0.05
+    contact_square_m: float = 0.2          # support square around a touching joint other than a foot
+    # the root is pulled towards the kinematic translation (tran_hint) by a stable PD law of this
+    # weight; 0 lets the physics integrate its own root from the first frame on
+    translation_weight: float = 1.0
+    kp_translation: float = 1600.0
+    kd_translation: float = 80.0
+    # longest physics step (1 / Hz); the PD laws are implicit (stable PD), so one step per 30 fps frame is stable
+    max_step_hz: float = 30.0
     foot_contact_margin_m: float = 0.03
     contact_tolerance_m: float = 0.002     # "at or below the floor", allowing for the solver's tolerance
     contact_probability_threshold: float = 0.5
     stable_probability: float = 0.85       # at and above this a foot may not slide at all
     guard_slide_speed: float = 0.1         # m/s a non-foot joint under the floor may slide
+    # a touching foot may also move at this fraction of the input's foot speed (from the input pose
+    # and tran_hint of this frame and the last)
+    foot_slide_fraction: float = 0.8
     body_mass_kg: float = DEFAULT_BODY_MASS_KG
     # joints that may receive contact forces; each costs 16 variables and 16 bound rows in the QP
     force_joints: tuple[int, ...] = FEET
@@ -126,8 +165,8 @@ class PhysicsSettings:
     # optional per-frame wall-clock budget (s) for the frame's QP updates and solves, all substeps
     # together; a frame that runs past it falls back and is flagged. Makes results load-dependent.
     deadline_s: float | None = None
-    eps_abs: float = 1e-2   # accelerations in rad/s^2 and m/s^2, forces in body weight / 16
-    eps_rel: float = 1e-2
+    eps_abs: float = 1e-3   # accelerations in rad/s^2 and m/s^2, forces in body weight / 16
+    eps_rel: float = 1e-3
     rho: float = 10.0       # fewest iterations on the walking benchmark among 0.1 .. 30
     # OSQP 1.x adaptive_rho 1 = "every adaptive_rho_interval iterations" (2 would be time-based)
     adaptive_rho_interval: int = 25
@@ -154,6 +193,13 @@ def _plausible(qdot: np.ndarray) -> bool:
                 and np.abs(qdot[3:]).max() < MAX_JOINT_SPEED)
 
 
+def _relative_to_root(rows: np.ndarray) -> np.ndarray:
+    """Rows of the tracked joints (the root first) less the root's row, the root's row kept."""
+    out = rows - rows[:1]
+    out[0] = rows[0]
+    return out
+
+
 def _check(name: str, value, shape) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != shape:
@@ -168,29 +214,25 @@ class PhysicsOptimizer:
 
     step(pose_local (24, 3, 3), joint_velocity (24, 3) m/s (velocity network output x VEL_SCALE),
     contact_prob (2,) sigmoid probabilities, tran_hint (3,) or None). tran_hint places the body on
-    the first frame (after a reset); later frames integrate their own root. floor_y is in the frame
+    the first frame (after a reset); on later frames the root follows it (keeping the offset by which
+    the body was lifted out of the floor), or integrates on its own where it is None. floor_y is in the frame
     of the translation (default: the skeleton's floor, for a translation that starts at 0).
     """
 
     def __init__(self, skeleton: Skeleton, fps: float = 60.0, floor_y: float | None = None,
-                 settings: PhysicsSettings | None = None, velocity_frame: str = "root_relative",
-                 timing_repeats: int = 1):
+                 settings: PhysicsSettings | None = None, velocity_frame: str = "root_relative"):
         if velocity_frame not in VELOCITY_FRAMES:
             raise ValueError(f"velocity_frame must be one of {VELOCITY_FRAMES}, got {velocity_frame!r}")
         if not fps > 0:
             raise ValueError(f"fps must be positive, got {fps}")
         self.skeleton = skeleton
         self.settings = settings or PhysicsSettings()
-        # PIP's gains (kp 2400, kd 60) keep semi-implicit Euler stable only for steps below about
-        # 1/44 s (kp dt^2 < 4 - 2 kd dt), so slower streams take several steps of at most 1/60 s
-        self.substeps = int(np.ceil(float(fps) ** -1 * MAX_STEP_HZ - 1e-9))
+        # the PD laws are implicit, so any step is stable; a stream slower than max_step_hz takes
+        # several steps per frame
+        self.substeps = int(np.ceil(float(fps) ** -1 * self.settings.max_step_hz - 1e-9))
         self.dt = 1.0 / (float(fps) * self.substeps)
         self.floor_y = skeleton.floor_y if floor_y is None else float(floor_y)
         self.velocity_frame = velocity_frame
-        # benchmarking on a shared machine: solve each frame this many times from the same warm start
-        # and also record the fastest (the others' load only ever adds time); results are unchanged
-        # to rounding
-        self.timing_repeats = max(1, int(timing_repeats))
         if self.settings.deadline_s is not None and not self.settings.deadline_s > 0:
             raise ValueError(f"deadline_s must be positive or None, got {self.settings.deadline_s}")
         with np.errstate(invalid="ignore", divide="ignore"):  # checked just below
@@ -234,8 +276,8 @@ class PhysicsOptimizer:
         # beta is measured in units of a sixteenth of body weight so that it is of the same order as
         # the accelerations; badly scaled variables cost ADMM many iterations
         self._force_unit = self.body.inertia.total_mass * 9.81 / 16.0
-        generators = [np.concatenate([e, np.cross(d, e)]) for d in self._square for e in self._edges.T]
-        self._wrench_generators = self._force_unit * np.array(generators).T                 # (6, 16)
+        self._ankles = np.array([parents[j] for j in self.force_joints])
+        self._is_foot = np.array([j in FEET for j in self.force_joints])
         self._beta_gram = self._force_unit ** 2 * np.kron(np.eye(4), self._edges.T @ self._edges)  # (16, 16)
         tau_weights = np.full(N_DOF, s.torque_weight ** 2)
         tau_weights[:6] = s.virtual_root_weight ** 2
@@ -262,6 +304,15 @@ class PhysicsOptimizer:
         self._guard_gather = tuple(np.concatenate(gather, axis=1))
         self._guard_is_foot = np.array([j in FEET for j in self.guard_joints])
         self._guard_foot_side = np.array([FEET.index(j) if j in FEET else 0 for j in self.guard_joints])
+        chains = []
+        for foot in FEET:
+            chain, k = [], foot
+            while parents[k] >= 0:
+                chain.insert(0, k)
+                k = parents[k]
+            chains.append(chain)
+        # (depth, 2): the joints below the root on the way to each foot, level by level
+        self._feet_chains = np.array(chains).T if len(chains[0]) == len(chains[1]) else None
         self._guard_rows = slice(guard_row0, guard_row0 + n_guard_rows)
         self._beta_rows = slice(0, self.n_beta)
         self._P, self._A = P, A
@@ -269,8 +320,37 @@ class PhysicsOptimizer:
         A.set(self._a_beta, np.ones(self.n_beta))
         self._point_joints = np.array(sorted(set(self.guard_joints) | set(TRACKED_VELOCITY_JOINTS) | set(self.force_joints)))
         self._point_index = {j: i for i, j in enumerate(self._point_joints)}
+        self._track_weights = np.where(np.array(TRACKED_VELOCITY_JOINTS) == 0, s.root_velocity_weight,
+                                       s.velocity_weight)
         self._qp_rot = self._qp_column[np.setdiff1d(np.arange(3, N_DOF), self._leaf_dofs)]
         self.solver: osqp.OSQP | None = None
+
+    def _generators(self, points: np.ndarray) -> np.ndarray:
+        """(n, 6, 16) wrenches about each joint of the 16 (point, pyramid edge) unit forces; points (n, 4, 3)
+        relative to the joint."""
+        edges = self._edges.T                                                        # (4, 3)
+        force = np.broadcast_to(edges, points.shape[:1] + (4, 4, 3))
+        moment = cross(points[:, :, None, :], edges[None, None])
+        return self._force_unit * np.concatenate([force, moment], axis=-1).reshape(-1, 16, 6).transpose(0, 2, 1)
+
+    def _support_points(self, position: np.ndarray) -> np.ndarray:
+        """(n, 4, 3) support points of the force joints relative to each: feet a heel-to-toe rectangle
+        along the foot's heading (the foot joint is the ball of the foot, so a square centred on it
+        would leave the heel and the centre of mass behind the support), other joints PIP's square."""
+        s = self.settings
+        points = np.broadcast_to(self._square, (len(self.force_joints), 4, 3)).copy()
+        if not self._is_foot.any():
+            return points
+        feet = np.array(self.force_joints)[self._is_foot]
+        ahead = position[feet] - position[self._ankles[self._is_foot]]
+        ahead[:, 1] = 0.0
+        length = np.linalg.norm(ahead, axis=1, keepdims=True)
+        forward = np.where(length > 1e-6, ahead / np.maximum(length, 1e-6), [0.0, 0.0, 1.0])
+        side = np.stack([forward[:, 2], np.zeros(len(feet)), -forward[:, 0]], axis=1) * s.foot_half_width_m
+        toe = forward * s.foot_toe_m
+        heel = -forward * (length + s.foot_heel_m)
+        points[self._is_foot] = np.stack([toe + side, toe - side, heel + side, heel - side], axis=1)
+        return points
 
     @property
     def problem_size(self) -> dict:
@@ -301,6 +381,10 @@ class PhysicsOptimizer:
         """Forget the body's state; the next step starts from its kinematic input."""
         self.rotations: np.ndarray | None = None
         self.root = np.zeros(3)
+        self._tran_offset = np.zeros(3)
+        self._feet_ref: np.ndarray | None = None
+        self._last_hint: np.ndarray | None = None
+        self._feet_speed = np.zeros(2)
         self.qdot = np.zeros(N_DOF)
         self.frames = 0
         self.fallbacks = 0
@@ -308,22 +392,48 @@ class PhysicsOptimizer:
         self.statuses: dict[str, int] = {}
         self.iterations: list[int] = []
         self.solve_cpu_times_ms: list[float] = []  # the same, as this thread's CPU time (immune to other load)
-        self.solve_fastest_ms: list[float] = []    # fastest of timing_repeats identical solves
+        self.stage_ms: list[float] = []      # wall time of each step() after the first, ms
+        self.stage_cpu_ms: list[float] = []  # the same, this thread's CPU time
         self._warm_x: np.ndarray | None = None
         self._warm_y: np.ndarray | None = None
+        # a fresh solver too: its adaptive rho carries over between frames, so a reset stream would
+        # otherwise not repeat the bytes of a fresh one
+        self.solver = None
 
-    def _sync_to(self, pose, root, root_velocity) -> None:
+    def _reference_feet(self, pose, tran):
+        """(2, 3) positions of the feet of the kinematic input, or None without a translation."""
+        if tran is None or not self.settings.foot_slide_fraction:
+            return None
+        if self._feet_chains is None:
+            return self.body.state(pose, tran, np.zeros(N_DOF)).position[list(FEET)]
+        rotation, position = np.broadcast_to(pose[0], (2, 3, 3)), np.broadcast_to(tran, (2, 3))
+        for joints in self._feet_chains:  # both legs one joint at a time: far cheaper than the whole body
+            position = position + (rotation @ self.body.offsets[joints][:, :, None])[:, :, 0]
+            rotation = rotation @ pose[joints]
+        return position
+
+    def _sync_to(self, pose, root, root_velocity, tran_ref=None) -> None:
         """Take the kinematic state, lifted out of the floor (starting inside it would make the first
-        frames fling the body up to satisfy the no-sinking bounds)."""
+        frames fling the body up to satisfy the no-sinking bounds); the root then keeps its offset
+        from the kinematic translation tran_ref."""
         self.rotations = pose.copy()
         self.root = np.asarray(root, dtype=np.float64).copy()
         self.qdot[:3] = root_velocity
         state = self.body.state(self.rotations, self.root, np.zeros(N_DOF))
         lowest = state.position[list(self.guard_joints), 1].min() if self.guard_joints else self.floor_y
         self.root[1] += max(0.0, self.floor_y - lowest)
+        self._tran_offset = np.zeros(3) if tran_ref is None else self.root - tran_ref
 
     # -- one frame --------------------------------------------------------------------------
     def step(self, pose_local, joint_velocity, contact_prob, tran_hint=None) -> PhysicsResult:
+        start, start_cpu = time.perf_counter(), time.thread_time()
+        result = self._step(pose_local, joint_velocity, contact_prob, tran_hint)
+        if result.status != "initialised":  # the whole stage: dynamics, QP, every substep
+            self.stage_ms.append((time.perf_counter() - start) * 1e3)
+            self.stage_cpu_ms.append((time.thread_time() - start_cpu) * 1e3)
+        return result
+
+    def _step(self, pose_local, joint_velocity, contact_prob, tran_hint) -> PhysicsResult:
         pose_ref = _check("pose_local", pose_local, (N_JOINTS, 3, 3))
         velocity_ref = _check("joint_velocity", joint_velocity, (N_JOINTS, 3))
         contact = _check("contact_prob", contact_prob, (2,))
@@ -333,18 +443,29 @@ class PhysicsOptimizer:
         self.frames += 1
 
         if self.rotations is None:
-            self._sync_to(pose_ref, np.zeros(3) if hint is None else hint, velocity_ref[0])
+            self._sync_to(pose_ref, np.zeros(3) if hint is None else hint, velocity_ref[0], hint)
             self.qdot[3:] = 0.0
             return PhysicsResult(pose_ref.copy(), self.root.copy(), False, 0.0, "initialised")
 
+        # the kinematic feet's own speed (from the input pose and translation): a foot may slide a
+        # fraction of it, so holding it never fights the input pose by more than the rest
+        feet_ref = self._reference_feet(pose_ref, hint)
+        if feet_ref is not None and self._feet_ref is not None:
+            self._feet_speed = np.linalg.norm(feet_ref - self._feet_ref, axis=1) / (self.dt * self.substeps)
+        self._feet_ref = feet_ref
         targets = velocity_ref.copy()
         if self.velocity_frame == "root_relative":
-            targets[1:] += velocity_ref[0]
+            if hint is not None and self._last_hint is not None and self.settings.root_velocity_from_translation:
+                # the root's target velocity is that of the translation it tracks (the network's
+                # translation is not the integral of its root velocity output)
+                targets[0] = (hint - self._last_hint) / (self.dt * self.substeps)
+            targets[1:] += targets[0]
+        self._last_hint = hint
         frame_ms = 0.0
         deadline_ms = None if self.settings.deadline_s is None else self.settings.deadline_s * 1e3
         for _ in range(self.substeps):
             budget_ms = None if deadline_ms is None else deadline_ms - frame_ms
-            x, status, solve_ms, contacts = self._solve(pose_ref, targets, contact, budget_ms)
+            x, status, solve_ms, contacts = self._solve(pose_ref, targets, contact, budget_ms, hint)
             frame_ms += solve_ms
             if x is not None:
                 qdot = self.qdot + self.dt * x
@@ -358,7 +479,7 @@ class PhysicsOptimizer:
                 # jitter on the walking benchmark). The root carries on from the physics root:
                 # tran_hint may have drifted from it.
                 self.fallbacks += 1
-                self._sync_to(pose_ref, self.root + self.dt * self.substeps * velocity_ref[0], velocity_ref[0])
+                self._sync_to(pose_ref, self.root + self.dt * self.substeps * velocity_ref[0], velocity_ref[0], hint)
                 self.qdot[3:] = 0.0
                 missed = status == DEADLINE_STATUS
                 return PhysicsResult(pose_ref.copy(), self.root.copy(), True, frame_ms, status, deadline_missed=missed)
@@ -366,13 +487,13 @@ class PhysicsOptimizer:
             self.rotations, self.root = integrate(self.rotations, self.root, self.qdot, self.dt)
         return PhysicsResult(self.rotations.copy(), self.root.copy(), False, frame_ms, status, contacts)
 
-    def _solve(self, pose_ref, velocity_targets, contact, budget_ms=None):
+    def _solve(self, pose_ref, velocity_targets, contact, budget_ms=None, tran_ref=None):
         """Build this frame's QP values, solve; returns (qddot (75,) or None, status, wall ms, contacts).
         budget_ms: wall time left for this solve (None: no deadline)."""
         if budget_ms is not None and budget_ms <= 0:
             return None, DEADLINE_STATUS, 0.0, ()
         try:
-            return self._build_and_solve(pose_ref, velocity_targets, contact, budget_ms)
+            return self._build_and_solve(pose_ref, velocity_targets, contact, budget_ms, tran_ref)
         except (np.linalg.LinAlgError, osqp.OSQPException) as exc:
             # values OSQP refuses (e.g. non-convex after overflow) or a singular factorisation: this
             # frame falls back, and the solver is set up afresh from the next frame's values
@@ -381,7 +502,7 @@ class PhysicsOptimizer:
             self.solver, self._warm_x, self._warm_y = None, None, None
             return None, DEGENERATE_STATUS, 0.0, ()
 
-    def _build_and_solve(self, pose_ref, velocity_targets, contact, budget_ms):
+    def _build_and_solve(self, pose_ref, velocity_targets, contact, budget_ms, tran_ref):
         s = self.settings
         dt = self.dt
         state = self.body.state(self.rotations, self.root, self.qdot)
@@ -393,8 +514,12 @@ class PhysicsOptimizer:
         qp, leaf = self._qp_dofs, self._leaf_dofs
 
         # joint-angle PD (all 24 rotations); the kinematic leaves take their PD acceleration directly
+        # (stable PD: the law holds at the step's end, a (1 + kd dt + kp dt^2) = kp (e - dt v) - kd v,
+        # which semi-implicit Euler integrates stably at any step)
         angle_error = log_so3(np.swapaxes(self.rotations, 1, 2) @ pose_ref).reshape(-1)
-        pd_target = np.concatenate([np.zeros(3), s.kp_angle * angle_error - s.kd_angle * self.qdot[3:]])
+        xi = self.qdot[3:]
+        pd = (s.kp_angle * (angle_error - dt * xi) - s.kd_angle * xi) / (1.0 + s.kd_angle * dt + s.kp_angle * dt * dt)
+        pd_target = np.concatenate([np.zeros(3), pd])
         qddot = np.zeros(N_DOF)
         qddot[leaf] = pd_target[leaf]
         hessian = np.zeros((self.n_var, self.n_var))
@@ -402,17 +527,37 @@ class PhysicsOptimizer:
         gradient = np.zeros(self.n_var)
         gradient[:self.n_acc] = -pd_target[qp]
         gradient[:3] = 0.0
+        if tran_ref is not None and s.translation_weight > 0:
+            # the root towards the kinematic translation, the same stable PD law
+            error = tran_ref + self._tran_offset - self.root
+            lag = self.qdot[:3] - velocity_targets[0]
+            kp, kd = s.kp_translation, s.kd_translation
+            target = (kp * (error - dt * lag) - kd * lag) / (1.0 + kd * dt + kp * dt * dt)
+            w2 = s.translation_weight ** 2
+            hessian[np.arange(3), np.arange(3)] += w2
+            gradient[:3] = -w2 * target
 
         # joint-velocity tracking through point Jacobians
         tracked = [idx[j] for j in TRACKED_VELOCITY_JOINTS]
-        j_track = jac[tracked].reshape(-1, N_DOF)
-        desired = (s.kp_velocity * VELOCITY_TARGET_HORIZON_S * velocity_targets[list(TRACKED_VELOCITY_JOINTS)]
-                   - s.kd_velocity * velocity[tracked])
-        b_track = (desired - point_bias[tracked]).reshape(-1) - j_track[:, leaf] @ qddot[leaf]
-        j_track = j_track[:, qp]
-        w2 = s.velocity_weight ** 2
-        hessian[:self.n_acc, :self.n_acc] += w2 * (j_track.T @ j_track)
-        gradient[:self.n_acc] -= w2 * (j_track.T @ b_track)
+        j_track, v_track, bias_track = jac[tracked], velocity[tracked], point_bias[tracked]
+        target = velocity_targets[list(TRACKED_VELOCITY_JOINTS)]
+        if self.velocity_frame == "root_relative":
+            # the joints' velocities relative to the root (the network's own quantity) and the root's
+            # velocity as separate terms: compared in world axes, every joint would pull the root
+            # towards the network's root velocity 20 times over, and the legs would bend instead
+            # wherever a planted foot holds the root back
+            j_track, v_track, bias_track, target = (_relative_to_root(a)
+                                                    for a in (j_track, v_track, bias_track, target))
+        j_track = j_track.reshape(-1, N_DOF)
+        # PIP's law reaches the target velocity in one 1/60 s step; a longer step may reach it, not overshoot
+        gain = min(1.0, 1.0 / (s.kd_velocity * dt))
+        desired = gain * (s.kp_velocity * VELOCITY_TARGET_HORIZON_S * target - s.kd_velocity * v_track)
+        b_track = (desired - bias_track).reshape(-1) - j_track[:, leaf] @ qddot[leaf]
+        weights = np.repeat(self._track_weights, 3)
+        j_track = j_track[:, qp] * weights[:, None]
+        b_track = b_track * weights
+        hessian[:self.n_acc, :self.n_acc] += j_track.T @ j_track
+        gradient[:self.n_acc] -= j_track.T @ b_track
 
         # contacts: which candidate joints touch, their force weights, and B (generalised force per beta)
         lower = np.empty(self.n_con)
@@ -422,6 +567,7 @@ class PhysicsOptimizer:
         force_map = np.zeros((N_DOF, self.n_beta))
         if self.force_joints:
             ang = self.body.angular_jacobian(state, np.array(self.force_joints))
+            generators = self._generators(self._support_points(state.position))
         for i, joint in enumerate(self.force_joints):
             y = state.position[joint, 1]
             touching = y <= floor + s.contact_tolerance_m
@@ -435,7 +581,7 @@ class PhysicsOptimizer:
             weight = (s.contact_force_weight * max(y - floor, s.min_contact_height_m)) ** 2
             hessian[cols, cols] += weight * self._beta_gram
             wrench_jac = np.concatenate([jac[idx[joint]], ang[i]], axis=0)                # (6, 75)
-            force_map[:, 16 * i:16 * i + 16] = wrench_jac.T @ self._wrench_generators
+            force_map[:, 16 * i:16 * i + 16] = wrench_jac.T @ generators[i]
         lower[self._beta_rows] = 0.0
         upper[self._beta_rows] = beta_upper
 
@@ -455,7 +601,8 @@ class PhysicsOptimizer:
         below = height <= floor
         side = np.where(self._guard_is_foot, np.maximum(np.minimum(contact[self._guard_foot_side],
                                                                    s.stable_probability - 1e-5), 1e-12), 1.0)
-        foot_slide = -np.log(side / s.stable_probability)
+        foot_slide = (-np.log(side / s.stable_probability)
+                      + s.foot_slide_fraction * self._feet_speed[self._guard_foot_side])
         slide = np.where(self._guard_is_foot, foot_slide, np.where(below, s.guard_slide_speed, np.inf))
         rise_cap = np.where(self._guard_is_foot, np.maximum(foot_slide, rise) + 1e-6, np.inf)
         guard_lower = np.stack([-slide, rise, -slide], axis=1)
@@ -471,27 +618,25 @@ class PhysicsOptimizer:
         if not (np.isfinite(values["q"]).all() and np.isfinite(values["Px"]).all() and np.isfinite(values["Ax"]).all()
                 and not np.isnan(lower).any() and not np.isnan(upper).any()):
             return None, "invalid problem data", 0.0, tuple(contacts)
-        fastest = np.inf
-        for repeat in range(self.timing_repeats):
-            start, start_cpu = time.perf_counter(), time.thread_time()
-            if budget_ms is not None:  # OSQP's clock covers the update and the solve
-                self.solver.update_settings(time_limit=budget_ms / 1e3)
-            self.solver.update(**values)
-            # always from the last frame's solution (zeros after a reset), so repeats are identical
-            if self._warm_x is None:
-                self.solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
-            else:
-                self.solver.warm_start(x=self._warm_x, y=self._warm_y)
-            run = self.solver.solve(raise_error=False)
-            elapsed_ms = (time.perf_counter() - start) * 1e3
-            fastest = min(fastest, elapsed_ms)
-            if repeat == 0:
-                solve_ms, cpu_ms = elapsed_ms, (time.thread_time() - start_cpu) * 1e3
-                status, status_val, iterations = run.info.status, run.info.status_val, int(run.info.iter)
-                x = None if run.x is None else run.x.copy()
-                y = None if run.y is None else run.y.copy()
+        if max(np.abs(values["q"]).max(), np.abs(values["Px"]).max(), np.abs(values["Ax"]).max()) > MAX_PROBLEM_VALUE:
+            # values this large (a broken input) leave the KKT matrix numerically indefinite; OSQP's C
+            # library would refuse it with a message on stderr (polluting --json output) and an error
+            return None, DEGENERATE_STATUS, 0.0, tuple(contacts)
+        start, start_cpu = time.perf_counter(), time.thread_time()
+        if budget_ms is not None:  # OSQP's clock covers the update and the solve
+            self.solver.update_settings(time_limit=budget_ms / 1e3)
+        self.solver.update(**values)
+        # always from the last frame's solution (zeros after a reset)
+        if self._warm_x is None:
+            self.solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
+        else:
+            self.solver.warm_start(x=self._warm_x, y=self._warm_y)
+        run = self.solver.solve(raise_error=False)
+        solve_ms, cpu_ms = (time.perf_counter() - start) * 1e3, (time.thread_time() - start_cpu) * 1e3
+        status, status_val, iterations = run.info.status, run.info.status_val, int(run.info.iter)
+        x = None if run.x is None else run.x.copy()
+        y = None if run.y is None else run.y.copy()
         self.solve_cpu_times_ms.append(cpu_ms)
-        self.solve_fastest_ms.append(fastest)
         self.iterations.append(iterations)
         if status_val == _TIME_LIMIT:
             status = DEADLINE_STATUS
