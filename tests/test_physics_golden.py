@@ -1,0 +1,123 @@
+"""Physics that helps: on every golden sequence (the demo checkpoint's stream output against the
+sequence's ground truth) physics keeps MPJPE and the 1 s translation error and improves jitter,
+floor penetration and foot skating."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from reference_runtime.backends.results import stack_results
+from reference_runtime.body.rotations import axis_angle_to_matrix, forward_kinematics
+from reference_runtime.comparator import metrics
+from reference_runtime.constants import FPS
+from reference_runtime.io.files import load_npz
+from reference_runtime.refine import refine_result
+
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
+from mobileposer_export.model.checkpoints import load_checkpoint
+from mobileposer_export.model.torch_backend import TorchReference
+from mobileposer_export.validation.golden import physics_optimizer, sequence_names
+
+# no worse: within this much of the kinematic figure (cm)
+MPJPE_TOLERANCE_CM = 0.1
+TRANSLATION_TOLERANCE_CM = 0.1
+# better, except where the kinematic figure is already below what anyone could see; there the
+# physics may not add more than this (jitter of 1 m/s^3 is a third difference of 0.04 mm at 30 fps)
+JITTER_FLOOR_M_S3 = 1.0
+PENETRATION_FLOOR_CM = 0.05
+SKATING_FLOOR_CM = 0.05
+# translation error still worse on these: the network's legs push the feet up to 7 cm into the
+# floor (lunge, squat), and the root the physics lifts out of it follows the ground truth less
+# well than the network's own translation; on walk_lw_rp_h and sit_stand_lp_h the planted feet
+# hold the root back. Strict: the mark fails once a sequence passes.
+TRANSLATION_STILL_WORSE = {"lunge_lw_rp", "squat_rp", "walk_lw_rp_h", "sit_stand_lp_h", "mixed_rw_rp"}
+# jitter and skating still worse on mixed_rw_rp (15.7 -> 16.8 m/s^3, 0.84 -> 0.86 cm/frame): a foot
+# held while the network's contact probability is high jumps back to the network's pose in one
+# frame when the probability drops (the pose PD is nearly deadbeat, for MPJPE)
+SMOOTHING_STILL_WORSE = {"mixed_rw_rp"}
+
+
+@pytest.fixture(scope="module")
+def figures():
+    """figures(name) -> (physics off, physics on, optimizer), each sequence computed once."""
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    demo = checkpoint, resolve_skeleton_for(checkpoint)
+    done = {}
+
+    def get(name):
+        if name not in done:
+            done[name] = _off_and_on(name, demo)
+        return done[name]
+    return get
+
+
+def _figures(out: dict, sequence: dict, skeleton, keep: slice) -> dict:
+    frames = out["frame_index"][keep]
+    rest = np.asarray(skeleton.rest_joints, dtype=np.float64)
+    tran = out["tran"][keep].astype(np.float64)
+    _, joints = forward_kinematics(out["pose"][keep].astype(np.float64), rest, skeleton.parents, root_position=tran)
+    true_tran = np.asarray(sequence["gt_tran"], dtype=np.float64)[frames]
+    true_pose = axis_angle_to_matrix(np.asarray(sequence["gt_pose_aa"], dtype=np.float64)[frames])
+    _, true_joints = forward_kinematics(true_pose, rest, skeleton.parents, root_position=true_tran)
+    return {
+        "mpjpe": metrics.mpjpe(joints, true_joints),
+        "translation": metrics.root_translation_error(tran, true_tran, FPS),
+        "jitter": metrics.jitter(joints, FPS),
+        "penetration": metrics.floor_penetration(joints, skeleton.floor_y),
+        "skating": metrics.foot_skating(joints, np.asarray(sequence["gt_contact"])[frames] > 0),
+    }
+
+
+def _off_and_on(name: str, demo):
+    checkpoint, skeleton = demo
+    sequence = load_npz(GOLDEN_DIR / "sequences" / f"{name}.npz")
+    reference = TorchReference(checkpoint.build_model(), skeleton, "stream")
+    reference.reset()
+    kinematic = [reference.step(frame) for frame in np.asarray(sequence["imu"], dtype=np.float32)]
+    optimizer = physics_optimizer(skeleton)
+    refined = [refine_result(copy.deepcopy(result), optimizer) for result in kinematic]
+    keep = slice(reference.lookahead, None)  # the warm-up outputs all describe frame 0
+    off = _figures(stack_results(kinematic), sequence, skeleton, keep)
+    on = _figures(stack_results(refined), sequence, skeleton, keep)
+    return off, on, optimizer
+
+
+def _improved(off: float, on: float, floor: float) -> bool:
+    return on < off or (off < floor and on < floor)
+
+
+def _table(off: dict, on: dict) -> str:
+    return ", ".join(f"{k} {off[k]:.3f} -> {on[k]:.3f}" for k in off)
+
+
+def _sequences(still_failing: set[str], reason: str):
+    """Every golden sequence; those known to fail still marked strict xfail (the mark fails once they pass)."""
+    return [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=reason)) if n in still_failing else n
+            for n in sequence_names()]
+
+
+@pytest.mark.parametrize("name", sequence_names())
+def test_physics_keeps_mpjpe_and_removes_floor_penetration(name, figures):
+    off, on, optimizer = figures(name)
+    assert optimizer.fallbacks == 0, _table(off, on)
+    assert on["mpjpe"] <= off["mpjpe"] + MPJPE_TOLERANCE_CM, _table(off, on)
+    assert _improved(off["penetration"], on["penetration"], PENETRATION_FLOOR_CM), _table(off, on)
+
+
+@pytest.mark.parametrize("name", _sequences(SMOOTHING_STILL_WORSE,
+                                             "a released foot jumps back (see SMOOTHING_STILL_WORSE)"))
+def test_physics_improves_jitter_and_foot_skating(name, figures):
+    off, on, _ = figures(name)
+    assert _improved(off["jitter"], on["jitter"], JITTER_FLOOR_M_S3), _table(off, on)
+    assert _improved(off["skating"], on["skating"], SKATING_FLOOR_CM), _table(off, on)
+
+
+@pytest.mark.parametrize("name", _sequences(TRANSLATION_STILL_WORSE,
+                                             "translation still worse (see TRANSLATION_STILL_WORSE)"))
+def test_physics_keeps_the_translation(name, figures):
+    off, on, _ = figures(name)
+    assert on["translation"] <= off["translation"] + TRANSLATION_TOLERANCE_CM, \
+        f"translation {off['translation']:.3f} -> {on['translation']:.3f} cm"
