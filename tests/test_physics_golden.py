@@ -31,9 +31,9 @@ PENETRATION_FLOOR_CM = 0.05
 SKATING_FLOOR_CM = 0.05
 # translation error still worse on these: the network's legs push the feet up to 7 cm into the
 # floor (lunge, squat), and the root the physics lifts out of it follows the ground truth less
-# well than the network's own translation; on walk_lw_rp_h and sit_stand_lp_h the planted feet
-# hold the root back. Strict: the mark fails once a sequence passes.
-TRANSLATION_STILL_WORSE = {"lunge_lw_rp", "squat_rp", "walk_lw_rp_h", "sit_stand_lp_h", "mixed_rw_rp"}
+# well vertically than the network's own translation (vertical 1 s error 2.2 -> 4.6 cm on the
+# lunge, 4.3 -> 7.3 on the squat). Strict: the mark fails once a sequence passes.
+TRANSLATION_STILL_WORSE = {"lunge_lw_rp", "squat_rp"}
 # jitter and skating still worse on mixed_rw_rp (15.7 -> 16.8 m/s^3, 0.84 -> 0.86 cm/frame): a foot
 # held while the network's contact probability is high jumps back to the network's pose in one
 # frame when the probability drops (the pose PD is nearly deadbeat, for MPJPE)

@@ -48,6 +48,10 @@ Where we differ, and why (the golden sequences measure it: tests/test_physics_go
     velocity is that translation's own, and joint velocities are tracked relative to the root
     (weight 0.3), the root's velocity on its own. What physics adds then is where the input is
     implausible: no body point below the floor, touching feet held, and the root's jerk smoothed;
+  * the output translation is the physics root less 0.8 of the slow part (low-passed, 0.2 s) of its
+    horizontal offset from the input translation: held feet smooth the root's steps, but also hold
+    it back, and over a second it drifted from the network's translation (1 s translation error
+    +0.3 to +0.7 cm on walk_lw_rp_h, sit_stand_lp_h); the body's own state keeps its root;
   * a touching foot may slide foot_slide_fraction (0.8) of the input foot's own speed: held still,
     two planted feet close a loop that the input's legs do not fit, and the legs bend away from
     the input pose (+1.9 cm MPJPE on the squat);
@@ -97,6 +101,7 @@ PIP_CONTACT_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 16, 17, 15, 18, 19, 
 FEET: tuple[int, ...] = (LEFT_FOOT, RIGHT_FOOT)
 TRACKED_VELOCITY_JOINTS: tuple[int, ...] = tuple(j for j in range(22) if j not in FEET)
 VELOCITY_TARGET_HORIZON_S = 1.0 / 60.0
+HORIZONTAL = [0, 2]  # x and z (y is up)
 MAX_ROOT_SPEED = 15.0   # m/s; a faster body state counts as a failed frame
 MAX_JOINT_SPEED = 60.0  # rad/s per axis (about 3400 deg/s)
 # statuses after which the solver may be left unusable: it is set up afresh on the next frame
@@ -151,6 +156,12 @@ class PhysicsSettings:
     # a touching foot may also move at this fraction of the input's foot speed (from the input pose
     # and tran_hint of this frame and the last)
     foot_slide_fraction: float = 0.8
+    # the output's horizontal translation is the physics root less drift_fraction of the slow part
+    # (low-passed, time constant drift_time_s) of its horizontal offset from tran_hint: held feet
+    # smooth the root's steps but make it drift from the network's translation over a second
+    # (+0.4 to +0.7 cm 1 s translation error on walk_lw_rp_h and sit_stand_lp_h); 0 turns it off
+    drift_time_s: float = 0.2
+    drift_fraction: float = 0.8
     body_mass_kg: float = DEFAULT_BODY_MASS_KG
     # joints that may receive contact forces; each costs 16 variables and 16 bound rows in the QP
     force_joints: tuple[int, ...] = FEET
@@ -382,6 +393,7 @@ class PhysicsOptimizer:
         self.rotations: np.ndarray | None = None
         self.root = np.zeros(3)
         self._tran_offset = np.zeros(3)
+        self._drift = np.zeros(3)
         self._feet_ref: np.ndarray | None = None
         self._last_hint: np.ndarray | None = None
         self._feet_speed = np.zeros(2)
@@ -423,6 +435,7 @@ class PhysicsOptimizer:
         lowest = state.position[list(self.guard_joints), 1].min() if self.guard_joints else self.floor_y
         self.root[1] += max(0.0, self.floor_y - lowest)
         self._tran_offset = np.zeros(3) if tran_ref is None else self.root - tran_ref
+        self._drift = np.zeros(3)  # the new offset takes whatever drift there was
 
     # -- one frame --------------------------------------------------------------------------
     def step(self, pose_local, joint_velocity, contact_prob, tran_hint=None) -> PhysicsResult:
@@ -485,7 +498,13 @@ class PhysicsOptimizer:
                 return PhysicsResult(pose_ref.copy(), self.root.copy(), True, frame_ms, status, deadline_missed=missed)
             self.qdot = qdot
             self.rotations, self.root = integrate(self.rotations, self.root, self.qdot, self.dt)
-        return PhysicsResult(self.rotations.copy(), self.root.copy(), False, frame_ms, status, contacts)
+        tran = self.root.copy()
+        if hint is not None and self.settings.drift_time_s > 0:
+            # only the output: the body's own state keeps its root, so its held feet stay held
+            alpha = 1.0 - np.exp(-self.dt * self.substeps / self.settings.drift_time_s)
+            self._drift[HORIZONTAL] += alpha * (self.root - hint - self._tran_offset - self._drift)[HORIZONTAL]
+            tran[HORIZONTAL] -= self.settings.drift_fraction * self._drift[HORIZONTAL]
+        return PhysicsResult(self.rotations.copy(), tran, False, frame_ms, status, contacts)
 
     def _solve(self, pose_ref, velocity_targets, contact, budget_ms=None, tran_ref=None):
         """Build this frame's QP values, solve; returns (qddot (75,) or None, status, wall ms, contacts).
