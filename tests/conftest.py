@@ -48,6 +48,22 @@ def seeded_checkpoint():
     return Checkpoint(seeded_model(7).state_dict(), "seeded")
 
 
+@pytest.fixture(scope="session")
+def export_dir(tmp_path_factory):
+    """The demo checkpoint's stream graph exported to ONNX, fp32 and int8 (read-only: copy to edit)."""
+    from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
+    from mobileposer_export.export.pipeline import export_artifacts
+    from mobileposer_export.model.checkpoints import load_checkpoint
+
+    if not DEMO_CHECKPOINT.is_file():
+        pytest.skip("the demo checkpoint is missing")
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    out = tmp_path_factory.mktemp("demo") / "export"
+    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
+                     precisions=("fp32", "int8"), progress=False)
+    return out
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _one_thread():
     import torch

@@ -22,19 +22,6 @@ if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file()
     pytest.skip("needs golden/MANIFEST.json and golden/checkpoints/demo.pt", allow_module_level=True)
 
 
-@pytest.fixture(scope="module")
-def export_dir(tmp_path_factory):
-    from mobileposer_export.model.checkpoints import load_checkpoint
-    from mobileposer_export.defaults import resolve_skeleton_for
-    from mobileposer_export.export.pipeline import export_artifacts
-
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    out = tmp_path_factory.mktemp("integrity") / "export"
-    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
-                     precisions=("fp32", "int8"), progress=False)
-    return out
-
-
 def run(module: str, *args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True,
                           cwd=REPO_ROOT, timeout=900)

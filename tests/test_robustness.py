@@ -53,23 +53,6 @@ def leftovers(directory: Path) -> list[str]:
     return sorted(p.name for p in directory.iterdir()) if directory.exists() else []
 
 
-@pytest.fixture(scope="session")
-def export_dir(tmp_path_factory):
-    import torch
-
-    from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
-    from mobileposer_export.export.pipeline import export_artifacts
-
-    if not DEMO_CHECKPOINT.is_file() or not SEQUENCE.is_file():
-        pytest.skip("the demo checkpoint or the golden sequences are missing")
-    torch.set_num_threads(1)
-    checkpoint = resolve_checkpoint(DEMO_CHECKPOINT)
-    out = tmp_path_factory.mktemp("robust") / "export"
-    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
-                     precisions=("fp32", "int8"), progress=False)
-    return out
-
-
 # ----- IMU input files -----
 
 DTYPES = st.sampled_from(["float32", "float64", "int16", "bool", "U3"])
