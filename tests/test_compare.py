@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from mobileposer_export.validation.budgets import budget_section, check_budgets, load_budgets
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
+from reference_runtime.comparator.budgets import budget_section, check_budgets, load_budgets
 from reference_runtime.comparator.comparison import (
     jitter, pose_differences, summarize, tensor_errors, translation_drift_per_10s,
 )

@@ -185,7 +185,7 @@ def test_edited_golden_file_is_reported_stale(tmp_path, exports):
 def test_regeneration_reproduces_the_golden_files(tmp_path, demo):
     """On the machine (CPU vector units, versions) that made the goldens: the same bytes. Anywhere else
     float kernels differ by instruction set, so the same values within budgets.toml [regeneration]."""
-    from mobileposer_export.validation.budgets import budget_section, load_budgets
+    from reference_runtime.comparator.budgets import budget_section, load_budgets
     from mobileposer_export.model.checkpoints import file_sha256
     from mobileposer_export.validation.golden import regeneration_differences, same_float_machine
 
@@ -206,7 +206,7 @@ def test_regeneration_reproduces_the_golden_files(tmp_path, demo):
 
 def test_regeneration_check_catches_a_changed_golden_value(tmp_path):
     """The tolerance path is not blind: one joint moved by a millimetre more than allowed is reported."""
-    from mobileposer_export.validation.budgets import budget_section, load_budgets
+    from reference_runtime.comparator.budgets import budget_section, load_budgets
     from mobileposer_export.validation.golden import regeneration_differences
     from reference_runtime.io.files import load_npz, save_npz_deterministic
 

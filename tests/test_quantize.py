@@ -11,7 +11,7 @@ import numpy as np
 import onnx
 import pytest
 
-from mobileposer_export.validation.compare import Sequence
+from reference_runtime.comparator.harness import ImuSequence
 from mobileposer_export.export.pipeline import export_artifacts
 from mobileposer_export.validation.golden import GOLDEN_DIR
 from mobileposer_export.quantize import onnx_quant
@@ -32,8 +32,8 @@ def fp32_onnx(tmp_path_factory, seeded_checkpoint):
 
 @pytest.fixture(scope="module")
 def sequences():
-    return [Sequence("a", plausible_imu(60, seed=21, combo="lw_rp_h"), "walk", "lw_rp_h"),
-            Sequence("b", plausible_imu(60, seed=22, combo="rp"), "box", "rp")]
+    return [ImuSequence("a", plausible_imu(60, seed=21, combo="lw_rp_h"), "walk", "lw_rp_h"),
+            ImuSequence("b", plausible_imu(60, seed=22, combo="rp"), "box", "rp")]
 
 
 def drift(fp32_path, candidate_path, sequences) -> dict:
@@ -81,7 +81,7 @@ def test_int8_static_calibrates_on_step_inputs(fp32_onnx, sequences, tmp_path):
     assert reader.get_next() is None
     assert feeds[0]["started"][0] == 0 and feeds[1]["started"][0] == 1  # states carried between steps
     assert np.any(feeds[10]["vel_h"] != 0) and feeds[20]["started"][0] == 0  # a reset per sequence
-    short = [Sequence(s.name, s.imu[:20], s.kind, s.combo) for s in sequences]
+    short = [ImuSequence(s.name, s.imu[:20], s.kind, s.combo) for s in sequences]
     out = onnx_quant.quantize_int8_static(fp32_onnx, tmp_path / "static.onnx", short)
     assert {"QuantizeLinear", "DequantizeLinear"} <= op_types(out)
     model = onnx.load(str(out))
@@ -131,7 +131,7 @@ def test_plan_mixes_fp16_and_int8_in_one_graph(fp32_onnx, sequences, tmp_path):
 
 
 def test_auto_plan_meets_budget_and_reapplies_deterministically(fp32_onnx, tmp_path):
-    calib = [Sequence("c", plausible_imu(30, seed=31, combo="lw_rp_h"), "walk", "lw_rp_h")]
+    calib = [ImuSequence("c", plausible_imu(30, seed=31, combo="lw_rp_h"), "walk", "lw_rp_h")]
     limits = {"mean_angle_deg_max": 0.3, "contact_agreement_min": 0.99, "contact_logits_mean_abs_max": 0.05}
     plan, timing = build_auto_plan(fp32_onnx, calib, limits)
     assert all("contact_logits_mean_abs" in s for s in plan["sensitivity"].values())  # tensor budgets are measured

@@ -10,9 +10,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from reference_runtime.comparator.comparison import budget_figures
+from reference_runtime.comparator.budgets import load_budgets
 
-from mobileposer_export.validation.budgets import budget_section, check_budgets, load_budgets
 from mobileposer_export.validation.compare import compare, default_sequences
 from mobileposer_export.progress import frame_progress
 
@@ -35,16 +34,9 @@ def compare_command(
     paths = list(sequences) if sequences else default_sequences()
     budgets = load_budgets(budget) if budget is not None else None  # a bad file is refused before the work
     report = compare(a, b, paths, mode=mode, skeleton_path=skeleton,
-                     progress=lambda seqs: frame_progress(seqs, "comparing"))
-    failed = False
-    if budget is not None:
-        from mobileposer_export.validation.compare import open_spec
-        section = budget_section_name or f"accuracy.{getattr(open_spec(b, report['mode']), 'precision', 'fp32')}"
-        checks = check_budgets(budget_section(budgets, section, budget),
-                               budget_figures(report["overall"], report["tensor"]))
-        report["budget"] = {"file": str(budget), "section": section, "checks": [c.to_dict() for c in checks]}
-        failed = not all(c.passed for c in checks)
-    report["passed"] = not failed
+                     progress=lambda seqs: frame_progress(seqs, "comparing"),
+                     budgets=budgets, section=budget_section_name, budgets_path=budget)
+    failed = not report["passed"]
     if as_json:
         typer.echo(json.dumps(report, indent=2))
     else:

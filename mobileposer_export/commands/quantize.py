@@ -9,10 +9,10 @@ from typing import List, Optional
 
 import typer
 
+from reference_runtime.comparator.budgets import budget_section, load_budgets
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write, check_output_path
 
-from mobileposer_export.validation.budgets import budget_section, load_budgets
 from mobileposer_export.defaults import GOLDEN_DIR
 from mobileposer_export.progress import frame_progress
 

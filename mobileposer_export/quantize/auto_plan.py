@@ -22,12 +22,11 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from reference_runtime.comparator.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
+from reference_runtime.comparator.harness import Recorded, evaluate
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import read_json
 from reference_runtime.runner import Runner, stack_runtime_results
 
-from mobileposer_export.validation.budgets import check_budgets
 from mobileposer_export.model.checkpoints import file_sha256
 from mobileposer_export.quantize.onnx_quant import apply_plan, quantizable_nodes
 
@@ -35,22 +34,31 @@ PLAN_FORMAT = "mpx-precision-plan"
 PLAN_FORMAT_VERSION = 2  # 2: int8 nodes get per-channel weights (1: per tensor), so v1 plans would not reproduce
 
 
-def _evaluate(path: Path, sequences, baselines) -> dict:
-    """Budget figures of the artifact at `path` against the fp32 outputs, and its median network time."""
-    runner = Runner(path, threads=1)
-    diffs, network, outputs = [], [], []
-    for seq, base in zip(sequences, baselines):
-        runner.reset()
-        results = [runner.step(frame) for frame in seq.imu]
-        network.extend(r.timings["network"] for r in results[5:])
-        outputs.append(stack_runtime_results(results))
-        diffs.append(pose_differences(base, outputs[-1], runner.skeleton))
-    tensors = tensor_errors({k: np.concatenate([b[k] for b in baselines]) for k in TENSOR_KEYS},
-                            {k: np.concatenate([o[k] for o in outputs]) for k in TENSOR_KEYS})
-    figures = budget_figures(summarize(diffs), tensors)
-    figures["network_p50_ms"] = float(np.median(network) * 1e3)
+class _NetworkTimed:
+    """A runner whose run() also keeps each frame's network time (the first 5 frames of a sequence
+    excluded), so the candidate's speed is measured in the same pass as its accuracy."""
+
+    def __init__(self, path: Path):
+        self.runner = Runner(path, threads=1)
+        self.skeleton = self.runner.skeleton
+        self.network: list[float] = []
+
+    def run(self, imu) -> dict:
+        self.runner.reset()
+        results = [self.runner.step(frame) for frame in imu]
+        self.network.extend(r.timings["network"] for r in results[5:])
+        return stack_runtime_results(results)
+
+
+def _evaluate(path: Path, sequences, baselines: Recorded, limits: dict[str, float]) -> tuple[dict, bool]:
+    """Budget figures of the artifact at `path` against the fp32 outputs, its median network time
+    and size; and whether it meets `limits`."""
+    candidate = _NetworkTimed(path)
+    result = evaluate(baselines, candidate, sequences, limits)
+    figures = dict(result.figures)
+    figures["network_p50_ms"] = float(np.median(candidate.network) * 1e3)
     figures["bytes"] = path.stat().st_size
-    return figures
+    return figures, result.passed
 
 
 DEFAULT_MARGIN = 0.6
@@ -82,32 +90,33 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
     metrics = list(dict.fromkeys(REPORTED_METRICS + tuple(k.rsplit("_", 1)[0] for k in limits)))
     nodes = quantizable_nodes(onnx.load(str(fp32_path), load_external_data=False))
     base_runner = Runner(fp32_path, threads=1)
-    baselines = [base_runner.run(seq.imu) for seq in sequences]
-    fp32 = _evaluate(fp32_path, sequences, baselines)
+    baselines = Recorded([base_runner.run(seq.imu) for seq in sequences])
+    fp32, fp32_passed = _evaluate(fp32_path, sequences, baselines, limits)
     with tempfile.TemporaryDirectory() as tmp:
-        def measure(int8_nodes) -> dict:
+        def measure(int8_nodes) -> tuple[dict, bool]:
             path = Path(tmp) / f"candidate{len(list(Path(tmp).iterdir()))}.onnx"
             apply_plan(fp32_path, path, {"nodes": {n: "int8" for n in int8_nodes}})
-            return _evaluate(path, sequences, baselines)
+            return _evaluate(path, sequences, baselines, limits)
 
         sensitivity = {}
         for node in progress(nodes, "layer sensitivity"):
-            s = measure([node])
+            s, _ = measure([node])
             sensitivity[node] = {m: s[m] for m in metrics}
         order = sorted(nodes, key=lambda n: budget_share(sensitivity[n], limits))
         evaluated: dict[int, dict] = {0: fp32}
+        passed = {0: fp32_passed}
         lo, hi = 0, len(order)  # invariant: k = lo passes (fp32 itself)
         steps = list(range(int(np.ceil(np.log2(len(order) + 1))) + 1))
         for _ in progress(steps, "plan search"):
             if lo >= hi:
                 break
             k = (lo + hi + 1) // 2
-            evaluated[k] = measure(order[:k])
-            if all(c.passed for c in check_budgets(limits, evaluated[k])):
+            evaluated[k], passed[k] = measure(order[:k])
+            if passed[k]:
                 lo = k
             else:
                 hi = k - 1
-    passing = {k: s for k, s in evaluated.items() if all(c.passed for c in check_budgets(limits, s))}
+    passing = {k: s for k, s in evaluated.items() if passed[k]}
     best = max(passing)
     chosen = passing[best]
     timing = {"network_p50_ms": {str(k): s["network_p50_ms"] for k, s in sorted(evaluated.items())},

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
+from reference_runtime.comparator.budgets import check_budgets, load_budgets
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write
 
-from mobileposer_export.validation.budgets import check_budgets, load_budgets
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
 from mobileposer_export.progress import frame_progress
 from mobileposer_export.report import collect

@@ -10,19 +10,19 @@ from pathlib import Path
 import numpy as np
 
 from reference_runtime.artifacts.manifest import load_manifest
-from reference_runtime.comparator.comparison import budget_figures, global_positions, pose_differences, summarize, tensor_errors
+from reference_runtime.comparator.budgets import budget_name, budget_section
+from reference_runtime.comparator.comparison import global_positions
+from reference_runtime.comparator.harness import ImuSequence, Recorded, evaluate
 from reference_runtime.constants import COMBOS, FPS, JOINT_NAMES, SITES, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import load_npz, require_array
 from reference_runtime.body.rotations import axis_angle_to_matrix, forward_kinematics
 from reference_runtime.body.skeleton import Skeleton
 
-from mobileposer_export.validation.budgets import budget_section, check_budgets
-from mobileposer_export.validation.compare import Sequence, load_sequence
+from mobileposer_export.validation.compare import load_sequence
 
 # 3, 3, 2 and 1 devices, every motion kind but one in the mix: enough to see where a precision breaks, fast
 DEFAULT_SEQUENCES = ("walk_lw_rp_h", "jumping_jacks_lw_lp_h", "mixed_rw_rp", "squat_rp")
-TENSOR_KEYS = ("pose", "joints", "tran", "contact_logits")
 STAGES = ("frontend", "network", "translation", "physics", "total")
 
 
@@ -40,7 +40,7 @@ class Artifact:
 
 @dataclass
 class ReportSequence:
-    seq: Sequence
+    seq: ImuSequence
     path: Path
     gt_pose: np.ndarray | None = None   # (T, 24, 3, 3) local rotations
     gt_tran: np.ndarray | None = None   # (T, 3)
@@ -91,7 +91,7 @@ def load_report_sequence(path, max_frames: int | None = None) -> ReportSequence:
         gt_tran = tran.astype(np.float64)
     kinds = seq.frame_kinds if seq.frame_kinds is not None else np.array([seq.kind] * frames)
     if max_frames is not None and frames > max_frames:
-        seq = Sequence(seq.name, seq.imu[:max_frames], seq.kind, seq.combo,
+        seq = ImuSequence(seq.name, seq.imu[:max_frames], seq.kind, seq.combo,
                        None if seq.frame_kinds is None else seq.frame_kinds[:max_frames])
         kinds = kinds[:max_frames]
         gt_pose = None if gt_pose is None else gt_pose[:max_frames]
@@ -115,55 +115,41 @@ def player_combos(combo: str) -> list[str]:
     return [combo] + subsets
 
 
-def _labels(seq: Sequence, frame_index: np.ndarray, kinds: np.ndarray) -> np.ndarray:
-    return np.array([f"{seq.name}:{i} ({kinds[i]})" for i in frame_index])
-
-
-def _budget_checks(budgets: dict, section: str, measured: dict, source) -> dict:
+def _limits(budgets: dict, section: str, source) -> dict[str, float] | None:
+    """The limits of `section`, or None where the budget file has no such section (the report then
+    says so instead of failing)."""
     node = budgets
     for part in section.split("."):
         node = node.get(part) if isinstance(node, dict) else None
-    if not isinstance(node, dict):
-        return {"section": section, "checks": [], "passed": None, "note": "no such budget section"}
-    checks = check_budgets(budget_section(budgets, section, source), measured)
-    return {"section": section, "checks": [c.to_dict() for c in checks], "passed": all(c.passed for c in checks)}
+    return budget_section(budgets, section, source) if isinstance(node, dict) else None
 
 
 def accuracy(reference, artifacts: list[Artifact], runners: dict, sequences: list[ReportSequence],
              skeleton: Skeleton, budgets: dict, budgets_path, progress=None) -> tuple[dict, dict]:
-    """Each artifact against the float reference on each sequence's own device combination.
+    """Each artifact against the float reference on each sequence's own device combination, judged
+    by the budget section of the precision its graph measures (not the manifest's claim).
 
     Returns the per-artifact summaries (what `mpx compare` reports, plus budget checks) and the raw
     outputs per (sequence, artifact name | "reference") for the player and the time series.
     """
-    from mobileposer_export.validation.golden import budget_name
-
     outputs: dict = {}
-    diffs = {a.name: [] for a in artifacts}
-    labels = []
-    for rs in (progress(sequences, "accuracy") if progress else sequences):
-        ref_out = reference.run(rs.seq.imu)
-        outputs[(rs.seq.name, "reference")] = ref_out
-        labels.append(_labels(rs.seq, ref_out["frame_index"], rs.frame_kinds))
-        for a in artifacts:
-            out = runners[a.name].run(rs.seq.imu)
-            outputs[(rs.seq.name, a.name)] = out
-            diffs[a.name].append(pose_differences(ref_out, out, skeleton))
     summaries = {}
     for a in artifacts:
-        overall = summarize(diffs[a.name], frame_labels=labels)
-        tensors = tensor_errors(
-            {k: np.concatenate([outputs[(rs.seq.name, "reference")][k] for rs in sequences]) for k in TENSOR_KEYS},
-            {k: np.concatenate([outputs[(rs.seq.name, a.name)][k] for rs in sequences]) for k in TENSOR_KEYS})
-        measured = budget_figures(overall, tensors)
-        by_combo = {}
-        for combo in sorted({rs.seq.combo for rs in sequences}):
-            picked = [d for d, rs in zip(diffs[a.name], sequences) if rs.seq.combo == combo]
-            by_combo[combo] = {k: v for k, v in summarize(picked).items() if k not in ("per_joint", "worst_frames")}
+        runner = runners[a.name]
+        section = budget_name("onnx", runner.precision)
+        limits = _limits(budgets, section, budgets_path)
+        result = evaluate(reference, runner, [rs.seq for rs in sequences], limits, skeleton=skeleton,
+                          progress=(lambda items, name=a.name: progress(items, f"accuracy {name}")) if progress else None)
+        reference = Recorded(result.outputs_a(), skeleton)  # the reference runs once for all artifacts
+        for r in result.sequences:
+            outputs[(r.sequence.name, "reference")] = r.outputs_a
+            outputs[(r.sequence.name, a.name)] = r.outputs_b
+        budget = ({"section": section, "checks": [c.to_dict() for c in result.checks], "passed": result.passed}
+                  if limits is not None else
+                  {"section": section, "checks": [], "passed": None, "note": "no such budget section"})
         summaries[a.name] = {
-            "overall": overall, "tensor": tensors, "by_combo": by_combo,
-            "budget": _budget_checks(budgets, budget_name("onnx", a.precision), measured, budgets_path),
-            "per_frame_angle_deg": {rs.seq.name: d["angle_deg"].mean(axis=1) for d, rs in zip(diffs[a.name], sequences)},
+            "overall": result.summary, "tensor": result.tensor, "by_combo": result.by_combo, "budget": budget,
+            "per_frame_angle_deg": {r.sequence.name: r.per_frame_angle_deg for r in result.sequences},
         }
     return summaries, outputs
 

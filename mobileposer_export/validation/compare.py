@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.comparator.comparison import pose_differences, summarize, tensor_errors
+from reference_runtime.comparator.budgets import budget_section
+from reference_runtime.comparator.harness import ImuSequence, evaluate
 from reference_runtime.constants import COMBOS, IMU_DIM, N_SITES
 from reference_runtime.errors import InputError
 from reference_runtime.artifacts.manifest import load_manifest, verify_listed
@@ -20,15 +20,6 @@ from mobileposer_export.model.checkpoints import load_checkpoint
 ARTIFACT_BACKENDS = {".onnx": "onnx", ".ort": "onnx", ".mlpackage": "coreml"}
 
 
-@dataclass
-class Sequence:
-    name: str
-    imu: np.ndarray
-    kind: str
-    combo: str
-    frame_kinds: np.ndarray | None = None
-
-
 def combo_of(imu: np.ndarray) -> str:
     """Name of the device combination whose sites carry data (a list when it is not a trained combo)."""
     present = tuple(i for i in range(N_SITES)
@@ -39,7 +30,7 @@ def combo_of(imu: np.ndarray) -> str:
     return "sites" + "".join(map(str, present))
 
 
-def load_sequence(path) -> Sequence:
+def load_sequence(path) -> ImuSequence:
     path = Path(path)
     data = load_npz(path)
     imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2).astype(np.float32)
@@ -56,7 +47,7 @@ def load_sequence(path) -> Sequence:
         else:
             kind = str(kinds[0]) if kinds.size else "unknown"
     combo = str(np.asarray(data["combo"]).reshape(-1)[0]) if "combo" in data else combo_of(imu)
-    return Sequence(path.stem, imu, kind, combo, frame_kinds)
+    return ImuSequence(path.stem, imu, kind, combo, frame_kinds)
 
 
 def default_sequences() -> list[Path]:
@@ -96,39 +87,29 @@ def open_spec(spec: str, mode: str | None, skeleton_path=None):
 
 
 def compare(spec_a: str, spec_b: str, sequence_paths, mode: str | None = None, skeleton_path=None,
-            progress=None) -> dict:
-    """Run A and B over every sequence from a reset; B's differences from A in tensors and pose space."""
+            progress=None, budgets: dict | None = None, section: str | None = None, budgets_path=None) -> dict:
+    """Run A and B over every sequence from a reset; B's differences from A in tensors and pose space,
+    judged against budgets[section] (default accuracy.<B's precision>) when budgets are given."""
     runner_b = open_spec(spec_b, mode, skeleton_path)
     mode = mode or getattr(runner_b, "mode", None)
     runner_a = open_spec(spec_a, mode or getattr(runner_b, "mode", None), skeleton_path)
     if runner_b.mode != runner_a.mode:
         raise InputError(None, "--mode", f"A runs mode {runner_a.mode!r} but B runs {runner_b.mode!r}; compare like with like")
-    skeleton = runner_a.skeleton
     sequences = [load_sequence(p) for p in sequence_paths]
-    outputs_a, outputs_b, diffs, labels = [], [], [], []
-    for seq in (progress(sequences) if progress else sequences):
-        out_a, out_b = runner_a.run(seq.imu), runner_b.run(seq.imu)
-        outputs_a.append(out_a)
-        outputs_b.append(out_b)
-        diffs.append(pose_differences(out_a, out_b, skeleton))
-        kinds = seq.frame_kinds[out_a["frame_index"]] if seq.frame_kinds is not None else [seq.kind] * len(seq.imu)
-        labels.append(np.array([f"{seq.name}:{i} ({k})" for i, k in zip(out_a["frame_index"], kinds)]))
-    concat = {k: np.concatenate([o[k] for o in outputs_a]) for k in ("pose", "joints", "tran", "contact_logits")}
-    concat_b = {k: np.concatenate([o[k] for o in outputs_b]) for k in ("pose", "joints", "tran", "contact_logits")}
+    limits = None
+    if budgets is not None:
+        section = section or f"accuracy.{getattr(runner_b, 'precision', 'fp32')}"
+        limits = budget_section(budgets, section, budgets_path)
+    result = evaluate(runner_a, runner_b, sequences, limits, progress=progress)
     report = {
         "a": spec_a, "b": spec_b, "mode": runner_a.mode,
         "sequences": [s.name for s in sequences],
-        "tensor": tensor_errors(concat, concat_b),
-        "overall": summarize(diffs, frame_labels=labels),
+        "tensor": result.tensor,
+        "overall": result.summary,
+        "by_combo": result.by_combo,
+        "by_kind": result.by_kind,
     }
-    for group in ("combo", "kind"):
-        names = sorted({getattr(s, group) for s in sequences})
-        report[f"by_{group}"] = {
-            name: _brief(summarize([d for d, s in zip(diffs, sequences) if getattr(s, group) == name]))
-            for name in names
-        }
+    if limits is not None:
+        report["budget"] = {"file": str(budgets_path), "section": section, "checks": [c.to_dict() for c in result.checks]}
+    report["passed"] = result.passed is not False
     return report
-
-
-def _brief(summary: dict) -> dict:
-    return {k: v for k, v in summary.items() if k not in ("per_joint", "worst_frames")}

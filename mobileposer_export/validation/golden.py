@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.comparator.comparison import budget_figures, pose_differences, summarize, tensor_errors
+from reference_runtime.comparator.budgets import budget_name, budget_section, load_budgets
+from reference_runtime.comparator.harness import Recorded, evaluate
 from reference_runtime.constants import COMBOS, MODES, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write, load_npz, save_npz_deterministic
 from reference_runtime.body.rotations import matrix_to_axis_angle
 
-from mobileposer_export.validation.budgets import budget_section, check_budgets, load_budgets
 from mobileposer_export.model.checkpoints import Checkpoint, file_sha256
 from mobileposer_export.validation.compare import load_sequence
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
@@ -269,15 +269,6 @@ def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
     return manifest
 
 
-def budget_name(backend: str, measured_precision: str) -> str:
-    """The budget section of an artifact whose graph measures `measured_precision` (the backend's
-    `precision`: the runtime and the Core ML backend measure it, a card's claim does not count)."""
-    if backend == "coreml":
-        name = measured_precision if measured_precision.startswith("coreml-") else "coreml-" + measured_precision
-        return f"accuracy.{name}"
-    return f"accuracy.{measured_precision}"
-
-
 def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[str] | None = None,
                     physics: bool = False, manifest: dict | None = None) -> dict:
     """Run one artifact over the golden sequences; every budget of its precision with its measured value."""
@@ -300,25 +291,18 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
     unknown = sorted(set(names) - known)
     if unknown:
         raise InputError(None, "--sequences", f"no golden sequence {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    diffs, produced, expected = [], [], []
-    for name in names:
-        seq = load_sequence(Path(golden_dir) / "sequences" / f"{name}.npz")
-        exp = load_npz(Path(golden_dir) / "expected" / expected_name(name, backend.mode, physics))
-        out = backend.run(seq.imu)
-        produced.append(out)
-        expected.append(exp)
-        diffs.append(pose_differences(exp, out, backend.skeleton))
-    keys = ("pose", "joints", "tran", "contact_logits")
-    tensors = tensor_errors({k: np.concatenate([e[k] for e in expected]) for k in keys},
-                            {k: np.concatenate([o[k] for o in produced]) for k in keys})
-    measured = budget_figures(summarize(diffs), tensors)
+    def expected(seq) -> dict:
+        return load_npz(Path(golden_dir) / "expected" / expected_name(seq.name, backend.mode, physics))
+
     section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")  # measured, not the card's
     budgets_path = Path(golden_dir) / "budgets.toml"
-    checks = check_budgets(budget_section(load_budgets(budgets_path), section, budgets_path), measured)
+    result = evaluate(Recorded(expected), backend,
+                      [load_sequence(Path(golden_dir) / "sequences" / f"{name}.npz") for name in names],
+                      budget_section(load_budgets(budgets_path), section, budgets_path))
     return {"artifact": str(path), "backend": backend_kind, "precision": backend.precision, "mode": backend.mode,
             "physics": physics, "sequences": names, "budget_section": section,
-            "checks": [c.to_dict() for c in checks], "passed": all(c.passed for c in checks),
-            "tensor": tensors}
+            "checks": [c.to_dict() for c in result.checks], "passed": result.passed,
+            "tensor": result.tensor}
 
 
 def artifacts_in(target: Path) -> list[Path]:

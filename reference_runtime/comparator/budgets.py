@@ -77,3 +77,13 @@ def check_budgets(limits: dict[str, float], measured: dict[str, float]) -> list[
         metric, kind = key.rsplit("_", 1)
         checks.append(BudgetCheck(metric, float(limit), kind, measured.get(metric)))
     return checks
+
+
+def budget_name(backend: str, measured_precision: str) -> str:
+    """The budget section of an artifact whose graph measures `measured_precision` (the backend's
+    `precision`: the runtime and the Core ML backend measure it, a card's or manifest's claim does
+    not count)."""
+    if backend == "coreml":
+        name = measured_precision if measured_precision.startswith("coreml-") else "coreml-" + measured_precision
+        return f"accuracy.{name}"
+    return f"accuracy.{measured_precision}"

@@ -1,0 +1,108 @@
+"""The one compare-and-judge harness: a known perturbation of a real backend fails exactly the budget
+rows it should, with measured and limit reported; groups, recorded outputs and the report's section."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reference_runtime.comparator.harness import Recorded, evaluate
+
+from mobileposer_export.backends import make_backend
+from mobileposer_export.defaults import GOLDEN_DIR
+from mobileposer_export.validation.compare import load_sequence
+
+FRAMES = 45
+NAMES = ("walk_lw_rp_h", "squat_rp")
+SHIFT_M = 0.01  # added to B's translation from STEP_FRAME on, in the first sequence only
+STEP_FRAME = 20
+
+
+def onnx(path):
+    return make_backend("onnx", None, artifact=path)
+
+
+def sequences():
+    from dataclasses import replace
+
+    return [replace(s, imu=s.imu[:FRAMES], frame_kinds=None if s.frame_kinds is None else s.frame_kinds[:FRAMES])
+            for s in (load_sequence(GOLDEN_DIR / "sequences" / f"{n}.npz") for n in NAMES)]
+
+
+class Shifted:
+    """A real runner whose translation is moved SHIFT_M along x from STEP_FRAME on, for one sequence."""
+
+    def __init__(self, runner, victim):
+        self.runner, self.victim = runner, victim
+        self.mode, self.skeleton, self.precision = runner.mode, runner.skeleton, runner.precision
+
+    def run(self, imu):
+        out = self.runner.run(imu)
+        if imu is self.victim.imu:
+            out["tran"] = out["tran"].copy()
+            out["tran"][STEP_FRAME:, 0] += np.float32(SHIFT_M)
+        return out
+
+
+LIMITS = {"tran_max_abs_max": 0.005, "pose_max_abs_max": 1e-6, "mean_angle_deg_max": 0.01,
+          "contact_agreement_min": 0.999, "joints_max_abs_max": 1e-6}
+
+
+def test_a_shifted_translation_fails_exactly_the_translation_row(export_dir):
+    seqs = sequences()
+    a = onnx(export_dir / "stream_fp32.onnx")
+    b = Shifted(onnx(export_dir / "stream_fp32.onnx"), seqs[0])
+    result = evaluate(a, b, seqs, LIMITS)
+    assert result.passed is False
+    rows = {c.metric: c for c in result.checks}
+    assert [c.metric for c in result.checks] == ["tran_max_abs", "pose_max_abs", "mean_angle_deg",
+                                                 "contact_agreement", "joints_max_abs"]
+    assert {m for m, c in rows.items() if not c.passed} == {"tran_max_abs"}
+    tran = rows["tran_max_abs"].to_dict()
+    assert tran["limit"] == 0.005 and tran["kind"] == "max"
+    assert tran["measured"] == pytest.approx(SHIFT_M, abs=1e-6)  # float32 rounding of tran + shift
+    assert rows["pose_max_abs"].measured == 0 and rows["contact_agreement"].measured == 1.0
+    # per sequence: the step, where it is; per combo: only the victim's combination moved
+    victim, other = result.sequences
+    assert victim.differences["tran_error_cm"][:STEP_FRAME].max() == pytest.approx(0, abs=1e-4)
+    assert victim.differences["tran_error_cm"][STEP_FRAME:].min() == pytest.approx(SHIFT_M * 100, abs=1e-3)
+    assert other.differences["tran_error_cm"].max() == 0
+    assert result.by_combo[seqs[1].combo]["tran_drift_cm_per_10s"] == 0
+    assert result.by_combo[seqs[0].combo]["tran_drift_cm_per_10s"] > 0
+    assert set(result.by_kind) == {s.kind for s in seqs}
+    assert result.summary["frames"] == 2 * FRAMES and result.per_joint["pelvis"]["mean_angle_deg"] == 0
+
+
+def test_recorded_outputs_stand_for_a_backend(export_dir):
+    """A's outputs kept from one evaluation, or read by a function as golden verify does, judge B as A itself did."""
+    seqs = sequences()
+    a, b = onnx(export_dir / "stream_fp32.onnx"), onnx(export_dir / "stream_int8.onnx")
+    first = evaluate(a, b, seqs, LIMITS)
+    again = evaluate(Recorded(first.outputs_a()), b, seqs, LIMITS)
+    by_name = dict(zip(NAMES, first.outputs_a()))
+    read = evaluate(Recorded(lambda seq: by_name[seq.name]), b, seqs, LIMITS)
+    assert first.figures["mean_angle_deg"] > 0  # int8 differs from fp32
+    for other in (again, read):
+        assert other.figures == first.figures
+        assert [c.to_dict() for c in other.checks] == [c.to_dict() for c in first.checks]
+    assert evaluate(a, b, seqs).passed is None and evaluate(a, b, seqs).checks == []
+
+
+def test_the_report_judges_by_the_measured_precision_not_the_manifests(export_dir):
+    """A manifest entry claiming `mixed` for a graph that measures int8 (a plan may put exactly the
+    int8 nodes in int8) is judged by [accuracy.int8], as golden verify judges it."""
+    from reference_runtime.comparator.budgets import load_budgets
+
+    from mobileposer_export.report import collect
+
+    artifacts, _ = collect.select_artifacts(export_dir, "stream")
+    int8 = next(x for x in artifacts if x.precision == "int8")
+    int8.precision = "mixed"  # what the manifest says
+    runners = {x.name: onnx(x.path) for x in artifacts}
+    assert runners[int8.name].precision == "int8"
+    report_sequences = [collect.load_report_sequence(GOLDEN_DIR / "sequences" / f"{n}.npz", FRAMES) for n in NAMES]
+    summaries, _ = collect.accuracy(runners[artifacts[0].name], artifacts, runners, report_sequences,
+                                    runners[int8.name].skeleton, load_budgets(GOLDEN_DIR / "budgets.toml"),
+                                    GOLDEN_DIR / "budgets.toml")
+    assert summaries[int8.name]["budget"]["section"] == "accuracy.int8"
+    assert summaries[artifacts[0].name]["budget"]["section"] == "accuracy.fp32"
