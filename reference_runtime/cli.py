@@ -183,7 +183,7 @@ def info(args) -> dict:
             "exporter_versions": card.get("exporter_versions")}
 
 
-def bench_sequence(frames: int) -> np.ndarray:
+def swinging_imu(frames: int) -> np.ndarray:
     """Model input of a smooth swinging motion on all five sites (timing only; not a pose test)."""
     from reference_runtime.body.rotations import axis_angle_to_matrix
 
@@ -197,22 +197,24 @@ def bench_sequence(frames: int) -> np.ndarray:
 
 def bench(args) -> dict:
     """Per-stage milliseconds per frame of the runner (mean and percentiles), after warm-up."""
-    from reference_runtime.runner import STAGES, Runner
+    from reference_runtime.comparator.latency import interleaved_samples, runtime_stages
     from reference_runtime.io.streaming import Progress
+    from reference_runtime.runner import Runner
 
     if args.frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {args.frames}")
     runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics)
-    imu = bench_sequence(args.frames)
+    imu = swinging_imu(args.frames)
     runner.reset()
-    per_stage = {s: np.zeros(args.frames) for s in STAGES}
     progress = Progress(args.frames, f"bench {runner.mode}")
+
+    def rows(frames):
+        for i in frames:
+            yield i
+            progress.update(i + 1)
+
     cpu_start = time.process_time()
-    for i, frame in enumerate(imu):
-        timings = runner.step(frame).timings
-        for s in STAGES:
-            per_stage[s][i] = timings[s] * 1000
-        progress.update(i + 1)
+    per_stage = interleaved_samples(imu, {"runner": runtime_stages(runner)}, 0, rows)["runner"]
     cpu_ms = (time.process_time() - cpu_start) / args.frames * 1000
     return {"artifact": str(runner.ref.path), "mode": runner.mode, "frames": args.frames, "threads": args.threads,
             "physics": bool(args.physics), "cpu_ms_per_frame": round(cpu_ms, 3),

@@ -12,11 +12,11 @@ import platform
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
+from reference_runtime.comparator.latency import interleaved_samples, runtime_stages, wall_clock
 from reference_runtime.constants import COMBOS, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.runner import STAGES, Runner
@@ -51,7 +51,7 @@ def bench_sequence(frames: int) -> np.ndarray:
     return (imu * site_mask(COMBOS["lw_rp_h"])).astype(np.float32)
 
 
-def _stats(values_ms) -> dict:
+def latency_stats(values_ms) -> dict:
     v = np.asarray(values_ms, dtype=np.float64)
     return {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)),
             "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
@@ -133,29 +133,17 @@ def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]],
     baseline.reset()
     for c in configs:
         c["runner"].reset()
-        c["samples"] = {s: [] for s in STAGES}
-    baseline_ms = []
-    frames_iter = range(len(imu))
-    for i in (progress(frames_iter) if progress else frames_iter):
-        frame = imu[i]
-        start = time.perf_counter()
-        baseline.step(frame)
-        elapsed = (time.perf_counter() - start) * 1000
-        if i >= WARMUP_FRAMES:
-            baseline_ms.append(elapsed)
-        for c in configs:
-            timings = c["runner"].step(frame).timings
-            if i >= WARMUP_FRAMES:
-                for s in STAGES:
-                    c["samples"][s].append(timings[s] * 1000)
-    base = _stats(baseline_ms)
+    samples = interleaved_samples(imu, {BASELINE_NAME: wall_clock(baseline.step),
+                                        **{c["name"]: runtime_stages(c["runner"]) for c in configs}},
+                                  WARMUP_FRAMES, progress)
+    base = latency_stats(samples[BASELINE_NAME]["total"])
     report = {"machine": machine_info(threads), "frames": frames, "warmup_frames": WARMUP_FRAMES,
               "baseline": {"name": BASELINE_NAME, "backend": "torch", "mode": "compat", "threads": threads,
                            "p50_ms": base["p50_ms"], "p99_ms": base["p99_ms"], "p95_ms": base["p95_ms"],
                            "max_ms": base["max_ms"]},
               "configs": []}
     for c in configs:
-        stages = {s: _stats(v) for s, v in c["samples"].items()}
+        stages = {s: latency_stats(samples[c["name"]][s]) for s in STAGES}
         entry = {k: c[k] for k in ("name", "backend", "precision", "mode", "physics", "threads")}
         entry.update({
             "artifact": str(c["artifact"]), "stages": stages,

@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,9 @@ def _timed_session(path: Path):
 def benchmark(checkpoint=None, frames: int = 300, modes=("stream", "compat")) -> dict:
     import torch
 
+    from reference_runtime.comparator.latency import interleaved_samples, wall_clock
+
+    from mobileposer_export.bench.latency import WARMUP_FRAMES
     from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
     from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
     from mobileposer_export.export.card import build_model_card
@@ -36,7 +38,7 @@ def benchmark(checkpoint=None, frames: int = 300, modes=("stream", "compat")) ->
         ckpt = resolve_checkpoint(checkpoint)
     skeleton = resolve_skeleton_for(ckpt)
     model = ckpt.build_model()
-    imu = plausible_imu(frames)
+    imu = plausible_imu(frames + WARMUP_FRAMES)
     results = {}
     with tempfile.TemporaryDirectory(prefix="mpx-bench-") as tmp:
         for mode in modes:
@@ -47,19 +49,12 @@ def benchmark(checkpoint=None, frames: int = 300, modes=("stream", "compat")) ->
                                         skeleton=skeleton, pruned=pruned)
                 export_onnx(StepGraph(model, skeleton, mode, pruned=pruned), initial_states(skeleton), path, card)
                 backends[pruned] = _timed_session(path)
-            times = {True: [], False: []}
             for b in backends.values():
                 b.reset()
-                for frame in imu[:20]:  # warm-up
-                    b.step(frame)
-                b.reset()
-            for frame in imu:  # interleaved so both see the same machine load
-                for pruned, b in backends.items():
-                    t0 = time.perf_counter()
-                    b.step(frame)
-                    times[pruned].append(time.perf_counter() - t0)
-            pruned_ms = float(np.median(times[True]) * 1000)
-            full_ms = float(np.median(times[False]) * 1000)
+            samples = interleaved_samples(imu, {pruned: wall_clock(b.step) for pruned, b in backends.items()},
+                                          WARMUP_FRAMES)
+            pruned_ms = float(np.median(samples[True]["total"]))
+            full_ms = float(np.median(samples[False]["total"]))
             results[mode] = {"pruned_ms": round(pruned_ms, 3), "unpruned_ms": round(full_ms, 3),
                              "ratio": round(pruned_ms / full_ms, 3), "frames": frames}
     return results

@@ -224,19 +224,14 @@ def player_data(float_name: str, artifacts: list[Artifact], runners: dict, outpu
             "models": [a.name for a in artifacts], "sequences": players}
 
 
-def _stats(values_ms: np.ndarray) -> dict:
-    v = np.asarray(values_ms, dtype=np.float64)
-    return {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)),
-            "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
-
-
 def latency(artifacts: list[Artifact], frames: int, threads: int = 1, progress=None) -> dict:
     """Per-stage per-frame latency of each artifact in the torch-free runtime, without and with
-    physics, all runners interleaved frame by frame on one input (as `mpx bench` does) so a busy
+    physics, all runners interleaved frame by frame on one input (the loop of `mpx bench`) so a busy
     machine slows them alike; the first WARMUP_FRAMES are not timed."""
     from reference_runtime.runner import Runner
+    from reference_runtime.comparator.latency import interleaved_samples, runtime_stages
 
-    from mobileposer_export.bench.latency import WARMUP_FRAMES, bench_sequence
+    from mobileposer_export.bench.latency import WARMUP_FRAMES, bench_sequence, latency_stats
 
     if frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {frames}")
@@ -247,19 +242,14 @@ def latency(artifacts: list[Artifact], frames: int, threads: int = 1, progress=N
             runner = Runner(a.path, threads=threads, physics=physics)
             runner.reset()
             configs.append({"name": a.name + ("+physics" if physics else ""), "artifact": a.name, "physics": physics,
-                            "runner": runner, "samples": {s: [] for s in STAGES}})
+                            "runner": runner})
     started = time.perf_counter()
-    rows = range(len(imu))
-    for i in (progress(rows, "latency") if progress else rows):
-        for c in configs:
-            timings = c["runner"].step(imu[i]).timings
-            if i >= WARMUP_FRAMES:
-                for s in STAGES:
-                    c["samples"][s].append(timings[s] * 1000)
+    samples = interleaved_samples(imu, {c["name"]: runtime_stages(c["runner"]) for c in configs}, WARMUP_FRAMES,
+                                  (lambda rows: progress(rows, "latency")) if progress else None)
     result = {"frames": frames, "warmup_frames": WARMUP_FRAMES, "threads": threads,
               "seconds": time.perf_counter() - started, "configs": []}
     for c in configs:
-        samples = {s: np.asarray(v) for s, v in c["samples"].items()}
+        stages = {s: samples[c["name"]][s] for s in STAGES}
         result["configs"].append({"name": c["name"], "artifact": c["artifact"], "physics": c["physics"],
-                                  "stages": {s: _stats(v) for s, v in samples.items()}, "samples": samples})
+                                  "stages": {s: latency_stats(v) for s, v in stages.items()}, "samples": stages})
     return result
