@@ -13,7 +13,7 @@ import pytest
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from reference_runtime.comparator.budgets import budget_section, check_budgets, load_budgets
 from reference_runtime.comparator.comparison import (
-    jitter, pose_differences, summarize, tensor_errors, translation_drift_per_10s,
+    pose_differences, summarize, tensor_errors, translation_drift_per_10s,
 )
 from reference_runtime.errors import InputError
 from reference_runtime.body.rotations import axis_angle_to_matrix
@@ -68,11 +68,16 @@ def test_translation_drift_and_contact_agreement():
     assert s["contact_agreement"] == pytest.approx(1 - 60 / (601 * 2))
 
 
-def test_jitter_of_a_cubic_is_its_third_derivative():
+def test_jitter_of_a_cubic_translation_is_its_third_derivative():
+    """pose_differences' jitter_a / jitter_b are metrics.jitter of the world joints, 0 when too short."""
     t = np.arange(100) / 30.0
-    positions = np.zeros((100, 24, 3))
-    positions[..., 0] = (2.0 * t ** 3)[:, None]  # third derivative 12 m/s^3
-    assert jitter(positions, 30) == pytest.approx(12.0, rel=1e-6)
+    a = {"pose": np.broadcast_to(np.eye(3), (100, 24, 3, 3)), "joints": np.zeros((100, 24, 3)),
+         "tran": np.stack([2.0 * t ** 3, 0 * t, 0 * t], 1), "contact_logits": np.zeros((100, 2))}
+    b = {**a, "tran": 2 * a["tran"]}  # third derivative 12 and 24 m/s^3 at every joint
+    d = pose_differences(a, b, default_skeleton())
+    assert d["jitter_a"] == pytest.approx(12.0, rel=1e-6) and d["jitter_b"] == pytest.approx(24.0, rel=1e-6)
+    short = {k: v[:3] for k, v in a.items()}
+    assert pose_differences(short, short, default_skeleton())["jitter_a"] == 0.0
 
 
 def test_budgets(tmp_path):

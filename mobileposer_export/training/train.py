@@ -84,7 +84,7 @@ def sequence_kind(index: int) -> str:
 
 
 @dataclass
-class Sequence:
+class TrainingSample:
     imu: np.ndarray         # (T, 60) all five sites
     joints: np.ndarray      # (T, 72) root at the origin, world axes
     r6d: np.ndarray         # (T, 96) global rotations of the 16 reduced joints
@@ -95,16 +95,16 @@ class Sequence:
     seed: int = 0
 
 
-def make_sequence(kind: str, seconds: float, seed: int) -> Sequence:
+def make_sequence(kind: str, seconds: float, seed: int) -> TrainingSample:
     motion = generate(kind, seconds, seed)
     s = synthesize(motion.pose, motion.tran, motion.skeleton)
     t = motion.frames
     r6d = matrix_to_r6d(s["global_pose"][:, list(REDUCED_JOINTS)]).reshape(t, -1)
-    return Sequence(s["imu"], s["joints_root"].reshape(t, -1), r6d.astype(np.float32), s["contact"],
-                    s["velocity"].reshape(t, -1), motion.skeleton.rest_joints.astype(np.float32), kind, seed)
+    return TrainingSample(s["imu"], s["joints_root"].reshape(t, -1), r6d.astype(np.float32), s["contact"],
+                          s["velocity"].reshape(t, -1), motion.skeleton.rest_joints.astype(np.float32), kind, seed)
 
 
-def build_dataset(data_seed: int, sequences: int, seconds: float, progress=None) -> list[Sequence]:
+def build_dataset(data_seed: int, sequences: int, seconds: float, progress=None) -> list[TrainingSample]:
     out = []
     indices = range(sequences) if progress is None else progress(range(sequences), "synthesising motions")
     for i in indices:
@@ -115,7 +115,7 @@ def build_dataset(data_seed: int, sequences: int, seconds: float, progress=None)
 class WindowSampler:
     """Random windows of `window` frames, each under a random device combination (12 masks)."""
 
-    def __init__(self, data: list[Sequence], window: int, noise: float = 0.0,
+    def __init__(self, data: list[TrainingSample], window: int, noise: float = 0.0,
                  noise_model: NoiseModel = NoiseModel()):
         self.data = [d for d in data if d.imu.shape[0] >= window]
         if not self.data:
@@ -254,7 +254,7 @@ def save_training_state(path: Path, model, optimizers, step: int, config: TrainC
 
 
 def train(config: TrainConfig, state_path: Path | None = None, device: str = "auto", resume: bool = False,
-          data: list[Sequence] | None = None, progress=None, log=None) -> TrainResult:
+          data: list[TrainingSample] | None = None, progress=None, log=None) -> TrainResult:
     """Train (or fine-tune) for config.steps steps; saves the resumable state every checkpoint_every steps."""
     torch.set_num_threads(config.threads)
     dev = pick_device(device)

@@ -11,6 +11,7 @@ import numpy as np
 from reference_runtime.constants import FPS, JOINT_NAMES
 from reference_runtime.body.rotations import angle_between, forward_kinematics, local_to_global
 from reference_runtime.body.skeleton import Skeleton
+from reference_runtime.comparator.metrics import jitter
 
 TENSOR_KEYS = ("pose", "joints", "tran", "contact_logits")
 
@@ -44,12 +45,9 @@ def global_positions(pose: np.ndarray, tran: np.ndarray, skeleton: Skeleton) -> 
     return pos + np.asarray(tran, np.float64)[:, None, :]
 
 
-def jitter(positions: np.ndarray, fps: float = FPS) -> float:
-    """Mean magnitude of the third time derivative of joint positions (m/s^3)."""
-    if len(positions) < 4:
-        return 0.0
-    third = np.diff(positions, n=3, axis=0) * fps ** 3
-    return float(np.linalg.norm(third, axis=-1).mean())
+def _jitter_or_zero(positions: np.ndarray, fps: float) -> float:
+    """metrics.jitter, 0.0 for a sequence too short to have a third derivative."""
+    return jitter(positions, fps) if len(positions) >= 4 else 0.0
 
 
 def translation_drift_per_10s(tran_a: np.ndarray, tran_b: np.ndarray, fps: float = FPS) -> float:
@@ -89,8 +87,8 @@ def pose_differences(a: dict, b: dict, skeleton: Skeleton, fps: float = FPS) -> 
         "tran_error_cm": np.linalg.norm(np.asarray(a["tran"], np.float64) - np.asarray(b["tran"], np.float64), axis=-1) * 100,
         "contact_agree": (contact_a == contact_b),  # (T, 2)
         "tran_drift_cm_per_10s": translation_drift_per_10s(a["tran"], b["tran"], fps),
-        "jitter_a": jitter(world_a, fps),
-        "jitter_b": jitter(world_b, fps),
+        "jitter_a": _jitter_or_zero(world_a, fps),
+        "jitter_b": _jitter_or_zero(world_b, fps),
     }
 
 

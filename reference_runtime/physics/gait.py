@@ -29,7 +29,7 @@ L_SHOULDER, R_SHOULDER, L_ELBOW, R_ELBOW = 16, 17, 18, 19
 
 
 @dataclass
-class Sequence:
+class PoseStream:
     """Pose stream in the shapes the physics step consumes (and the metrics evaluate)."""
     fps: float
     pose: np.ndarray            # (T, 24, 3, 3) local rotations, root = global
@@ -71,7 +71,7 @@ def _leg_angles(psi: np.ndarray, amplitude: float, knee_peak: float, pitch_offse
 
 
 def walking_sequence(skeleton: Skeleton, seconds: float = 6.0, fps: float = 60.0, speed: float = 1.2,
-                     steps_per_second: float = 1.8, knee_peak: float = 0.9) -> Sequence:
+                     steps_per_second: float = 1.8, knee_peak: float = 0.9) -> PoseStream:
     """Ground truth of a straight walk along +z on the floor y = skeleton.floor_y, at about `speed` m/s."""
     rest = np.asarray(skeleton.rest_joints, dtype=np.float64)
     leg_length = rest[L_HIP, 1] - rest[LEFT_FOOT, 1]
@@ -84,7 +84,7 @@ def walking_sequence(skeleton: Skeleton, seconds: float = 6.0, fps: float = 60.0
 
 
 def _walk(skeleton: Skeleton, amplitude: float, seconds: float, fps: float, steps_per_second: float,
-          knee_peak: float) -> Sequence:
+          knee_peak: float) -> PoseStream:
     rest = np.asarray(skeleton.rest_joints, dtype=np.float64)
     n = int(round(seconds * fps))
     t = np.arange(n) / fps
@@ -125,12 +125,12 @@ def _walk(skeleton: Skeleton, amplitude: float, seconds: float, fps: float, step
     velocity = root_relative_velocity(joints, tran, fps)
     contact = np.stack([left_stance, ~left_stance], axis=1)
     contact_prob = np.where(contact, 0.95, 0.01)
-    return Sequence(fps, pose, tran, velocity, contact_prob, contact)
+    return PoseStream(fps, pose, tran, velocity, contact_prob, contact)
 
 
-def noisy_estimate(truth: Sequence, skeleton: Skeleton, seed: int = 0, pose_noise_deg: float = 2.0,
+def noisy_estimate(truth: PoseStream, skeleton: Skeleton, seed: int = 0, pose_noise_deg: float = 2.0,
                    velocity_noise: float = 0.15, sink_m: float = 0.03, slide_speed: float = 0.2,
-                   tran_noise_m: float = 0.004, contact_noise: float = 0.04) -> Sequence:
+                   tran_noise_m: float = 0.004, contact_noise: float = 0.04) -> PoseStream:
     """What a kinematic estimator might give: jittery rotations and velocities, feet sunk into the
     floor by sink_m, and a planted foot that slides back and forth (a zero-mean root velocity error
     of amplitude slide_speed at twice the step rate, integrated into the translation)."""
@@ -146,7 +146,7 @@ def noisy_estimate(truth: Sequence, skeleton: Skeleton, seed: int = 0, pose_nois
     velocity = truth.joint_velocity + rng.normal(0.0, velocity_noise, truth.joint_velocity.shape)
     velocity[:, 0] += slide_velocity
     contact_prob = np.clip(truth.contact_prob + rng.uniform(-contact_noise, contact_noise, (n, 2)), 0.0, 1.0)
-    return Sequence(truth.fps, pose, tran, velocity, contact_prob, truth.contact)
+    return PoseStream(truth.fps, pose, tran, velocity, contact_prob, truth.contact)
 
 
 def global_joints(pose: np.ndarray, tran: np.ndarray, skeleton: Skeleton):
