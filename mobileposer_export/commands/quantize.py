@@ -8,10 +8,10 @@ from typing import List, Optional
 import typer
 
 from reference_runtime.artifacts.config import QUANTIZE_PRECISIONS, write_plan
+from reference_runtime.comparator.budgets import budget_section, load_budgets
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import check_output_path, print_json
 
-from mobileposer_export.validation.budgets import budget_section, load_budgets
 from mobileposer_export.defaults import GOLDEN_DIR
 from mobileposer_export.progress import frame_progress
 

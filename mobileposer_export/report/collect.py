@@ -10,19 +10,19 @@ from pathlib import Path
 import numpy as np
 
 from reference_runtime.artifacts.manifest import load_manifest
-from reference_runtime.comparator.comparison import budget_figures, global_positions, pose_differences, summarize, tensor_errors
+from reference_runtime.comparator.budgets import budget_name, budget_section
+from reference_runtime.comparator.comparison import global_positions
+from reference_runtime.comparator.harness import ImuSequence, Recorded, evaluate
 from reference_runtime.constants import COMBOS, FPS, JOINT_NAMES, SITES, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import load_npz, require_array
 from reference_runtime.body.rotations import axis_angle_to_matrix, forward_kinematics
 from reference_runtime.body.skeleton import Skeleton
 
-from mobileposer_export.validation.budgets import budget_section, check_budgets
-from mobileposer_export.validation.compare import Sequence, load_sequence
+from mobileposer_export.validation.compare import load_sequence
 
 # 3, 3, 2 and 1 devices, every motion kind but one in the mix: enough to see where a precision breaks, fast
 DEFAULT_SEQUENCES = ("walk_lw_rp_h", "jumping_jacks_lw_lp_h", "mixed_rw_rp", "squat_rp")
-TENSOR_KEYS = ("pose", "joints", "tran", "contact_logits")
 STAGES = ("frontend", "network", "translation", "physics", "total")
 
 
@@ -40,7 +40,7 @@ class Artifact:
 
 @dataclass
 class ReportSequence:
-    seq: Sequence
+    seq: ImuSequence
     path: Path
     gt_pose: np.ndarray | None = None   # (T, 24, 3, 3) local rotations
     gt_tran: np.ndarray | None = None   # (T, 3)
@@ -91,7 +91,7 @@ def load_report_sequence(path, max_frames: int | None = None) -> ReportSequence:
         gt_tran = tran.astype(np.float64)
     kinds = seq.frame_kinds if seq.frame_kinds is not None else np.array([seq.kind] * frames)
     if max_frames is not None and frames > max_frames:
-        seq = Sequence(seq.name, seq.imu[:max_frames], seq.kind, seq.combo,
+        seq = ImuSequence(seq.name, seq.imu[:max_frames], seq.kind, seq.combo,
                        None if seq.frame_kinds is None else seq.frame_kinds[:max_frames])
         kinds = kinds[:max_frames]
         gt_pose = None if gt_pose is None else gt_pose[:max_frames]
@@ -115,55 +115,41 @@ def player_combos(combo: str) -> list[str]:
     return [combo] + subsets
 
 
-def _labels(seq: Sequence, frame_index: np.ndarray, kinds: np.ndarray) -> np.ndarray:
-    return np.array([f"{seq.name}:{i} ({kinds[i]})" for i in frame_index])
-
-
-def _budget_checks(budgets: dict, section: str, measured: dict, source) -> dict:
+def _limits(budgets: dict, section: str, source) -> dict[str, float] | None:
+    """The limits of `section`, or None where the budget file has no such section (the report then
+    says so instead of failing)."""
     node = budgets
     for part in section.split("."):
         node = node.get(part) if isinstance(node, dict) else None
-    if not isinstance(node, dict):
-        return {"section": section, "checks": [], "passed": None, "note": "no such budget section"}
-    checks = check_budgets(budget_section(budgets, section, source), measured)
-    return {"section": section, "checks": [c.to_dict() for c in checks], "passed": all(c.passed for c in checks)}
+    return budget_section(budgets, section, source) if isinstance(node, dict) else None
 
 
 def accuracy(reference, artifacts: list[Artifact], runners: dict, sequences: list[ReportSequence],
              skeleton: Skeleton, budgets: dict, budgets_path, progress=None) -> tuple[dict, dict]:
-    """Each artifact against the float reference on each sequence's own device combination.
+    """Each artifact against the float reference on each sequence's own device combination, judged
+    by the budget section of the precision its graph measures (not the manifest's claim).
 
     Returns the per-artifact summaries (what `mpx compare` reports, plus budget checks) and the raw
     outputs per (sequence, artifact name | "reference") for the player and the time series.
     """
-    from mobileposer_export.validation.golden import budget_name
-
     outputs: dict = {}
-    diffs = {a.name: [] for a in artifacts}
-    labels = []
-    for rs in (progress(sequences, "accuracy") if progress else sequences):
-        ref_out = reference.run(rs.seq.imu)
-        outputs[(rs.seq.name, "reference")] = ref_out
-        labels.append(_labels(rs.seq, ref_out["frame_index"], rs.frame_kinds))
-        for a in artifacts:
-            out = runners[a.name].run(rs.seq.imu)
-            outputs[(rs.seq.name, a.name)] = out
-            diffs[a.name].append(pose_differences(ref_out, out, skeleton))
     summaries = {}
     for a in artifacts:
-        overall = summarize(diffs[a.name], frame_labels=labels)
-        tensors = tensor_errors(
-            {k: np.concatenate([outputs[(rs.seq.name, "reference")][k] for rs in sequences]) for k in TENSOR_KEYS},
-            {k: np.concatenate([outputs[(rs.seq.name, a.name)][k] for rs in sequences]) for k in TENSOR_KEYS})
-        measured = budget_figures(overall, tensors)
-        by_combo = {}
-        for combo in sorted({rs.seq.combo for rs in sequences}):
-            picked = [d for d, rs in zip(diffs[a.name], sequences) if rs.seq.combo == combo]
-            by_combo[combo] = {k: v for k, v in summarize(picked).items() if k not in ("per_joint", "worst_frames")}
+        runner = runners[a.name]
+        section = budget_name("onnx", runner.precision)
+        limits = _limits(budgets, section, budgets_path)
+        result = evaluate(reference, runner, [rs.seq for rs in sequences], limits, skeleton=skeleton,
+                          progress=(lambda items, name=a.name: progress(items, f"accuracy {name}")) if progress else None)
+        reference = Recorded(result.outputs_a(), skeleton)  # the reference runs once for all artifacts
+        for r in result.sequences:
+            outputs[(r.sequence.name, "reference")] = r.outputs_a
+            outputs[(r.sequence.name, a.name)] = r.outputs_b
+        budget = ({"section": section, "checks": [c.to_dict() for c in result.checks], "passed": result.passed}
+                  if limits is not None else
+                  {"section": section, "checks": [], "passed": None, "note": "no such budget section"})
         summaries[a.name] = {
-            "overall": overall, "tensor": tensors, "by_combo": by_combo,
-            "budget": _budget_checks(budgets, budget_name("onnx", a.precision), measured, budgets_path),
-            "per_frame_angle_deg": {rs.seq.name: d["angle_deg"].mean(axis=1) for d, rs in zip(diffs[a.name], sequences)},
+            "overall": result.summary, "tensor": result.tensor, "by_combo": result.by_combo, "budget": budget,
+            "per_frame_angle_deg": {r.sequence.name: r.per_frame_angle_deg for r in result.sequences},
         }
     return summaries, outputs
 
@@ -238,19 +224,14 @@ def player_data(float_name: str, artifacts: list[Artifact], runners: dict, outpu
             "models": [a.name for a in artifacts], "sequences": players}
 
 
-def _stats(values_ms: np.ndarray) -> dict:
-    v = np.asarray(values_ms, dtype=np.float64)
-    return {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)),
-            "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
-
-
 def latency(artifacts: list[Artifact], frames: int, threads: int = 1, progress=None) -> dict:
     """Per-stage per-frame latency of each artifact in the torch-free runtime, without and with
-    physics, all runners interleaved frame by frame on one input (as `mpx bench` does) so a busy
+    physics, all runners interleaved frame by frame on one input (the loop of `mpx bench`) so a busy
     machine slows them alike; the first WARMUP_FRAMES are not timed."""
     from reference_runtime.runner import Runner
+    from reference_runtime.comparator.latency import interleaved_samples, runtime_stages
 
-    from mobileposer_export.bench.latency import WARMUP_FRAMES, bench_sequence
+    from mobileposer_export.bench.latency import WARMUP_FRAMES, bench_sequence, latency_stats
 
     if frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {frames}")
@@ -261,19 +242,14 @@ def latency(artifacts: list[Artifact], frames: int, threads: int = 1, progress=N
             runner = Runner(a.path, threads=threads, physics=physics)
             runner.reset()
             configs.append({"name": a.name + ("+physics" if physics else ""), "artifact": a.name, "physics": physics,
-                            "runner": runner, "samples": {s: [] for s in STAGES}})
+                            "runner": runner})
     started = time.perf_counter()
-    rows = range(len(imu))
-    for i in (progress(rows, "latency") if progress else rows):
-        for c in configs:
-            timings = c["runner"].step(imu[i]).timings
-            if i >= WARMUP_FRAMES:
-                for s in STAGES:
-                    c["samples"][s].append(timings[s] * 1000)
+    samples = interleaved_samples(imu, {c["name"]: runtime_stages(c["runner"]) for c in configs}, WARMUP_FRAMES,
+                                  (lambda rows: progress(rows, "latency")) if progress else None)
     result = {"frames": frames, "warmup_frames": WARMUP_FRAMES, "threads": threads,
               "seconds": time.perf_counter() - started, "configs": []}
     for c in configs:
-        samples = {s: np.asarray(v) for s, v in c["samples"].items()}
+        stages = {s: samples[c["name"]][s] for s in STAGES}
         result["configs"].append({"name": c["name"], "artifact": c["artifact"], "physics": c["physics"],
-                                  "stages": {s: _stats(v) for s, v in samples.items()}, "samples": samples})
+                                  "stages": {s: latency_stats(v) for s, v in stages.items()}, "samples": stages})
     return result
