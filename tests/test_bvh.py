@@ -16,6 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from mobileposer_export.cli import main
+from mobileposer_export.motion.bvh import RIGS as BVH_RIGS
 from mobileposer_export.synth.motion import generate
 from reference_runtime.constants import JOINT_NAMES, SMPL_PARENTS
 from reference_runtime.body.rotations import forward_kinematics, local_to_global
@@ -25,38 +26,10 @@ DEMO = Path(__file__).resolve().parent.parent / "golden" / "checkpoints" / "demo
 SKEL = default_skeleton()
 REST = SKEL.rest_joints.astype(np.float64)
 
-# SMPL joint name -> BVH joint name, as the rigs name them.
-CMU = {"pelvis": "Hips", "l_hip": "LeftUpLeg", "r_hip": "RightUpLeg", "spine1": "LowerBack", "l_knee": "LeftLeg",
-       "r_knee": "RightLeg", "spine2": "Spine", "l_ankle": "LeftFoot", "r_ankle": "RightFoot", "spine3": "Spine1",
-       "l_foot": "LeftToeBase", "r_foot": "RightToeBase", "neck": "Neck", "l_collar": "LeftShoulder",
-       "r_collar": "RightShoulder", "head": "Head", "l_shoulder": "LeftArm", "r_shoulder": "RightArm",
-       "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm", "l_wrist": "LeftHand", "r_wrist": "RightHand",
-       "l_hand": "LeftFingerBase", "r_hand": "RightFingerBase"}
-MIXAMO = {k: "mixamorig:" + v for k, v in {
-    "pelvis": "Hips", "l_hip": "LeftUpLeg", "r_hip": "RightUpLeg", "spine1": "Spine", "l_knee": "LeftLeg",
-    "r_knee": "RightLeg", "spine2": "Spine1", "l_ankle": "LeftFoot", "r_ankle": "RightFoot", "spine3": "Spine2",
-    "l_foot": "LeftToeBase", "r_foot": "RightToeBase", "neck": "Neck", "l_collar": "LeftShoulder",
-    "r_collar": "RightShoulder", "head": "Head", "l_shoulder": "LeftArm", "r_shoulder": "RightArm",
-    "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm", "l_wrist": "LeftHand", "r_wrist": "RightHand",
-    "l_hand": "LeftHandMiddle1", "r_hand": "RightHandMiddle1"}.items()}
-MVN = {"pelvis": "Pelvis", "l_hip": "LeftUpperLeg", "r_hip": "RightUpperLeg", "spine1": "L5",
-       "l_knee": "LeftLowerLeg", "r_knee": "RightLowerLeg", "spine2": "L3", "l_ankle": "LeftFoot",
-       "r_ankle": "RightFoot", "spine3": "T8", "l_foot": "LeftToe", "r_foot": "RightToe", "neck": "Neck",
-       "l_collar": "LeftShoulder", "r_collar": "RightShoulder", "head": "Head", "l_shoulder": "LeftUpperArm",
-       "r_shoulder": "RightUpperArm", "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm",
-       "l_wrist": "LeftHand", "r_wrist": "RightHand"}
-MVN_CHEST = {"pelvis": "Hips", "l_hip": "LeftHip", "r_hip": "RightHip", "spine1": "Chest", "l_knee": "LeftKnee",
-             "r_knee": "RightKnee", "spine2": "Chest2", "l_ankle": "LeftAnkle", "r_ankle": "RightAnkle",
-             "spine3": "Chest4", "l_foot": "LeftToe", "r_foot": "RightToe", "neck": "Neck",
-             "l_collar": "LeftCollar", "r_collar": "RightCollar", "head": "Head", "l_shoulder": "LeftShoulder",
-             "r_shoulder": "RightShoulder", "l_elbow": "LeftElbow", "r_elbow": "RightElbow",
-             "l_wrist": "LeftWrist", "r_wrist": "RightWrist"}
-ROKOKO = {"pelvis": "Hips", "l_hip": "LeftThigh", "r_hip": "RightThigh", "spine1": "Spine1", "l_knee": "LeftShin",
-          "r_knee": "RightShin", "spine2": "Spine2", "l_ankle": "LeftFoot", "r_ankle": "RightFoot",
-          "spine3": "Spine4", "l_foot": "LeftToe", "r_foot": "RightToe", "neck": "Neck",
-          "l_collar": "LeftShoulder", "r_collar": "RightShoulder", "head": "Head", "l_shoulder": "LeftArm",
-          "r_shoulder": "RightArm", "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm", "l_wrist": "LeftHand",
-          "r_wrist": "RightHand"}
+# SMPL joint name -> BVH joint name: the reader's tables (one copy of each rig's names); Mixamo files
+# carry the `mixamorig:` namespace prefix, which the reader drops.
+CMU, MVN, MVN_CHEST, ROKOKO = (BVH_RIGS[r]["map"] for r in ("cmu", "mvn", "mvn-chest", "rokoko"))
+MIXAMO = {k: "mixamorig:" + v for k, v in BVH_RIGS["mixamo"]["map"].items()}
 
 Y_UP = np.eye(3)
 # z up, +x to the character's right, facing +y: rows are the SMPL axes (left, up, forward) in file axes
@@ -371,13 +344,19 @@ Frame Time: 0.0333333
 """
 
 
-def test_frame_rows_beyond_the_frames_count_exit_2_naming_the_first_extra_row(tmp_path, capsys):
-    path, out = tmp_path / "long.bvh", tmp_path / "o.npz"
-    path.write_text(VALID + "0 90 0 0 0 0 0 0 0\n")
+def _refused(capsys, path, text):
+    """synth-imu on a BVH holding `text`: exits 2 and writes nothing; returns what it said."""
+    out = path.with_suffix(".npz")
+    path.write_text(text)
     capsys.readouterr()
     assert _synth(path, out) == 2
-    err = capsys.readouterr().err
-    assert "line 21:" in err and "Frames: 2" in err and not out.exists(), err
+    assert not out.exists()
+    return capsys.readouterr().err
+
+
+def test_frame_rows_beyond_the_frames_count_exit_2_naming_the_first_extra_row(tmp_path, capsys):
+    err = _refused(capsys, tmp_path / "long.bvh", VALID + "0 90 0 0 0 0 0 0 0\n")
+    assert "line 21:" in err and "Frames: 2" in err, err
 
 
 @pytest.mark.parametrize("case, line, text", [
@@ -394,10 +373,5 @@ def test_frame_rows_beyond_the_frames_count_exit_2_naming_the_first_extra_row(tm
 def test_malformed_bvh_exits_2_naming_the_line(tmp_path, capsys, case, line, text):
     lines = VALID.splitlines()
     lines[line - 1] = text
-    path, out = tmp_path / "bad.bvh", tmp_path / "o.npz"
-    path.write_text("\n".join(lines) + "\n")
-    capsys.readouterr()
-    assert _synth(path, out) == 2
-    err = capsys.readouterr().err
+    err = _refused(capsys, tmp_path / "bad.bvh", "\n".join(lines) + "\n")
     assert f"line {line}:" in err and "bad.bvh" in err and "Traceback" not in err, err
-    assert not out.exists()

@@ -44,7 +44,7 @@ import numpy as np
 
 from reference_runtime.constants import FPS, JOINT_NAMES, N_JOINTS, SMPL_PARENTS
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import read_json
+from reference_runtime.io.files import read_bytes, read_json
 from reference_runtime.body.rotations import matrix_to_axis_angle
 from reference_runtime.body.skeleton import Skeleton
 
@@ -57,49 +57,35 @@ CHUNK_FRAMES = 4096  # frames converted at a time: a long capture needs no (T, j
 ADULT_LEG_M = 0.8  # thigh + shank of an adult, for telling units apart
 LEG_RANGE_M = (0.35, 1.4)
 
+def _rig(signature: tuple[str, ...], center: dict[str, str], **sided: str) -> dict:
+    """A rig table; each `sided` SMPL joint (hip, knee, ...) is named "Left..." / "Right..." in every rig."""
+    names = dict(center)
+    for smpl, bvh in sided.items():
+        names.update({f"l_{smpl}": "Left" + bvh, f"r_{smpl}": "Right" + bvh})
+    return {"map": names, "signature": signature}
+
+
+_LIMBS = dict(collar="Shoulder", elbow="ForeArm", wrist="Hand")  # the arm names most rigs share
 # SMPL joint name -> BVH joint name, per rig; `signature` names are unmapped joints typical of the rig.
 RIGS: dict[str, dict] = {
-    "cmu": {"map": {
-        "pelvis": "Hips", "l_hip": "LeftUpLeg", "r_hip": "RightUpLeg", "spine1": "LowerBack",
-        "l_knee": "LeftLeg", "r_knee": "RightLeg", "spine2": "Spine", "l_ankle": "LeftFoot",
-        "r_ankle": "RightFoot", "spine3": "Spine1", "l_foot": "LeftToeBase", "r_foot": "RightToeBase",
-        "neck": "Neck", "l_collar": "LeftShoulder", "r_collar": "RightShoulder", "head": "Head",
-        "l_shoulder": "LeftArm", "r_shoulder": "RightArm", "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm",
-        "l_wrist": "LeftHand", "r_wrist": "RightHand", "l_hand": "LeftFingerBase", "r_hand": "RightFingerBase"},
-        "signature": ("LHipJoint", "RHipJoint", "Neck1", "LThumb", "RThumb")},
-    "mixamo": {"map": {
-        "pelvis": "Hips", "l_hip": "LeftUpLeg", "r_hip": "RightUpLeg", "spine1": "Spine",
-        "l_knee": "LeftLeg", "r_knee": "RightLeg", "spine2": "Spine1", "l_ankle": "LeftFoot",
-        "r_ankle": "RightFoot", "spine3": "Spine2", "l_foot": "LeftToeBase", "r_foot": "RightToeBase",
-        "neck": "Neck", "l_collar": "LeftShoulder", "r_collar": "RightShoulder", "head": "Head",
-        "l_shoulder": "LeftArm", "r_shoulder": "RightArm", "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm",
-        "l_wrist": "LeftHand", "r_wrist": "RightHand", "l_hand": "LeftHandMiddle1", "r_hand": "RightHandMiddle1"},
-        "signature": ("HeadTop_End", "LeftToe_End", "RightToe_End")},
-    "mvn": {"map": {
-        "pelvis": "Pelvis", "l_hip": "LeftUpperLeg", "r_hip": "RightUpperLeg", "spine1": "L5",
-        "l_knee": "LeftLowerLeg", "r_knee": "RightLowerLeg", "spine2": "L3", "l_ankle": "LeftFoot",
-        "r_ankle": "RightFoot", "spine3": "T8", "l_foot": "LeftToe", "r_foot": "RightToe",
-        "neck": "Neck", "l_collar": "LeftShoulder", "r_collar": "RightShoulder", "head": "Head",
-        "l_shoulder": "LeftUpperArm", "r_shoulder": "RightUpperArm", "l_elbow": "LeftForeArm",
-        "r_elbow": "RightForeArm", "l_wrist": "LeftHand", "r_wrist": "RightHand"},
-        "signature": ("T12",)},
+    "cmu": _rig(("LHipJoint", "RHipJoint", "Neck1", "LThumb", "RThumb"),
+                dict(pelvis="Hips", spine1="LowerBack", spine2="Spine", spine3="Spine1", neck="Neck", head="Head"),
+                hip="UpLeg", knee="Leg", ankle="Foot", foot="ToeBase", shoulder="Arm", hand="FingerBase", **_LIMBS),
+    "mixamo": _rig(("HeadTop_End", "LeftToe_End", "RightToe_End"),
+                   dict(pelvis="Hips", spine1="Spine", spine2="Spine1", spine3="Spine2", neck="Neck", head="Head"),
+                   hip="UpLeg", knee="Leg", ankle="Foot", foot="ToeBase", shoulder="Arm", hand="HandMiddle1",
+                   **_LIMBS),
+    "mvn": _rig(("T12",), dict(pelvis="Pelvis", spine1="L5", spine2="L3", spine3="T8", neck="Neck", head="Head"),
+                hip="UpperLeg", knee="LowerLeg", ankle="Foot", foot="Toe", shoulder="UpperArm", **_LIMBS),
     # MVN's BVH export as found in files in the wild: Chest..Chest4, Collar/Shoulder/Elbow/Wrist, Hip/Knee/Ankle
-    "mvn-chest": {"map": {
-        "pelvis": "Hips", "l_hip": "LeftHip", "r_hip": "RightHip", "spine1": "Chest", "l_knee": "LeftKnee",
-        "r_knee": "RightKnee", "spine2": "Chest2", "l_ankle": "LeftAnkle", "r_ankle": "RightAnkle",
-        "spine3": "Chest4", "l_foot": "LeftToe", "r_foot": "RightToe", "neck": "Neck", "l_collar": "LeftCollar",
-        "r_collar": "RightCollar", "head": "Head", "l_shoulder": "LeftShoulder", "r_shoulder": "RightShoulder",
-        "l_elbow": "LeftElbow", "r_elbow": "RightElbow", "l_wrist": "LeftWrist", "r_wrist": "RightWrist"},
-        "signature": ("Chest3",)},
+    "mvn-chest": _rig(("Chest3",),
+                      dict(pelvis="Hips", spine1="Chest", spine2="Chest2", spine3="Chest4", neck="Neck", head="Head"),
+                      hip="Hip", knee="Knee", ankle="Ankle", foot="Toe", collar="Collar", shoulder="Shoulder",
+                      elbow="Elbow", wrist="Wrist"),
     # Rokoko's Newton skeleton; names checked against third-party code, not against a Rokoko Studio export.
-    "rokoko": {"map": {
-        "pelvis": "Hips", "l_hip": "LeftThigh", "r_hip": "RightThigh", "spine1": "Spine1",
-        "l_knee": "LeftShin", "r_knee": "RightShin", "spine2": "Spine2", "l_ankle": "LeftFoot",
-        "r_ankle": "RightFoot", "spine3": "Spine4", "l_foot": "LeftToe", "r_foot": "RightToe",
-        "neck": "Neck", "l_collar": "LeftShoulder", "r_collar": "RightShoulder", "head": "Head",
-        "l_shoulder": "LeftArm", "r_shoulder": "RightArm", "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm",
-        "l_wrist": "LeftHand", "r_wrist": "RightHand"},
-        "signature": ("Spine3", "LeftToeTip", "RightToeTip")},
+    "rokoko": _rig(("Spine3", "LeftToeTip", "RightToeTip"),
+                   dict(pelvis="Hips", spine1="Spine1", spine2="Spine2", spine3="Spine4", neck="Neck", head="Head"),
+                   hip="Thigh", knee="Shin", ankle="Foot", foot="Toe", shoulder="Arm", **_LIMBS),
 }
 # The sensor bones (thighs, forearms, head) and what orients them.
 REQUIRED = ("pelvis", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_shoulder", "r_shoulder",
@@ -228,10 +214,7 @@ def _parse_joint(tok: _Tokens, bvh: Bvh, parent: int, n_channels: int) -> int:
 
 def read_bvh(path) -> Bvh:
     path = Path(path)
-    try:
-        text = path.read_text(errors="replace")
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read BVH file ({exc.strerror})") from None
+    text = read_bytes(path, "BVH file").decode("utf-8", errors="replace")
     lines = [(n, t) for n, t in enumerate(text.splitlines(), 1) if t.strip()]
     if not lines or lines[0][1].split()[0].upper() != "HIERARCHY":
         got = repr(lines[0][1].split()[0]) if lines else "an empty file"

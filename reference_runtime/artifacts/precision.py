@@ -26,6 +26,7 @@ from pathlib import Path
 
 from reference_runtime.artifacts.protobuf import _fields, _varint
 from reference_runtime.errors import InputError
+from reference_runtime.io.files import read_bytes
 
 # TensorProto.DataType, which the ORT format's TensorDataType mirrors
 DTYPES = {1: "fp32", 2: "uint8", 3: "int8", 4: "uint16", 5: "int16", 6: "int32", 7: "int64", 8: "string", 9: "bool",
@@ -133,11 +134,7 @@ def _onnx_graph(buf, nodes: list, tensors: dict) -> None:
 
 def read_onnx_graph(path) -> Graph:
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read the model ({exc.strerror})") from None
-    return parse_onnx(data, path)
+    return parse_onnx(read_bytes(path, "the model"), path)
 
 
 def parse_onnx(data: bytes, source=None) -> Graph:

@@ -16,6 +16,7 @@ import numpy as np
 
 from reference_runtime.artifacts.protobuf import FIXED32, FIXED64, LENGTH_DELIMITED, VARINT, _varint, _wire_fields
 from reference_runtime.errors import InputError
+from reference_runtime.io.files import read_bytes
 
 # MIL.proto's DataType enum
 DATA_TYPES = {"UNUSED_TYPE": 0, "BOOL": 1, "STRING": 2, "FLOAT8E4M3FN": 40, "FLOAT8E5M2": 41, "FLOAT16": 10,
@@ -299,10 +300,7 @@ def read_model(path) -> Message:
     program): the last file's decode is reused while its bytes are the same, so it is decoded once."""
     global _last_read
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read the model ({exc.strerror})") from None
+    data = read_bytes(path, "the model")
     if _last_read is not None and _last_read[0] == str(path) and _last_read[1] == data:
         return _last_read[2]
     model = parse_model(data, path)

@@ -35,13 +35,21 @@ def print_json(value) -> None:
     sys.stdout.flush()
 
 
+def read_bytes(path, what: str) -> bytes:
+    """A file's bytes; an unreadable file is an InputError naming `what` it was to be."""
+    path = Path(path)
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read {what} ({exc.strerror})") from None
+
+
 def read_json(path, what: str):
     """A JSON file's value; an unreadable file or bad JSON is an InputError naming `what` it was to be."""
     path = Path(path)
+    data = read_bytes(path, what)
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read {what} ({exc.strerror})") from None
+        text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise InputError(path, None, f"not valid JSON (not UTF-8 text); expected a {what}") from None
     try:
