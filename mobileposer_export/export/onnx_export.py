@@ -141,6 +141,15 @@ def _table_vector(builder, start_vector, offsets) -> int:
     return builder.EndVector()
 
 
+def _table(builder, table, **fields) -> int:
+    """One flatbuffer table of the generated module `table`, its fields added in the order given (strings
+    and vectors must be built before: a table cannot be nested in another's building)."""
+    table.Start(builder)
+    for name, value in fields.items():
+        getattr(table, "Add" + name)(builder, value)
+    return table.End(builder)
+
+
 def _canonical_ort(data: bytes) -> bytes:
     """The same ORT model with its kernel type string resolver written in sorted order.
 
@@ -185,35 +194,19 @@ def _canonical_ort(data: bytes) -> bytes:
     for op_id, entries in ops:
         entry_offsets = []
         for type_str, args in entries:
-            arg_offsets = []
-            for arg_type, index in args:
-                fbs.ArgTypeAndIndex.Start(builder)
-                fbs.ArgTypeAndIndex.AddArgType(builder, arg_type)
-                fbs.ArgTypeAndIndex.AddIndex(builder, index)
-                arg_offsets.append(fbs.ArgTypeAndIndex.End(builder))
+            arg_offsets = [_table(builder, fbs.ArgTypeAndIndex, ArgType=arg_type, Index=index)
+                           for arg_type, index in args]
             args_vector = _table_vector(builder, fbs.KernelTypeStrArgsEntry.StartArgsVector, arg_offsets)
-            name = builder.CreateString(type_str)
-            fbs.KernelTypeStrArgsEntry.Start(builder)
-            fbs.KernelTypeStrArgsEntry.AddKernelTypeStr(builder, name)
-            fbs.KernelTypeStrArgsEntry.AddArgs(builder, args_vector)
-            entry_offsets.append(fbs.KernelTypeStrArgsEntry.End(builder))
+            entry_offsets.append(_table(builder, fbs.KernelTypeStrArgsEntry,
+                                        KernelTypeStr=builder.CreateString(type_str), Args=args_vector))
         entries_vector = _table_vector(builder, fbs.OpIdKernelTypeStrArgsEntry.StartKernelTypeStrArgsVector,
                                        entry_offsets)
-        name = builder.CreateString(op_id)
-        fbs.OpIdKernelTypeStrArgsEntry.Start(builder)
-        fbs.OpIdKernelTypeStrArgsEntry.AddOpId(builder, name)
-        fbs.OpIdKernelTypeStrArgsEntry.AddKernelTypeStrArgs(builder, entries_vector)
-        op_offsets.append(fbs.OpIdKernelTypeStrArgsEntry.End(builder))
+        op_offsets.append(_table(builder, fbs.OpIdKernelTypeStrArgsEntry, OpId=builder.CreateString(op_id),
+                                 KernelTypeStrArgs=entries_vector))
     ops_vector = _table_vector(builder, fbs.KernelTypeStrResolver.StartOpKernelTypeStrArgsVector, op_offsets)
-    fbs.KernelTypeStrResolver.Start(builder)
-    fbs.KernelTypeStrResolver.AddOpKernelTypeStrArgs(builder, ops_vector)
-    resolver_offset = fbs.KernelTypeStrResolver.End(builder)
-    version = builder.CreateString(root.OrtVersion())
-    fbs.InferenceSession.Start(builder)
-    fbs.InferenceSession.AddOrtVersion(builder, version)
-    fbs.InferenceSession.AddModel(builder, end - model_pos)
-    fbs.InferenceSession.AddKernelTypeStrResolver(builder, resolver_offset)
-    session = fbs.InferenceSession.End(builder)
+    resolver_offset = _table(builder, fbs.KernelTypeStrResolver, OpKernelTypeStrArgs=ops_vector)
+    session = _table(builder, fbs.InferenceSession, OrtVersion=builder.CreateString(root.OrtVersion()),
+                     Model=end - model_pos, KernelTypeStrResolver=resolver_offset)
     # flatbuffers align from the end: a total length that is a multiple of 16 keeps the model's alignment
     builder.minalign = max(builder.minalign, 16)
     builder.Finish(session, file_identifier=data[4:8])
