@@ -20,25 +20,22 @@ HIP_ABD_LIMITS = (-0.7, 0.7)
 KNEE_LIMITS = (0.0, 2.5)
 
 
-def rot_x(a):
+def _axis_rotation(a, entries):
+    """Rotations by the angles `a` (radians) about one axis; entries(cos, sin, one, zero) lists the 9, row-major."""
     a = np.asarray(a, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([o, z, z, z, c, -s, z, s, c], -1).reshape(a.shape + (3, 3))
+    return np.stack(entries(np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)), -1).reshape(a.shape + (3, 3))
+
+
+def rot_x(a):
+    return _axis_rotation(a, lambda c, s, o, z: [o, z, z, z, c, -s, z, s, c])
 
 
 def rot_y(a):
-    a = np.asarray(a, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([c, z, s, z, o, z, -s, z, c], -1).reshape(a.shape + (3, 3))
+    return _axis_rotation(a, lambda c, s, o, z: [c, z, s, z, o, z, -s, z, c])
 
 
 def rot_z(a):
-    a = np.asarray(a, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(a.shape + (3, 3))
+    return _axis_rotation(a, lambda c, s, o, z: [c, -s, z, s, c, z, z, z, o])
 
 
 def euler_yxz(angles):
