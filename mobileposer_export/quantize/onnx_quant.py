@@ -149,6 +149,16 @@ def _scratch_cwd():
             os.chdir(previous)
 
 
+def _quantized(src, quantize):
+    """The model quantize(src path, out path) writes, run in a scratch cwd with `src` resolved first."""
+    src = Path(src).resolve()  # before the cwd changes
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "q.onnx"
+        with _scratch_cwd():
+            quantize(str(src), str(out))
+        return onnx.load(str(out))
+
+
 def _quiet_quantizer():
     logging.getLogger().setLevel(logging.ERROR)  # quantize_* log a pre-processing hint at WARNING on root
     warnings.filterwarnings("ignore", module="onnxruntime.quantization")
@@ -180,14 +190,10 @@ def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
         # nodes_to_quantize against the new names: a Gemm is quantized under its MatMul's name
         gemms = {n.name for n in source.graph.node if n.op_type == "Gemm"}
         nodes = [f"{n}_MatMul" if n in gemms else n for n in nodes]
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "q.onnx"
-        src = Path(src).resolve()
-        with _scratch_cwd():
-            quantize_dynamic(str(src), str(out), weight_type=QuantType.QInt8, per_channel=True,
-                             op_types_to_quantize=list(QUANTIZABLE_OPS if nodes is not None else INT8_OPS),
-                             nodes_to_quantize=list(nodes) if nodes is not None else None)
-        model = onnx.load(str(out))
+    model = _quantized(src, lambda src, out: quantize_dynamic(
+        src, out, weight_type=QuantType.QInt8, per_channel=True,
+        op_types_to_quantize=list(QUANTIZABLE_OPS if nodes is not None else INT8_OPS),
+        nodes_to_quantize=list(nodes) if nodes is not None else None))
     if nodes is None:
         card = dict(card, int8_scheme=INT8_DYNAMIC_SCHEME)
     return _finish(model, card, "int8", None, Path(dst))
@@ -229,15 +235,10 @@ def quantize_int8_static(src, dst, sequences) -> Path:
     _quiet_quantizer()
     card = _card(onnx.load(str(src), load_external_data=False), src)
     reader = StepCalibrationReader(src, sequences)
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "q.onnx"
-        src = Path(src).resolve()
-        with _scratch_cwd():
-            quantize_static(str(src), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=True,
-                            activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                            op_types_to_quantize=list(INT8_OPS), calibrate_method=CalibrationMethod.MinMax,
-                            extra_options={"ActivationSymmetric": True})
-        model = onnx.load(str(out))
+    model = _quantized(src, lambda src, out: quantize_static(
+        src, out, reader, quant_format=QuantFormat.QDQ, per_channel=True, activation_type=QuantType.QInt8,
+        weight_type=QuantType.QInt8, op_types_to_quantize=list(INT8_OPS), calibrate_method=CalibrationMethod.MinMax,
+        extra_options={"ActivationSymmetric": True}))
     return _finish(model, dict(card, int8_scheme=INT8_STATIC_SCHEME), "int8-static", None, Path(dst))
 
 
