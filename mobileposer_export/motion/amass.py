@@ -23,6 +23,7 @@ import scipy.sparse
 
 from reference_runtime.constants import FPS, N_JOINTS, SMPL_PARENTS
 from reference_runtime.errors import InputError
+from reference_runtime.frontend.faults import slerp
 from reference_runtime.io.files import load_npz, require_array
 from reference_runtime.body.rotations import (
     axis_angle_to_matrix, axis_angle_to_quaternion, local_to_global, quaternion_to_matrix,
@@ -59,20 +60,6 @@ def pose_values_to_24(poses: np.ndarray, source) -> np.ndarray:
     raise InputError(source, "poses", f"expected 156 (SMPL-H) or 72 (SMPL) values per frame, got {width}")
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Spherical interpolation of unit quaternions (x, y, z, w), batched; w broadcasts over the last axis."""
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin = np.sin(theta)
-    near = sin < 1e-6
-    a = np.where(near, 1 - w, np.sin((1 - w) * theta) / np.where(near, 1, sin))
-    b = np.where(near, w, np.sin(w * theta) / np.where(near, 1, sin))
-    q = a * q0 + b * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
 def resample(axis_angle: np.ndarray, tran: np.ndarray, source_fps: float, target_fps: float = FPS):
     """Axis-angle (T, J, 3) and translation (T, 3) at source_fps -> rotation matrices and tran at target_fps."""
     ratio = source_fps / target_fps
@@ -87,7 +74,7 @@ def resample(axis_angle: np.ndarray, tran: np.ndarray, source_fps: float, target
     i1 = np.minimum(i0 + 1, t - 1)
     w = (pos - i0)[:, None]
     quats = axis_angle_to_quaternion(axis_angle)
-    q = slerp(quats[i0], quats[i1], w[:, None, :])
+    q = slerp(quats[i0], quats[i1], w)  # (T, 1) broadcast over joints and quaternion components
     return quaternion_to_matrix(q), tran[i0] * (1 - w) + tran[i1] * w
 
 
