@@ -67,7 +67,7 @@ import numpy as np
 from reference_runtime.constants import ACC_SCALE, FPS, IMU_DIM, N_SITES, SITES
 from reference_runtime.errors import InputError
 from reference_runtime.frontend.faults import ACC_LIMIT_MS2, SITE_SLOTS, slerp
-from reference_runtime.io.files import atomic_write, load_npz, read_json
+from reference_runtime.io.files import atomic_write, load_npz, read_json, save_npz
 from reference_runtime.body.rotations import quaternion_to_matrix
 
 STANDARD_GRAVITY = 9.80665
@@ -306,11 +306,15 @@ def _load_csv(path: Path, placement_override: dict) -> Recording:
     return _build(path, raw, places, unit, meta.get("acc_frame", "world"), ref_device, ref, tpose)
 
 
-def _build(path, raw, places, unit, frame, ref_device, ref, tpose) -> Recording:
+def _check_acc_convention(path, unit, frame) -> None:
     if unit not in ACC_UNITS:
         raise InputError(path, "acc_unit", f"expected one of {', '.join(ACC_UNITS)}, got {unit!r}")
     if frame not in ACC_FRAMES:
         raise InputError(path, "acc_frame", f"expected one of {', '.join(ACC_FRAMES)}, got {frame!r}")
+
+
+def _build(path, raw, places, unit, frame, ref_device, ref, tpose) -> Recording:
+    _check_acc_convention(path, unit, frame)
     streams, used = [], {}
     for name, (t, acc, quat, rows) in raw.items():
         if not places.get(name):
@@ -445,11 +449,7 @@ def save_recording_npz(path, streams: dict[str, dict], placement: dict[str, str]
         arrays["calib_reference"] = np.array(calib_reference[1:], dtype=np.float64)
     if calib_tpose is not None:
         arrays["calib_tpose"] = np.array(calib_tpose, dtype=np.float64)
-
-    def write(tmp: Path):
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-    return atomic_write(path, write)
+    return save_npz(path, arrays)
 
 
 def save_recording_csv(path, streams: dict[str, dict], placement: dict[str, str], acc_unit: str = "m/s2",
@@ -684,10 +684,7 @@ class StreamingFrontend:
     def __init__(self, calibration: Calibration, placement: dict[str, str], acc_unit: str = "m/s2",
                  acc_frame: str = "world", clock_offset: dict[str, float] | None = None,
                  max_gap_s: float = DEFAULT_MAX_GAP_S, start_time: float | None = None, fps: int = FPS):
-        if acc_unit not in ACC_UNITS:
-            raise InputError(None, "acc_unit", f"expected one of {', '.join(ACC_UNITS)}, got {acc_unit!r}")
-        if acc_frame not in ACC_FRAMES:
-            raise InputError(None, "acc_frame", f"expected one of {', '.join(ACC_FRAMES)}, got {acc_frame!r}")
+        _check_acc_convention(None, acc_unit, acc_frame)
         self.sites, used = {}, {}
         for name, place in placement.items():
             site = site_index(place, None, "placement")

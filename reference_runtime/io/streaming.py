@@ -32,7 +32,17 @@ COPY_BYTES = 1 << 16
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
-class NpzArray:
+class _ClosedOnExit:
+    """`with` closes it."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class NpzArray(_ClosedOnExit):
     """One array of an .npz, read without inflating it whole: shape and dtype from its .npy header,
     rows by chunks. Use as a context manager (it holds the archive open)."""
 
@@ -61,12 +71,6 @@ class NpzArray:
             raise InputError(self.path, key, f"header says shape {self.shape} ({expected - header_bytes} bytes) but "
                                              f"the archive holds {info.file_size - header_bytes} (truncated or corrupt)")
         self._whole = bool(fortran) and len(self.shape) > 1 or not self.shape
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def close(self) -> None:
         for handle in (getattr(self, "_fh", None), getattr(self, "_zip", None)):
@@ -106,7 +110,7 @@ def checked_chunks(array: NpzArray, shape_tail=None, ndim=None, finite=True):
                             finite=finite)
 
 
-class NpzStreamWriter:
+class NpzStreamWriter(_ClosedOnExit):
     """Outputs of `frames` rows, written one row at a time; finish() zips them into `path` atomically.
 
     fields: key -> (row shape, dtype). String rows (e.g. flags) go through add_text, which keeps a
@@ -140,12 +144,6 @@ class NpzStreamWriter:
             raise
         self._text = {key: ({}, np.zeros(frames, dtype=np.uint32)) for key in text_fields}
         self._text_rows = dict.fromkeys(text_fields, 0)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def add(self, key: str, row) -> None:
         buffer = self._buffers[key]
