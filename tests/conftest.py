@@ -48,6 +48,23 @@ def seeded_checkpoint():
     return Checkpoint(seeded_model(7).state_dict(), "seeded")
 
 
+@pytest.fixture(scope="session")
+def demo_export(tmp_path_factory) -> Path:
+    """The demo checkpoint's stream graphs, ONNX fp32 and int8 (so golden verify has its goldens), exported
+    once per session. Read-only: a test that changes files copies it first."""
+    from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
+    from mobileposer_export.export.pipeline import export_artifacts
+    from mobileposer_export.model.checkpoints import load_checkpoint
+
+    if not DEMO_CHECKPOINT.is_file():
+        pytest.skip(f"needs the demo checkpoint {DEMO_CHECKPOINT}")
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    out = tmp_path_factory.mktemp("demo_export") / "export"
+    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
+                     precisions=("fp32", "int8"), progress=False)
+    return out
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _one_thread():
     import torch

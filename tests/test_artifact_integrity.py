@@ -22,19 +22,6 @@ if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file()
     pytest.skip("needs golden/MANIFEST.json and golden/checkpoints/demo.pt", allow_module_level=True)
 
 
-@pytest.fixture(scope="module")
-def export_dir(tmp_path_factory):
-    from mobileposer_export.model.checkpoints import load_checkpoint
-    from mobileposer_export.defaults import resolve_skeleton_for
-    from mobileposer_export.export.pipeline import export_artifacts
-
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    out = tmp_path_factory.mktemp("integrity") / "export"
-    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
-                     precisions=("fp32", "int8"), progress=False)
-    return out
-
-
 def run(module: str, *args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True,
                           cwd=REPO_ROOT, timeout=900)
@@ -69,10 +56,10 @@ def entry_index(manifest: dict, path: str) -> int:
 
 
 @pytest.fixture(scope="module")
-def swapped(export_dir, tmp_path_factory):
+def swapped(demo_export, tmp_path_factory):
     """The export with stream_int8.onnx copied over stream_fp32.onnx (the manifest left as written)."""
     export = tmp_path_factory.mktemp("swapped") / "export"
-    shutil.copytree(export_dir, export)
+    shutil.copytree(demo_export, export)
     shutil.copyfile(export / "stream_int8.onnx", export / "stream_fp32.onnx")
     return export
 
@@ -88,15 +75,15 @@ def test_a_swapped_artifact_is_refused_naming_its_sha256(swapped, tmp_path, comm
 
 
 @pytest.mark.parametrize("command", ["inspect", "runtime", "verify", "compare"])
-def test_a_listed_file_given_directly_is_checked_too(swapped, export_dir, tmp_path, command):
+def test_a_listed_file_given_directly_is_checked_too(swapped, demo_export, tmp_path, command):
     """An artifact in an export directory whose manifest lists it is held to that manifest."""
     def argv(artifact):
         return {"inspect": ("mobileposer_export", ["inspect", artifact]),
                 "runtime": ("reference_runtime", ["replay", SEQUENCE, "--artifact", artifact, "--out", tmp_path / "o.npz"]),
                 "verify": ("mobileposer_export", ["golden", "verify", artifact, "--sequences", "squat_rp"]),
-                "compare": ("mobileposer_export", ["compare", export_dir / "stream_int8.onnx", artifact,
+                "compare": ("mobileposer_export", ["compare", demo_export / "stream_int8.onnx", artifact,
                                                    "--sequences", SEQUENCE])}[command]
-    module, args = argv(export_dir / "stream_fp32.onnx")
+    module, args = argv(demo_export / "stream_fp32.onnx")
     assert run(module, *args).returncode == 0
     (tmp_path / "o.npz").unlink(missing_ok=True)
     module, args = argv(swapped / "stream_fp32.onnx")
@@ -104,30 +91,30 @@ def test_a_listed_file_given_directly_is_checked_too(swapped, export_dir, tmp_pa
     assert not (tmp_path / "o.npz").exists()
 
 
-def test_a_swapped_ort_twin_is_refused_too(export_dir, tmp_path):
+def test_a_swapped_ort_twin_is_refused_too(demo_export, tmp_path):
     """An entry's bytes count as much as its hash: a longer or shorter file is named by its size."""
     export = tmp_path / "export"
-    shutil.copytree(export_dir, export)
+    shutil.copytree(demo_export, export)
     with open(export / "stream_int8.ort", "ab") as fh:
         fh.write(b"\0")
     proc = run("mobileposer_export", "golden", "verify", export)
     assert_refused(proc, export / "stream_int8.ort", "bytes")
 
 
-def _escaping_exports(export_dir: Path, root: Path) -> dict[str, Path]:
+def _escaping_exports(demo_export: Path, root: Path) -> dict[str, Path]:
     """Export directories whose stream fp32 entry leads outside the directory, the file there intact."""
     from reference_runtime.io.files import file_sha256
 
     other = root / "other"
     other.mkdir()
-    shutil.copyfile(export_dir / "stream_fp32.onnx", other / "x.onnx")
-    manifest = json.loads((export_dir / "manifest.json").read_text())
+    shutil.copyfile(demo_export / "stream_fp32.onnx", other / "x.onnx")
+    manifest = json.loads((demo_export / "manifest.json").read_text())
     first = entry_index(manifest, "stream_fp32.onnx")
     exports = {}
     for name, path in (("dotdot", "../other/x.onnx"), ("absolute", "/etc/passwd"),
                        ("absolute-onnx", str(other / "x.onnx")), ("symlink", "stream_fp32.onnx")):
         export = root / name
-        shutil.copytree(export_dir, export)
+        shutil.copytree(demo_export, export)
         edited = json.loads(json.dumps(manifest))
         edited["artifacts"][first]["path"] = path
         target = Path(path) if path.startswith("/") else export / path
@@ -142,20 +129,20 @@ def _escaping_exports(export_dir: Path, root: Path) -> dict[str, Path]:
 
 
 @pytest.mark.parametrize("command", ["runtime", "verify"])
-def test_manifest_paths_outside_the_export_directory_are_refused(export_dir, tmp_path, command):
-    manifest = json.loads((export_dir / "manifest.json").read_text())
+def test_manifest_paths_outside_the_export_directory_are_refused(demo_export, tmp_path, command):
+    manifest = json.loads((demo_export / "manifest.json").read_text())
     field = f"artifacts[{entry_index(manifest, 'stream_fp32.onnx')}].path"
-    for name, export in _escaping_exports(export_dir, tmp_path).items():
+    for name, export in _escaping_exports(demo_export, tmp_path).items():
         module, argv = commands(export, tmp_path)[command]
         proc = run(module, *argv)
         assert_refused(proc, export / "manifest.json", field)
         assert not (tmp_path / "o.npz").exists(), name
 
 
-def test_a_directory_holding_only_a_manifest_does_not_verify(export_dir, tmp_path):
+def test_a_directory_holding_only_a_manifest_does_not_verify(demo_export, tmp_path):
     lone = tmp_path / "lone"
     lone.mkdir()
-    shutil.copyfile(export_dir / "manifest.json", lone / "manifest.json")
+    shutil.copyfile(demo_export / "manifest.json", lone / "manifest.json")
     assert_refused(run("mobileposer_export", "golden", "verify", lone, "--json"), lone / "manifest.json")
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -165,7 +152,7 @@ def test_a_directory_holding_only_a_manifest_does_not_verify(export_dir, tmp_pat
                    empty / "manifest.json", "artifacts")
 
 
-def test_every_card_reader_refuses_what_the_runtime_refuses(export_dir, tmp_path):
+def test_every_card_reader_refuses_what_the_runtime_refuses(demo_export, tmp_path):
     """One card reader: a card the runtime rejects (60 fps where the model runs at 30) is rejected by
     the ONNX backend and the quantizer too, naming the same field."""
     import onnx
@@ -174,7 +161,7 @@ def test_every_card_reader_refuses_what_the_runtime_refuses(export_dir, tmp_path
     from reference_runtime.errors import InputError
     from reference_runtime.runner import Runner
 
-    model = onnx.load(str(export_dir / "stream_fp32.onnx"))
+    model = onnx.load(str(demo_export / "stream_fp32.onnx"))
     prop = next(p for p in model.metadata_props if p.key == "model_card")
     prop.value = json.dumps({**json.loads(prop.value), "fps": 60})
     forged = tmp_path / "fps60.onnx"

@@ -11,9 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
-from mobileposer_export.export.pipeline import export_artifacts
-from mobileposer_export.model.checkpoints import load_checkpoint
 from test_foundation import sinusoid_imu
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,39 +30,29 @@ def runtime(*args):
 
 
 @pytest.fixture(scope="module")
-def export_dir(tmp_path_factory):
-    """The demo checkpoint's stream graphs (so golden verify has its goldens), fp32 and int8."""
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    out = tmp_path_factory.mktemp("vocabulary") / "export"
-    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
-                     precisions=("fp32", "int8"), progress=False)
-    return out
-
-
-@pytest.fixture(scope="module")
 def imu_npz(tmp_path_factory):
     path = tmp_path_factory.mktemp("vocabulary-input") / "in.npz"
     np.savez(path, imu=sinusoid_imu(24, seed=8, combo="lw_rp_h"))
     return path
 
 
-def test_replay_of_an_export_directory_picks_the_precision_in_both_clis(export_dir, imu_npz, tmp_path):
-    done = mpx("replay", imu_npz, "--artifact", export_dir, "--precision", "int8", "--out", tmp_path / "mpx.npz",
+def test_replay_of_an_export_directory_picks_the_precision_in_both_clis(demo_export, imu_npz, tmp_path):
+    done = mpx("replay", imu_npz, "--artifact", demo_export, "--precision", "int8", "--out", tmp_path / "mpx.npz",
                "--json")
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert Path(summary["artifact"]).name == "stream_int8.onnx" and summary["precision"] == "int8"
-    done = runtime("replay", imu_npz, "--artifact", export_dir, "--precision", "int8", "--out", tmp_path / "rt.npz",
+    done = runtime("replay", imu_npz, "--artifact", demo_export, "--precision", "int8", "--out", tmp_path / "rt.npz",
                    "--json")
     assert done.returncode == 0, done.stderr
     assert Path(json.loads(done.stdout)["artifact"]).name == "stream_int8.onnx"
-    done = runtime("replay", imu_npz, "--artifact", export_dir, "--precision", "int8", "--format", "ort",
+    done = runtime("replay", imu_npz, "--artifact", demo_export, "--precision", "int8", "--format", "ort",
                    "--out", tmp_path / "ort.npz", "--json")
     assert done.returncode == 0, done.stderr
     assert Path(json.loads(done.stdout)["artifact"]).name == "stream_int8.ort"
     with np.load(tmp_path / "mpx.npz") as a, np.load(tmp_path / "rt.npz") as b:
         np.testing.assert_array_equal(a["pose"], b["pose"])  # the same graph through both CLIs
-    done = mpx("replay", imu_npz, "--artifact", export_dir, "--out", tmp_path / "fp32.npz")
+    done = mpx("replay", imu_npz, "--artifact", demo_export, "--out", tmp_path / "fp32.npz")
     assert done.returncode == 0, done.stderr
     with np.load(tmp_path / "mpx.npz") as int8, np.load(tmp_path / "fp32.npz") as fp32:
         assert not np.array_equal(int8["pose"], fp32["pose"])  # --precision picked another graph
@@ -73,25 +60,25 @@ def test_replay_of_an_export_directory_picks_the_precision_in_both_clis(export_d
 
 @pytest.mark.parametrize("command", ["mpx replay", "runtime replay", "mpx inspect", "runtime info", "runtime bench",
                                      "mpx golden verify", "mpx bench"])
-def test_a_precision_the_directory_lacks_is_one_line_naming_manifest_and_field(command, export_dir, imu_npz, tmp_path):
+def test_a_precision_the_directory_lacks_is_one_line_naming_manifest_and_field(command, demo_export, imu_npz, tmp_path):
     pick = ("--precision", "fp16")
-    args = {"mpx replay": ("replay", imu_npz, "--artifact", export_dir, *pick, "--out", tmp_path / "o.npz"),
-            "runtime replay": ("replay", imu_npz, "--artifact", export_dir, *pick, "--out", tmp_path / "o.npz"),
-            "mpx inspect": ("inspect", export_dir, *pick),
-            "runtime info": ("info", export_dir, *pick),
-            "runtime bench": ("bench", "--artifact", export_dir, *pick, "--frames", 3),
-            "mpx golden verify": ("golden", "verify", export_dir, *pick),
-            "mpx bench": ("bench", "--artifacts", export_dir, *pick, "--frames", 3, "--no-memory")}[command]
+    args = {"mpx replay": ("replay", imu_npz, "--artifact", demo_export, *pick, "--out", tmp_path / "o.npz"),
+            "runtime replay": ("replay", imu_npz, "--artifact", demo_export, *pick, "--out", tmp_path / "o.npz"),
+            "mpx inspect": ("inspect", demo_export, *pick),
+            "runtime info": ("info", demo_export, *pick),
+            "runtime bench": ("bench", "--artifact", demo_export, *pick, "--frames", 3),
+            "mpx golden verify": ("golden", "verify", demo_export, *pick),
+            "mpx bench": ("bench", "--artifacts", demo_export, *pick, "--frames", 3, "--no-memory")}[command]
     done = (runtime if command.startswith("runtime") else mpx)(*args)
     assert done.returncode == 2, done.stdout + done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
-    assert str(export_dir / "manifest.json") in lines[0] and "field 'artifacts'" in lines[0] and "'fp16'" in lines[0]
+    assert str(demo_export / "manifest.json") in lines[0] and "field 'artifacts'" in lines[0] and "'fp16'" in lines[0]
     assert not (tmp_path / "o.npz").exists()
 
 
-def test_a_listed_file_of_another_precision_is_refused_naming_its_entry(export_dir):
-    done = runtime("info", export_dir / "stream_fp32.onnx", "--precision", "int8")
+def test_a_listed_file_of_another_precision_is_refused_naming_its_entry(demo_export):
+    done = runtime("info", demo_export / "stream_fp32.onnx", "--precision", "int8")
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert "field 'artifacts[stream_fp32.onnx].precision'" in done.stderr and "'int8'" in done.stderr
 
@@ -114,8 +101,8 @@ JSON_COMMANDS = {
 
 
 @pytest.mark.parametrize("command", list(JSON_COMMANDS))
-def test_every_json_output_parses_and_has_the_one_layout(command, export_dir, imu_npz, tmp_path):
-    done = JSON_COMMANDS[command](export_dir, imu_npz, tmp_path)
+def test_every_json_output_parses_and_has_the_one_layout(command, demo_export, imu_npz, tmp_path):
+    done = JSON_COMMANDS[command](demo_export, imu_npz, tmp_path)
     assert done.returncode == 0, done.stderr
     value = json.loads(done.stdout)
     assert isinstance(value, dict) and value

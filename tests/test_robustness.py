@@ -54,20 +54,10 @@ def leftovers(directory: Path) -> list[str]:
 
 
 @pytest.fixture(scope="session")
-def export_dir(tmp_path_factory):
-    import torch
-
-    from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
-    from mobileposer_export.export.pipeline import export_artifacts
-
-    if not DEMO_CHECKPOINT.is_file() or not SEQUENCE.is_file():
-        pytest.skip("the demo checkpoint or the golden sequences are missing")
-    torch.set_num_threads(1)
-    checkpoint = resolve_checkpoint(DEMO_CHECKPOINT)
-    out = tmp_path_factory.mktemp("robust") / "export"
-    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
-                     precisions=("fp32", "int8"), progress=False)
-    return out
+def export_dir(demo_export):
+    if not SEQUENCE.is_file():
+        pytest.skip("the golden sequences are missing")
+    return demo_export
 
 
 # ----- IMU input files -----
