@@ -144,13 +144,6 @@ def test_walking_speed_and_heading_are_randomised_per_seed():
     assert np.ptp(speeds) > 0.1 and np.ptp(headings) > 0.1
 
 
-def test_motion_is_deterministic_per_seed():
-    a, b, c = generate("mixed", 15.0, 5), generate("mixed", 15.0, 5), generate("mixed", 15.0, 6)
-    np.testing.assert_array_equal(a.pose, b.pose)
-    np.testing.assert_array_equal(a.tran, b.tran)
-    assert a.pose.shape != c.pose.shape or not np.allclose(a.pose, c.pose)
-
-
 def test_body_height_scales_the_skeleton():
     tall, short = scaled_skeleton(1.95), scaled_skeleton(1.55)
     np.testing.assert_allclose(tall.rest_joints * 1.55, short.rest_joints * 1.95, atol=1e-5)
@@ -292,12 +285,13 @@ def test_crouch_walk_lowers_the_pelvis():
     assert np.median(crouch.tran[:, 1]) < np.median(walk.tran[:, 1]) - 0.08
 
 
-@pytest.mark.parametrize("kind", LOCOMOTION_KINDS)
-def test_locomotion_kinds_are_deterministic_per_seed(kind):
-    a, b, c = generate(kind, 10.0, 7), generate(kind, 10.0, 7), generate(kind, 10.0, 8)
+@pytest.mark.parametrize("kind, seconds, seed", [("mixed", 15.0, 5)] + [(k, 10.0, 7) for k in LOCOMOTION_KINDS])
+def test_motion_is_deterministic_per_seed(kind, seconds, seed):
+    a, b, c = (generate(kind, seconds, s) for s in (seed, seed, seed + 1))
     np.testing.assert_array_equal(a.pose, b.pose)
     np.testing.assert_array_equal(a.tran, b.tran)
-    assert a.tran.shape != c.tran.shape or not np.allclose(a.tran, c.tran)
+    for got, other in ((a.pose, c.pose), (a.tran, c.tran)):
+        assert got.shape != other.shape or not np.allclose(got, other)
 
 
 def test_held_out_kinds_are_in_no_training_set():
