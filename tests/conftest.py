@@ -49,6 +49,16 @@ def seeded_checkpoint():
 
 
 @pytest.fixture(scope="session")
+def demo_model():
+    """(model, skeleton) of the demo checkpoint; tests that need it skip at module level when it is absent."""
+    from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
+    from mobileposer_export.model.checkpoints import load_checkpoint
+
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    return checkpoint.build_model(), resolve_skeleton_for(checkpoint)
+
+
+@pytest.fixture(scope="session")
 def demo_export(tmp_path_factory) -> Path:
     """The demo checkpoint's stream graphs, ONNX fp32 and int8 (so golden verify has its goldens), exported
     once per session. Read-only: a test that changes files copies it first."""

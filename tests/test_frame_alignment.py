@@ -6,26 +6,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mobileposer_export.model.checkpoints import load_checkpoint
 from mobileposer_export.validation.compare import load_sequence
-from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from mobileposer_export.model.torch_backend import TorchReference
 
 if not DEMO_CHECKPOINT.is_file() or not (GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").is_file():
     pytest.skip("needs the bundled demo checkpoint and golden sequences", allow_module_level=True)
 
 
-@pytest.fixture(scope="module")
-def demo():
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    return checkpoint.build_model(), resolve_skeleton_for(checkpoint)
-
-
 @pytest.mark.parametrize("mode", ["compat", "stream"])
-def test_an_input_impulse_moves_most_the_output_that_claims_its_frame(demo, mode):
+def test_an_input_impulse_moves_most_the_output_that_claims_its_frame(demo_model, mode):
     """The joints network answers an acceleration impulse at frame j most strongly at the window
     position that holds frame j; the output row whose frame_index is j must be that one."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     bumped_frame = 50
     imu = load_sequence(GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").imu[:70]
     bumped = imu.copy()

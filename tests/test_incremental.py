@@ -21,9 +21,8 @@ import pytest
 import torch
 from torch import nn
 
-from mobileposer_export.model.checkpoints import load_checkpoint
 from mobileposer_export.validation.compare import load_sequence
-from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from mobileposer_export.model.kinematics import reduced_r6d_to_local_pose
 from mobileposer_export.model.torch_backend import TorchReference
 from reference_runtime.constants import LOOKAHEADS
@@ -33,12 +32,6 @@ if not DEMO_CHECKPOINT.is_file() or not SEQUENCE.is_file():
     pytest.skip("needs the bundled demo checkpoint and golden sequences", allow_module_level=True)
 
 TOL = dict(rtol=1e-5, atol=1e-5)
-
-
-@pytest.fixture(scope="module")
-def demo():
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    return checkpoint.build_model(), resolve_skeleton_for(checkpoint)
 
 
 @pytest.fixture(scope="module")
@@ -82,10 +75,10 @@ def _native_call(model, frames, states):
 
 
 @pytest.mark.parametrize("lookahead", LOOKAHEADS)
-def test_first_call_is_offline_over_the_repeated_first_frame(demo, imu, lookahead):
+def test_first_call_is_offline_over_the_repeated_first_frame(demo_model, imu, lookahead):
     """From a reset every carried state is zero, so the first call is the offline network over the L+1
     copies of frame 0 it sees, read at the first of them."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     got = TorchReference(model, skeleton, "incremental", lookahead).step(imu[0])
     offline = TorchReference(model, skeleton, "offline").run(np.repeat(imu[:1], lookahead + 1, axis=0))
     np.testing.assert_allclose(got.joints, offline["joints"][0], **TOL)
@@ -95,10 +88,10 @@ def test_first_call_is_offline_over_the_repeated_first_frame(demo, imu, lookahea
 
 
 @pytest.mark.parametrize("lookahead", [0, 2, 4])
-def test_each_call_is_the_blocks_bidirectional_lstm_from_the_carried_states(demo, imu, lookahead):
+def test_each_call_is_the_blocks_bidirectional_lstm_from_the_carried_states(demo_model, imu, lookahead):
     """Every call equals each block's own 2-layer bidirectional nn.LSTM run over frames o..i from the
     carried forward states and zero backward states, the joints outputs at o..i feeding pose and contact."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     reference = TorchReference(model, skeleton, "incremental", lookahead)
     with torch.no_grad():
         for i in range(len(imu)):
@@ -130,11 +123,11 @@ def _layer0_bidirectional(block) -> nn.LSTM:
 
 
 @pytest.mark.parametrize("lookahead", [0, 1, 4])
-def test_kept_forward_state_is_one_cell_step_at_the_output_frame(demo, imu, lookahead):
+def test_kept_forward_state_is_one_cell_step_at_the_output_frame(demo_model, imu, lookahead):
     """After each call, every block's every layer keeps its forward state one LSTM cell step past the
     state it was given, the step on that layer's input at frame o (layer 1's input: layer 0's forward
     and backward outputs at o, the backward one having started from zero at frame i)."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     reference = TorchReference(model, skeleton, "incremental", lookahead)
     blocks = _blocks(model)
     with torch.no_grad():
@@ -155,11 +148,11 @@ def test_kept_forward_state_is_one_cell_step_at_the_output_frame(demo, imu, look
 
 
 @pytest.mark.parametrize("lookahead", LOOKAHEADS)
-def test_joints_first_layer_carries_a_plain_lstm_over_the_frames(demo, imu, lookahead):
+def test_joints_first_layer_carries_a_plain_lstm_over_the_frames(demo_model, imu, lookahead):
     """The joints net's layer 0 sees only the raw frames, so its kept forward state after the call fed
     frame i is a one-layer nn.LSTM run from zero over every frame up to o: the L repeated copies of
     frame 0, then frames 0..o."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     block = model.joints_net
     lstm = nn.LSTM(block.hidden, block.hidden)
     lstm.load_state_dict({k: v for k, v in block.rnn.state_dict().items() if k.endswith("_l0")})
@@ -175,8 +168,8 @@ def test_joints_first_layer_carries_a_plain_lstm_over_the_frames(demo, imu, look
             np.testing.assert_allclose(kept_c.numpy(), c.numpy(), **TOL)
 
 
-def test_reset_gives_the_first_call_again(demo, imu):
-    model, skeleton = demo
+def test_reset_gives_the_first_call_again(demo_model, imu):
+    model, skeleton = demo_model
     fresh = TorchReference(model, skeleton, "incremental", 3).step(imu[5])
     reference = TorchReference(model, skeleton, "incremental", 3)
     for frame in imu[:8]:
@@ -189,10 +182,10 @@ def test_reset_gives_the_first_call_again(demo, imu):
 
 
 @pytest.mark.parametrize("lookahead", LOOKAHEADS)
-def test_the_output_that_claims_a_frame_answers_an_impulse_there_most(demo, lookahead):
+def test_the_output_that_claims_a_frame_answers_an_impulse_there_most(demo_model, lookahead):
     """frame_index found from the network: an acceleration impulse at frame j moves most the output
     row that claims frame j; the first L + 1 rows all claim frame 0 (warm-up)."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     bumped_frame = 30
     imu = load_sequence(SEQUENCE).imu[:45]
     bumped = imu.copy()
@@ -209,8 +202,8 @@ def test_the_output_that_claims_a_frame_answers_an_impulse_there_most(demo, look
     assert (response[bumped_frame] > 0) and not response[:bumped_frame].any()
 
 
-def test_lookahead_is_checked(demo):
-    model, skeleton = demo
+def test_lookahead_is_checked(demo_model):
+    model, skeleton = demo_model
     with pytest.raises(ValueError, match="lookahead"):
         TorchReference(model, skeleton, "incremental", 5)
     with pytest.raises(ValueError, match="only incremental"):
@@ -305,7 +298,7 @@ def test_evaluate_refuses_lookahead_without_incremental(capsys):
 # --- ONNX step graph ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("lookahead", [0, 4])
-def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo, imu, lookahead):
+def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo_model, imu, lookahead):
     """The exported incremental step graph, run by onnxruntime with its states fed back as its model card
     lists them, gives the torch reference's outputs; the card names the mode and the lookahead."""
     import json
@@ -314,7 +307,7 @@ def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo, imu, lookah
 
     from reference_runtime.artifacts.manifest import CARD_KEY
     from mobileposer_export.export.incremental_graph import export_incremental_onnx
-    model, skeleton = demo
+    model, skeleton = demo_model
     path = export_incremental_onnx(model, skeleton, tmp_path / "incremental.onnx", "demo", lookahead)
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1

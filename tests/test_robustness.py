@@ -53,6 +53,17 @@ def leftovers(directory: Path) -> list[str]:
     return sorted(p.name for p in directory.iterdir()) if directory.exists() else []
 
 
+def _imu_readers(export_dir: Path, imu: Path, out: Path, compare: bool = True) -> list:
+    """(CLI entry, argv) of each command that reads an IMU .npz: mpx replay, runtime replay and, with
+    `compare`, mpx compare; replays write o.npz / r.npz under `out`."""
+    readers = [(mpx_main, ["replay", imu, "--artifact", export_dir / "stream_int8.onnx", "--out", out / "o.npz"]),
+               (runtime_main, ["replay", imu, "--artifact", export_dir / "stream_int8.onnx", "--out", out / "r.npz"])]
+    if compare:
+        readers.insert(1, (mpx_main, ["compare", export_dir / "stream_fp32.onnx", export_dir / "stream_int8.onnx",
+                                      "--sequences", imu]))
+    return readers
+
+
 @pytest.fixture(scope="session")
 def export_dir(demo_export):
     if not SEQUENCE.is_file():
@@ -97,8 +108,7 @@ def test_replay_rejects_malformed_imu_files(export_dir, tmp_path, case):
     np.savez(source, **{key: arr})
     out_dir = work / "out"
     out_dir.mkdir()
-    for entry, argv in ((mpx_main, ["replay", source, "--artifact", export_dir / "stream_int8.onnx", "--out", out_dir / "o.npz"]),
-                        (runtime_main, ["replay", source, "--artifact", export_dir / "stream_int8.onnx", "--out", out_dir / "r.npz"])):
+    for entry, argv in _imu_readers(export_dir, source, out_dir, compare=False):
         code, err = run_cli(argv, entry)
         if valid_imu(key, arr):
             assert code == 0, err
@@ -120,9 +130,7 @@ def test_truncated_npz_is_refused_by_every_reader(export_dir, tmp_path):
         bad.write_bytes(data[:n])
         out = tmp_path / f"out-{n}"
         out.mkdir()
-        for entry, argv in ((mpx_main, ["replay", bad, "--artifact", export_dir / "stream_int8.onnx", "--out", out / "o.npz"]),
-                            (mpx_main, ["compare", export_dir / "stream_fp32.onnx", export_dir / "stream_int8.onnx", "--sequences", bad]),
-                            (runtime_main, ["replay", bad, "--artifact", export_dir / "stream_int8.onnx", "--out", out / "r.npz"])):
+        for entry, argv in _imu_readers(export_dir, bad, out):
             assert_input_error(*run_cli(argv, entry), bad)
         assert leftovers(out) == []
 
@@ -348,9 +356,7 @@ def test_npz_header_claiming_more_than_the_file_holds_is_refused_without_allocat
     huge = _npz_with_header(tmp_path / "huge.npz", (10 ** 12, 60))
     out = tmp_path / "out"
     out.mkdir()
-    for entry, argv in ((mpx_main, ["replay", huge, "--artifact", export_dir / "stream_int8.onnx", "--out", out / "o.npz"]),
-                        (mpx_main, ["compare", export_dir / "stream_fp32.onnx", export_dir / "stream_int8.onnx", "--sequences", huge]),
-                        (runtime_main, ["replay", huge, "--artifact", export_dir / "stream_int8.onnx", "--out", out / "r.npz"])):
+    for entry, argv in _imu_readers(export_dir, huge, out):
         code, err = run_cli(argv, entry)
         assert_input_error(code, err, huge, "imu")
         assert "header claims shape (1000000000000, 60)" in err, err
