@@ -24,7 +24,7 @@ from reference_runtime.body.skeleton import Skeleton
 from mobileposer_export.model.kinematics import online_translation_step, reduced_r6d_to_local_pose
 from mobileposer_export.model.networks import MobilePoserNetworks
 from mobileposer_export.model.torch_backend import INCREMENTAL_BLOCKS, IncrementalBlock
-from mobileposer_export.export.step_graph import RESULT_OUTPUTS, RESULT_SHAPES, StateSpec
+from mobileposer_export.export.step_graph import RESULT_OUTPUTS, RESULT_SHAPES, OnlineStep, StateSpec
 
 _HIDDEN = {"joints": 256, "pose": 256, "contact": 64}
 
@@ -52,18 +52,16 @@ def incremental_initial_states(skeleton: Skeleton, lookahead: int) -> dict[str, 
     return values
 
 
-class IncrementalStepGraph(nn.Module):
+class IncrementalStepGraph(OnlineStep):
     """(imu, frames, started, <block>_h/_c..., vel_h, vel_c, last_feet, root_y, tran_prev) ->
     (pose, joints, tran, contact_logits, joint_velocity, next states...)."""
 
     def __init__(self, model: MobilePoserNetworks, skeleton: Skeleton, lookahead: int = DEFAULT_LOOKAHEAD):
-        super().__init__()
+        super().__init__(skeleton)
         if lookahead not in LOOKAHEADS:
             raise ValueError(f"lookahead {lookahead!r}; expected one of {LOOKAHEADS}")
         model = model.eval()
         self.lookahead = lookahead
-        self.floor_y = float(skeleton.floor_y)
-        self.register_buffer("rest_feet", torch.from_numpy(skeleton.rest_feet.astype(np.float32)), persistent=False)
         self.blocks = nn.ModuleDict({name: IncrementalBlock(net) for name, net in
                                      zip(INCREMENTAL_BLOCKS, (model.joints_net, model.pose_net, model.contact_net))})
         self.velocity_net = model.velocity_net

@@ -115,18 +115,26 @@ class _FullBidirectional(nn.Module):
         return out[OUTPUT_INDEX]
 
 
-class StepGraph(nn.Module):
+class OnlineStep(nn.Module):
+    """What every online step graph holds of the skeleton: the floor height and the rest feet (where the
+    feet start)."""
+
+    def __init__(self, skeleton: Skeleton):
+        super().__init__()
+        self.floor_y = float(skeleton.floor_y)
+        self.register_buffer("rest_feet", torch.from_numpy(skeleton.rest_feet.astype(np.float32)), persistent=False)
+
+
+class StepGraph(OnlineStep):
     """One online step: (imu, *states) -> (pose, joints, tran, contact_logits, joint_velocity, *next states)."""
 
     def __init__(self, model: MobilePoserNetworks, skeleton: Skeleton, mode: str, pruned: bool = True):
-        super().__init__()
+        super().__init__(skeleton)
         if mode not in ONLINE_MODES:
             raise ValueError(f"step graphs exist for the online modes {ONLINE_MODES}, not {mode!r}")
         model = model.eval()
         self.mode = mode
         self.pruned = pruned
-        self.floor_y = float(skeleton.floor_y)
-        self.register_buffer("rest_feet", torch.from_numpy(skeleton.rest_feet.astype(np.float32)), persistent=False)
         self.joints_net = model.joints_net
         wrap = _PrunedBidirectional if pruned else _FullBidirectional
         self.pose_net = wrap(model.pose_net)
