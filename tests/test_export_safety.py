@@ -55,6 +55,18 @@ def exported(demo, tmp_path_factory) -> Path:
     return out
 
 
+def _earlier_export(exported: Path, tmp_path: Path, link: bool) -> Path:
+    """tmp_path/export holding the fixture's export: hard links, or copies for a test that edits files in place."""
+    out = tmp_path / "export"
+    out.mkdir()
+    for f in exported.iterdir():
+        if link:
+            os.link(f, out / f.name)
+        else:
+            (out / f.name).write_bytes(f.read_bytes())
+    return out
+
+
 # ----- item 1: export deletes what it did not write -----
 
 def test_export_refuses_a_directory_with_another_tools_manifest(demo, tmp_path):
@@ -77,10 +89,7 @@ def test_export_refuses_a_non_empty_directory_without_a_manifest(demo, tmp_path)
 
 
 def test_reexport_needs_force_and_replaces_only_the_earlier_exports_files(demo, exported, tmp_path):
-    out = tmp_path / "export"
-    out.mkdir()
-    for f in exported.iterdir():
-        os.link(f, out / f.name)
+    out = _earlier_export(exported, tmp_path, link=True)
     old_files = set(tree(out))
     mine = user_files(out)
     before = tree(out)
@@ -102,10 +111,7 @@ def test_reexport_needs_force_and_replaces_only_the_earlier_exports_files(demo, 
 
 
 def test_force_refuses_a_changed_artifact_and_a_foreign_file_of_the_same_name(demo, exported, tmp_path):
-    out = tmp_path / "export"
-    out.mkdir()
-    for f in exported.iterdir():
-        (out / f.name).write_bytes(f.read_bytes())
+    out = _earlier_export(exported, tmp_path, link=False)
     (out / "stream_fp32.ort").write_bytes(b"my own edited graph")  # no longer what mpx export wrote
     before = tree(out)
     code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT, "--force"])
@@ -215,14 +221,23 @@ def _wait_for(predicate, proc, timeout=120.0):
     return False
 
 
-def test_sigterm_during_export_removes_its_staging_directory(demo, tmp_path):
-    out = tmp_path / "export"
-    proc = subprocess.Popen(_mpx("export", demo, "--out", out, "--mode", "stream,compat", "--format", "onnx",
-                                 "--precision", "fp32,int8"), cwd=REPO_ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+def _export_under_way(demo, tmp_path) -> subprocess.Popen:
+    """A slow export into tmp_path/export, returned once its staging directory (and lock) exists."""
+    proc = subprocess.Popen(_mpx("export", demo, "--out", tmp_path / "export", "--mode", "stream,compat",
+                                 "--format", "onnx", "--precision", "fp32,int8"), cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         staged = lambda: any(p.name.startswith(".export.export-") for p in tmp_path.iterdir())  # noqa: E731
         assert _wait_for(staged, proc), f"no staging directory appeared: {proc.communicate()}"
+    except BaseException:
+        proc.kill()
+        raise
+    return proc
+
+
+def test_sigterm_during_export_removes_its_staging_directory(demo, tmp_path):
+    proc = _export_under_way(demo, tmp_path)
+    try:
         time.sleep(1.0)  # let it write into the staging directory
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
@@ -235,12 +250,8 @@ def test_sigterm_during_export_removes_its_staging_directory(demo, tmp_path):
 
 def test_a_second_export_into_the_same_directory_is_refused_naming_the_first(demo, tmp_path):
     out = tmp_path / "export"
-    first = subprocess.Popen(_mpx("export", demo, "--out", out, "--mode", "stream,compat", "--format", "onnx",
-                                  "--precision", "fp32,int8"), cwd=REPO_ROOT, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    first = _export_under_way(demo, tmp_path)
     try:
-        locked = lambda: any(p.name.startswith(".export.export-") for p in tmp_path.iterdir())  # noqa: E731
-        assert _wait_for(locked, first), f"the first export never started: {first.communicate()}"
         second = subprocess.run(_mpx("export", demo, "--out", out, *FAST_EXPORT), cwd=REPO_ROOT,
                                 capture_output=True, text=True, timeout=300)
         first_running = first.poll() is None
