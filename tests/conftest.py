@@ -49,6 +49,18 @@ def seeded_checkpoint():
 
 
 @pytest.fixture(scope="session")
+def seeded_coreml_export(tmp_path_factory, seeded_checkpoint) -> Path:
+    """The seeded model's stream Core ML packages, fp32, coreml-w8 and coreml-p4, for every target. Read-only."""
+    from mobileposer_export.export.pipeline import export_artifacts
+    from reference_runtime.body.skeleton import default_skeleton
+
+    out = tmp_path_factory.mktemp("seeded_coreml") / "export"
+    export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("coreml",),
+                     precisions=("fp32", "coreml-w8", "coreml-p4"), progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
 def demo_model():
     """(model, skeleton) of the demo checkpoint; tests that need it skip at module level when it is absent."""
     from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for

@@ -16,8 +16,6 @@ import numpy as np
 import pytest
 
 from mobileposer_export.export.parity import plausible_imu
-from mobileposer_export.export.pipeline import export_artifacts
-from reference_runtime.body.skeleton import default_skeleton
 from reference_runtime.errors import InputError
 
 PRECISIONS = ("fp32", "coreml-w8", "coreml-p4")
@@ -27,11 +25,8 @@ SKIPPED = {("FeatureDescription", "type")}
 
 
 @pytest.fixture(scope="module")
-def packages(tmp_path_factory, seeded_checkpoint):
-    out = tmp_path_factory.mktemp("coreml_proto") / "export"
-    export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("coreml",),
-                     precisions=PRECISIONS, progress=False)
-    return {(p, t): out / f"stream_{p}_{t}.mlpackage" for p in PRECISIONS for t in TARGETS}
+def packages(seeded_coreml_export):
+    return {(p, t): seeded_coreml_export / f"stream_{p}_{t}.mlpackage" for p in PRECISIONS for t in TARGETS}
 
 
 def _pb2():

@@ -243,14 +243,6 @@ def test_inspect_reports_the_measured_precision_and_refuses_a_relabelled_card(se
 
 # ----- Core ML -----
 
-@pytest.fixture(scope="module")
-def coreml_exports(tmp_path_factory, seeded_checkpoint):
-    out = tmp_path_factory.mktemp("measured_coreml") / "export"
-    export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("coreml",),
-                     precisions=("fp32", "coreml-w8"), progress=False)
-    return out
-
-
 def relabel_package(src: Path, dst: Path, precision: str) -> Path:
     from coremltools.proto import Model_pb2
     from reference_runtime.backends.coreml_mil import MODEL_FILE
@@ -264,12 +256,12 @@ def relabel_package(src: Path, dst: Path, precision: str) -> Path:
     return dst
 
 
-def test_coreml_precision_is_measured_from_the_program(coreml_exports, tmp_path):
+def test_coreml_precision_is_measured_from_the_program(seeded_coreml_export, tmp_path):
     from reference_runtime.backends.coreml_mil import CoreMLBackend, measure_precision
 
     for target in ("ios17", "ios18"):
-        fp32 = coreml_exports / f"stream_fp32_{target}.mlpackage"
-        w8 = coreml_exports / f"stream_coreml-w8_{target}.mlpackage"
+        fp32 = seeded_coreml_export / f"stream_fp32_{target}.mlpackage"
+        w8 = seeded_coreml_export / f"stream_coreml-w8_{target}.mlpackage"
         assert measure_precision(fp32).precision == "fp32"
         assert measure_precision(w8).precision == "coreml-w8"
         assert CoreMLBackend(w8).precision == "coreml-w8"
@@ -278,6 +270,7 @@ def test_coreml_precision_is_measured_from_the_program(coreml_exports, tmp_path)
             CoreMLBackend(forged)
         result = mpx("inspect", forged)
         assert result.returncode == 2 and "Traceback" not in result.stderr and "coreml-p4" in result.stderr
-    forged = relabel_package(coreml_exports / "stream_coreml-w8_ios17.mlpackage", tmp_path / "w8_as_fp32.mlpackage", "fp32")
+    forged = relabel_package(seeded_coreml_export / "stream_coreml-w8_ios17.mlpackage",
+                             tmp_path / "w8_as_fp32.mlpackage", "fp32")
     with pytest.raises(InputError, match="has coreml-w8 weights"):
         CoreMLBackend(forged)
