@@ -258,9 +258,9 @@ def test_stream_velocity_state_is_the_lstm_over_output_frames(seeded_checkpoint)
     torch.testing.assert_close(ref.velocity_state[1], c, atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("mode", ["stream", "compat"])
-def test_reset_restores_first_call_result(mode, seeded_checkpoint):
-    ref = TorchReference(seeded_checkpoint.build_model(), default_skeleton(), mode)
+@pytest.mark.parametrize("mode, lookahead", [("stream", None), ("compat", None), ("incremental", 3)])
+def test_reset_restores_first_call_result(mode, lookahead, seeded_checkpoint):
+    ref = TorchReference(seeded_checkpoint.build_model(), default_skeleton(), mode, lookahead)
     imu = sinusoid_imu(30, seed=1)
     first = ref.step(imu[0])
     for frame in imu[1:]:

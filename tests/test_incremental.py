@@ -168,19 +168,6 @@ def test_joints_first_layer_carries_a_plain_lstm_over_the_frames(demo_model, imu
             np.testing.assert_allclose(kept_c.numpy(), c.numpy(), **TOL)
 
 
-def test_reset_gives_the_first_call_again(demo_model, imu):
-    model, skeleton = demo_model
-    fresh = TorchReference(model, skeleton, "incremental", 3).step(imu[5])
-    reference = TorchReference(model, skeleton, "incremental", 3)
-    for frame in imu[:8]:
-        reference.step(frame)
-    reference.reset()
-    again = reference.step(imu[5])
-    for field in ("pose", "joints", "tran", "contact_logits", "joint_velocity"):
-        np.testing.assert_array_equal(getattr(again, field), getattr(fresh, field), err_msg=field)
-    assert again.frame_index == fresh.frame_index == 0
-
-
 @pytest.mark.parametrize("lookahead", LOOKAHEADS)
 def test_the_output_that_claims_a_frame_answers_an_impulse_there_most(demo_model, lookahead):
     """frame_index found from the network: an acceleration impulse at frame j moves most the output

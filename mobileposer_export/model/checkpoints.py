@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import atomic_write, file_sha256
+from reference_runtime.io.files import atomic_write, existing_file, file_sha256
 from reference_runtime.body.skeleton import Skeleton, skeleton_from_dict
 
 from mobileposer_export.model.networks import MobilePoserNetworks
@@ -72,9 +72,7 @@ def check_state_dict(state_dict: dict, source) -> dict[str, torch.Tensor]:
 
 
 def load_checkpoint(path) -> Checkpoint:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, None, "checkpoint file not found")
+    path = existing_file(path, "checkpoint file")
     if path.stat().st_size == 0:
         raise InputError(path, None, "empty file (0 bytes), expected a torch checkpoint")
     try:

@@ -24,7 +24,7 @@ import scipy.sparse
 from reference_runtime.constants import FPS, N_JOINTS, SMPL_PARENTS
 from reference_runtime.errors import InputError
 from reference_runtime.frontend.faults import slerp
-from reference_runtime.io.files import load_npz, require_array
+from reference_runtime.io.files import existing_file, load_npz, require_array
 from reference_runtime.body.rotations import (
     axis_angle_to_matrix, axis_angle_to_quaternion, local_to_global, quaternion_to_matrix,
 )
@@ -184,9 +184,7 @@ def _plain(value, source, key):
 
 
 def read_model_file(path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, None, "SMPL model file not found")
+    path = existing_file(path, "SMPL model file")
     if path.suffix == ".npz":
         return load_npz(path)
     if path.suffix != ".pkl":

@@ -67,7 +67,7 @@ import numpy as np
 from reference_runtime.constants import ACC_SCALE, FPS, IMU_DIM, N_SITES, SITES
 from reference_runtime.errors import InputError
 from reference_runtime.frontend.faults import ACC_LIMIT_MS2, SITE_SLOTS, slerp
-from reference_runtime.io.files import atomic_write, load_npz, read_json, save_npz
+from reference_runtime.io.files import atomic_write, existing_file, load_npz, read_json, save_npz
 from reference_runtime.body.rotations import quaternion_to_matrix
 
 STANDARD_GRAVITY = 9.80665
@@ -249,8 +249,7 @@ def _pairs(text: str, source, key) -> dict[str, str]:
 
 
 def _load_csv(path: Path, placement_override: dict) -> Recording:
-    if not path.is_file():
-        raise InputError(path, None, "file not found")
+    existing_file(path)
     meta: dict[str, str] = {}
     columns: dict[str, list[list[float]]] = {}
     lines_of: dict[str, list[int]] = {}

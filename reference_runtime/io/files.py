@@ -35,6 +35,14 @@ def print_json(value) -> None:
     sys.stdout.flush()
 
 
+def existing_file(path, what: str = "file") -> Path:
+    """`path` as a Path; an InputError "<what> not found" unless it names a file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, None, f"{what} not found")
+    return path
+
+
 def read_bytes(path, what: str) -> bytes:
     """A file's bytes; an unreadable file is an InputError naming `what` it was to be."""
     path = Path(path)
