@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +27,13 @@ def _mpx(*argv) -> int:
     with pytest.raises(SystemExit) as exit_info:
         main([str(a) for a in argv])
     return exit_info.value.code
+
+
+def _untrained_checkpoint(tmp_path) -> Path:
+    """A seeded (untrained) release-layout model saved as a checkpoint file, for the evaluate command."""
+    path = tmp_path / "seeded.pt"
+    save_checkpoint(path, seeded_model(4))
+    return path
 
 
 @pytest.fixture(scope="module")
@@ -154,8 +162,7 @@ def test_score_sequence_scores_each_described_frame_once():
 
 
 def test_evaluate_command_reports_every_device_group(tmp_path):
-    ckpt, out = tmp_path / "seeded.pt", tmp_path / "eval.json"
-    save_checkpoint(ckpt, seeded_model(4))
+    ckpt, out = _untrained_checkpoint(tmp_path), tmp_path / "eval.json"
     assert _mpx("evaluate", "--checkpoint", ckpt, "--modes", "offline", "--sequences", "1", "--seconds", "3",
                 "--out", out, "--check") == 1  # an untrained model misses the targets
     result = json.loads(out.read_text())
@@ -187,8 +194,7 @@ def test_locomotion_training_set_holds_its_kinds_and_bad_kinds_exit_2(tmp_path):
 
 def test_evaluate_novel_kinds_scores_only_kinds_never_trained_on(tmp_path):
     from mobileposer_export.training.train import KIND_SETS
-    ckpt, out = tmp_path / "seeded.pt", tmp_path / "eval.json"
-    save_checkpoint(ckpt, seeded_model(4))
+    ckpt, out = _untrained_checkpoint(tmp_path), tmp_path / "eval.json"
     assert _mpx("evaluate", "--checkpoint", ckpt, "--modes", "offline", "--sequences", "2", "--seconds", "4",
                 "--kinds", "novel", "--out", out) == 0
     result = json.loads(out.read_text())
