@@ -49,6 +49,18 @@ def seeded_checkpoint():
 
 
 @pytest.fixture(scope="session")
+def mpx():
+    """mpx(*argv): the exit code of the `mpx` CLI run in this process (arguments str()-ed)."""
+    from mobileposer_export.cli import main
+
+    def run(*argv) -> int:
+        with pytest.raises(SystemExit) as exit_info:
+            main([str(a) for a in argv])
+        return exit_info.value.code
+    return run
+
+
+@pytest.fixture(scope="session")
 def seeded_coreml_export(tmp_path_factory, seeded_checkpoint) -> Path:
     """The seeded model's stream Core ML packages, fp32, coreml-w8 and coreml-p4, for every target. Read-only."""
     from mobileposer_export.export.pipeline import export_artifacts

@@ -201,13 +201,6 @@ def test_lookahead_is_checked(demo_model):
 
 # --- command line ------------------------------------------------------------------------------------
 
-def _cli(argv) -> int:
-    from mobileposer_export.cli import main
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    return exit_info.value.code
-
-
 @pytest.fixture(scope="module")
 def imu_file(tmp_path_factory, imu):
     path = tmp_path_factory.mktemp("incremental") / "walk.npz"
@@ -215,12 +208,12 @@ def imu_file(tmp_path_factory, imu):
     return path
 
 
-def test_replay_incremental_writes_every_output_with_its_lookahead(tmp_path, imu_file, imu):
+def test_replay_incremental_writes_every_output_with_its_lookahead(mpx, tmp_path, imu_file, imu):
     outputs = {}
     for lookahead in (2, 4):
         out = tmp_path / f"l{lookahead}.npz"
-        assert _cli(["replay", str(imu_file), "--mode", "incremental", "--lookahead", str(lookahead),
-                     "--out", str(out)]) == 0
+        assert mpx("replay", str(imu_file), "--mode", "incremental", "--lookahead", str(lookahead),
+                   "--out", str(out)) == 0
         with np.load(out) as data:
             outputs[lookahead] = {k: data[k] for k in data.files}
     for lookahead, out in outputs.items():
@@ -234,14 +227,14 @@ def test_replay_incremental_writes_every_output_with_its_lookahead(tmp_path, imu
     (["--mode", "incremental", "--lookahead", "5"], "--lookahead"),
     (["--mode", "stream", "--lookahead", "2"], "incremental only"),
 ])
-def test_replay_refuses_a_bad_lookahead(tmp_path, imu_file, capsys, extra, problem):
-    assert _cli(["replay", str(imu_file), "--out", str(tmp_path / "o.npz"), *extra]) == 2
+def test_replay_refuses_a_bad_lookahead(mpx, tmp_path, imu_file, capsys, extra, problem):
+    assert mpx("replay", str(imu_file), "--out", str(tmp_path / "o.npz"), *extra) == 2
     err = capsys.readouterr().err.strip()
     assert problem in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o.npz").exists()
 
 
-def test_replay_refuses_incremental_for_an_exported_step_graph(tmp_path, imu_file, capsys):
+def test_replay_refuses_incremental_for_an_exported_step_graph(mpx, tmp_path, imu_file, capsys):
     from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
     from mobileposer_export.export.pipeline import export_artifacts
     from reference_runtime.body.skeleton import default_skeleton
@@ -249,16 +242,16 @@ def test_replay_refuses_incremental_for_an_exported_step_graph(tmp_path, imu_fil
                      modes=("stream",), formats=("onnx",), progress=False)
     artifact = tmp_path / "exp" / "stream_fp32.onnx"
     assert artifact.is_file()
-    assert _cli(["replay", str(imu_file), "--artifact", str(artifact), "--mode", "incremental",
-                 "--out", str(tmp_path / "o.npz")]) == 2
+    assert mpx("replay", str(imu_file), "--artifact", str(artifact), "--mode", "incremental",
+               "--out", str(tmp_path / "o.npz")) == 2
     err = capsys.readouterr().err.strip()
     assert "no incremental step graph exported yet" in err and len(err.splitlines()) == 1
 
 
-def test_evaluate_reports_each_lookahead_with_its_latency(tmp_path):
+def test_evaluate_reports_each_lookahead_with_its_latency(mpx, tmp_path):
     out = tmp_path / "eval.json"
-    assert _cli(["evaluate", "--modes", "stream,incremental", "--lookahead", "0,4", "--sequences", "1",
-                 "--seconds", "3", "--out", str(out)]) == 0
+    assert mpx("evaluate", "--modes", "stream,incremental", "--lookahead", "0,4", "--sequences", "1",
+               "--seconds", "3", "--out", str(out)) == 0
     import json
     result = json.loads(out.read_text())
     assert list(result["modes"]) == ["stream", "incremental_L0", "incremental_L4"]
@@ -277,8 +270,8 @@ def test_evaluate_reports_each_lookahead_with_its_latency(tmp_path):
     assert latency["incremental_L0"]["multiply_adds"] < latency["incremental_L4"]["multiply_adds"] < 30e6
 
 
-def test_evaluate_refuses_lookahead_without_incremental(capsys):
-    assert _cli(["evaluate", "--modes", "stream", "--lookahead", "2"]) == 2
+def test_evaluate_refuses_lookahead_without_incremental(mpx, capsys):
+    assert mpx("evaluate", "--modes", "stream", "--lookahead", "2") == 2
     assert "incremental only" in capsys.readouterr().err
 
 

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from mobileposer_export.cli import main
 from mobileposer_export.model.checkpoints import load_checkpoint, save_checkpoint, seeded_model
 from mobileposer_export.validation.evaluation import score_sequence, standing_pose, translation_error_cm
 from mobileposer_export.training.train import (
@@ -20,13 +19,6 @@ from reference_runtime.body.rotations import forward_kinematics
 from reference_runtime.body.skeleton import default_skeleton
 
 WINDOW = 40  # short windows keep these tests fast; the release's 125 is the default
-
-
-def _mpx(*argv) -> int:
-    """The exit code of `mpx argv`."""
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(a) for a in argv])
-    return exit_info.value.code
 
 
 def _untrained_checkpoint(tmp_path) -> Path:
@@ -114,17 +106,17 @@ def test_losses_fall_on_a_fixed_batch(tiny_data):
         assert v.item() < first[k], k
 
 
-def test_train_command_writes_fp16_checkpoint_and_manifest(tmp_path):
+def test_train_command_writes_fp16_checkpoint_and_manifest(mpx, tmp_path):
     out, manifest = tmp_path / "m.pt", tmp_path / "m.json"
-    assert _mpx("train", "--out", out, "--steps", "1", "--batch-size", "1", "--sequences", "2", "--seconds", "6",
-                "--half", "--manifest", manifest, "--json") == 0
+    assert mpx("train", "--out", out, "--steps", "1", "--batch-size", "1", "--sequences", "2", "--seconds", "6",
+               "--half", "--manifest", manifest, "--json") == 0
     ckpt = load_checkpoint(out)
     assert all(v.dtype == torch.float32 for v in ckpt.state_dict.values())
     assert ckpt.metadata["training"]["step"] == 1 and ckpt.skeleton().same_as(default_skeleton())
     record = json.loads(manifest.read_text())
     assert record["config"]["data_seed"] == 1 and record["steps"] == 1 and record["sha256"] == ckpt.sha256
     assert "mpx train" in record["command"] and record["fp16_storage"] is True
-    assert _mpx("train", "--out", out, "--modules", "joints,legs") == 2
+    assert mpx("train", "--out", out, "--modules", "joints,legs") == 2
 
 
 def test_translation_metric_and_zero_velocity_baseline():
@@ -161,21 +153,21 @@ def test_score_sequence_scores_each_described_frame_once():
         assert score.contact > score.contact_baseline
 
 
-def test_evaluate_command_reports_every_device_group(tmp_path):
+def test_evaluate_command_reports_every_device_group(mpx, tmp_path):
     ckpt, out = _untrained_checkpoint(tmp_path), tmp_path / "eval.json"
-    assert _mpx("evaluate", "--checkpoint", ckpt, "--modes", "offline", "--sequences", "1", "--seconds", "3",
-                "--out", out, "--check") == 1  # an untrained model misses the targets
+    assert mpx("evaluate", "--checkpoint", ckpt, "--modes", "offline", "--sequences", "1", "--seconds", "3",
+               "--out", out, "--check") == 1  # an untrained model misses the targets
     result = json.loads(out.read_text())
     groups = result["modes"]["offline"]
     assert sorted(groups) == ["1", "2", "3"] and not any(g["passes"] for g in groups.values())
     assert all(g["mpjpe_ratio"] > 0.5 for g in groups.values())
 
 
-def test_finetune_changes_only_joints_and_pose(tmp_path):
+def test_finetune_changes_only_joints_and_pose(mpx, tmp_path):
     base, out = tmp_path / "base.pt", tmp_path / "tuned.pt"
     save_checkpoint(base, seeded_model(6))
-    assert _mpx("train", "--out", out, "--init", base, "--finetune", "--steps", "1", "--batch-size", "1",
-                "--sequences", "2", "--seconds", "6") == 0
+    assert mpx("train", "--out", out, "--init", base, "--finetune", "--steps", "1", "--batch-size", "1",
+               "--sequences", "2", "--seconds", "6") == 0
     before, after = load_checkpoint(base).state_dict, load_checkpoint(out)
     assert after.metadata["training"]["config"]["lr"] == 5e-5
     changed = {k for k, v in after.state_dict.items() if not torch.equal(v, before[k])}
@@ -183,22 +175,22 @@ def test_finetune_changes_only_joints_and_pose(tmp_path):
     assert any(k.startswith("joints.") for k in changed) and any(k.startswith("pose.") for k in changed)
 
 
-def test_locomotion_training_set_holds_its_kinds_and_bad_kinds_exit_2(tmp_path):
+def test_locomotion_training_set_holds_its_kinds_and_bad_kinds_exit_2(mpx, tmp_path):
     from mobileposer_export.training.train import LOCOMOTION_TRAIN_KINDS, build_dataset
     data = build_dataset(3, len(LOCOMOTION_TRAIN_KINDS), 5.0, kinds="locomotion")
     assert [d.kind for d in data] == list(LOCOMOTION_TRAIN_KINDS)
     assert {"stairs", "turn", "march", "walk_varied"} <= {d.kind for d in data}
     assert [d.kind for d in build_dataset(3, 2, 5.0)] == ["mixed", "walk"]  # the base set is unchanged
-    assert _mpx("train", "--out", tmp_path / "m.pt", "--kinds", "slope") == 2
+    assert mpx("train", "--out", tmp_path / "m.pt", "--kinds", "slope") == 2
 
 
-def test_evaluate_novel_kinds_scores_only_kinds_never_trained_on(tmp_path):
+def test_evaluate_novel_kinds_scores_only_kinds_never_trained_on(mpx, tmp_path):
     from mobileposer_export.training.train import KIND_SETS
     ckpt, out = _untrained_checkpoint(tmp_path), tmp_path / "eval.json"
-    assert _mpx("evaluate", "--checkpoint", ckpt, "--modes", "offline", "--sequences", "2", "--seconds", "4",
-                "--kinds", "novel", "--out", out) == 0
+    assert mpx("evaluate", "--checkpoint", ckpt, "--modes", "offline", "--sequences", "2", "--seconds", "4",
+               "--kinds", "novel", "--out", out) == 0
     result = json.loads(out.read_text())
     kinds = {s["kind"] for g in result["modes"]["offline"].values() for s in g["sequences"]}
     trained = {k for kinds_ in KIND_SETS.values() for k in kinds_}
     assert result["kinds"] == "novel" and len(kinds) == 2 and not kinds & trained
-    assert _mpx("evaluate", "--checkpoint", ckpt, "--kinds", "walk") == 2
+    assert mpx("evaluate", "--checkpoint", ckpt, "--kinds", "walk") == 2
