@@ -171,19 +171,14 @@ def test_noise_model_keeps_absent_sites_zero_and_upsamples_earbuds():
     assert 0.001 < np.abs(noisy - imu).mean() < 0.05
 
 
-def test_cli_synth_motion_then_synth_imu(tmp_path):
-    from mobileposer_export.cli import main
+def test_cli_synth_motion_then_synth_imu(mpx, tmp_path):
     motion, out, skel = tmp_path / "m.npz", tmp_path / "o.npz", tmp_path / "s.json"
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth-motion", "--kind", "walk", "--seconds", "5", "--seed", "3", "--height", "1.8",
-              "--skeleton-out", str(skel), "--out", str(motion)])
-    assert exit_info.value.code == 0
+    assert mpx("synth-motion", "--kind", "walk", "--seconds", "5", "--seed", "3", "--height", "1.8",
+               "--skeleton-out", skel, "--out", motion) == 0
     with np.load(motion) as data:
         assert data["poses"].shape[1] == 72 and float(data["mocap_framerate"]) == 30.0
         frames = data["poses"].shape[0]
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth-imu", str(motion), "--skeleton", str(skel), "--out", str(out)])
-    assert exit_info.value.code == 0
+    assert mpx("synth-imu", motion, "--skeleton", skel, "--out", out) == 0
     with np.load(out) as data:
         assert data["imu"].shape == (frames, 60) and data["pose"].shape == (frames, 24, 3, 3)
         assert data["joints"].shape == (frames, 24, 3) and data["tran"].shape == (frames, 3)
@@ -193,18 +188,13 @@ def test_cli_synth_motion_then_synth_imu(tmp_path):
     json.loads(skel.read_text())
 
 
-def test_cli_synth_bad_input_is_one_line_exit_2(tmp_path, capsys):
-    from mobileposer_export.cli import main
+def test_cli_synth_bad_input_is_one_line_exit_2(mpx, tmp_path, capsys):
     bad = tmp_path / "bad.npz"
     np.savez(bad, poses=np.zeros((10, 50)), trans=np.zeros((10, 3)), mocap_framerate=30.0)
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth-imu", str(bad), "--out", str(tmp_path / "o.npz")])
-    assert exit_info.value.code == 2
+    assert mpx("synth-imu", bad, "--out", tmp_path / "o.npz") == 2
     err = capsys.readouterr().err
     assert "poses" in err and "156" in err and len(err.strip().splitlines()) == 1
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth-motion", "--kind", "moonwalk", "--out", str(tmp_path / "m.npz")])
-    assert exit_info.value.code == 2
+    assert mpx("synth-motion", "--kind", "moonwalk", "--out", tmp_path / "m.npz") == 2
 
 
 def _horizontal_speed(m, window_s=0.5):
