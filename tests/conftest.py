@@ -49,16 +49,51 @@ def seeded_checkpoint():
 
 
 @pytest.fixture(scope="session")
-def export_dir(tmp_path_factory):
-    """The demo checkpoint's stream graph exported to ONNX, fp32 and int8 (read-only: copy to edit)."""
+def mpx():
+    """mpx(*argv): the exit code of the `mpx` CLI run in this process (arguments str()-ed)."""
+    from mobileposer_export.cli import main
+
+    def run(*argv) -> int:
+        with pytest.raises(SystemExit) as exit_info:
+            main([str(a) for a in argv])
+        return exit_info.value.code
+    return run
+
+
+@pytest.fixture(scope="session")
+def seeded_coreml_export(tmp_path_factory, seeded_checkpoint) -> Path:
+    """The seeded model's stream Core ML packages, fp32, coreml-w8 and coreml-p4, for every target. Read-only."""
+    from mobileposer_export.export.pipeline import export_artifacts
+    from reference_runtime.body.skeleton import default_skeleton
+
+    out = tmp_path_factory.mktemp("seeded_coreml") / "export"
+    export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("coreml",),
+                     precisions=("fp32", "coreml-w8", "coreml-p4"), progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def demo_model():
+    """(model, skeleton) of the demo checkpoint; tests that need it skip at module level when it is absent."""
+    from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
+    from mobileposer_export.model.checkpoints import load_checkpoint
+
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    return checkpoint.build_model(), resolve_skeleton_for(checkpoint)
+
+
+@pytest.fixture(scope="session")
+def demo_export(tmp_path_factory) -> Path:
+    """The demo checkpoint's stream graphs, ONNX fp32 and int8 (so golden verify has its goldens), exported
+    once per session. Read-only: a test that changes files copies it first."""
     from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
     from mobileposer_export.export.pipeline import export_artifacts
     from mobileposer_export.model.checkpoints import load_checkpoint
 
     if not DEMO_CHECKPOINT.is_file():
-        pytest.skip("the demo checkpoint is missing")
+        pytest.skip(f"needs the demo checkpoint {DEMO_CHECKPOINT}")
     checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    out = tmp_path_factory.mktemp("demo") / "export"
+    out = tmp_path_factory.mktemp("demo_export") / "export"
     export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
                      precisions=("fp32", "int8"), progress=False)
     return out

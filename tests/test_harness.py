@@ -48,10 +48,10 @@ LIMITS = {"tran_max_abs_max": 0.005, "pose_max_abs_max": 1e-6, "mean_angle_deg_m
           "contact_agreement_min": 0.999, "joints_max_abs_max": 1e-6}
 
 
-def test_a_shifted_translation_fails_exactly_the_translation_row(export_dir):
+def test_a_shifted_translation_fails_exactly_the_translation_row(demo_export):
     seqs = sequences()
-    a = onnx(export_dir / "stream_fp32.onnx")
-    b = Shifted(onnx(export_dir / "stream_fp32.onnx"), seqs[0])
+    a = onnx(demo_export / "stream_fp32.onnx")
+    b = Shifted(onnx(demo_export / "stream_fp32.onnx"), seqs[0])
     result = evaluate(a, b, seqs, LIMITS)
     assert result.passed is False
     rows = {c.metric: c for c in result.checks}
@@ -73,10 +73,10 @@ def test_a_shifted_translation_fails_exactly_the_translation_row(export_dir):
     assert result.summary["frames"] == 2 * FRAMES and result.per_joint["pelvis"]["mean_angle_deg"] == 0
 
 
-def test_recorded_outputs_stand_for_a_backend(export_dir):
+def test_recorded_outputs_stand_for_a_backend(demo_export):
     """A's outputs kept from one evaluation, or read by a function as golden verify does, judge B as A itself did."""
     seqs = sequences()
-    a, b = onnx(export_dir / "stream_fp32.onnx"), onnx(export_dir / "stream_int8.onnx")
+    a, b = onnx(demo_export / "stream_fp32.onnx"), onnx(demo_export / "stream_int8.onnx")
     first = evaluate(a, b, seqs, LIMITS)
     again = evaluate(Recorded(first.outputs_a()), b, seqs, LIMITS)
     by_name = dict(zip(NAMES, first.outputs_a()))
@@ -88,14 +88,14 @@ def test_recorded_outputs_stand_for_a_backend(export_dir):
     assert evaluate(a, b, seqs).passed is None and evaluate(a, b, seqs).checks == []
 
 
-def test_the_report_judges_by_the_measured_precision_not_the_manifests(export_dir):
+def test_the_report_judges_by_the_measured_precision_not_the_manifests(demo_export):
     """A manifest entry claiming `mixed` for a graph that measures int8 (a plan may put exactly the
     int8 nodes in int8) is judged by [accuracy.int8], as golden verify judges it."""
     from reference_runtime.comparator.budgets import load_budgets
 
     from mobileposer_export.report import collect
 
-    artifacts, _ = collect.select_artifacts(export_dir, "stream")
+    artifacts, _ = collect.select_artifacts(demo_export, "stream")
     int8 = next(x for x in artifacts if x.precision == "int8")
     int8.precision = "mixed"  # what the manifest says
     runners = {x.name: onnx(x.path) for x in artifacts}

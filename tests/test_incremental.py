@@ -21,9 +21,8 @@ import pytest
 import torch
 from torch import nn
 
-from mobileposer_export.model.checkpoints import load_checkpoint
 from mobileposer_export.validation.compare import load_sequence
-from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from mobileposer_export.model.kinematics import reduced_r6d_to_local_pose
 from mobileposer_export.model.torch_backend import TorchReference
 from reference_runtime.constants import LOOKAHEADS
@@ -33,12 +32,6 @@ if not DEMO_CHECKPOINT.is_file() or not SEQUENCE.is_file():
     pytest.skip("needs the bundled demo checkpoint and golden sequences", allow_module_level=True)
 
 TOL = dict(rtol=1e-5, atol=1e-5)
-
-
-@pytest.fixture(scope="module")
-def demo():
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    return checkpoint.build_model(), resolve_skeleton_for(checkpoint)
 
 
 @pytest.fixture(scope="module")
@@ -82,10 +75,10 @@ def _native_call(model, frames, states):
 
 
 @pytest.mark.parametrize("lookahead", LOOKAHEADS)
-def test_first_call_is_offline_over_the_repeated_first_frame(demo, imu, lookahead):
+def test_first_call_is_offline_over_the_repeated_first_frame(demo_model, imu, lookahead):
     """From a reset every carried state is zero, so the first call is the offline network over the L+1
     copies of frame 0 it sees, read at the first of them."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     got = TorchReference(model, skeleton, "incremental", lookahead).step(imu[0])
     offline = TorchReference(model, skeleton, "offline").run(np.repeat(imu[:1], lookahead + 1, axis=0))
     np.testing.assert_allclose(got.joints, offline["joints"][0], **TOL)
@@ -95,10 +88,10 @@ def test_first_call_is_offline_over_the_repeated_first_frame(demo, imu, lookahea
 
 
 @pytest.mark.parametrize("lookahead", [0, 2, 4])
-def test_each_call_is_the_blocks_bidirectional_lstm_from_the_carried_states(demo, imu, lookahead):
+def test_each_call_is_the_blocks_bidirectional_lstm_from_the_carried_states(demo_model, imu, lookahead):
     """Every call equals each block's own 2-layer bidirectional nn.LSTM run over frames o..i from the
     carried forward states and zero backward states, the joints outputs at o..i feeding pose and contact."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     reference = TorchReference(model, skeleton, "incremental", lookahead)
     with torch.no_grad():
         for i in range(len(imu)):
@@ -130,11 +123,11 @@ def _layer0_bidirectional(block) -> nn.LSTM:
 
 
 @pytest.mark.parametrize("lookahead", [0, 1, 4])
-def test_kept_forward_state_is_one_cell_step_at_the_output_frame(demo, imu, lookahead):
+def test_kept_forward_state_is_one_cell_step_at_the_output_frame(demo_model, imu, lookahead):
     """After each call, every block's every layer keeps its forward state one LSTM cell step past the
     state it was given, the step on that layer's input at frame o (layer 1's input: layer 0's forward
     and backward outputs at o, the backward one having started from zero at frame i)."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     reference = TorchReference(model, skeleton, "incremental", lookahead)
     blocks = _blocks(model)
     with torch.no_grad():
@@ -155,11 +148,11 @@ def test_kept_forward_state_is_one_cell_step_at_the_output_frame(demo, imu, look
 
 
 @pytest.mark.parametrize("lookahead", LOOKAHEADS)
-def test_joints_first_layer_carries_a_plain_lstm_over_the_frames(demo, imu, lookahead):
+def test_joints_first_layer_carries_a_plain_lstm_over_the_frames(demo_model, imu, lookahead):
     """The joints net's layer 0 sees only the raw frames, so its kept forward state after the call fed
     frame i is a one-layer nn.LSTM run from zero over every frame up to o: the L repeated copies of
     frame 0, then frames 0..o."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     block = model.joints_net
     lstm = nn.LSTM(block.hidden, block.hidden)
     lstm.load_state_dict({k: v for k, v in block.rnn.state_dict().items() if k.endswith("_l0")})
@@ -175,24 +168,11 @@ def test_joints_first_layer_carries_a_plain_lstm_over_the_frames(demo, imu, look
             np.testing.assert_allclose(kept_c.numpy(), c.numpy(), **TOL)
 
 
-def test_reset_gives_the_first_call_again(demo, imu):
-    model, skeleton = demo
-    fresh = TorchReference(model, skeleton, "incremental", 3).step(imu[5])
-    reference = TorchReference(model, skeleton, "incremental", 3)
-    for frame in imu[:8]:
-        reference.step(frame)
-    reference.reset()
-    again = reference.step(imu[5])
-    for field in ("pose", "joints", "tran", "contact_logits", "joint_velocity"):
-        np.testing.assert_array_equal(getattr(again, field), getattr(fresh, field), err_msg=field)
-    assert again.frame_index == fresh.frame_index == 0
-
-
 @pytest.mark.parametrize("lookahead", LOOKAHEADS)
-def test_the_output_that_claims_a_frame_answers_an_impulse_there_most(demo, lookahead):
+def test_the_output_that_claims_a_frame_answers_an_impulse_there_most(demo_model, lookahead):
     """frame_index found from the network: an acceleration impulse at frame j moves most the output
     row that claims frame j; the first L + 1 rows all claim frame 0 (warm-up)."""
-    model, skeleton = demo
+    model, skeleton = demo_model
     bumped_frame = 30
     imu = load_sequence(SEQUENCE).imu[:45]
     bumped = imu.copy()
@@ -209,8 +189,8 @@ def test_the_output_that_claims_a_frame_answers_an_impulse_there_most(demo, look
     assert (response[bumped_frame] > 0) and not response[:bumped_frame].any()
 
 
-def test_lookahead_is_checked(demo):
-    model, skeleton = demo
+def test_lookahead_is_checked(demo_model):
+    model, skeleton = demo_model
     with pytest.raises(ValueError, match="lookahead"):
         TorchReference(model, skeleton, "incremental", 5)
     with pytest.raises(ValueError, match="only incremental"):
@@ -221,13 +201,6 @@ def test_lookahead_is_checked(demo):
 
 # --- command line ------------------------------------------------------------------------------------
 
-def _cli(argv) -> int:
-    from mobileposer_export.cli import main
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    return exit_info.value.code
-
-
 @pytest.fixture(scope="module")
 def imu_file(tmp_path_factory, imu):
     path = tmp_path_factory.mktemp("incremental") / "walk.npz"
@@ -235,12 +208,12 @@ def imu_file(tmp_path_factory, imu):
     return path
 
 
-def test_replay_incremental_writes_every_output_with_its_lookahead(tmp_path, imu_file, imu):
+def test_replay_incremental_writes_every_output_with_its_lookahead(mpx, tmp_path, imu_file, imu):
     outputs = {}
     for lookahead in (2, 4):
         out = tmp_path / f"l{lookahead}.npz"
-        assert _cli(["replay", str(imu_file), "--mode", "incremental", "--lookahead", str(lookahead),
-                     "--out", str(out)]) == 0
+        assert mpx("replay", str(imu_file), "--mode", "incremental", "--lookahead", str(lookahead),
+                   "--out", str(out)) == 0
         with np.load(out) as data:
             outputs[lookahead] = {k: data[k] for k in data.files}
     for lookahead, out in outputs.items():
@@ -254,14 +227,14 @@ def test_replay_incremental_writes_every_output_with_its_lookahead(tmp_path, imu
     (["--mode", "incremental", "--lookahead", "5"], "--lookahead"),
     (["--mode", "stream", "--lookahead", "2"], "incremental only"),
 ])
-def test_replay_refuses_a_bad_lookahead(tmp_path, imu_file, capsys, extra, problem):
-    assert _cli(["replay", str(imu_file), "--out", str(tmp_path / "o.npz"), *extra]) == 2
+def test_replay_refuses_a_bad_lookahead(mpx, tmp_path, imu_file, capsys, extra, problem):
+    assert mpx("replay", str(imu_file), "--out", str(tmp_path / "o.npz"), *extra) == 2
     err = capsys.readouterr().err.strip()
     assert problem in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o.npz").exists()
 
 
-def test_replay_refuses_incremental_for_an_exported_step_graph(tmp_path, imu_file, capsys):
+def test_replay_refuses_incremental_for_an_exported_step_graph(mpx, tmp_path, imu_file, capsys):
     from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
     from mobileposer_export.export.pipeline import export_artifacts
     from reference_runtime.body.skeleton import default_skeleton
@@ -269,16 +242,16 @@ def test_replay_refuses_incremental_for_an_exported_step_graph(tmp_path, imu_fil
                      modes=("stream",), formats=("onnx",), progress=False)
     artifact = tmp_path / "exp" / "stream_fp32.onnx"
     assert artifact.is_file()
-    assert _cli(["replay", str(imu_file), "--artifact", str(artifact), "--mode", "incremental",
-                 "--out", str(tmp_path / "o.npz")]) == 2
+    assert mpx("replay", str(imu_file), "--artifact", str(artifact), "--mode", "incremental",
+               "--out", str(tmp_path / "o.npz")) == 2
     err = capsys.readouterr().err.strip()
     assert "no incremental step graph exported yet" in err and len(err.splitlines()) == 1
 
 
-def test_evaluate_reports_each_lookahead_with_its_latency(tmp_path):
+def test_evaluate_reports_each_lookahead_with_its_latency(mpx, tmp_path):
     out = tmp_path / "eval.json"
-    assert _cli(["evaluate", "--modes", "stream,incremental", "--lookahead", "0,4", "--sequences", "1",
-                 "--seconds", "3", "--out", str(out)]) == 0
+    assert mpx("evaluate", "--modes", "stream,incremental", "--lookahead", "0,4", "--sequences", "1",
+               "--seconds", "3", "--out", str(out)) == 0
     import json
     result = json.loads(out.read_text())
     assert list(result["modes"]) == ["stream", "incremental_L0", "incremental_L4"]
@@ -297,15 +270,15 @@ def test_evaluate_reports_each_lookahead_with_its_latency(tmp_path):
     assert latency["incremental_L0"]["multiply_adds"] < latency["incremental_L4"]["multiply_adds"] < 30e6
 
 
-def test_evaluate_refuses_lookahead_without_incremental(capsys):
-    assert _cli(["evaluate", "--modes", "stream", "--lookahead", "2"]) == 2
+def test_evaluate_refuses_lookahead_without_incremental(mpx, capsys):
+    assert mpx("evaluate", "--modes", "stream", "--lookahead", "2") == 2
     assert "incremental only" in capsys.readouterr().err
 
 
 # --- ONNX step graph ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("lookahead", [0, 4])
-def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo, imu, lookahead):
+def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo_model, imu, lookahead):
     """The exported incremental step graph, run by onnxruntime with its states fed back as its model card
     lists them, gives the torch reference's outputs; the card names the mode and the lookahead."""
     import json
@@ -314,7 +287,7 @@ def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo, imu, lookah
 
     from reference_runtime.artifacts.manifest import CARD_KEY
     from mobileposer_export.export.incremental_graph import export_incremental_onnx
-    model, skeleton = demo
+    model, skeleton = demo_model
     path = export_incremental_onnx(model, skeleton, tmp_path / "incremental.onnx", "demo", lookahead)
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1

@@ -144,13 +144,6 @@ def test_walking_speed_and_heading_are_randomised_per_seed():
     assert np.ptp(speeds) > 0.1 and np.ptp(headings) > 0.1
 
 
-def test_motion_is_deterministic_per_seed():
-    a, b, c = generate("mixed", 15.0, 5), generate("mixed", 15.0, 5), generate("mixed", 15.0, 6)
-    np.testing.assert_array_equal(a.pose, b.pose)
-    np.testing.assert_array_equal(a.tran, b.tran)
-    assert a.pose.shape != c.pose.shape or not np.allclose(a.pose, c.pose)
-
-
 def test_body_height_scales_the_skeleton():
     tall, short = scaled_skeleton(1.95), scaled_skeleton(1.55)
     np.testing.assert_allclose(tall.rest_joints * 1.55, short.rest_joints * 1.95, atol=1e-5)
@@ -178,19 +171,14 @@ def test_noise_model_keeps_absent_sites_zero_and_upsamples_earbuds():
     assert 0.001 < np.abs(noisy - imu).mean() < 0.05
 
 
-def test_cli_synth_motion_then_synth_imu(tmp_path):
-    from mobileposer_export.cli import main
+def test_cli_synth_motion_then_synth_imu(mpx, tmp_path):
     motion, out, skel = tmp_path / "m.npz", tmp_path / "o.npz", tmp_path / "s.json"
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth-motion", "--kind", "walk", "--seconds", "5", "--seed", "3", "--height", "1.8",
-              "--skeleton-out", str(skel), "--out", str(motion)])
-    assert exit_info.value.code == 0
+    assert mpx("synth-motion", "--kind", "walk", "--seconds", "5", "--seed", "3", "--height", "1.8",
+               "--skeleton-out", skel, "--out", motion) == 0
     with np.load(motion) as data:
         assert data["poses"].shape[1] == 72 and float(data["mocap_framerate"]) == 30.0
         frames = data["poses"].shape[0]
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth-imu", str(motion), "--skeleton", str(skel), "--out", str(out)])
-    assert exit_info.value.code == 0
+    assert mpx("synth-imu", motion, "--skeleton", skel, "--out", out) == 0
     with np.load(out) as data:
         assert data["imu"].shape == (frames, 60) and data["pose"].shape == (frames, 24, 3, 3)
         assert data["joints"].shape == (frames, 24, 3) and data["tran"].shape == (frames, 3)
@@ -200,18 +188,13 @@ def test_cli_synth_motion_then_synth_imu(tmp_path):
     json.loads(skel.read_text())
 
 
-def test_cli_synth_bad_input_is_one_line_exit_2(tmp_path, capsys):
-    from mobileposer_export.cli import main
+def test_cli_synth_bad_input_is_one_line_exit_2(mpx, tmp_path, capsys):
     bad = tmp_path / "bad.npz"
     np.savez(bad, poses=np.zeros((10, 50)), trans=np.zeros((10, 3)), mocap_framerate=30.0)
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth-imu", str(bad), "--out", str(tmp_path / "o.npz")])
-    assert exit_info.value.code == 2
+    assert mpx("synth-imu", bad, "--out", tmp_path / "o.npz") == 2
     err = capsys.readouterr().err
     assert "poses" in err and "156" in err and len(err.strip().splitlines()) == 1
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth-motion", "--kind", "moonwalk", "--out", str(tmp_path / "m.npz")])
-    assert exit_info.value.code == 2
+    assert mpx("synth-motion", "--kind", "moonwalk", "--out", tmp_path / "m.npz") == 2
 
 
 def _horizontal_speed(m, window_s=0.5):
@@ -292,12 +275,13 @@ def test_crouch_walk_lowers_the_pelvis():
     assert np.median(crouch.tran[:, 1]) < np.median(walk.tran[:, 1]) - 0.08
 
 
-@pytest.mark.parametrize("kind", LOCOMOTION_KINDS)
-def test_locomotion_kinds_are_deterministic_per_seed(kind):
-    a, b, c = generate(kind, 10.0, 7), generate(kind, 10.0, 7), generate(kind, 10.0, 8)
+@pytest.mark.parametrize("kind, seconds, seed", [("mixed", 15.0, 5)] + [(k, 10.0, 7) for k in LOCOMOTION_KINDS])
+def test_motion_is_deterministic_per_seed(kind, seconds, seed):
+    a, b, c = (generate(kind, seconds, s) for s in (seed, seed, seed + 1))
     np.testing.assert_array_equal(a.pose, b.pose)
     np.testing.assert_array_equal(a.tran, b.tran)
-    assert a.tran.shape != c.tran.shape or not np.allclose(a.tran, c.tran)
+    for got, other in ((a.pose, c.pose), (a.tran, c.tran)):
+        assert got.shape != other.shape or not np.allclose(got, other)
 
 
 def test_held_out_kinds_are_in_no_training_set():
