@@ -130,7 +130,8 @@ def _frontend_input(args):
 
 def replay(args) -> dict:
     from reference_runtime.backends.results import FLAG_SEPARATOR
-    from reference_runtime.runner import STAGES, Runner
+    from reference_runtime.runner import Runner
+    from reference_runtime.stream import STAGES
     from reference_runtime.io.streaming import NpzStreamWriter, Progress
 
     if (args.input is None) == (args.recording is None):
@@ -197,7 +198,8 @@ def bench_sequence(frames: int) -> np.ndarray:
 
 def bench(args) -> dict:
     """Per-stage milliseconds per frame of the runner (mean and percentiles), after warm-up."""
-    from reference_runtime.runner import STAGES, Runner
+    from reference_runtime.runner import Runner
+    from reference_runtime.stream import STAGES
     from reference_runtime.io.streaming import Progress
 
     if args.frames < 1:

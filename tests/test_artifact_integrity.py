@@ -170,7 +170,7 @@ def test_every_card_reader_refuses_what_the_runtime_refuses(export_dir, tmp_path
     the ONNX backend and the quantizer too, naming the same field."""
     import onnx
 
-    from mobileposer_export.onnx_backend import OnnxBackend
+    from reference_runtime.backends.onnxruntime import OnnxRuntimeBackend
     from reference_runtime.errors import InputError
     from reference_runtime.runner import Runner
 
@@ -179,7 +179,7 @@ def test_every_card_reader_refuses_what_the_runtime_refuses(export_dir, tmp_path
     prop.value = json.dumps({**json.loads(prop.value), "fps": 60})
     forged = tmp_path / "fps60.onnx"
     onnx.save(model, str(forged))
-    for open_artifact in (Runner, OnnxBackend):
+    for open_artifact in (Runner, OnnxRuntimeBackend):
         with pytest.raises(InputError) as info:
             open_artifact(forged)
         assert info.value.field == "model_card.fps", open_artifact

@@ -20,11 +20,13 @@ import pytest
 import torch
 
 from mobileposer_export.model.checkpoints import Checkpoint, save_release_state_dict, seeded_model
-from reference_runtime.backends.coreml_mil import CoreMLBackend, MILProgram
+from reference_runtime.backends.coreml import CoreMLBackend
+from reference_runtime.backends.coreml_mil import MILProgram
+from reference_runtime.runner import Runner
+from reference_runtime.stream import StreamRunner
 from mobileposer_export.export.parity import max_abs_diff, plausible_imu
 from mobileposer_export.export.pipeline import export_artifacts
 from mobileposer_export.export.step_graph import INPUT_NAMES, OUTPUT_NAMES, STATE_SPECS, StepGraph, initial_states
-from mobileposer_export.onnx_backend import OnnxBackend
 from mobileposer_export.model.torch_backend import TorchReference
 from reference_runtime.artifacts.manifest import CARD_KEY, artifact_digest, load_manifest
 from reference_runtime.errors import InputError
@@ -74,24 +76,14 @@ def exports(tmp_path_factory, parity_checkpoint, skeleton):
 @pytest.fixture(scope="session")
 def torch_outputs(parity_checkpoint, skeleton, imu):
     model = parity_checkpoint.build_model()
-    return {mode: _with_velocity(TorchReference(model, skeleton, mode), imu) for mode in ("stream", "compat")}
-
-
-def _with_velocity(backend, imu) -> dict:
-    """run() plus the per-frame joint_velocity, which stack_results leaves out."""
-    backend.reset()
-    results = [backend.step(frame) for frame in imu]
-    from reference_runtime.backends.results import stack_results
-    out = stack_results(results)
-    out["joint_velocity"] = np.stack([r.joint_velocity for r in results])
-    return out
+    return {mode: StreamRunner(TorchReference(model, skeleton, mode)).run(imu) for mode in ("stream", "compat")}
 
 
 @pytest.fixture(scope="session")
 def coreml_fp32_outputs(exports, imu):
     """compat over all FRAMES, stream over SHORT (the interpreter is the slow part of this file)."""
-    return {mode: _with_velocity(CoreMLBackend(exports["fp32"] / f"{mode}_fp32_ios17.mlpackage"),
-                                 imu if mode == "compat" else imu[:SHORT])
+    return {mode: StreamRunner(CoreMLBackend(exports["fp32"] / f"{mode}_fp32_ios17.mlpackage")).run(
+                imu if mode == "compat" else imu[:SHORT])
             for mode in ("stream", "compat")}
 
 
@@ -151,15 +143,15 @@ def test_onnx_graph_is_checked_static_and_named_by_contract(exports):
 
 @pytest.mark.parametrize("mode", ["stream", "compat"])
 def test_onnx_fp32_matches_torch(exports, imu, torch_outputs, mode):
-    got = _with_velocity(OnnxBackend(exports["fp32"] / f"{mode}_fp32.onnx"), imu)
+    got = Runner(exports["fp32"] / f"{mode}_fp32.onnx").run(imu)
     diff = max_abs_diff(got, torch_outputs[mode], ALL_KEYS + ("joint_velocity",))
     assert max(diff.values()) <= 1e-5, diff
     np.testing.assert_array_equal(got["frame_index"], np.maximum(0, np.arange(FRAMES) - 4))  # facts page: frame i - 4
 
 
 def test_ort_form_loads_and_matches_onnx(exports, imu):
-    onnx_out = OnnxBackend(exports["fp32"] / "compat_fp32.onnx").run(imu[:SHORT])
-    ort_out = OnnxBackend(exports["fp32"] / "compat_fp32.ort").run(imu[:SHORT])
+    onnx_out = Runner(exports["fp32"] / "compat_fp32.onnx").run(imu[:SHORT])
+    ort_out = Runner(exports["fp32"] / "compat_fp32.ort").run(imu[:SHORT])
     assert max(max_abs_diff(ort_out, onnx_out).values()) <= 1e-6
 
 
@@ -172,7 +164,7 @@ def test_coreml_fp32_interpreter_matches_torch(coreml_fp32_outputs, torch_output
 
 
 def test_ios18_mlstate_matches_torch(exports, imu, torch_outputs):
-    stateful = CoreMLBackend(exports["fp32"] / "compat_fp32_ios18.mlpackage").run(imu[:SHORT])
+    stateful = StreamRunner(CoreMLBackend(exports["fp32"] / "compat_fp32_ios18.mlpackage")).run(imu[:SHORT])
     diff = max_abs_diff(stateful, {k: v[:SHORT] for k, v in torch_outputs["compat"].items()}, ALL_KEYS)
     # the MLState copy keeps each state as two float16 parts (~22 significant bits), not 24
     assert max(diff.values()) <= 1e-4, diff
@@ -186,7 +178,7 @@ def test_coreml_fp16_within_budget(exports, imu, torch_outputs):
     ref = {k: v[:SHORT] for k, v in torch_outputs["stream"].items()}
     travelled = np.abs(np.diff(ref["tran"], axis=0)).sum(axis=0).max()
     for target in ("ios17", "ios18"):
-        diff = max_abs_diff(CoreMLBackend(exports["fp16"] / f"stream_fp16_{target}.mlpackage").run(imu[:SHORT]), ref)
+        diff = max_abs_diff(StreamRunner(CoreMLBackend(exports["fp16"] / f"stream_fp16_{target}.mlpackage")).run(imu[:SHORT]), ref)
         assert diff["pose"] <= 2e-2, (target, diff)
         assert diff["joints"] <= 1e-2 * np.abs(ref["joints"]).max(), (target, diff)
         assert diff["contact_logits"] <= 1e-2 * max(1.0, np.abs(ref["contact_logits"]).max()), (target, diff)
@@ -214,7 +206,7 @@ def test_pruned_graph_equals_unpruned(parity_checkpoint, skeleton, imu):
 def test_compat_onnx_matches_release_fixture(tmp_path, release_checkpoint, release_skeleton, release_outputs):
     export_artifacts(release_checkpoint, release_skeleton, tmp_path / "release", modes=("compat",), formats=("onnx",),
                      progress=False)
-    got = OnnxBackend(tmp_path / "release" / "compat_fp32.onnx").run(release_outputs["imu"])
+    got = Runner(tmp_path / "release" / "compat_fp32.onnx").run(release_outputs["imu"])
     diff = {k: float(np.abs(got[k] - release_outputs[f"online_{k}"]).max()) for k in ALL_KEYS}
     assert max(diff.values()) <= 1e-4, diff
 
@@ -225,8 +217,9 @@ def test_interpreter_runs_without_torch(exports, imu, torch_outputs):
     package = exports["fp32"] / "stream_fp32_ios18.mlpackage"
     script = (
         "import sys, numpy as np\n"
-        "from reference_runtime.backends.coreml_mil import CoreMLBackend\n"
-        f"out = CoreMLBackend({str(package)!r}).run(np.load(sys.argv[1]))\n"
+        "from reference_runtime.backends.coreml import CoreMLBackend\n"
+        "from reference_runtime.stream import StreamRunner\n"
+        f"out = StreamRunner(CoreMLBackend({str(package)!r})).run(np.load(sys.argv[1]))\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
         "np.save(sys.argv[2], out['joints'])\n")
     np.save(exports["fp32"].parent / "imu10.npy", imu[:10])
@@ -297,10 +290,10 @@ def test_corrupt_or_truncated_artifacts_are_input_errors(exports, tmp_path, imu)
     data = (exports["fp32"] / "compat_fp32.onnx").read_bytes()
     (tmp_path / "cut.onnx").write_bytes(data[: len(data) // 3])
     with pytest.raises(InputError, match="truncated or corrupt"):
-        OnnxBackend(tmp_path / "cut.onnx")
+        Runner(tmp_path / "cut.onnx")
     (tmp_path / "cut.ort").write_bytes((exports["fp32"] / "compat_fp32.ort").read_bytes()[:5000])
     with pytest.raises(InputError):
-        OnnxBackend(tmp_path / "cut.ort")
+        Runner(tmp_path / "cut.ort")
     package = tmp_path / "cut.mlpackage"
     shutil.copytree(exports["fp32"] / "compat_fp32_ios17.mlpackage", package)
     weights = package / "Data" / "com.apple.CoreML" / "weights" / "weight.bin"
@@ -352,7 +345,7 @@ def test_replay_with_artifact_and_skeleton_check(exports, imu, tmp_path, skeleto
     artifact = exports["fp32"] / "stream_fp32.onnx"
     assert _cli(["replay", str(tmp_path / "in.npz"), "--artifact", str(artifact), "--out", str(tmp_path / "o.npz")]) == 0
     with np.load(tmp_path / "o.npz") as data:
-        expected = OnnxBackend(artifact).run(imu[:30])
+        expected = Runner(artifact).run(imu[:30])
         for key in ALL_KEYS:
             np.testing.assert_array_equal(data[key], expected[key])
     (tmp_path / "same.json").write_text(json.dumps(skeleton.to_dict()))

@@ -264,7 +264,8 @@ def relabel_package(src: Path, dst: Path, precision: str) -> Path:
 
 
 def test_coreml_precision_is_measured_from_the_program(coreml_exports, tmp_path):
-    from reference_runtime.backends.coreml_mil import CoreMLBackend, measure_precision
+    from reference_runtime.backends.coreml import CoreMLBackend
+    from reference_runtime.backends.coreml_mil import measure_precision
 
     for target in ("ios17", "ios18"):
         fp32 = coreml_exports / f"stream_fp32_{target}.mlpackage"

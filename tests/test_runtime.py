@@ -20,7 +20,8 @@ from reference_runtime.frontend.faults import (
 )
 from reference_runtime.backends.results import split_flags
 from reference_runtime.body.rotations import axis_angle_to_matrix, forward_kinematics
-from reference_runtime.runner import Runner, resolve_artifact
+from reference_runtime.artifacts.card import resolve_artifact
+from reference_runtime.runner import Runner
 
 from test_runtime_support import REPO, exported_artifacts
 
@@ -177,9 +178,9 @@ def test_nonfinite_output_keeps_the_previous_state(runners):
     runner.reset()
     for frame in imu[:10]:
         runner.step(frame)
-    before = {k: v.copy() for k, v in runner._states[runner._current].items()}
-    assert runner._advance(np.full(IMU_DIM, np.nan, dtype=np.float32)) is False
-    for k, v in runner._states[runner._current].items():
+    before = {k: v.copy() for k, v in runner.backend._states[runner.backend._current].items()}
+    assert runner.backend.step(np.full(IMU_DIM, np.nan, dtype=np.float32)) is None
+    for k, v in runner.backend._states[runner.backend._current].items():
         np.testing.assert_array_equal(v, before[k])
     rest = [runner.step(frame) for frame in imu[10:]]
     clean = runner.run(imu)

@@ -19,7 +19,8 @@ import numpy as np
 
 from reference_runtime.constants import COMBOS, site_mask
 from reference_runtime.errors import InputError
-from reference_runtime.runner import STAGES, Runner
+from reference_runtime.runner import Runner
+from reference_runtime.stream import STAGES
 
 FRAME_BUDGET_MS = 1000.0 / 60.0
 WARMUP_FRAMES = 30

@@ -15,8 +15,8 @@ import numpy as np
 
 
 def _timed_session(path: Path):
-    from mobileposer_export.onnx_backend import OnnxBackend
-    return OnnxBackend(path, threads=1)
+    from reference_runtime.backends.onnxruntime import OnnxRuntimeBackend
+    return OnnxRuntimeBackend(path, threads=1)
 
 
 def benchmark(checkpoint=None, frames: int = 300, modes=("stream", "compat")) -> dict:

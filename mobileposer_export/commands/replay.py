@@ -12,7 +12,7 @@ from reference_runtime.constants import INCREMENTAL, LOOKAHEADS, REFERENCE_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.frontend.faults import NAN_POLICIES, FrameGuard
 from reference_runtime.io.files import check_output_path, load_imu_sequence, save_npz
-from reference_runtime.backends.results import flags_array, stack_results
+from reference_runtime.backends.results import OUTPUT_KEYS, flags_array, stack_results
 from reference_runtime.body.skeleton import load_skeleton
 
 from mobileposer_export.backends import backend_for_artifact, make_backend
@@ -56,7 +56,7 @@ def replay(
         raise InputError(None, "--physics", "physics refines frame by frame; use --mode stream or compat")
     if nan not in NAN_POLICIES:
         raise InputError(None, "--nan", f"expected one of {', '.join(NAN_POLICIES)}, got {nan!r}")
-    from reference_runtime.runner import check_physics_deadline
+    from reference_runtime.stream import check_physics_deadline
     check_physics_deadline(physics_deadline_ms, physics)
     check_output_path(out, (input_npz, checkpoint, artifact, skeleton))
     imu = load_imu_sequence(input_npz, finite=nan == "refuse")
@@ -72,25 +72,20 @@ def replay(
         if mode == INCREMENTAL:
             raise InputError(artifact, "--mode", "no incremental step graph exported yet; run it with the torch backend (--checkpoint)")
         runner = make_backend(backend, mode, skeleton=load_skeleton(skeleton) if skeleton is not None else None,
-                              artifact=artifact)
+                              artifact=artifact, physics=physics, physics_deadline_ms=physics_deadline_ms)
     else:
         backend = backend or "torch"
         if backend != "torch":
             raise InputError(None, "--artifact", f"the {backend} backend needs --artifact PATH (an exported step graph)")
         ckpt = resolve_checkpoint(checkpoint)
         runner = make_backend(backend, mode or "stream", checkpoint=ckpt, skeleton=resolve_skeleton_for(ckpt, skeleton),
-                              lookahead=lookahead)
+                              lookahead=lookahead, physics=physics, physics_deadline_ms=physics_deadline_ms)
     mode = runner.mode
     label = f"{mode}, lookahead {runner.lookahead}" if mode == INCREMENTAL else mode
-    if physics:
-        from reference_runtime.constants import FPS
-        from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
-        from reference_runtime.refine import PhysicsRefined
-        settings = PhysicsSettings(deadline_s=None if physics_deadline_ms is None else physics_deadline_ms / 1e3)
-        runner = PhysicsRefined(runner, PhysicsOptimizer(runner.skeleton, fps=FPS, settings=settings))
     step_flags = None
     if mode == "offline":
-        outputs = runner.run(imu)
+        whole = runner.run(imu)
+        outputs = {key: whole[key] for key in OUTPUT_KEYS}
     else:
         runner.reset()
         results = [runner.step(frame) for frame in frame_progress(imu, f"replay {mode}")]

@@ -8,7 +8,8 @@ from pathlib import Path
 from reference_runtime.constants import IMU_DIM
 from reference_runtime.errors import InputError
 from reference_runtime.artifacts.precision import check_card, measure_artifact
-from reference_runtime.runner import RESULT_NAMES, parse_model_card
+from reference_runtime.artifacts.card import parse_model_card
+from reference_runtime.backends.onnxruntime import RESULT_NAMES
 
 from mobileposer_export.export.manifest import artifact_digest
 
@@ -49,9 +50,9 @@ def _inspect_onnx(path: Path) -> dict:
 
 
 def _inspect_ort(path: Path) -> dict:
-    from mobileposer_export.onnx_backend import _session
+    from reference_runtime.backends.onnxruntime import OnnxRuntimeBackend
 
-    session = _session(path, 1)
+    session = OnnxRuntimeBackend._open_session(path, 1)
     ops: Counter = Counter()
     try:  # the ORT flatbuffer schema ships with onnxruntime's tools
         from onnxruntime.tools.ort_format_model.ort_flatbuffers_py import fbs

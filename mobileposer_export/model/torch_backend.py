@@ -22,11 +22,13 @@ import torch
 
 from torch import nn
 
+from reference_runtime.artifacts.card import ModelCard
 from reference_runtime.constants import (
-    DEFAULT_LOOKAHEAD, IMU_DIM, INCREMENTAL, LEFT_FOOT, LOOKAHEADS, N_JOINTS, OUTPUT_INDEX, OUTPUT_LAG_FRAMES,
-    REFERENCE_MODES, RIGHT_FOOT, VEL_TO_METRES_PER_FRAME, WINDOW,
+    ACC_SCALE, DEFAULT_LOOKAHEAD, FPS, IMU_DIM, INCREMENTAL, LEFT_FOOT, LOOKAHEADS, N_JOINTS, OUTPUT_INDEX, OUTPUT_LAG_FRAMES,
+    REFERENCE_MODES, RIGHT_FOOT, SITES, VEL_SCALE, VEL_TO_METRES_PER_FRAME, WINDOW,
 )
-from reference_runtime.backends.results import FrameResult, online_frame_index, stack_results
+from reference_runtime.backends.base import all_finite
+from reference_runtime.backends.results import FrameResult, online_frame_index
 from reference_runtime.body.skeleton import Skeleton
 
 from mobileposer_export.model.kinematics import GRAVITY, contact_score, fusion_weight, online_translation_step, reduced_r6d_to_local_pose
@@ -78,15 +80,27 @@ class IncrementalBlock(nn.Module):
         return self.linear2(hidden), kept
 
 
-class TorchReference:
-    """Backend with the common interface: reset(), step(frame) -> FrameResult, run(imu) -> dict."""
+def reference_card(mode: str, skeleton: Skeleton, lookahead: int, checkpoint_sha256: str | None = None) -> ModelCard:
+    """The card of the torch reference: the facts a step graph's card states, for the eager model.
+    Its `states` are empty: this backend keeps its state (window, LSTM and translation state) itself,
+    none of it is fed as a graph input."""
+    raw = {"fps": FPS, "window": WINDOW, "output_index": OUTPUT_INDEX, "output_lag_frames": lookahead,
+           "sites": list(SITES), "acc_scale": ACC_SCALE, "vel_scale": VEL_SCALE, "mode": mode, "precision": "fp32",
+           "pruned": False, "source_checkpoint_sha256": checkpoint_sha256, "skeleton": skeleton.to_dict(),
+           "floor_y": skeleton.floor_y, "states": []}
+    return ModelCard(mode, "fp32", skeleton, float(skeleton.floor_y), (), raw)
 
-    backend = "torch"
+
+class TorchReference:
+    """The torch reference as a step backend (reference_runtime.backends.base.StepBackend)."""
+
+    name = "torch"
     precision = "fp32"
 
     def __init__(self, model: MobilePoserNetworks, skeleton: Skeleton, mode: str = "stream",
-                 lookahead: int | None = None):
-        """lookahead: frames between the newest input and the output; incremental only (default 4)."""
+                 lookahead: int | None = None, checkpoint_sha256: str | None = None):
+        """lookahead: frames between the newest input and the output; incremental only (default 4).
+        checkpoint_sha256: where the weights came from, for the card (None: unknown)."""
         if mode not in REFERENCE_MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {', '.join(REFERENCE_MODES)}")
         if lookahead is not None and mode != INCREMENTAL and lookahead != OUTPUT_LAG_FRAMES:
@@ -100,6 +114,7 @@ class TorchReference:
         self.mode = mode
         self.lookahead = lookahead
         self.floor_y = skeleton.floor_y
+        self.card = reference_card(mode, skeleton, lookahead, checkpoint_sha256)
         self.blocks: dict[str, IncrementalBlock] = {}
         if mode == INCREMENTAL:
             nets = (model.joints_net, model.pose_net, model.contact_net)
@@ -126,10 +141,9 @@ class TorchReference:
         logits, _ = self.model.contact_net(features)
         return joints[:, 0], r6d[:, 0], logits[:, 0], features
 
-    def _incremental_networks(self, frames: torch.Tensor):
-        """The bidirectional nets over frames o..i (L+1, 60), advancing the carried forward states."""
+    def _incremental_networks(self, frames: torch.Tensor, states: dict):
+        """The bidirectional nets over frames o..i (L+1, 60), advancing the forward states in `states`."""
         x = frames.unsqueeze(1)
-        states = self.forward_states
         # oneDNN's LSTM kernel sets itself up on every call, which dominates these runs of 1-5 steps:
         # ATen's own LSTM is about twice as fast here (the window modes keep oneDNN, faster over 45 steps)
         with torch.backends.mkldnn.flags(enabled=False, deterministic=None, allow_tf32=None, fp32_precision=None):
@@ -140,7 +154,9 @@ class TorchReference:
         return joints[:, 0], r6d[:, 0], logits[:, 0], features
 
     @torch.no_grad()
-    def step(self, frame) -> FrameResult:
+    def step(self, frame) -> FrameResult | None:
+        """The network outputs of one frame; None, with every state left as it was, when any of them
+        (states included) is not finite (the step-backend contract, reference_runtime.backends.base)."""
         if self.mode == "offline":
             raise RuntimeError("offline mode has no per-frame step; use run() over the whole sequence")
         x = torch.as_tensor(np.asarray(frame, dtype=np.float32)).reshape(1, IMU_DIM)
@@ -148,41 +164,51 @@ class TorchReference:
         length = self.lookahead + 1 if incremental else WINDOW
         window = x.repeat(length, 1) if self.window is None else torch.cat((self.window[1:], x))
         if incremental:
-            joints, r6d, logits, features = self._incremental_networks(window)
+            forward_states = dict(self.forward_states)
+            joints, r6d, logits, features = self._incremental_networks(window, forward_states)
         else:
+            forward_states = self.forward_states
             joints, r6d, logits, features = self._networks(window)
         read = 0 if incremental else OUTPUT_INDEX  # the row of the output frame
         if self.mode == "compat":
-            velocity_out, self.velocity_state = self.model.velocity_net(features, self.velocity_state)
+            velocity_out, velocity_state = self.model.velocity_net(features, self.velocity_state)
             velocity_out = velocity_out[OUTPUT_INDEX, 0]
         else:
-            velocity_out, self.velocity_state = self.model.velocity_net(
-                features[read:read + 1], self.velocity_state)
+            velocity_out, velocity_state = self.model.velocity_net(features[read:read + 1], self.velocity_state)
             velocity_out = velocity_out[0, 0]
         joints_out = joints[read].reshape(N_JOINTS, 3)
         logits_out = logits[read]
         net_root_velocity = velocity_out[0:3] / VEL_TO_METRES_PER_FRAME
-        _, self.tran, self.root_y, self.last_feet = online_translation_step(
+        _, tran, root_y, last_feet = online_translation_step(
             joints_out, logits_out, net_root_velocity, self.last_feet, self.root_y, self.tran,
             self.floor_y, use_probability=self.mode != "compat")
-        self.window = window
         pose = reduced_r6d_to_local_pose(r6d[read:read + 1])[0]
         result = FrameResult(
-            pose=pose.numpy().copy(), joints=joints_out.numpy().copy(), tran=self.tran.numpy().copy(),
+            pose=pose.numpy().copy(), joints=joints_out.numpy().copy(), tran=tran.numpy().copy(),
             contact_logits=logits_out.numpy().copy(),
             joint_velocity=velocity_out.reshape(N_JOINTS, 3).numpy().copy(),
             frame_index=online_frame_index(self.calls, self.lookahead))
+        carried = [*velocity_state, root_y, last_feet, *(t for layers in forward_states.values() for hc in layers for t in hc)]
+        if not all_finite([result.pose, result.joints, result.tran, result.contact_logits, result.joint_velocity,
+                           *(t.numpy() for t in carried)]):
+            return None
+        self.window, self.forward_states, self.velocity_state = window, forward_states, velocity_state
+        self.tran, self.root_y, self.last_feet = tran, root_y, last_feet
         self.calls += 1
         return result
 
     @torch.no_grad()
     def run(self, imu) -> dict[str, np.ndarray]:
-        """Outputs for a whole (T, 60) sequence; online modes call step() once per frame from a reset."""
-        imu = np.asarray(imu, dtype=np.float32)
+        """Outputs for a whole (T, 60) sequence from a reset, through the runtime's one stream runner
+        (its RUN_KEYS; offline mode: run_sequence)."""
+        from reference_runtime.stream import StreamRunner
+        return StreamRunner(self).run(imu)
+
+    @torch.no_grad()
+    def run_sequence(self, imu) -> dict[str, np.ndarray]:
+        """The offline mode's outputs: all networks over the whole (T, 60) sequence at once."""
         self.reset()
-        if self.mode != "offline":
-            return stack_results([self.step(frame) for frame in imu])
-        return self._run_offline(torch.from_numpy(imu))
+        return self._run_offline(torch.from_numpy(np.asarray(imu, dtype=np.float32)))
 
     def _run_offline(self, imu: torch.Tensor) -> dict[str, np.ndarray]:
         joints, r6d, logits, features = self._networks(imu)
@@ -212,4 +238,5 @@ class TorchReference:
             "tran": tran.numpy(),
             "contact_logits": logits.numpy(),
             "frame_index": np.arange(n, dtype=np.int64),
+            "joint_velocity": velocity_out.reshape(n, N_JOINTS, 3).numpy(),
         }

@@ -25,7 +25,8 @@ import onnx
 from reference_runtime.comparator.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import read_json
-from reference_runtime.runner import Runner, stack_runtime_results
+from reference_runtime.runner import Runner
+from reference_runtime.stream import stack_runtime_results
 
 from mobileposer_export.validation.budgets import check_budgets
 from mobileposer_export.model.checkpoints import file_sha256

@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 
 from reference_runtime.artifacts.manifest import CARD_KEY
-from reference_runtime.runner import parse_model_card
+from reference_runtime.artifacts.card import parse_model_card
 
 from mobileposer_export.export.coreml_export import _quiet
 

@@ -26,7 +26,7 @@ import onnx
 from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.errors import InputError
 from reference_runtime.artifacts.precision import measure_graph, parse_onnx
-from reference_runtime.runner import parse_model_card
+from reference_runtime.artifacts.card import parse_model_card
 
 QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")
 PRECISIONS = ("fp32", "fp16", "int8", "int8-static", "mixed")

@@ -150,23 +150,14 @@ def make_raw_sequence(out_dir: Path) -> dict[str, np.ndarray]:
             "gt_tran": synth["tran"], "gt_contact": synth["contact"].astype(np.uint8)}
 
 
-def physics_optimizer(skeleton):
-    """The physics step as the CLIs run it (its defaults stop on iterations, never on the clock)."""
-    from reference_runtime.constants import FPS
-    from reference_runtime.physics.optimizer import PhysicsOptimizer
-
-    return PhysicsOptimizer(skeleton, fps=FPS)
-
-
 def reference_outputs(checkpoint: Checkpoint, skeleton, imu: np.ndarray, mode: str, physics: bool) -> dict:
-    from reference_runtime.refine import PhysicsRefined
+    from reference_runtime.backends.results import OUTPUT_KEYS
+    from reference_runtime.stream import StreamRunner
 
     from mobileposer_export.model.torch_backend import TorchReference
 
-    backend = TorchReference(checkpoint.build_model(), skeleton, mode)
-    if physics:
-        backend = PhysicsRefined(backend, physics_optimizer(skeleton))
-    return backend.run(imu)
+    out = StreamRunner(TorchReference(checkpoint.build_model(), skeleton, mode), physics=physics).run(imu)
+    return {key: out[key] for key in OUTPUT_KEYS}
 
 
 def sequence_names() -> list[str]:
@@ -281,20 +272,16 @@ def budget_name(backend: str, measured_precision: str) -> str:
 def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[str] | None = None,
                     physics: bool = False, manifest: dict | None = None) -> dict:
     """Run one artifact over the golden sequences; every budget of its precision with its measured value."""
-    from reference_runtime.refine import PhysicsRefined
-
     from mobileposer_export.backends import backend_for_artifact, make_backend
 
     manifest = manifest or check_manifest(golden_dir)
     backend_kind = backend_for_artifact(path)
-    backend = make_backend(backend_kind, None, artifact=path)
-    card_sha = backend.card.raw.get("source_checkpoint_sha256") if backend_kind == "onnx" else backend.card.get("source_checkpoint_sha256")
+    backend = make_backend(backend_kind, None, artifact=path, physics=physics)
+    card_sha = backend.card.raw.get("source_checkpoint_sha256")
     if card_sha and card_sha != manifest["checkpoint"]["sha256"]:
         raise InputError(path, "model_card.source_checkpoint_sha256",
                          f"exported from checkpoint {card_sha[:12]}…, but the goldens are of {manifest['checkpoint']['sha256'][:12]}… "
                          f"({manifest['checkpoint']['path']})")
-    if physics:
-        backend = PhysicsRefined(backend, physics_optimizer(backend.skeleton))
     names = sequences or [s["name"] for s in manifest["sequences"]]
     known = {s["name"] for s in manifest["sequences"]}
     unknown = sorted(set(names) - known)

@@ -23,10 +23,7 @@ import contextlib
 
 import numpy as np
 
-from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.errors import InputError
-from reference_runtime.runner import parse_model_card
-from reference_runtime.body.skeleton import skeleton_from_dict
 
 try:  # optional: keeps BLAS on one thread (see _one_blas_thread)
     import threadpoolctl
@@ -752,68 +749,3 @@ def check_card_precision(package, card: dict, measured: MeasuredProgram) -> None
         culprit = None
     raise InputError(package, "model_card.precision", f"says {claim!r}, but the program measures {measured.precision!r}"
                                                       + (f" ({culprit})" if culprit else ""))
-
-
-def model_card(package) -> dict:
-    """The card in the package's user-defined metadata, checked by the runtime's one card reader."""
-    return parse_model_card(user_metadata(load_model_proto(package)).get(CARD_KEY), package).raw
-
-
-class CoreMLBackend:
-    """reset(), step(frame (60,)) -> FrameResult, run(imu (T, 60)) -> dict, over an exported .mlpackage.
-
-    iOS17 packages take their states as inputs and return the next ones (the loop lives here, driven by
-    the model card); iOS18 packages keep them in MLState. On macOS Core ML runs the package; elsewhere
-    the numpy MIL interpreter does.
-    """
-
-    backend = "coreml"
-
-    def __init__(self, package, use_coreml: bool | None = None):
-        from mobileposer_export.onnx_backend import StateLoop
-
-        self.path = Path(package)
-        if not self.path.is_dir():
-            raise InputError(self.path, None, "Core ML package (.mlpackage directory) not found")
-        self.card = model_card(self.path)
-        self.measured = measure_precision(self.path)
-        check_card_precision(self.path, self.card, self.measured)
-        self.mode = self.card.get("mode")
-        self.precision = self.measured.precision
-        self.skeleton = skeleton_from_dict(self.card.get("skeleton"), f"{self.path}: model_card.skeleton")
-        self.use_coreml = sys.platform == "darwin" if use_coreml is None else use_coreml
-        if self.use_coreml:
-            import coremltools as ct
-            self.model = ct.models.MLModel(str(self.path))
-        else:
-            self.model = CoreMLInterpreterModel(self.path)
-        self.stateful = bool(self.card.get("mlstate"))
-        self.loop = None if self.stateful else StateLoop(self.card)
-        self.reset()
-
-    def reset(self) -> None:
-        # MLState starts zero-filled, which the step graph treats as "not started"
-        self.state = self.model.make_state() if self.stateful else None
-        if self.loop is not None:
-            self.loop.reset()
-        self.calls = 0
-
-    def step(self, frame):
-        from reference_runtime.backends.results import result_from_outputs
-
-        inputs = {"imu": np.asarray(frame, dtype=np.float32).reshape(1, -1)}
-        if self.loop is not None:
-            inputs.update(self.loop.values)
-        out = self.model.predict(inputs, state=self.state) if self.stateful else self.model.predict(inputs)
-        out = {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
-        if self.loop is not None:
-            self.loop.advance(out)
-        result = result_from_outputs(out, self.calls)
-        self.calls += 1
-        return result
-
-    def run(self, imu) -> dict[str, np.ndarray]:
-        from reference_runtime.backends.results import stack_results
-
-        self.reset()
-        return stack_results([self.step(frame) for frame in np.asarray(imu, dtype=np.float32)])

@@ -1,0 +1,130 @@
+"""The model card inside every artifact, and which artifact of an export directory to open.
+
+One reader for every backend: parse_model_card validates the card against the facts this runtime
+implements (format version, rate, window, scales, sites, mode, skeleton, floor, states).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from reference_runtime.artifacts.manifest import CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest
+from reference_runtime.body.skeleton import Skeleton, skeleton_from_dict
+from reference_runtime.constants import ACC_SCALE, FPS, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
+from reference_runtime.errors import InputError
+
+ARTIFACT_SUFFIXES = (".onnx", ".ort")
+
+
+@dataclass(frozen=True)
+class StateEntry:
+    name: str
+    input: str
+    output: str
+    shape: tuple[int, ...]
+    initial: np.ndarray
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    mode: str
+    precision: str
+    skeleton: Skeleton
+    floor_y: float
+    states: tuple[StateEntry, ...]
+    raw: dict
+
+
+@dataclass(frozen=True)
+class ArtifactRef:
+    path: Path
+    mode: str | None        # from the manifest entry, when there was one
+    precision: str | None
+    manifest: Path | None
+
+
+def resolve_artifact(artifact, mode: str | None = None, precision: str = "fp32") -> ArtifactRef:
+    """An .onnx/.ort file; a directory (or its manifest.json) -> the matching manifest entry. Whatever
+    a manifest lists is checked against it (sha256, bytes, inside the directory) before it is opened."""
+    path = Path(artifact)
+    if path.is_dir() or path.name == MANIFEST_NAME:
+        return _from_manifest(path, mode, precision)
+    if not path.is_file():
+        raise InputError(path, None, "artifact not found (expected an .onnx/.ort file or an export directory)")
+    if path.suffix not in ARTIFACT_SUFFIXES:
+        raise InputError(path, None, f"expected an .onnx or .ort file or an export directory, got {path.suffix!r}")
+    listed = listed_artifact(path)  # a file of an export directory is checked against its manifest too
+    if listed is None:
+        return ArtifactRef(path, None, None, None)
+    manifest, entry = listed
+    return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
+
+
+def _from_manifest(target: Path, mode: str | None, precision: str) -> ArtifactRef:
+    manifest = load_manifest(target)
+    mode = mode or "stream"
+    candidates = [e for e in manifest.entries if e.mode == mode and e.precision == precision and e.format in ("onnx", "ort")]
+    if not candidates:
+        have = sorted({f"{e.mode}/{e.precision}/{e.format}" for e in manifest.entries})
+        raise InputError(manifest.path, "artifacts", f"no ONNX artifact for mode {mode!r}, precision {precision!r}; "
+                                                     f"has {', '.join(have)}")
+    entry = sorted(candidates, key=lambda e: e.format != "onnx")[0]  # prefer .onnx over .ort
+    return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
+
+
+def _card_field(card: dict, key: str, source, expected=None):
+    if key not in card:
+        raise InputError(source, f"model_card.{key}", "missing")
+    value = card[key]
+    if expected is not None and value != expected:
+        raise InputError(source, f"model_card.{key}", f"expected {expected!r}, got {value!r}")
+    return value
+
+
+def parse_model_card(text: str | None, source) -> ModelCard:
+    """Validate the card against the facts this runtime implements."""
+    if text is None:
+        raise InputError(source, f"metadata.{CARD_KEY}", "missing: not a mobileposer-export step graph")
+    try:
+        card = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(source, f"metadata.{CARD_KEY}", f"not valid JSON ({exc.msg})") from None
+    if not isinstance(card, dict):
+        raise InputError(source, f"metadata.{CARD_KEY}", "expected a JSON object")
+    _card_field(card, "format_version", source, CARD_FORMAT_VERSION)
+    _card_field(card, "fps", source, FPS)
+    _card_field(card, "window", source, WINDOW)
+    _card_field(card, "output_index", source, OUTPUT_INDEX)
+    _card_field(card, "acc_scale", source, ACC_SCALE)
+    _card_field(card, "vel_scale", source, VEL_SCALE)
+    _card_field(card, "sites", source, list(SITES))
+    mode = _card_field(card, "mode", source)
+    if mode not in ONLINE_MODES:
+        raise InputError(source, "model_card.mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
+    skeleton = skeleton_from_dict(_card_field(card, "skeleton", source), f"{source}: model_card.skeleton")
+    floor_y = _card_field(card, "floor_y", source)
+    if not isinstance(floor_y, (int, float)) or not np.isfinite(floor_y):
+        raise InputError(source, "model_card.floor_y", f"expected a finite number, got {floor_y!r}")
+    raw_states = _card_field(card, "states", source)
+    if not isinstance(raw_states, list) or not raw_states:
+        raise InputError(source, "model_card.states", "expected a non-empty list")
+    states = []
+    for i, s in enumerate(raw_states):
+        field = f"model_card.states[{i}]"
+        if not isinstance(s, dict) or not all(k in s for k in ("name", "input", "output", "shape", "initial")):
+            raise InputError(source, field, "expected name, input, output, shape, dtype and initial")
+        if s.get("dtype", "float32") != "float32":
+            raise InputError(source, f"{field}.dtype", f"expected float32, got {s['dtype']!r}")
+        shape = tuple(int(d) for d in s["shape"])
+        try:
+            initial = np.asarray(s["initial"], dtype=np.float32)
+        except (TypeError, ValueError):
+            raise InputError(source, f"{field}.initial", "expected a nested list of numbers") from None
+        if initial.shape != shape:
+            raise InputError(source, f"{field}.initial", f"expected shape {list(shape)}, got {list(initial.shape)}")
+        states.append(StateEntry(str(s["name"]), str(s["input"]), str(s["output"]), shape, initial))
+    return ModelCard(mode, str(card.get("precision", "")), skeleton, float(floor_y), tuple(states), card)
