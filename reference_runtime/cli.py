@@ -130,7 +130,7 @@ def _frontend_input(args):
 
 def replay(args) -> dict:
     from reference_runtime.backends.results import FLAG_SEPARATOR
-    from reference_runtime.runner import Runner
+    from reference_runtime.runner import open_artifact
     from reference_runtime.stream import STAGES
     from reference_runtime.io.streaming import NpzStreamWriter, Progress
 
@@ -141,8 +141,8 @@ def replay(args) -> dict:
     for option, path in (("--save-calibration", args.save_calibration), ("--save-input", args.save_input)):
         if path is not None:
             check_output_path(path, inputs + (args.out,), option=option)
-    runner = Runner(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics,
-                    physics_deadline_ms=args.physics_deadline_ms)
+    runner = open_artifact(args.artifact, mode=args.mode, threads=args.threads, physics=args.physics,
+                           physics_deadline_ms=args.physics_deadline_ms)
     with ExitStack() as stack:
         if args.recording is not None:  # the front end works on the whole recording
             imu, timestamps, input_flags, clock_offsets = _frontend_input(args)
@@ -166,7 +166,7 @@ def replay(args) -> dict:
                 i += 1
                 progress.update(i)
         out.finish()
-    return {"out": str(args.out), "frames": frames, "mode": runner.mode, "artifact": str(runner.ref.path),
+    return {"out": str(args.out), "frames": frames, "mode": runner.mode, "artifact": str(runner.backend.path),
             "threads": args.threads, "physics": bool(args.physics),
             "ms_per_frame": {s: round(runner.stage_seconds[s] / frames * 1000, 4) for s in STAGES},
             "flag_counts": dict(sorted(counts.items())), "estimated_clock_offsets_s": clock_offsets}

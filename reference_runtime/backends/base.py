@@ -34,10 +34,15 @@ class StepBackend(Protocol):
     reset(): the initial state (as after construction).
     step(frame): `frame` is a clean (60,) float32 frame (the runner has checked and sanitised it).
       Returns a FrameResult holding the network outputs only (pose, joints, tran, contact_logits,
-      joint_velocity; frame_index counts this backend's calls since reset(), which the runner
-      renumbers by input row; no flags, global_joints, contact_prob or timings).
+      joint_velocity; frame_index counted from this backend's reset(), which the runner renumbers
+      by input row so gap fillers and state resets do not shift rows; no flags, global_joints,
+      contact_prob or timings).
       Returns None when any output (states included) is not finite: the backend then keeps the
-      state it had before the call, so the next call continues from the last good frame.
+      state it had before the call, so the next call continues from the last good frame (the
+      runner repeats its last result, flagged output_nonfinite).
+
+    A backend whose mode has no per-frame step (the torch reference's offline mode) offers
+    run_sequence(imu) -> dict of stacked network outputs instead.
     """
 
     name: BackendName

@@ -34,6 +34,7 @@ class OnnxRuntimeBackend:
         if mode is not None and mode not in ONLINE_MODES:
             raise InputError(None, "--mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
         self.ref: ArtifactRef = resolve_artifact(artifact, mode, precision)
+        self.path = self.ref.path
         self.session = self._open_session(self.ref.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.card = parse_model_card(meta.get(CARD_KEY), self.ref.path)
