@@ -118,7 +118,7 @@ class StreamRunner:
         self._fk = _LevelFK(self.skeleton)
         self.guard = FrameGuard()
         self.physics = load_physics(self.skeleton, self.card.floor_y, physics_deadline_ms) if physics else None
-        if physics:
+        if physics and backend.name != "torch":  # torch sizes its own pools (torch.set_num_threads)
             _limit_blas_threads(threads)
         self.stage_seconds = dict.fromkeys(STAGES, 0.0)  # cumulative, for benchmarks
         self.reset()

@@ -30,6 +30,7 @@ from reference_runtime.constants import (
 from reference_runtime.backends.base import all_finite
 from reference_runtime.backends.results import FrameResult, online_frame_index
 from reference_runtime.body.skeleton import Skeleton
+from reference_runtime.stream import StreamRunner
 
 from mobileposer_export.model.kinematics import GRAVITY, contact_score, fusion_weight, online_translation_step, reduced_r6d_to_local_pose
 from mobileposer_export.model.networks import MobilePoserNetworks, RNNBlock
@@ -201,7 +202,6 @@ class TorchReference:
     def run(self, imu) -> dict[str, np.ndarray]:
         """Outputs for a whole (T, 60) sequence from a reset, through the runtime's one stream runner
         (its RUN_KEYS; offline mode: run_sequence)."""
-        from reference_runtime.stream import StreamRunner
         return StreamRunner(self).run(imu)
 
     @torch.no_grad()
