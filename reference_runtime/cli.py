@@ -133,16 +133,18 @@ def _frontend_input(args):
 
 
 def _runner(args, **options):
-    """The Runner of the artifact --artifact, --mode, --precision and --format pick."""
-    from reference_runtime.runner import Runner, resolve_artifact
+    """The stream runner of the artifact (.onnx, .ort or .mlpackage) --artifact, --mode, --precision
+    and --format pick."""
+    from reference_runtime.artifacts.card import ARTIFACT_FORMATS, resolve_artifact
+    from reference_runtime.runner import open_artifact
 
-    picked = resolve_artifact(args.artifact, args.mode, args.precision, args.format)
-    return Runner(picked.path, mode=args.mode, precision=args.precision, **options)
+    picked = resolve_artifact(args.artifact, args.mode, args.precision, args.format, tuple(ARTIFACT_FORMATS))
+    return open_artifact(picked.path, mode=args.mode, precision=args.precision, **options)
 
 
 def replay(args) -> dict:
     from reference_runtime.backends.results import FLAG_SEPARATOR
-    from reference_runtime.runner import STAGES
+    from reference_runtime.stream import STAGES
     from reference_runtime.io.streaming import NpzStreamWriter, Progress
 
     if (args.input is None) == (args.recording is None):
@@ -176,7 +178,7 @@ def replay(args) -> dict:
                 i += 1
                 progress.update(i)
         out.finish()
-    return {"out": str(args.out), "frames": frames, "mode": runner.mode, "artifact": str(runner.ref.path),
+    return {"out": str(args.out), "frames": frames, "mode": runner.mode, "artifact": str(runner.backend.path),
             "threads": args.threads, "physics": bool(args.physics),
             "ms_per_frame": {s: round(runner.stage_seconds[s] / frames * 1000, 4) for s in STAGES},
             "flag_counts": dict(sorted(counts.items())), "estimated_clock_offsets_s": clock_offsets}
@@ -185,7 +187,7 @@ def replay(args) -> dict:
 def info(args) -> dict:
     runner = _runner(args, warmup_frames=0)
     card = runner.card.raw
-    return {"artifact": str(runner.ref.path), "mode": card["mode"], "precision": card.get("precision"),
+    return {"artifact": str(runner.backend.path), "mode": card["mode"], "precision": card.get("precision"),
             "skeleton": card["skeleton"].get("name"), "floor_y": card["floor_y"],
             "states": [{"name": s.name, "shape": list(s.shape)} for s in runner.card.states],
             "source_checkpoint_sha256": card.get("source_checkpoint_sha256"),
@@ -224,7 +226,7 @@ def bench(args) -> dict:
     cpu_start = time.process_time()
     per_stage = interleaved_samples(imu, {"runner": runtime_stages(runner)}, 0, rows)["runner"]
     cpu_ms = (time.process_time() - cpu_start) / args.frames * 1000
-    return {"artifact": str(runner.ref.path), "mode": runner.mode, "frames": args.frames, "threads": args.threads,
+    return {"artifact": str(runner.backend.path), "mode": runner.mode, "frames": args.frames, "threads": args.threads,
             "physics": bool(args.physics), "cpu_ms_per_frame": round(cpu_ms, 3),
             "ms_per_frame": {s: {"mean": round(float(v.mean()), 3), "p50": round(float(np.percentile(v, 50)), 3),
                                  "p95": round(float(np.percentile(v, 95)), 3),
@@ -232,15 +234,15 @@ def bench(args) -> dict:
 
 
 def _picking_args(parser) -> None:
-    from reference_runtime.artifacts.config import ONNX_PRECISIONS
-    from reference_runtime.runner import ONNX_FORMATS
+    from reference_runtime.artifacts.card import ARTIFACT_FORMATS
+    from reference_runtime.artifacts.config import EXPORT_PRECISIONS
 
     parser.add_argument("--mode", choices=ONLINE_MODES, default=None,
                         help="which graph of an export directory (default stream); checked against a file's card")
-    parser.add_argument("--precision", choices=ONNX_PRECISIONS, default=None,
+    parser.add_argument("--precision", choices=EXPORT_PRECISIONS, default=None,
                         help="which precision of an export directory (default fp32); checked against a file's manifest")
-    parser.add_argument("--format", choices=ONNX_FORMATS, default=None,
-                        help="onnx or ort from an export directory (default: .onnx, else .ort)")
+    parser.add_argument("--format", choices=tuple(ARTIFACT_FORMATS), default=None,
+                        help="onnx, ort or coreml from an export directory (default: .onnx, else .ort, else .mlpackage)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -249,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     rp = commands.add_parser("replay", help="run an exported step graph over an IMU sequence or a recording")
     rp.add_argument("input", nargs="?", type=Path, help="IN.npz with `imu` (T, 60) [and `timestamps` (T,)]")
-    rp.add_argument("--artifact", required=True, type=Path, help="an .onnx/.ort step graph or an export directory")
+    rp.add_argument("--artifact", required=True, type=Path, help="an .onnx, .ort or .mlpackage step graph, or an export directory")
     _picking_args(rp)
     rp.add_argument("--out", required=True, type=Path, help="OUT.npz")
     rp.add_argument("--physics", action=argparse.BooleanOptionalAction, default=False, help="physics refinement")

@@ -257,7 +257,8 @@ def relabel_package(src: Path, dst: Path, precision: str) -> Path:
 
 
 def test_coreml_precision_is_measured_from_the_program(seeded_coreml_export, tmp_path):
-    from reference_runtime.backends.coreml_mil import CoreMLBackend, measure_precision
+    from reference_runtime.backends.coreml import CoreMLBackend
+    from reference_runtime.backends.coreml_mil import measure_precision
 
     for target in ("ios17", "ios18"):
         fp32 = seeded_coreml_export / f"stream_fp32_{target}.mlpackage"

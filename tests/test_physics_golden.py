@@ -14,12 +14,12 @@ from reference_runtime.body.rotations import axis_angle_to_matrix, forward_kinem
 from reference_runtime.comparator import metrics
 from reference_runtime.constants import FPS
 from reference_runtime.io.files import load_npz
-from reference_runtime.refine import refine_result
+from reference_runtime.stream import StreamRunner, load_physics, refine_result
 
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_skeleton_for
 from mobileposer_export.model.checkpoints import load_checkpoint
 from mobileposer_export.model.torch_backend import TorchReference
-from mobileposer_export.validation.golden import physics_optimizer, sequence_names
+from mobileposer_export.validation.golden import sequence_names
 
 # no worse: within this much of the kinematic figure (cm)
 MPJPE_TOLERANCE_CM = 0.1
@@ -75,9 +75,10 @@ def _off_and_on(name: str, demo):
     checkpoint, skeleton = demo
     sequence = load_npz(GOLDEN_DIR / "sequences" / f"{name}.npz")
     reference = TorchReference(checkpoint.build_model(), skeleton, "stream")
-    reference.reset()
-    kinematic = [reference.step(frame) for frame in np.asarray(sequence["imu"], dtype=np.float32)]
-    optimizer = physics_optimizer(skeleton)
+    runner = StreamRunner(reference)  # the kinematic results once; physics refines copies of them
+    runner.reset()
+    kinematic = [runner.step(frame) for frame in np.asarray(sequence["imu"], dtype=np.float32)]
+    optimizer = load_physics(reference.card.skeleton, reference.card.floor_y)
     refined = [refine_result(copy.deepcopy(result), optimizer) for result in kinematic]
     keep = slice(reference.lookahead, None)  # the warm-up outputs all describe frame 0
     off = _figures(stack_results(kinematic), sequence, skeleton, keep)

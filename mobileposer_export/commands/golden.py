@@ -63,7 +63,7 @@ def verify_command(
     if mode is None and precision is None and fmt is None:
         paths = artifacts_in(target)
     else:
-        from reference_runtime.runner import ARTIFACT_FORMATS, resolve_artifact
+        from reference_runtime.artifacts.card import ARTIFACT_FORMATS, resolve_artifact
         paths = [resolve_artifact(target, mode, precision, fmt, tuple(ARTIFACT_FORMATS)).path]
     for path in frame_progress(paths, "verify"):
         reports.append(verify_artifact(path, golden, names, manifest=manifest))

@@ -27,7 +27,7 @@ def inspect(
       mpx inspect exports/demo/stream_fp32_ios18.mlpackage
       mpx inspect exports/demo --mode compat --precision int8 --format ort --json
     """
-    from reference_runtime.runner import ARTIFACT_FORMATS, resolve_artifact
+    from reference_runtime.artifacts.card import ARTIFACT_FORMATS, resolve_artifact
 
     from mobileposer_export.export.inspection import inspect_artifact
 

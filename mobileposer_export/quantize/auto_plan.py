@@ -24,7 +24,8 @@ import onnx
 
 from reference_runtime.artifacts.config import Precision, QuantizationPlan
 from reference_runtime.comparator.harness import Recorded, evaluate
-from reference_runtime.runner import Runner, stack_runtime_results
+from reference_runtime.runner import Runner
+from reference_runtime.stream import stack_runtime_results
 
 from mobileposer_export.model.checkpoints import file_sha256
 from mobileposer_export.quantize.onnx_quant import apply_plan, quantizable_nodes

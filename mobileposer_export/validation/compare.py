@@ -77,7 +77,7 @@ def spec_artifact(spec: str, mode: str | None) -> Path:
     """The artifact of a spec: a file; DIR (or DIR/manifest.json) -> its `mode` (default stream) fp32
     graph; DIR#PRECISION[/FORMAT] -> the one of that precision (and format: onnx, ort, coreml);
     DIR/manifest.json#ENTRY -> the entry listed at path ENTRY. Picked by runner.resolve_artifact."""
-    from reference_runtime.runner import ARTIFACT_FORMATS, resolve_artifact
+    from reference_runtime.artifacts.card import ARTIFACT_FORMATS, resolve_artifact
 
     target, _, pick = spec.partition("#")
     if pick and any(e.raw["path"] == pick for e in load_manifest(target).entries):
