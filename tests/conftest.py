@@ -42,6 +42,20 @@ def release_outputs(release_dir):
 
 
 @pytest.fixture(scope="session")
+def export_dir(tmp_path_factory, release_dir):
+    """The release-layout weights' export (test_runtime_support.exported_artifacts), made once a session."""
+    from test_runtime_support import exported_artifacts
+    return exported_artifacts(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def skeleton():
+    """The default (SMPL-like) skeleton."""
+    from reference_runtime.body.skeleton import default_skeleton
+    return default_skeleton()
+
+
+@pytest.fixture(scope="session")
 def seeded_checkpoint():
     """A release-layout model that needs nothing from ../shared."""
     from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
@@ -73,13 +87,20 @@ def seeded_coreml_export(tmp_path_factory, seeded_checkpoint) -> Path:
 
 
 @pytest.fixture(scope="session")
-def demo_model():
-    """(model, skeleton) of the demo checkpoint; tests that need it skip at module level when it is absent."""
+def demo():
+    """(checkpoint, skeleton) of the bundled demo checkpoint."""
     from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
     from mobileposer_export.model.checkpoints import load_checkpoint
 
     checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    return checkpoint.build_model(), resolve_skeleton_for(checkpoint)
+    return checkpoint, resolve_skeleton_for(checkpoint)
+
+
+@pytest.fixture(scope="session")
+def demo_model(demo):
+    """(model, skeleton) of the demo checkpoint; tests that need it skip at module level when it is absent."""
+    checkpoint, skeleton = demo
+    return checkpoint.build_model(), skeleton
 
 
 @pytest.fixture(scope="session")

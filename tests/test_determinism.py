@@ -16,14 +16,9 @@ import pytest
 
 from reference_runtime.backends.results import split_flags
 
-from test_runtime_support import REPO, exported_artifacts
+from test_runtime_support import REPO
 
 SEQUENCES = ("walk_lw_rp_h", "run_rp_h", "box_lw_lp")  # 3 x 120 frames of the golden model inputs
-
-
-@pytest.fixture(scope="module")
-def export_dir(tmp_path_factory, release_dir):
-    return exported_artifacts(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="module")

@@ -30,7 +30,6 @@ from mobileposer_export.export.step_graph import INPUT_NAMES, OUTPUT_NAMES, STAT
 from mobileposer_export.model.torch_backend import TorchReference
 from reference_runtime.artifacts.manifest import CARD_KEY, artifact_digest, load_manifest
 from reference_runtime.errors import InputError
-from reference_runtime.body.skeleton import default_skeleton
 
 FRAMES = 600  # the parity runs against torch carry state over this many frames
 SHORT = 300  # the shorter Core ML runs (the numpy MIL interpreter takes ~20 ms a frame)
@@ -52,11 +51,6 @@ def parity_checkpoint() -> Checkpoint:
         model.pose_net.linear2.weight.mul_(POSE_HEAD_GAIN)
         model.pose_net.linear2.bias.mul_(POSE_HEAD_GAIN)
     return Checkpoint(model.state_dict(), "seeded", sha256="seeded-7-gain-40")
-
-
-@pytest.fixture(scope="session")
-def skeleton():
-    return default_skeleton()
 
 
 @pytest.fixture(scope="session")

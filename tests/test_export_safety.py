@@ -41,16 +41,16 @@ def user_files(root: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def demo():
+def demo_path():
     if not DEMO_CHECKPOINT.is_file() or not SEQUENCE.is_file():
         pytest.skip("the demo checkpoint or the golden sequences are missing")
     return DEMO_CHECKPOINT
 
 
 @pytest.fixture(scope="module")
-def exported(demo, tmp_path_factory) -> Path:
+def exported(demo_path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("safety") / "export"
-    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT])
+    code, err = run_cli(["export", demo_path, "--out", out, *FAST_EXPORT])
     assert code == 0, err
     return out
 
@@ -69,36 +69,36 @@ def _earlier_export(exported: Path, tmp_path: Path, link: bool) -> Path:
 
 # ----- item 1: export deletes what it did not write -----
 
-def test_export_refuses_a_directory_with_another_tools_manifest(demo, tmp_path):
+def test_export_refuses_a_directory_with_another_tools_manifest(demo_path, tmp_path):
     out = tmp_path / "webapp"
     user_files(out)
     (out / "manifest.json").write_text('{"name": "my web app"}\n')
     before = tree(out)
-    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT])
+    code, err = run_cli(["export", demo_path, "--out", out, *FAST_EXPORT])
     assert_input_error(code, err, out)
     assert "not an mpx export" in err or "generator" in err, err
     assert tree(out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["webapp"]  # no staging directory, no lock left
 
 
-def test_export_refuses_a_non_empty_directory_without_a_manifest(demo, tmp_path):
+def test_export_refuses_a_non_empty_directory_without_a_manifest(demo_path, tmp_path):
     out = tmp_path / "mine"
     before = user_files(out)
-    assert_input_error(*run_cli(["export", demo, "--out", out, *FAST_EXPORT]), out)
+    assert_input_error(*run_cli(["export", demo_path, "--out", out, *FAST_EXPORT]), out)
     assert tree(out) == before
 
 
-def test_reexport_needs_force_and_replaces_only_the_earlier_exports_files(demo, exported, tmp_path):
+def test_reexport_needs_force_and_replaces_only_the_earlier_exports_files(demo_path, exported, tmp_path):
     out = _earlier_export(exported, tmp_path, link=True)
     old_files = set(tree(out))
     mine = user_files(out)
     before = tree(out)
-    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT])
+    code, err = run_cli(["export", demo_path, "--out", out, *FAST_EXPORT])
     assert_input_error(code, err, out)
     assert "--force" in err
     assert tree(out) == before
     # --force with another precision: the old export's files go, the new ones come, the user's stay
-    code, err = run_cli(["export", demo, "--out", out, "--mode", "stream", "--format", "onnx", "--precision", "int8",
+    code, err = run_cli(["export", demo_path, "--out", out, "--mode", "stream", "--format", "onnx", "--precision", "int8",
                          "--force"])
     assert code == 0, err
     after = tree(out)
@@ -110,25 +110,25 @@ def test_reexport_needs_force_and_replaces_only_the_earlier_exports_files(demo, 
     assert old_files - set(after) == {n for n in old_files if n.startswith("stream_fp32")}
 
 
-def test_force_refuses_a_changed_artifact_and_a_foreign_file_of_the_same_name(demo, exported, tmp_path):
+def test_force_refuses_a_changed_artifact_and_a_foreign_file_of_the_same_name(demo_path, exported, tmp_path):
     out = _earlier_export(exported, tmp_path, link=False)
     (out / "stream_fp32.ort").write_bytes(b"my own edited graph")  # no longer what mpx export wrote
     before = tree(out)
-    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT, "--force"])
+    code, err = run_cli(["export", demo_path, "--out", out, *FAST_EXPORT, "--force"])
     assert_input_error(code, err, out / "stream_fp32.ort")
     assert tree(out) == before
     # a file the earlier export did not write, where the new export would put one of its own
     (out / "stream_fp32.ort").write_bytes((exported / "stream_fp32.ort").read_bytes())
     (out / "stream_int8.onnx").write_text("not ours")
     before = tree(out)
-    code, err = run_cli(["export", demo, "--out", out, "--mode", "stream", "--format", "onnx", "--precision",
+    code, err = run_cli(["export", demo_path, "--out", out, "--mode", "stream", "--format", "onnx", "--precision",
                          "fp32,int8", "--force"])
     assert_input_error(code, err, out / "stream_int8.onnx")
     assert tree(out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]
 
 
-def test_force_never_follows_a_manifest_path_out_of_the_directory(demo, exported, tmp_path):
+def test_force_never_follows_a_manifest_path_out_of_the_directory(demo_path, exported, tmp_path):
     victim = tmp_path / "victim.txt"
     victim.write_text("outside the export\n")
     out = tmp_path / "export"
@@ -138,7 +138,7 @@ def test_force_never_follows_a_manifest_path_out_of_the_directory(demo, exported
     manifest["artifacts"].append({"path": "../victim.txt", "format": "onnx", "precision": "fp32", "mode": "stream",
                                   "state": "explicit", "sha256": digest, "bytes": victim.stat().st_size})
     (out / "manifest.json").write_text(json.dumps(manifest))
-    code, err = run_cli(["export", demo, "--out", out, *FAST_EXPORT, "--force"])
+    code, err = run_cli(["export", demo_path, "--out", out, *FAST_EXPORT, "--force"])
     assert_input_error(code, err, out / "manifest.json", "artifacts[")
     assert victim.read_text() == "outside the export\n"
 
@@ -197,10 +197,10 @@ def test_unwritable_out_is_one_line_before_any_work(exported, tmp_path, kind):
     assert list((tmp_path / "dir.npz").iterdir()) == [] and (tmp_path / "file").read_text() == "x"
 
 
-def test_export_into_a_file_or_under_a_file_is_refused(demo, tmp_path):
+def test_export_into_a_file_or_under_a_file_is_refused(demo_path, tmp_path):
     (tmp_path / "file").write_text("x")
     for out in (tmp_path / "file", tmp_path / "file" / "sub", UNWRITABLE):
-        assert_input_error(*run_cli(["export", demo, "--out", out, *FAST_EXPORT]), out)
+        assert_input_error(*run_cli(["export", demo_path, "--out", out, *FAST_EXPORT]), out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"] and (tmp_path / "file").read_text() == "x"
 
 
@@ -221,9 +221,9 @@ def _wait_for(predicate, proc, timeout=120.0):
     return False
 
 
-def _export_under_way(demo, tmp_path) -> subprocess.Popen:
+def _export_under_way(demo_path, tmp_path) -> subprocess.Popen:
     """A slow export into tmp_path/export, returned once its staging directory (and lock) exists."""
-    proc = subprocess.Popen(_mpx("export", demo, "--out", tmp_path / "export", "--mode", "stream,compat",
+    proc = subprocess.Popen(_mpx("export", demo_path, "--out", tmp_path / "export", "--mode", "stream,compat",
                                  "--format", "onnx", "--precision", "fp32,int8"), cwd=REPO_ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -235,8 +235,8 @@ def _export_under_way(demo, tmp_path) -> subprocess.Popen:
     return proc
 
 
-def test_sigterm_during_export_removes_its_staging_directory(demo, tmp_path):
-    proc = _export_under_way(demo, tmp_path)
+def test_sigterm_during_export_removes_its_staging_directory(demo_path, tmp_path):
+    proc = _export_under_way(demo_path, tmp_path)
     try:
         time.sleep(1.0)  # let it write into the staging directory
         proc.send_signal(signal.SIGTERM)
@@ -248,11 +248,11 @@ def test_sigterm_during_export_removes_its_staging_directory(demo, tmp_path):
     assert list(tmp_path.iterdir()) == [], sorted(p.name for p in tmp_path.iterdir())
 
 
-def test_a_second_export_into_the_same_directory_is_refused_naming_the_first(demo, tmp_path):
+def test_a_second_export_into_the_same_directory_is_refused_naming_the_first(demo_path, tmp_path):
     out = tmp_path / "export"
-    first = _export_under_way(demo, tmp_path)
+    first = _export_under_way(demo_path, tmp_path)
     try:
-        second = subprocess.run(_mpx("export", demo, "--out", out, *FAST_EXPORT), cwd=REPO_ROOT,
+        second = subprocess.run(_mpx("export", demo_path, "--out", out, *FAST_EXPORT), cwd=REPO_ROOT,
                                 capture_output=True, text=True, timeout=300)
         first_running = first.poll() is None
         _, first_err = first.communicate(timeout=600)
@@ -291,10 +291,10 @@ def test_runtime_interrupted_exits_cleanly(exported, tmp_path, sig, code):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["long.npz"]
 
 
-def test_quantize_never_replaces_a_directory_that_is_not_an_mlpackage(demo, tmp_path):
+def test_quantize_never_replaces_a_directory_that_is_not_an_mlpackage(demo_path, tmp_path):
     """`--out DIR` for a Core ML compression used to rmtree DIR (and then fail): the user's files gone."""
     source = tmp_path / "coreml"
-    assert run_cli(["export", demo, "--out", source, "--mode", "stream", "--format", "coreml"])[0] == 0
+    assert run_cli(["export", demo_path, "--out", source, "--mode", "stream", "--format", "coreml"])[0] == 0
     victim = tmp_path / "victim"
     mine = user_files(victim)
     code, err = run_cli(["quantize", source / "stream_fp32_ios17.mlpackage", "--precision", "coreml-w8", "--out", victim])

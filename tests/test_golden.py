@@ -19,19 +19,12 @@ if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file()
     pytest.skip("needs golden/MANIFEST.json and golden/checkpoints/demo.pt (mpx golden generate)", allow_module_level=True)
 
 from mobileposer_export.model.checkpoints import load_checkpoint  # noqa: E402
-from mobileposer_export.defaults import resolve_skeleton_for  # noqa: E402
 from mobileposer_export.export.pipeline import export_artifacts  # noqa: E402
 from mobileposer_export.validation.golden import check_manifest, verify_artifact, write_files  # noqa: E402
 
 PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
 # Core ML, like ONNX, on every golden sequence (None: all); the interpreter runs ~20 ms a frame.
 COREML_SEQUENCES = None
-
-
-@pytest.fixture(scope="module")
-def demo():
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    return checkpoint, resolve_skeleton_for(checkpoint)
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,6 @@ from reference_runtime.physics.inertia import segment_inertia
 from reference_runtime.constants import N_JOINTS
 from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, exp_so3, integrate, log_so3
 from reference_runtime.body.rotations import forward_kinematics
-from reference_runtime.body.skeleton import default_skeleton
-
-
-@pytest.fixture(scope="module")
-def skeleton():
-    return default_skeleton()
 
 
 @pytest.fixture(scope="module")

@@ -10,15 +10,9 @@ from reference_runtime.errors import InputError
 from reference_runtime.physics.bench import evaluate, run_benchmark, run_physics
 from reference_runtime.physics.gait import global_joints, noisy_estimate, walking_sequence
 from reference_runtime.physics.optimizer import PhysicsOptimizer, PhysicsSettings
-from reference_runtime.body.skeleton import default_skeleton
 
 # a generous iteration cap: what is tested here is the physics, and no clock decides it
 UNTIMED = PhysicsSettings(max_iter=4000)
-
-
-@pytest.fixture(scope="module")
-def skeleton():
-    return default_skeleton()
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from reference_runtime.body.rotations import axis_angle_to_matrix, forward_kinem
 from reference_runtime.artifacts.card import resolve_artifact
 from reference_runtime.runner import Runner
 
-from test_runtime_support import REPO, exported_artifacts
+from test_runtime_support import REPO
 
 PARITY_FRAMES = 300
 TOLERANCE = 1e-5
@@ -35,11 +35,6 @@ TOLERANCE = 1e-5
 # everywhere to kappa * R6D_TOLERANCE: the r6d behind it agrees to 2e-7, far inside 1e-5.
 WELL_CONDITIONED = 100.0
 R6D_TOLERANCE = 2e-7
-
-
-@pytest.fixture(scope="session")
-def export_dir(tmp_path_factory, release_dir):
-    return exported_artifacts(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="session")

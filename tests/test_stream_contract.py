@@ -18,9 +18,9 @@ from reference_runtime.constants import IMU_DIM
 from reference_runtime.frontend.faults import RESET_AFTER_EMPTY_FRAMES, SITE_SLOTS, drop_site, timestamps_with_gaps
 
 from mobileposer_export.backends import make_backend
-from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
+from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from mobileposer_export.export.parity import plausible_imu
-from mobileposer_export.validation.budgets import budget_section, load_budgets
+from reference_runtime.comparator.budgets import budget_section, load_budgets
 
 from test_runtime_support import REPO
 
@@ -31,12 +31,6 @@ GAP_BEFORE, GAP = 42, 3                            # 3 frames' time missing befo
 BACKENDS = ("torch", "onnx", "coreml")
 SECTIONS = {"onnx": "accuracy.fp32", "coreml": "accuracy.coreml-fp32"}  # against torch, physics off
 BUDGETS = load_budgets(GOLDEN_DIR / "budgets.toml")
-
-
-@pytest.fixture(scope="module")
-def demo():
-    checkpoint = resolve_checkpoint(DEMO_CHECKPOINT)
-    return checkpoint, resolve_skeleton_for(checkpoint)
 
 
 @pytest.fixture(scope="module")

@@ -18,16 +18,11 @@ from reference_runtime.cli import main
 from reference_runtime.backends.results import split_flags
 from reference_runtime.runner import Runner
 
-from test_runtime_support import REPO, exported_artifacts
+from test_runtime_support import REPO
 
 SEQUENCES = ("walk_lw_rp_h", "run_rp_h", "box_lw_lp", "mixed_rw_rp", "lunge_lw_rp")
 SHORT, LONG = 300, 1200
 MAX_BYTES_PER_FRAME = 64   # what may grow with length: the flag index (4 bytes a frame) and slack
-
-
-@pytest.fixture(scope="module")
-def export_dir(tmp_path_factory, release_dir):
-    return exported_artifacts(tmp_path_factory.getbasetemp())
 
 
 def _imu(frames: int) -> np.ndarray:

@@ -13,6 +13,7 @@ from reference_runtime.io.files import atomic_write, check_output_path, json_tex
 from mobileposer_export.bench.latency import bench_workdir, format_table, prepare_artifacts, run_bench, select_artifacts
 from mobileposer_export.defaults import GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
 from mobileposer_export.progress import frame_progress
+from mobileposer_export.cli_options import PickedFormat, PickedMode, PickedPrecision
 
 DEMO_PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
 
@@ -21,9 +22,9 @@ def bench_command(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint for the torch baseline (and the exports); default: the bundled demo."),
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON."),
     artifacts: Optional[Path] = typer.Option(None, "--artifacts", help="An export directory (manifest.json: its fp32, int8 and mixed ONNX graphs, or the one --mode/--precision/--format pick) or one .onnx/.ort; default: export fp32, int8 and the demo's mixed plan now."),
-    mode: Optional[str] = typer.Option(None, "--mode", help="With --artifacts DIR: bench only this mode's graph (default stream when picking)."),
-    precision: Optional[str] = typer.Option(None, "--precision", help="With --artifacts DIR: bench only this precision's graph (default fp32 when picking)."),
-    fmt: Optional[str] = typer.Option(None, "--format", help="With --artifacts DIR: onnx or ort (default .onnx, else .ort)."),
+    mode: PickedMode = None,
+    precision: PickedPrecision = None,
+    fmt: PickedFormat = None,
     threads: int = typer.Option(1, "--threads", help="Threads for every engine (torch and onnxruntime)."),
     frames: int = typer.Option(600, "--frames", help="Timed frames per engine, after 30 warm-up frames."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON to this file."),

@@ -14,6 +14,7 @@ from reference_runtime.io.files import print_json
 
 from mobileposer_export.validation.compare import compare, default_sequences
 from mobileposer_export.progress import frame_progress
+from mobileposer_export.cli_options import JsonFlag
 
 
 def compare_command(
@@ -24,7 +25,7 @@ def compare_command(
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON for torch:CKPT specs."),
     budget: Optional[Path] = typer.Option(None, "--budget", help="budgets.toml; exit 1 when a budget is exceeded."),
     budget_section_name: Optional[str] = typer.Option(None, "--budget-section", help="Section of the budget file (default accuracy.<B's precision>)."),
-    as_json: bool = typer.Option(False, "--json", help="Print the full report as JSON."),
+    as_json: JsonFlag = False,
 ):
     """Compare B against A over IMU sequences: tensor errors, joint-angle and position differences per
     joint, translation drift, contact agreement, jitter change; per device combination and motion kind.

@@ -15,6 +15,7 @@ from reference_runtime.io.files import atomic_write, json_text, print_json
 from mobileposer_export.defaults import resolve_checkpoint
 from mobileposer_export.validation.evaluation import KIND_SETS, evaluate as run_evaluation
 from mobileposer_export.progress import frame_progress
+from mobileposer_export.cli_options import JsonFlag
 
 
 def format_table(result: dict) -> str:
@@ -47,7 +48,7 @@ def evaluate(
     seconds: float = typer.Option(15.0, min=3.0, help="Length of each held-out sequence (s)."),
     kinds: str = typer.Option("procedural", help="Held-out motion set: procedural (the trained kinds, unseen "
                                                  "seeds) or novel (locomotion kinds no training set has)."),
-    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    as_json: JsonFlag = False,
     out: Path = typer.Option(None, help="Also write the JSON result to this file."),
     check: bool = typer.Option(False, help="Exit 1 unless every group meets the targets "
                                            "(MPJPE and 1 s translation <= 50% of baseline, contact >= 85%)."),

@@ -13,6 +13,7 @@ from reference_runtime.io.files import print_json
 
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 from mobileposer_export.progress import frame_progress
+from mobileposer_export.cli_options import JsonFlag, PickedFormat, PickedMode, PickedPrecision
 
 golden_app = typer.Typer(help="Golden inputs, expected outputs and budgets.", no_args_is_help=True)
 
@@ -38,13 +39,13 @@ def generate_command(
 @golden_app.command("verify")
 def verify_command(
     target: Path = typer.Argument(..., help="An artifact (.onnx/.ort/.mlpackage) or an export directory (all it lists, or the one --mode/--precision/--format pick)."),
-    mode: Optional[str] = typer.Option(None, "--mode", help="Verify only this mode's artifact of an export directory (default stream when picking)."),
-    precision: Optional[str] = typer.Option(None, "--precision", help="Verify only this precision's artifact of an export directory (default fp32 when picking)."),
-    fmt: Optional[str] = typer.Option(None, "--format", help="Verify only this form (onnx, ort, coreml) of an export directory."),
+    mode: PickedMode = None,
+    precision: PickedPrecision = None,
+    fmt: PickedFormat = None,
     golden: Path = typer.Option(GOLDEN_DIR, "--golden", help="Golden directory."),
     sequences: Optional[str] = typer.Option(None, "--sequences", help="Comma-separated golden sequence names (default: all)."),
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Also check fp32 ONNX artifacts with physics on."),
-    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+    as_json: JsonFlag = False,
 ):
     """Check artifacts against the golden outputs and budgets; exit 1 when any budget fails.
 

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+
 
 import typer
 
 from reference_runtime.io.files import print_json
+from mobileposer_export.cli_options import JsonFlag, PickedFormat, PickedMode, PickedPrecision
 
 
 def _table(items: list[dict]) -> list[str]:
@@ -16,10 +17,10 @@ def _table(items: list[dict]) -> list[str]:
 
 def inspect(
     artifact: Path = typer.Argument(..., help="A .onnx, .ort or .mlpackage written by mpx export, or an export directory."),
-    mode: Optional[str] = typer.Option(None, "--mode", help="Which graph of an export directory (default stream)."),
-    precision: Optional[str] = typer.Option(None, "--precision", help="Which precision of an export directory (default fp32)."),
-    fmt: Optional[str] = typer.Option(None, "--format", help="onnx, ort or coreml from an export directory (default .onnx, else .ort, else .mlpackage)."),
-    as_json: bool = typer.Option(False, "--json", help="Print everything as one JSON object."),
+    mode: PickedMode = None,
+    precision: PickedPrecision = None,
+    fmt: PickedFormat = None,
+    as_json: JsonFlag = False,
 ):
     """Model card, inputs, outputs, states, op histogram, op precisions, size and sha256 of an artifact.
 

@@ -18,6 +18,7 @@ from reference_runtime.body.skeleton import load_skeleton
 from mobileposer_export.backends import backend_for_artifact, make_backend
 from mobileposer_export.defaults import resolve_checkpoint, resolve_skeleton_for
 from mobileposer_export.progress import frame_progress
+from mobileposer_export.cli_options import JsonFlag, PickedFormat, PickedPrecision
 
 
 def replay(
@@ -31,8 +32,8 @@ def replay(
                                                                       "the release's latency); each costs 33.3 ms of latency."),
     backend: Optional[str] = typer.Option(None, "--backend", help="torch (default), onnx or coreml (these two run --artifact)."),
     artifact: Optional[Path] = typer.Option(None, "--artifact", help="Exported step graph: .onnx, .ort or .mlpackage, or an export directory (from mpx export)."),
-    precision: Optional[str] = typer.Option(None, "--precision", help="Which precision of an export directory --artifact (default fp32); checked against a listed file's manifest."),
-    fmt: Optional[str] = typer.Option(None, "--format", help="Which form of an export directory --artifact: onnx, ort or coreml (default .onnx, else .ort, else .mlpackage)."),
+    precision: PickedPrecision = None,
+    fmt: PickedFormat = None,
     physics: bool = typer.Option(False, "--physics/--no-physics", help="Physics refinement of pose and translation."),
     nan: str = typer.Option("refuse", "--nan", help="NaN/Inf in IN.npz: refuse (exit 2 naming the first) or hold "
                                                      "(each bad site keeps its last good values, as the runtime does; OUT.npz gets `flags`)."),
@@ -40,7 +41,7 @@ def replay(
         None, "--physics-deadline-ms", metavar="MS",
         help="With --physics: each frame's QP gets at most MS ms of wall time, else that frame falls back "
              "(flag physics_deadline); makes results depend on machine load. Default: no deadline."),
-    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary instead of one line."),
+    as_json: JsonFlag = False,
 ):
     """Replay an IMU sequence through the model.
 

@@ -18,6 +18,7 @@ from mobileposer_export.motion.amass import FRAMES, load_body_model, load_motion
 from mobileposer_export.motion.bvh import UNITS, UPS, load_bvh_motion
 from mobileposer_export.synth.imu import synthesize
 from mobileposer_export.synth.motion import KINDS, generate, scaled_skeleton
+from mobileposer_export.cli_options import JsonFlag
 
 
 def synth_motion(
@@ -28,7 +29,7 @@ def synth_motion(
     height: float = typer.Option(None, min=1.2, max=2.2, help="Body height in m (default: the default skeleton)."),
     skeleton: Path = typer.Option(None, help="Skeleton JSON to animate instead of the default one."),
     skeleton_out: Path = typer.Option(None, help="Also write the skeleton used, as JSON, for synth-imu --skeleton."),
-    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    as_json: JsonFlag = False,
 ):
     """Generate a procedural motion (y up, +x left, facing +z, 30 fps) with ground-truth contacts.
 
@@ -72,7 +73,7 @@ def synth_imu(
     joint_map: Path = typer.Option(None, "--map", help="BVH only: JSON of BVH joint name -> SMPL joint name."),
     units: str = typer.Option(None, help=f"BVH only: {', '.join(UNITS)} (default: from the leg length)."),
     up: str = typer.Option(None, help=f"BVH only: the up axis, {', '.join(UPS)} (default: from the rest pose)."),
-    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    as_json: JsonFlag = False,
 ):
     """Synthesise the five virtual IMUs (normalised model input) and training targets, as released.
 

@@ -19,6 +19,7 @@ from mobileposer_export.model.checkpoints import file_sha256, save_checkpoint
 from mobileposer_export.model.networks import parameter_count
 from mobileposer_export.progress import frame_progress
 from mobileposer_export.training.train import KIND_SETS, MODULES, TrainConfig, checkpoint_metadata, train as run_training
+from mobileposer_export.cli_options import JsonFlag
 
 FINETUNE_LR, FINETUNE_BATCH = 5e-5, 32
 FINETUNE_MODULES = ("joints", "pose")  # the release does not fine-tune the translation modules
@@ -54,7 +55,7 @@ def train(
     checkpoint_every: int = typer.Option(100, min=1, help="Save the resumable state every N steps."),
     half: bool = typer.Option(False, help="Store the final weights as fp16 (loading restores fp32)."),
     manifest: Path = typer.Option(None, help="Also write a JSON manifest (seeds, steps, losses, time, command)."),
-    as_json: bool = typer.Option(False, "--json", help="Print the final summary as JSON."),
+    as_json: JsonFlag = False,
 ):
     """Train MobilePoser's networks with the release's losses on synthesised IMU data.
 
