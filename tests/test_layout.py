@@ -37,3 +37,26 @@ def test_only_the_cli_imports_commands():
         if bad:
             offenders.append(f"{rel}: {', '.join(bad)}")
     assert not offenders, "library modules import the CLI: " + "; ".join(offenders)
+
+
+# what the torch-free runtime may import beyond the standard library and itself
+RUNTIME_THIRD_PARTY = {"numpy", "onnxruntime", "osqp", "scipy", "threadpoolctl", "tomli", "coremltools"}
+
+
+def test_the_runtime_imports_neither_the_torch_side_nor_torch():
+    """Dependencies point one way: mobileposer_export may use reference_runtime, never the reverse;
+    coremltools only for native Core ML on macOS (the interpreter decodes the package itself)."""
+    import sys
+
+    offenders = []
+    for path in sorted(ROOT.glob("reference_runtime/**/*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        for module in imported_modules(path):
+            top = module.split(".")[0]
+            if top in ("reference_runtime", "__future__") or top in sys.stdlib_module_names:
+                continue
+            if top not in RUNTIME_THIRD_PARTY:
+                offenders.append(f"{rel}: {module}")
+            elif top == "coremltools" and rel != "reference_runtime/backends/coreml.py":
+                offenders.append(f"{rel}: {module} (only the macOS path of backends/coreml.py may)")
+    assert not offenders, "the runtime imports outside its dependencies: " + "; ".join(offenders)
