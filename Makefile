@@ -22,8 +22,11 @@ demo: setup
 report: setup
 	$(MPX) report --out build/report
 
+# Two workers: CI and the reference machine have 2 cores, and most tests run one thread each.
+# --dist loadfile keeps a file's tests (and its export fixtures) in one worker, so none is built twice.
+TEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: setup
 	$(MPX) bench --json bench.json

@@ -1,16 +1,17 @@
-"""Torch-free command line of the runtime: numpy + onnxruntime only.
+"""Torch-free command line of the runtime: numpy + onnxruntime (+ osqp for --physics) only.
 
-  python -m reference_runtime replay IN.npz --artifact DIR_OR_ONNX [--mode stream|compat] [--precision P]
-      [--format onnx|ort] --out OUT.npz
+  python -m reference_runtime replay IN.npz --artifact DIR_OR_ARTIFACT [--mode stream|compat] [--precision P]
+      [--format onnx|ort|coreml] --out OUT.npz
   python -m reference_runtime replay --recording REC.npz|REC.csv --artifact DIR --out OUT.npz \\
       [--calib-reference DEV:START:END --calib-tpose START:END | --calibration CALIB.json] \\
       [--placement DEV=SITE ...] [--sync START:END] [--save-calibration CALIB.json] [--save-input IMU.npz]
-  python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat] [--precision P] [--format onnx|ort]
+  python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat] [--precision P] [--format onnx|ort|coreml]
   python -m reference_runtime bench --artifact DIR_OR_ONNX [--mode] [--precision] [--format] [--frames 600]
       [--threads 1] [--physics]
 
 An export directory's artifact is picked by --mode (default stream), --precision (default fp32) and
---format (default .onnx, else .ort), by runner.resolve_artifact; a file must be what they name.
+--format (default .onnx, else .ort, else .mlpackage), by artifacts.card.resolve_artifact; a file must
+be what they name. A Core ML package runs in the numpy MIL interpreter (no coremltools, no torch).
 
 IN.npz holds `imu` (T, 60) float32 (normalised, masked model input) and optionally `timestamps`
 (T,) seconds, which enables gap handling. NaN/Inf values are refused (exit 2, first bad index), as

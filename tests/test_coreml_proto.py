@@ -193,6 +193,8 @@ def test_interpreter_runs_without_coremltools_or_torch(packages, tmp_path, monke
     """In a process where neither coremltools nor torch can be imported, the interpreter gives the same
     bytes as the same interpreter fed coremltools' own parse of the package."""
     from reference_runtime.backends import coreml_mil
+    from reference_runtime.backends.coreml import CoreMLBackend
+    from reference_runtime.stream import StreamRunner
 
     package = packages[("coreml-p4", target)]
     imu = plausible_imu(12, "lw_rp_h", seed=5)
@@ -202,8 +204,9 @@ def test_interpreter_runs_without_coremltools_or_torch(packages, tmp_path, monke
         "sys.modules['coremltools'] = None\n"
         "sys.modules['torch'] = None\n"
         "import numpy as np\n"
-        "from reference_runtime.backends.coreml_mil import CoreMLBackend\n"
-        f"out = CoreMLBackend({str(package)!r}, use_coreml=False).run(np.load(sys.argv[1]))\n"
+        "from reference_runtime.backends.coreml import CoreMLBackend\n"
+        "from reference_runtime.stream import StreamRunner\n"
+        f"out = StreamRunner(CoreMLBackend({str(package)!r}, use_coreml=False)).run(np.load(sys.argv[1]))\n"
         "np.savez(sys.argv[2], **out)\n")
     result = subprocess.run([sys.executable, "-c", script, str(tmp_path / "imu.npy"), str(tmp_path / "out.npz")],
                             capture_output=True, text=True)
@@ -212,7 +215,7 @@ def test_interpreter_runs_without_coremltools_or_torch(packages, tmp_path, monke
     Model_pb2, _ = _pb2()
     monkeypatch.setattr(coreml_mil, "load_model_proto",
                         lambda p: Model_pb2.Model.FromString(_model_bytes(p)))
-    expected = coreml_mil.CoreMLBackend(package, use_coreml=False).run(imu)
+    expected = StreamRunner(CoreMLBackend(package, use_coreml=False)).run(imu)
     with np.load(tmp_path / "out.npz") as got:
         assert sorted(got.files) == sorted(expected)
         for name, value in expected.items():
@@ -221,7 +224,8 @@ def test_interpreter_runs_without_coremltools_or_torch(packages, tmp_path, monke
 
 
 def test_truncated_model_file_is_an_input_error_naming_it(packages, tmp_path):
-    from reference_runtime.backends.coreml_mil import MODEL_FILE, CoreMLBackend, measure_precision
+    from reference_runtime.backends.coreml import CoreMLBackend
+    from reference_runtime.backends.coreml_mil import MODEL_FILE, measure_precision
 
     source = packages[("coreml-w8", "ios18")]
     data = _model_bytes(source)

@@ -61,7 +61,8 @@ def bench_command(
 def _picked(artifacts: Path, mode, precision, fmt) -> dict[str, tuple[Path, str, str]]:
     """The one ONNX graph a file is, or --mode/--precision/--format pick from a directory, named as
     select_artifacts names its configs."""
-    from reference_runtime.runner import Runner, resolve_artifact
+    from reference_runtime.artifacts.card import resolve_artifact
+    from reference_runtime.runner import Runner
 
     path = resolve_artifact(artifacts, mode, precision, fmt).path
     runner = Runner(path, warmup_frames=0)  # its mode and measured precision

@@ -76,7 +76,7 @@ def resolve_manifest_entry(spec: str) -> Path:
 def spec_artifact(spec: str, mode: str | None) -> Path:
     """The artifact of a spec: a file; DIR (or DIR/manifest.json) -> its `mode` (default stream) fp32
     graph; DIR#PRECISION[/FORMAT] -> the one of that precision (and format: onnx, ort, coreml);
-    DIR/manifest.json#ENTRY -> the entry listed at path ENTRY. Picked by runner.resolve_artifact."""
+    DIR/manifest.json#ENTRY -> the entry listed at path ENTRY. Picked by reference_runtime.artifacts.card.resolve_artifact."""
     from reference_runtime.artifacts.card import ARTIFACT_FORMATS, resolve_artifact
 
     target, _, pick = spec.partition("#")
