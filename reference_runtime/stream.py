@@ -161,6 +161,8 @@ class StreamRunner:
         ok = result is not None
         if ok:
             self._complete(result, flags)
+            if self.physics is None:  # with physics, the kinematics of the refined pose (below) only
+                result.global_joints = self._fk.positions(result.pose, result.tran)
         else:
             flags.append("output_nonfinite")
             result = self._repeat_last(flags)
@@ -198,10 +200,9 @@ class StreamRunner:
     # ----- internals -----
 
     def _complete(self, result: FrameResult, flags: list[str]) -> None:
-        """What the runner adds to a backend's network outputs: row number, flags, FK, probabilities."""
+        """What the runner adds to a backend's network outputs: row number, flags, probabilities."""
         result.frame_index = online_frame_index(self.calls, self.lookahead)
         result.flags = flags
-        result.global_joints = self._fk.positions(result.pose, result.tran)
         result.contact_prob = (1.0 / (1.0 + np.exp(-result.contact_logits))).astype(np.float32)
 
     def _run_offline(self, imu: np.ndarray) -> dict[str, np.ndarray]:
