@@ -29,21 +29,27 @@ def long_input(tmp_path_factory):
     return path
 
 
-def _replay(*args):
-    return subprocess.run([sys.executable, "-m", "reference_runtime", "replay", *map(str, args)],
+def _replay(*args, cli="reference_runtime"):
+    return subprocess.run([sys.executable, "-m", cli, "replay", *map(str, args)],
                           capture_output=True, text=True, cwd=REPO, timeout=600)
 
 
-def test_three_physics_replays_write_identical_bytes(tmp_path, export_dir, long_input):
+def _physics_replay_hashes(runs: int, imu, artifact, tmp_path, cli="reference_runtime") -> list[str]:
+    """sha256 of each of `runs` physics replays of `imu` through `artifact`, each to its own file."""
     hashes = []
-    for run in range(3):
-        out = tmp_path / f"out{run}.npz"
-        proc = _replay(long_input, "--artifact", export_dir, "--physics", "--out", out)
+    for run in range(runs):
+        out = tmp_path / f"{cli}{run}.npz"
+        proc = _replay(imu, "--artifact", artifact, "--physics", "--out", out, cli=cli)
         assert proc.returncode == 0, proc.stderr
         hashes.append(hashlib.sha256(out.read_bytes()).hexdigest())
+    return hashes
+
+
+def test_three_physics_replays_write_identical_bytes(tmp_path, export_dir, long_input):
+    hashes = _physics_replay_hashes(3, long_input, export_dir, tmp_path)
     print("\nsha256 of the three outputs:", *hashes, sep="\n  ")
     assert len(set(hashes)) == 1, hashes
-    with np.load(tmp_path / "out0.npz") as data:
+    with np.load(tmp_path / "reference_runtime0.npz") as data:
         assert len(data["pose"]) == 360 >= 300
         assert not any("physics_deadline" in f for f in split_flags(data["flags"]))
 
@@ -66,19 +72,13 @@ def test_a_deadline_only_when_asked_and_flagged_per_frame(tmp_path, export_dir, 
 
 def test_mpx_replay_physics_is_reproducible_and_flags_a_deadline(tmp_path, export_dir, long_input):
     def mpx(*args):
-        return subprocess.run([sys.executable, "-m", "mobileposer_export", "replay", *map(str, args)],
-                              capture_output=True, text=True, cwd=REPO, timeout=600)
+        return _replay(*args, cli="mobileposer_export")
 
     imu = np.load(long_input)["imu"][:150]
     short = tmp_path / "in.npz"
     np.savez(short, imu=imu)
     artifact = export_dir / "stream_fp32.onnx"
-    hashes = []
-    for run in range(2):
-        out = tmp_path / f"mpx{run}.npz"
-        proc = mpx(short, "--artifact", artifact, "--physics", "--out", out)
-        assert proc.returncode == 0, proc.stderr
-        hashes.append(hashlib.sha256(out.read_bytes()).hexdigest())
+    hashes = _physics_replay_hashes(2, short, artifact, tmp_path, cli="mobileposer_export")
     assert hashes[0] == hashes[1]
     proc = mpx(short, "--artifact", artifact, "--physics", "--physics-deadline-ms", "0.000001", "--out", tmp_path / "d.npz")
     assert proc.returncode == 0, proc.stderr
