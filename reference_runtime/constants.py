@@ -43,11 +43,10 @@ CONTACT_PROB_RANGE = (0.5, 0.9)  # fusion weight ramps from 0 to 1 over this ran
 CONTACT_LABEL_THRESHOLD_M = 0.008
 
 MODES = ("stream", "compat", "offline")
-ONLINE_MODES = ("stream", "compat")
-# incremental: the bidirectional nets carry their forward state and look L frames ahead (issue 15). Kept
-# out of MODES for now because goldens, step graphs and the runtime iterate MODES / ONLINE_MODES and have
-# nothing for it yet; the torch reference, replay and evaluate accept REFERENCE_MODES.
+# incremental: the bidirectional nets carry their forward state and look L frames ahead (issue 15)
 INCREMENTAL = "incremental"
+WINDOW_MODES = ("stream", "compat")
+ONLINE_MODES = WINDOW_MODES + (INCREMENTAL,)  # the modes with step graphs, one call per frame
 REFERENCE_MODES = MODES + (INCREMENTAL,)
 LOOKAHEADS = (0, 1, 2, 3, 4)
 DEFAULT_LOOKAHEAD = OUTPUT_LAG_FRAMES  # the release's latency

@@ -303,3 +303,34 @@ def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo_model, imu, 
         states = {s["input"]: out[s["output"]] for s in card["states"]}
         for key in ("pose", "joints", "tran", "contact_logits"):
             np.testing.assert_allclose(out[key], expected[key][t], **TOL, err_msg=f"{key} at frame {t}")
+
+
+def test_runtime_numbers_rows_by_the_cards_lookahead(tmp_path, demo_model, imu):
+    """The torch-free runtime opens an incremental artifact, takes its lookahead from the card (row t
+    describes input frame t - L) and matches the torch reference; a card whose lookahead is not one
+    the graph could have is refused, naming the field."""
+    import json
+
+    import onnx
+
+    from reference_runtime.errors import InputError
+    from reference_runtime.runner import open_artifact
+    from mobileposer_export.export.incremental_graph import export_incremental_onnx
+    model, skeleton = demo_model
+    path = export_incremental_onnx(model, skeleton, tmp_path / "incremental.onnx", "demo", 1)
+    runner = open_artifact(path)
+    assert (runner.mode, runner.lookahead) == ("incremental", 1)
+    out = runner.run(imu)
+    assert out["frame_index"].tolist() == [max(0, t - 1) for t in range(len(imu))]
+    expected = TorchReference(model, skeleton, "incremental", 1).run(imu)
+    for key in ("pose", "joints", "tran", "contact_logits"):
+        np.testing.assert_allclose(out[key], expected[key], **TOL, err_msg=key)
+
+    forged_model = onnx.load(str(path))
+    prop = next(p for p in forged_model.metadata_props if p.key == "model_card")
+    prop.value = json.dumps({**json.loads(prop.value), "lookahead": 7, "output_lag_frames": 7})
+    forged = tmp_path / "lookahead7.onnx"
+    onnx.save(forged_model, str(forged))
+    with pytest.raises(InputError) as info:
+        open_artifact(forged)
+    assert info.value.field == "model_card.lookahead"

@@ -36,12 +36,12 @@ def export(
     import torch
 
     from reference_runtime.artifacts.config import EXPORT_PRECISIONS
-    from reference_runtime.constants import ONLINE_MODES
+    from reference_runtime.constants import WINDOW_MODES
 
     from mobileposer_export.export.pipeline import FORMATS, export_artifacts, parse_list
 
     torch.set_num_threads(1)
-    modes = parse_list(mode, ONLINE_MODES, "--mode")
+    modes = parse_list(mode, WINDOW_MODES, "--mode")
     formats = parse_list(fmt, FORMATS, "--format")
     precisions = parse_list(precision, EXPORT_PRECISIONS, "--precision")
     ckpt = resolve_checkpoint(checkpoint)

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from reference_runtime.artifacts.config import COREML_CONVERTED, Precision, load_plan
-from reference_runtime.constants import ONLINE_MODES
+from reference_runtime.constants import WINDOW_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import check_output_path, read_json
 from reference_runtime.body.skeleton import Skeleton
@@ -56,7 +56,7 @@ def _common_card(checkpoint: Checkpoint, skeleton: Skeleton, modes, precisions) 
     return card
 
 
-def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=ONLINE_MODES,
+def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=WINDOW_MODES,
                      formats=FORMATS, precisions=("fp32",), progress: bool = True, plan_path=None,
                      calibration_paths=None, force: bool = False) -> ExportReport:
     """Build every artifact in a temporary directory beside out_dir, then move it into place.

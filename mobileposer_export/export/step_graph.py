@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from reference_runtime.constants import IMU_DIM, N_JOINTS, ONLINE_MODES, OUTPUT_INDEX, VEL_TO_METRES_PER_FRAME, WINDOW
+from reference_runtime.constants import IMU_DIM, N_JOINTS, OUTPUT_INDEX, VEL_TO_METRES_PER_FRAME, WINDOW, WINDOW_MODES
 from reference_runtime.body.skeleton import Skeleton
 
 from mobileposer_export.model.kinematics import online_translation_step, reduced_r6d_to_local_pose
@@ -130,8 +130,8 @@ class StepGraph(OnlineStep):
 
     def __init__(self, model: MobilePoserNetworks, skeleton: Skeleton, mode: str, pruned: bool = True):
         super().__init__(skeleton)
-        if mode not in ONLINE_MODES:
-            raise ValueError(f"step graphs exist for the online modes {ONLINE_MODES}, not {mode!r}")
+        if mode not in WINDOW_MODES:
+            raise ValueError(f"this step graph is for the window modes {WINDOW_MODES}, not {mode!r}")
         model = model.eval()
         self.mode = mode
         self.pruned = pruned

@@ -89,7 +89,7 @@ def reference_card(mode: str, skeleton: Skeleton, lookahead: int, checkpoint_sha
            "sites": list(SITES), "acc_scale": ACC_SCALE, "vel_scale": VEL_SCALE, "mode": mode, "precision": "fp32",
            "pruned": False, "source_checkpoint_sha256": checkpoint_sha256, "skeleton": skeleton.to_dict(),
            "floor_y": skeleton.floor_y, "states": []}
-    return ModelCard(mode, "fp32", skeleton, float(skeleton.floor_y), (), raw)
+    return ModelCard(mode, "fp32", lookahead, skeleton, float(skeleton.floor_y), (), raw)
 
 
 class TorchReference:

@@ -14,7 +14,9 @@ import numpy as np
 
 from reference_runtime.artifacts.manifest import CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest
 from reference_runtime.body.skeleton import Skeleton, skeleton_from_dict
-from reference_runtime.constants import ACC_SCALE, FPS, ONLINE_MODES, OUTPUT_INDEX, SITES, VEL_SCALE, WINDOW
+from reference_runtime.constants import (
+    ACC_SCALE, FPS, INCREMENTAL, LOOKAHEADS, ONLINE_MODES, OUTPUT_INDEX, OUTPUT_LAG_FRAMES, SITES, VEL_SCALE, WINDOW,
+)
 from reference_runtime.errors import InputError
 
 # the manifest's artifact formats and their file suffixes; a picker lists those its caller can open
@@ -35,6 +37,7 @@ class StateEntry:
 class ModelCard:
     mode: str
     precision: str
+    lookahead: int      # frames between the newest input and the output row
     skeleton: Skeleton
     floor_y: float
     states: tuple[StateEntry, ...]
@@ -99,6 +102,19 @@ def _card_field(card: dict, key: str, source, expected=None):
     return value
 
 
+def _card_lookahead(card: dict, mode: str, source) -> int:
+    """An incremental graph states its lookahead; a window graph's output lag is fixed by its window."""
+    if mode == INCREMENTAL:
+        lookahead = _card_field(card, "lookahead", source)
+        if lookahead not in LOOKAHEADS or isinstance(lookahead, bool):
+            raise InputError(source, "model_card.lookahead",
+                             f"expected one of {', '.join(map(str, LOOKAHEADS))}, got {lookahead!r}")
+        _card_field(card, "output_lag_frames", source, lookahead)
+        return lookahead
+    _card_field(card, "output_lag_frames", source, OUTPUT_LAG_FRAMES)
+    return OUTPUT_LAG_FRAMES
+
+
 def parse_model_card(text: str | None, source) -> ModelCard:
     """Validate the card against the facts this runtime implements."""
     if text is None:
@@ -119,6 +135,7 @@ def parse_model_card(text: str | None, source) -> ModelCard:
     mode = _card_field(card, "mode", source)
     if mode not in ONLINE_MODES:
         raise InputError(source, "model_card.mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
+    lookahead = _card_lookahead(card, mode, source)
     skeleton = skeleton_from_dict(_card_field(card, "skeleton", source), f"{source}: model_card.skeleton")
     floor_y = _card_field(card, "floor_y", source)
     if not isinstance(floor_y, (int, float)) or not np.isfinite(floor_y):
@@ -141,4 +158,4 @@ def parse_model_card(text: str | None, source) -> ModelCard:
         if initial.shape != shape:
             raise InputError(source, f"{field}.initial", f"expected shape {list(shape)}, got {list(initial.shape)}")
         states.append(StateEntry(str(s["name"]), str(s["input"]), str(s["output"]), shape, initial))
-    return ModelCard(mode, str(card.get("precision", "")), skeleton, float(floor_y), tuple(states), card)
+    return ModelCard(mode, str(card.get("precision", "")), lookahead, skeleton, float(floor_y), tuple(states), card)

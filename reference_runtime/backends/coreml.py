@@ -19,7 +19,6 @@ from reference_runtime.backends.coreml_mil import (
     CoreMLInterpreterModel, check_card_precision, load_model_proto, measure_precision, user_metadata,
 )
 from reference_runtime.backends.results import result_from_outputs
-from reference_runtime.constants import OUTPUT_LAG_FRAMES
 from reference_runtime.errors import InputError
 
 
@@ -59,7 +58,7 @@ class CoreMLBackend:
         self.mode = self.card.mode
         self.precision = self.measured.precision
         self.skeleton = self.card.skeleton
-        self.lookahead = OUTPUT_LAG_FRAMES
+        self.lookahead = self.card.lookahead
         self.use_coreml = sys.platform == "darwin" if use_coreml is None else use_coreml
         if self.use_coreml:
             import coremltools as ct
@@ -94,6 +93,6 @@ class CoreMLBackend:
         if self.loop is not None:
             self.loop.advance(out)
         self.state = state
-        result = result_from_outputs(out, self.calls)
+        result = result_from_outputs(out, self.calls, self.lookahead)
         self.calls += 1
         return result

@@ -19,7 +19,7 @@ from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.artifacts.precision import check_card, check_claim, measure_artifact, plan_nodes
 from reference_runtime.backends.base import all_finite
 from reference_runtime.backends.results import FrameResult, online_frame_index
-from reference_runtime.constants import IMU_DIM, ONLINE_MODES, OUTPUT_LAG_FRAMES
+from reference_runtime.constants import IMU_DIM, ONLINE_MODES
 from reference_runtime.errors import InputError
 
 RESULT_NAMES = ("pose", "joints", "tran", "contact_logits", "joint_velocity")
@@ -49,7 +49,7 @@ class OnnxRuntimeBackend:
                         self.measured, plan_nodes(self.card.raw))
         self.precision = self.measured.precision
         self.skeleton = self.card.skeleton
-        self.lookahead = OUTPUT_LAG_FRAMES
+        self.lookahead = self.card.lookahead
         self.threads = threads
         self._check_signature()
         self._allocate()

@@ -25,11 +25,11 @@ class FrameResult:
     timings: dict[str, float] | None = None   # seconds per stage: frontend, network, translation, physics, total
 
 
-def result_from_outputs(outputs: dict[str, np.ndarray], call_index: int) -> FrameResult:
+def result_from_outputs(outputs: dict[str, np.ndarray], call_index: int, lookahead: int) -> FrameResult:
     """The FrameResult of one step-graph call (outputs by the contract's names)."""
     return FrameResult(pose=outputs["pose"], joints=outputs["joints"], tran=outputs["tran"],
                        contact_logits=outputs["contact_logits"], joint_velocity=outputs["joint_velocity"],
-                       frame_index=online_frame_index(call_index))
+                       frame_index=online_frame_index(call_index, lookahead))
 
 
 def stack_results(results: list[FrameResult]) -> dict[str, np.ndarray]:
@@ -59,10 +59,9 @@ def split_flags(flags: np.ndarray) -> list[list[str]]:
     return [[f for f in str(s).split(FLAG_SEPARATOR) if f] for s in np.asarray(flags).reshape(-1)]
 
 
-def online_frame_index(call_index: int, lookahead: int | None = None) -> int:
+def online_frame_index(call_index: int, lookahead: int) -> int:
     """Input frame that call `call_index` (fed that frame) describes; the warm-up calls all describe frame 0.
 
-    lookahead: frames between the newest input and the output; None is the window modes' fixed lag.
+    lookahead: frames between the newest input and the output (the backend's, from its card).
     """
-    from reference_runtime.constants import OUTPUT_LAG_FRAMES
-    return max(0, call_index - (OUTPUT_LAG_FRAMES if lookahead is None else lookahead))
+    return max(0, call_index - lookahead)
