@@ -1,17 +1,17 @@
 """Torch-free command line of the runtime: numpy + onnxruntime (+ osqp for --physics) only.
 
-  python -m reference_runtime replay IN.npz --artifact DIR_OR_ARTIFACT [--mode stream|compat] [--precision P]
-      [--format onnx|ort|coreml] --out OUT.npz
+  python -m reference_runtime replay IN.npz --artifact DIR_OR_ARTIFACT [--mode stream|compat|incremental]
+      [--lookahead L] [--precision P] [--format onnx|ort|coreml] --out OUT.npz
   python -m reference_runtime replay --recording REC.npz|REC.csv --artifact DIR --out OUT.npz \\
       [--calib-reference DEV:START:END --calib-tpose START:END | --calibration CALIB.json] \\
       [--placement DEV=SITE ...] [--sync START:END] [--save-calibration CALIB.json] [--save-input IMU.npz]
-  python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat] [--precision P] [--format onnx|ort|coreml]
+  python -m reference_runtime info DIR_OR_ONNX [--mode stream|compat|incremental] [--precision P] [--format onnx|ort|coreml]
   python -m reference_runtime bench --artifact DIR_OR_ONNX [--mode] [--precision] [--format] [--frames 600]
       [--threads 1] [--physics]
 
-An export directory's artifact is picked by --mode (default stream), --precision (default fp32) and
---format (default .onnx, else .ort, else .mlpackage), by artifacts.card.resolve_artifact; a file must
-be what they name. A Core ML package runs in the numpy MIL interpreter (no coremltools, no torch).
+An export directory's artifact is picked by --mode (default stream), --precision (default fp32),
+--format (default .onnx, else .ort, else .mlpackage) and, for incremental, --lookahead, by
+artifacts.card.resolve_artifact; a file must be what they name. A Core ML package runs in the numpy MIL interpreter (no coremltools, no torch).
 
 IN.npz holds `imu` (T, 60) float32 (normalised, masked model input) and optionally `timestamps`
 (T,) seconds, which enables gap handling. NaN/Inf values are refused (exit 2, first bad index), as
@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.constants import IMU_DIM, ONLINE_MODES
+from reference_runtime.constants import IMU_DIM, LOOKAHEADS, ONLINE_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.frontend.faults import NAN_POLICIES
 from reference_runtime.io.interrupts import INTERRUPTS, exit_code, sigterm_raises
@@ -139,8 +139,12 @@ def _runner(args, **options):
     from reference_runtime.artifacts.card import ARTIFACT_FORMATS, resolve_artifact
     from reference_runtime.runner import open_artifact
 
-    picked = resolve_artifact(args.artifact, args.mode, args.precision, args.format, tuple(ARTIFACT_FORMATS))
-    return open_artifact(picked.path, mode=args.mode, precision=args.precision, **options)
+    picked = resolve_artifact(args.artifact, args.mode, args.precision, args.format, tuple(ARTIFACT_FORMATS),
+                              args.lookahead)
+    runner = open_artifact(picked.path, mode=args.mode, precision=args.precision, **options)
+    if args.lookahead is not None and runner.lookahead != args.lookahead:
+        raise InputError(picked.path, "model_card.lookahead", f"is {runner.lookahead}; --lookahead asked for {args.lookahead}")
+    return runner
 
 
 def replay(args) -> dict:
@@ -240,6 +244,8 @@ def _picking_args(parser) -> None:
 
     parser.add_argument("--mode", choices=ONLINE_MODES, default=None,
                         help="which graph of an export directory (default stream); checked against a file's card")
+    parser.add_argument("--lookahead", type=int, choices=LOOKAHEADS, default=None,
+                        help="incremental only: which lookahead's graph (default: the one exported); checked against a file's card")
     parser.add_argument("--precision", choices=EXPORT_PRECISIONS, default=None,
                         help="which precision of an export directory (default fp32); checked against a file's manifest")
     parser.add_argument("--format", choices=tuple(ARTIFACT_FORMATS), default=None,

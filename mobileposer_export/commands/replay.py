@@ -27,9 +27,10 @@ def replay(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Checkpoint (release, Lightning or ours); default: the bundled demo."),
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON with `parents` and 24 `rest_joints` (with --artifact: must match the baked-in one)."),
     mode: Optional[str] = typer.Option(None, "--mode", help="stream (default), compat (the release's online code), offline or incremental "
-                                                            "(torch only for now: carried forward state, --lookahead frames ahead); an artifact has its own mode."),
+                                                            "(carried forward state, --lookahead frames ahead); an artifact has its own mode."),
     lookahead: Optional[int] = typer.Option(None, "--lookahead", help="incremental only: frames between the newest input and the output, 0-4 (default 4, "
-                                                                      "the release's latency); each costs 33.3 ms of latency."),
+                                                                      "the release's latency); each costs 33.3 ms of latency. With --artifact: "
+                                                                      "picks (and checks) the exported graph's."),
     backend: Optional[str] = typer.Option(None, "--backend", help="torch (default), onnx or coreml (these two run --artifact)."),
     artifact: Optional[Path] = typer.Option(None, "--artifact", help="Exported step graph: .onnx, .ort or .mlpackage, or an export directory (from mpx export)."),
     precision: PickedPrecision = None,
@@ -50,6 +51,7 @@ def replay(
       mpx replay walk.npz --artifact exports/demo/compat_fp32.onnx --out walk_onnx.npz
       mpx replay walk.npz --artifact exports/demo --mode stream --precision int8 --out walk_int8.npz
       mpx replay walk.npz --mode incremental --lookahead 2 --out walk_inc2.npz
+      mpx replay walk.npz --artifact exports/inc --mode incremental --precision int8 --out walk_inc_int8.npz
     """
     if mode is not None and mode not in REFERENCE_MODES:
         raise InputError(None, "--mode", f"expected one of {', '.join(REFERENCE_MODES)}, got {mode!r}")
@@ -75,15 +77,16 @@ def replay(
         if backend == "torch":
             raise InputError(None, "--backend", "the torch backend runs a checkpoint, not --artifact; use onnx or coreml")
         if mode == "offline":
-            raise InputError(None, "--mode", "exported step graphs are online (stream or compat); offline has no step graph")
-        if mode == INCREMENTAL:
-            raise InputError(artifact, "--mode", "no incremental step graph exported yet; run it with the torch backend (--checkpoint)")
+            raise InputError(None, "--mode", "exported step graphs are online (stream, compat or incremental); "
+                                             "offline has no step graph")
         from reference_runtime.artifacts.card import ARTIFACT_FORMATS, ONNX_FORMATS, resolve_artifact
         formats = {"onnx": ONNX_FORMATS, "coreml": ("coreml",)}.get(backend, tuple(ARTIFACT_FORMATS))
-        artifact = resolve_artifact(artifact, mode, precision, fmt, formats).path
+        artifact = resolve_artifact(artifact, mode, precision, fmt, formats, lookahead).path
         backend = backend or backend_for_artifact(artifact)
         runner = make_backend(backend, mode, skeleton=load_skeleton(skeleton) if skeleton is not None else None,
                               artifact=artifact, physics=physics, physics_deadline_ms=physics_deadline_ms)
+        if lookahead is not None and runner.lookahead != lookahead:
+            raise InputError(artifact, "model_card.lookahead", f"is {runner.lookahead}; --lookahead asked for {lookahead}")
     else:
         backend = backend or "torch"
         if backend != "torch":

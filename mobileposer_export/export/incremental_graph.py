@@ -5,8 +5,8 @@ frames (`frames`; the call prepends the newest and drops the oldest), and per bi
 two layers' carried forward LSTM state (`<block>_h`, `<block>_c`, (2, 1, hidden): layer 0, layer 1).
 The backward directions start from zero inside the call, so they hold no state.
 
-Not yet part of `mpx export` / the Runner (they accept the window modes only); export_incremental_onnx
-writes one fp32 ONNX artifact with its model card (mode, lookahead, states).
+`mpx export --mode incremental` builds it (export/pipeline.py); export_incremental_onnx writes one fp32
+ONNX artifact with its model card (export/card.py: mode, lookahead, states).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from reference_runtime.body.skeleton import Skeleton
 from mobileposer_export.model.kinematics import online_translation_step, reduced_r6d_to_local_pose
 from mobileposer_export.model.networks import MobilePoserNetworks
 from mobileposer_export.model.torch_backend import INCREMENTAL_BLOCKS, IncrementalBlock
-from mobileposer_export.export.step_graph import RESULT_OUTPUTS, RESULT_SHAPES, OnlineStep, StateSpec
+from mobileposer_export.export.step_graph import RESULT_OUTPUTS, OnlineStep, StateSpec
 
 _HIDDEN = {"joints": 256, "pose": 256, "contact": 64}
 
@@ -61,6 +61,7 @@ class IncrementalStepGraph(OnlineStep):
         if lookahead not in LOOKAHEADS:
             raise ValueError(f"lookahead {lookahead!r}; expected one of {LOOKAHEADS}")
         model = model.eval()
+        self.mode = INCREMENTAL
         self.lookahead = lookahead
         self.blocks = nn.ModuleDict({name: IncrementalBlock(net) for name, net in
                                      zip(INCREMENTAL_BLOCKS, (model.joints_net, model.pose_net, model.contact_net))})
@@ -97,47 +98,15 @@ class IncrementalStepGraph(OnlineStep):
                 joints_h, joints_c, pose_h, pose_c, contact_h, contact_c, vel_h_next, vel_c_next, feet, root_y_next)
 
 
-def build_incremental_card(checkpoint_sha256: str, skeleton: Skeleton, lookahead: int) -> dict:
-    """The window modes' card with this graph's mode, lookahead, inputs, outputs and states."""
-    from mobileposer_export.export.card import build_model_card
-    card = build_model_card(mode=INCREMENTAL, precision="fp32", checkpoint_sha256=checkpoint_sha256,
-                            skeleton=skeleton, pruned=False)
-    specs = incremental_state_specs(lookahead)
-    initial = incremental_initial_states(skeleton, lookahead)
-    inputs, outputs = incremental_names(lookahead)
-    card.update({
-        "lookahead": lookahead,
-        "output_lag_frames": lookahead,
-        "inputs": {"imu": [1, IMU_DIM], **{s.name: list(s.shape) for s in specs}},
-        "input_order": list(inputs),
-        "outputs": {**{k: list(v) for k, v in RESULT_SHAPES.items()},
-                    **{s.output: list(s.shape) for s in specs if s.output != "tran"}},
-        "output_order": list(outputs),
-        "states": [{"name": s.name, "input": s.name, "output": s.output, "shape": list(s.shape), "dtype": "float32",
-                    "initial": initial[s.name].tolist()} for s in specs],
-    })
-    return card
-
-
 def export_incremental_onnx(model: MobilePoserNetworks, skeleton: Skeleton, path, checkpoint_sha256: str,
                             lookahead: int = DEFAULT_LOOKAHEAD) -> Path:
     """Trace the incremental step graph to an fp32 ONNX file at `path` (written beside it, then renamed)."""
-    import warnings
+    from mobileposer_export.export.card import build_model_card
+    from mobileposer_export.export.onnx_export import export_onnx
 
-    from mobileposer_export.export.onnx_export import OPSET, finish_traced
-
-    path = Path(path)
     step = IncrementalStepGraph(model, skeleton, lookahead).eval()
+    card = build_model_card(mode=INCREMENTAL, precision="fp32", checkpoint_sha256=checkpoint_sha256,
+                            skeleton=skeleton, lookahead=lookahead)
     initial = incremental_initial_states(skeleton, lookahead)
-    inputs, outputs = incremental_names(lookahead)
-    example = (torch.zeros(1, IMU_DIM),) + tuple(torch.from_numpy(initial[name].copy()) for name in inputs[1:])
-    card = build_incremental_card(checkpoint_sha256, skeleton, lookahead)
-
-    def write(tmp: Path) -> None:
-        with warnings.catch_warnings(), torch.no_grad():
-            warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notes; shapes are static
-            torch.onnx.export(step, example, str(tmp), input_names=list(inputs), output_names=list(outputs),
-                              opset_version=OPSET, dynamo=False, do_constant_folding=True)
-        finish_traced(tmp, card, f"MobilePoser incremental step graph (fp32, lookahead {lookahead}): "
-                                 "one call per IMU frame")
-    return atomic_write(path, write)  # a failed export leaves nothing half-written
+    # a failed export leaves nothing half-written
+    return atomic_write(Path(path), lambda tmp: export_onnx(step, initial, tmp, card))

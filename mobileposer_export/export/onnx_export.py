@@ -11,35 +11,45 @@ import tempfile
 import warnings
 from pathlib import Path
 
+import numpy as np
 import onnx
 import torch
 
 from reference_runtime.artifacts.manifest import CARD_KEY
+from reference_runtime.constants import IMU_DIM
 
 from mobileposer_export.export.card import card_json
-from mobileposer_export.export.step_graph import INPUT_NAMES, OUTPUT_NAMES, StepGraph, example_inputs
+from mobileposer_export.export.step_graph import OnlineStep
 
 OPSET = 18
 REQUIRED_OPERATORS_SUFFIX = ".required_operators.config"
 
 
-def export_onnx(step: StepGraph, initial: dict, path: Path, card: dict) -> Path:
-    """Trace `step` to ONNX at `path` with static shapes, the contract's names and the model card."""
+def export_onnx(step: OnlineStep, initial: dict, path: Path, card: dict) -> Path:
+    """Trace `step` (a window StepGraph or the IncrementalStepGraph) to ONNX at `path` with static
+    shapes, the card's input and output names, and the model card embedded."""
     path = Path(path)
+    inputs, outputs = card["input_order"], card["output_order"]
+    # a zero frame and the initial states, in the graph's input order
+    example = (torch.zeros(1, IMU_DIM),) + tuple(torch.from_numpy(np.array(initial[name], dtype=np.float32))
+                                                 for name in inputs[1:])
     with warnings.catch_warnings(), torch.no_grad():
         # the TorchScript exporter maps nn.LSTM onto ONNX LSTM nodes (the dynamo one is ~15x slower here);
         # its deprecation and batch-size warnings do not apply to these fixed-shape graphs
         warnings.simplefilter("ignore")
-        torch.onnx.export(step.eval(), example_inputs(initial), str(path), input_names=list(INPUT_NAMES),
-                          output_names=list(OUTPUT_NAMES), opset_version=OPSET, dynamo=False,
+        torch.onnx.export(step.eval(), example, str(path), input_names=list(inputs),
+                          output_names=list(outputs), opset_version=OPSET, dynamo=False,
                           do_constant_folding=True)
-    return finish_traced(path, card, f"MobilePoser {card['mode']} step graph ({card['precision']}): one call per IMU frame")
+    ahead = f", lookahead {card['lookahead']}" if "lookahead" in card else ""
+    return finish_traced(path, card, f"MobilePoser {card['mode']} step graph ({card['precision']}{ahead}): "
+                                     "one call per IMU frame")
 
 
 def finish_traced(path: Path, card: dict, description: str) -> Path:
     """A traced step graph made whole: shapes inferred, the model card embedded, static shapes and
     the full ONNX checker required, saved in place."""
     model = onnx.load(str(path))
+    _share_initializers(model)
     model = onnx.shape_inference.infer_shapes(model, check_type=True, strict_mode=True, data_prop=True)
     model.producer_name = "mobileposer-export"
     model.doc_string = description
@@ -50,6 +60,23 @@ def finish_traced(path: Path, card: dict, description: str) -> Path:
     onnx.checker.check_model(model, full_check=True)
     onnx.save(model, str(path))
     return path
+
+
+def _share_initializers(model: onnx.ModelProto) -> None:
+    """Consumers of an Identity of a weight read the weight itself. The exporter routes a module's second
+    use (the incremental graph runs each forward LSTM twice) through such Identities; the quantizers
+    cannot see a weight behind one, and int8 kept an fp32 copy of each shared LSTM weight (the
+    incremental int8 graph: 18.4 MB, 7.6 MB with the weights shared). The window graphs have none."""
+    graph = model.graph
+    initializers = {i.name for i in graph.initializer}
+    outputs = {o.name for o in graph.output}
+    aliases = {n.output[0]: n.input[0] for n in graph.node
+               if n.op_type == "Identity" and n.input[0] in initializers and n.output[0] not in outputs}
+    for node in graph.node:
+        node.input[:] = [aliases.get(name, name) for name in node.input]
+    kept = [n for n in graph.node if not (n.op_type == "Identity" and n.output[0] in aliases)]
+    del graph.node[:]
+    graph.node.extend(kept)
 
 
 def check_static(model: onnx.ModelProto) -> None:

@@ -14,18 +14,18 @@ from pathlib import Path
 from typing import Callable
 
 from reference_runtime.artifacts.config import COREML_CONVERTED, Precision, load_plan
-from reference_runtime.constants import WINDOW_MODES
+from reference_runtime.constants import DEFAULT_LOOKAHEAD, INCREMENTAL, LOOKAHEADS, WINDOW_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import check_output_path, read_json
 from reference_runtime.body.skeleton import Skeleton
 
 from mobileposer_export.model.checkpoints import Checkpoint
 from mobileposer_export.progress import frame_progress
-from mobileposer_export.export.card import build_model_card
+from mobileposer_export.export.card import build_model_card, graph_layout
 from mobileposer_export.export.manifest import (
     GENERATOR, MANIFEST_FORMAT, MANIFEST_FORMAT_VERSION, MANIFEST_NAME, artifact_entry, is_export_manifest, owned_files,
 )
-from mobileposer_export.export.step_graph import StepGraph, initial_states
+from mobileposer_export.export.step_graph import StepGraph
 
 FORMATS = ("onnx", "coreml")
 
@@ -47,9 +47,9 @@ class ExportReport:
     total_seconds: float = 0.0
 
 
-def _common_card(checkpoint: Checkpoint, skeleton: Skeleton, modes, precisions) -> dict:
+def _common_card(checkpoint: Checkpoint, skeleton: Skeleton, modes, precisions, lookahead) -> dict:
     card = build_model_card(mode=modes[0], precision=precisions[0], checkpoint_sha256=checkpoint.sha256,
-                            skeleton=skeleton)
+                            skeleton=skeleton, lookahead=lookahead if modes[0] == INCREMENTAL else None)
     # the manifest's card covers every artifact; each artifact's own card names its one mode and precision
     card["mode"] = list(modes)
     card["precision"] = list(precisions)
@@ -58,16 +58,22 @@ def _common_card(checkpoint: Checkpoint, skeleton: Skeleton, modes, precisions) 
 
 def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=WINDOW_MODES,
                      formats=FORMATS, precisions=("fp32",), progress: bool = True, plan_path=None,
-                     calibration_paths=None, force: bool = False) -> ExportReport:
+                     calibration_paths=None, force: bool = False, lookahead: int | None = None) -> ExportReport:
     """Build every artifact in a temporary directory beside out_dir, then move it into place.
 
     out_dir must be new, empty, or (with `force`) an earlier export, of which only the files its
     manifest lists are replaced; other files there are kept. Any other existing directory is refused.
     One export at a time holds out_dir (a lock beside it). Quantized artifacts are made from the fp32
     ones (built in staging/.fp32 when fp32 itself was not asked for); `plan_path` is the per-node plan
-    for ONNX `mixed`.
+    for ONNX `mixed` (a plan names the nodes of one graph: with incremental, of the incremental one).
+    `lookahead`: the incremental graph's, 0-4 (default 4); it is refused without incremental.
     """
     out_dir = Path(out_dir)
+    if lookahead is not None and INCREMENTAL not in modes:
+        raise InputError(None, "--lookahead", "applies to --mode incremental only (the window modes look 4 frames ahead)")
+    if lookahead is not None and lookahead not in LOOKAHEADS:
+        raise InputError(None, "--lookahead", f"expected one of {', '.join(map(str, LOOKAHEADS))}, got {lookahead}")
+    lookahead = DEFAULT_LOOKAHEAD if lookahead is None and INCREMENTAL in modes else lookahead
     precisions = [Precision(p) for p in precisions]
     if "onnx" in formats and "mixed" in precisions and plan_path is None:
         raise InputError(None, "--plan", "--precision mixed needs --plan PLAN.json for ONNX (write one with mpx quantize --auto)")
@@ -79,17 +85,24 @@ def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     with _output_lock(out_dir):
         return _export_locked(checkpoint, skeleton, out_dir, modes, formats, precisions, progress, plan_path,
-                              calibration_paths, _previous_export(out_dir, force))
+                              calibration_paths, _previous_export(out_dir, force), lookahead)
+
+
+def _step_graph(model, skeleton: Skeleton, mode: str, lookahead: int | None):
+    if mode == INCREMENTAL:
+        from mobileposer_export.export.incremental_graph import IncrementalStepGraph
+        return IncrementalStepGraph(model, skeleton, lookahead).eval()
+    return StepGraph(model, skeleton, mode, pruned=True).eval()
 
 
 def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisions, progress, plan_path,
-                   calibration_paths, previous: list[str] | None) -> ExportReport:
+                   calibration_paths, previous: list[str] | None, lookahead: int | None) -> ExportReport:
     source_sha = checkpoint.sha256 or "unknown"
     if not checkpoint.sha256:
         checkpoint = Checkpoint(checkpoint.state_dict, checkpoint.kind, checkpoint.path, source_sha, checkpoint.metadata)
     model = checkpoint.build_model()
-    initial = initial_states(skeleton)
-    steps = {mode: StepGraph(model, skeleton, mode, pruned=True).eval() for mode in modes}
+    steps = {mode: _step_graph(model, skeleton, mode, lookahead) for mode in modes}
+    initial = {mode: graph_layout(mode, skeleton, lookahead if mode == INCREMENTAL else None)[1] for mode in modes}
 
     staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.export-", dir=out_dir.parent))
     umask = os.umask(0)
@@ -98,7 +111,13 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
     tasks: list[tuple[str, Callable[[], list[dict]]]] = []
 
     def card_for(mode, precision):
-        return build_model_card(mode=mode, precision=precision, checkpoint_sha256=source_sha, skeleton=skeleton)
+        return build_model_card(mode=mode, precision=precision, checkpoint_sha256=source_sha, skeleton=skeleton,
+                                lookahead=lookahead if mode == INCREMENTAL else None)
+
+    def listed(path, fmt, precision, mode, state, **extra):
+        if mode == INCREMENTAL:  # the picker tells incremental artifacts of different lookaheads apart by it
+            extra["lookahead"] = lookahead
+        return artifact_entry(staging, path, fmt, precision, mode, state, **extra)
 
     base_dir = staging / ".fp32"
 
@@ -112,29 +131,29 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
         source = fp32_path(mode, ".onnx")
         if not source.exists():
             source.parent.mkdir(exist_ok=True)
-            export_onnx(steps[mode], initial, source, card_for(mode, "fp32"))
+            export_onnx(steps[mode], initial[mode], source, card_for(mode, "fp32"))
         path = staging / f"{mode}_{precision}.onnx"
         if precision != "fp32":
             from mobileposer_export.quantize.artifact import quantize_artifact
             quantize_artifact(source, path, precision, plan_path=plan_path, sequence_paths=calibration_paths)
         ort_path, config = convert_to_ort(path, staging / f"{mode}_{precision}.ort")
-        entries.append(artifact_entry(staging, path, "onnx", precision, mode, "explicit"))
-        entries.append(artifact_entry(staging, ort_path, "ort", precision, mode, "explicit", required_operators=config))
+        entries.append(listed(path, "onnx", precision, mode, "explicit"))
+        entries.append(listed(ort_path, "ort", precision, mode, "explicit", required_operators=config))
         return entries
 
     def coreml_task(mode, precision, target, state):
         from mobileposer_export.export.coreml_export import convert_coreml
         path = staging / f"{mode}_{precision}_{target}.mlpackage"
         if precision in COREML_CONVERTED:
-            convert_coreml(steps[mode], initial, skeleton, path, card_for(mode, precision), target, precision)
+            convert_coreml(steps[mode], initial[mode], skeleton, path, card_for(mode, precision), target, precision)
         else:
             from mobileposer_export.quantize.coreml_quant import compress_mlpackage
             source = fp32_path(mode, f"_{target}.mlpackage")
             if not source.exists():
                 source.parent.mkdir(exist_ok=True)
-                convert_coreml(steps[mode], initial, skeleton, source, card_for(mode, "fp32"), target, "fp32")
+                convert_coreml(steps[mode], initial[mode], skeleton, source, card_for(mode, "fp32"), target, "fp32")
             compress_mlpackage(source, path, precision)
-        return [artifact_entry(staging, path, "coreml", precision, mode, state, target=target)]
+        return [listed(path, "coreml", precision, mode, state, target=target)]
 
     for mode in modes:
         for requested in precisions:
@@ -160,7 +179,7 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
             artifacts.extend(entries)
         shutil.rmtree(base_dir, ignore_errors=True)
         manifest = {"generator": GENERATOR, "format": MANIFEST_FORMAT, "format_version": MANIFEST_FORMAT_VERSION,
-                    "artifacts": artifacts, "model_card": _common_card(checkpoint, skeleton, list(modes), list(precisions))}
+                    "artifacts": artifacts, "model_card": _common_card(checkpoint, skeleton, list(modes), list(precisions), lookahead)}
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1) + "\n")
         _install(staging, out_dir, previous)
     finally:

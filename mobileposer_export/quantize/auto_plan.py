@@ -1,7 +1,8 @@
 """The automatic precision plan: per-layer sensitivity in pose metrics, then the cheapest plan in budget.
 
-1. Sensitivity: quantize ONE weight-bearing node to int8, run the calibration sequences, measure the
-   pose-space drift against fp32 (mean joint angle, translation drift, contact agreement).
+1. Sensitivity: quantize ONE weight-bearing node to int8 (nodes sharing one weight, as the incremental
+   graph's forward LSTMs do, together: onnx_quant.weight_groups), run the calibration sequences, measure
+   the pose-space drift against fp32 (mean joint angle, translation drift, contact agreement).
 2. Order the nodes from least to most sensitive, a node's sensitivity being the largest share of any
    one budget it uses up alone (so a layer that barely turns joints but moves the translation is
    judged by the translation budget; a budget on a tensor error such as contact_logits_mean_abs
@@ -28,7 +29,7 @@ from reference_runtime.runner import Runner
 from reference_runtime.stream import stack_runtime_results
 
 from mobileposer_export.model.checkpoints import file_sha256
-from mobileposer_export.quantize.onnx_quant import apply_plan, quantizable_nodes
+from mobileposer_export.quantize.onnx_quant import apply_plan, quantizable_nodes, weight_groups
 
 
 class _NetworkTimed:
@@ -85,7 +86,9 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
     fp32_path = Path(fp32_path)
     budget, limits = limits, tightened(limits, margin)
     metrics = list(dict.fromkeys(REPORTED_METRICS + tuple(k.rsplit("_", 1)[0] for k in limits)))
-    nodes = quantizable_nodes(onnx.load(str(fp32_path), load_external_data=False))
+    graph = onnx.load(str(fp32_path), load_external_data=False)
+    nodes = quantizable_nodes(graph)
+    groups = weight_groups(graph)  # the search's units (each a single node in the window graphs)
     base_runner = Runner(fp32_path, threads=1)
     baselines = Recorded([base_runner.run(seq.imu) for seq in sequences])
     fp32, fp32_passed = _evaluate(fp32_path, sequences, baselines, limits)
@@ -96,10 +99,10 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
             return _evaluate(path, sequences, baselines, limits)
 
         sensitivity = {}
-        for node in progress(nodes, "layer sensitivity"):
-            s, _ = measure([node])
-            sensitivity[node] = {m: s[m] for m in metrics}
-        order = sorted(nodes, key=lambda n: budget_share(sensitivity[n], limits))
+        for group in progress(groups, "layer sensitivity"):
+            s, _ = measure(group)
+            sensitivity.update({node: {m: s[m] for m in metrics} for node in group})
+        order = sorted(groups, key=lambda g: budget_share(sensitivity[g[0]], limits))
         evaluated: dict[int, dict] = {0: fp32}
         passed = {0: fp32_passed}
         lo, hi = 0, len(order)  # invariant: k = lo passes (fp32 itself)
@@ -108,7 +111,7 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
             if lo >= hi:
                 break
             k = (lo + hi + 1) // 2
-            evaluated[k], passed[k] = measure(order[:k])
+            evaluated[k], passed[k] = measure([n for group in order[:k] for n in group])
             if passed[k]:
                 lo = k
             else:
@@ -116,10 +119,11 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
     passing = {k: s for k, s in evaluated.items() if passed[k]}
     best = max(passing)
     chosen = passing[best]
+    in_int8 = {n for group in order[:best] for n in group}
     timing = {"network_p50_ms": {str(k): s["network_p50_ms"] for k, s in sorted(evaluated.items())},
               "chosen": str(best)}
     plan = QuantizationPlan(
-        nodes={n: (Precision.INT8 if n in order[:best] else Precision.FP32) for n in nodes},
+        nodes={n: (Precision.INT8 if n in in_int8 else Precision.FP32) for n in nodes},
         provenance={"source_sha256": file_sha256(fp32_path), "budget": budget, "margin": margin, "search_limits": limits},
         results={
             "measured": {
@@ -128,7 +132,8 @@ def build_auto_plan(fp32_path, sequences, limits: dict[str, float], progress=lam
                 "sequences": [s.name for s in sequences], "frames": chosen["frames"],
             },
             "sensitivity": sensitivity,
-            "search": {str(k): {"int8_nodes": k, **{m: s[m] for m in metrics}, "bytes": s["bytes"], "passed": k in passing}
+            "search": {str(k): {"int8_nodes": sum(len(g) for g in order[:k]), **{m: s[m] for m in metrics},
+                                "bytes": s["bytes"], "passed": k in passing}
                        for k, s in sorted(evaluated.items())},
         })
     return plan, timing

@@ -30,6 +30,7 @@ from reference_runtime.artifacts.precision import measure_graph, parse_onnx
 from reference_runtime.artifacts.card import parse_model_card
 
 QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")
+WEIGHT_SLOTS = {"LSTM": (1, 2)}  # the inputs a quantizer rewrites (LSTM: W and R; MatMul / Gemm: B)
 
 
 def quantizable_nodes(model: onnx.ModelProto) -> list[str]:
@@ -37,6 +38,19 @@ def quantizable_nodes(model: onnx.ModelProto) -> list[str]:
     initializers = {i.name for i in model.graph.initializer}
     return [n.name for n in model.graph.node
             if n.op_type == "LSTM" or (n.op_type in ("MatMul", "Gemm") and len(n.input) > 1 and n.input[1] in initializers)]
+
+
+def weight_groups(model: onnx.ModelProto) -> list[tuple[str, ...]]:
+    """The quantizable nodes in groups that share one weight (the incremental graph runs each forward
+    LSTM twice, on the same weights), in graph order; every node of a window graph is its own group.
+    A group is quantized alike: int8 of one node's weight would turn its sharer's weight int8 too."""
+    initializers = {i.name for i in model.graph.initializer}
+    by_weight: dict[str, list[str]] = {}
+    nodes = {n.name: n for n in model.graph.node}
+    for name in quantizable_nodes(model):
+        weight = nodes[name].input[1]
+        by_weight.setdefault(weight if weight in initializers else name, []).append(name)
+    return [tuple(group) for group in by_weight.values()]
 
 
 def _card(model: onnx.ModelProto, source) -> dict:
@@ -149,14 +163,74 @@ def _scratch_cwd():
             os.chdir(previous)
 
 
+SHARED_COPY = "__shared"  # suffix of the per-node copies _unshared makes (numbered after it)
+
+
+def _unshared(model: onnx.ModelProto) -> dict[str, str]:
+    """Give each weight-bearing node its own copy of a weight it shares (copy name -> original name).
+
+    onnxruntime's LSTM quantizer reshapes the weight initializer in place, so the second LSTM on the
+    same weight no longer sees a 3-D weight and falls back to a DequantizeLinear (an int8-static node
+    in an int8 graph); _reshared merges the quantized copies again."""
+    copies: dict[str, str] = {}
+    initializers = {i.name: i for i in model.graph.initializer}
+    nodes = {n.name: n for n in model.graph.node}
+    for group in weight_groups(model):
+        for k, name in enumerate(group[1:], 1):
+            node = nodes[name]
+            for slot in WEIGHT_SLOTS.get(node.op_type, (1,)):
+                original = node.input[slot]
+                if original not in initializers:
+                    continue
+                copy = onnx.TensorProto()
+                copy.CopyFrom(initializers[original])
+                copy.name = f"{original}{SHARED_COPY}{k}"
+                model.graph.initializer.append(copy)
+                node.input[slot] = copy.name
+                copies[copy.name] = original
+    return copies
+
+
+def _same_tensor(a: onnx.TensorProto, b: onnx.TensorProto) -> bool:
+    from onnx import numpy_helper
+    return (a.data_type == b.data_type and list(a.dims) == list(b.dims)
+            and np.array_equal(numpy_helper.to_array(a), numpy_helper.to_array(b)))
+
+
+def _reshared(model: onnx.ModelProto, copies: dict[str, str]) -> None:
+    """Point the nodes back at one initializer where a copy and its original quantized to the same
+    bytes (and at the original where a copy stayed as it was), and drop the copies."""
+    initializers = {i.name: i for i in model.graph.initializer}
+    alias = {}
+    for copy, original in copies.items():
+        for name in list(initializers):
+            if name.startswith(copy):
+                twin = original + name[len(copy):]  # the quantizers name what they make after the weight
+                if twin in initializers and _same_tensor(initializers[name], initializers[twin]):
+                    alias[name] = twin
+    for node in model.graph.node:
+        node.input[:] = [alias.get(i, i) for i in node.input]
+    kept = [i for i in model.graph.initializer if i.name not in alias]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(kept)
+
+
 def _quantized(src, quantize):
-    """The model quantize(src path, out path) writes, run in a scratch cwd with `src` resolved first."""
+    """The model quantize(src path, out path) writes, run in a scratch cwd with `src` resolved first
+    (weights shared between nodes given a copy each for the quantizer, merged again after)."""
     src = Path(src).resolve()  # before the cwd changes
     with tempfile.TemporaryDirectory() as tmp:
+        model = onnx.load(str(src))
+        copies = _unshared(model)
+        if copies:
+            src = Path(tmp) / "unshared.onnx"
+            onnx.save(model, str(src))
         out = Path(tmp) / "q.onnx"
         with _scratch_cwd():
             quantize(str(src), str(out))
-        return onnx.load(str(out))
+        quantized = onnx.load(str(out))
+        _reshared(quantized, copies)
+        return quantized
 
 
 def _quiet_quantizer():
@@ -253,6 +327,12 @@ def apply_plan(src, dst, plan: QuantizationPlan | dict) -> Path:
         raise InputError(plan.source, "nodes", f"not quantizable nodes of this graph: {', '.join(unknown[:5])}")
     op_types = {n.name: n.op_type for n in model.graph.node}
     nodes = plan.resolved((name, op_types[name]) for name in quantizable_nodes(model))
+    for group in weight_groups(model):
+        planned = [nodes.get(name, Precision.FP32) for name in group]
+        if len(set(planned)) > 1:
+            raise InputError(plan.source, f"nodes.{group[1]}",
+                             f"shares its weights with {', '.join(n for n in group if n != group[1])}; plan them alike "
+                             f"(planned {', '.join(f'{n} {p}' for n, p in zip(group, planned))})")
     int8 = [n for n, p in nodes.items() if p is Precision.INT8]
     fp16 = {n for n, p in nodes.items() if p is Precision.FP16}
     with tempfile.TemporaryDirectory() as tmp:

@@ -17,7 +17,7 @@ import numpy as np
 
 from reference_runtime.comparator.budgets import budget_name, budget_section, load_budgets
 from reference_runtime.comparator.harness import Recorded, evaluate
-from reference_runtime.constants import COMBOS, MODES, site_mask
+from reference_runtime.constants import COMBOS, DEFAULT_LOOKAHEAD, INCREMENTAL, MODES, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write, load_npz, save_npz_deterministic
 from reference_runtime.body.rotations import matrix_to_axis_angle
@@ -55,7 +55,10 @@ RAW_SPEC = GoldenSpec("walk", "lw_rp_h", 5013)
 RAW_NAME = "raw_walk_lw_rp_h"
 RAW_RECORDING = "raw_walk_recording.npz"
 PLAN_PATH = "plans/demo_stream_mixed.json"
-EXPECTED_CONFIGS = tuple((mode, False) for mode in MODES) + (("stream", True),)
+# incremental: its torch reference at the default lookahead (4) only; its quantized artifacts are judged
+# against it, not against the window modes (a different function: issue 15)
+EXPECTED_CONFIGS = tuple((mode, False) for mode in MODES) + (("stream", True), (INCREMENTAL, False))
+GOLDEN_LOOKAHEAD = DEFAULT_LOOKAHEAD
 
 
 def expected_name(sequence: str, mode: str, physics: bool) -> str:
@@ -156,7 +159,8 @@ def reference_outputs(checkpoint: Checkpoint, skeleton, imu: np.ndarray, mode: s
 
     from mobileposer_export.model.torch_backend import TorchReference
 
-    out = StreamRunner(TorchReference(checkpoint.build_model(), skeleton, mode), physics=physics).run(imu)
+    lookahead = GOLDEN_LOOKAHEAD if mode == INCREMENTAL else None
+    out = StreamRunner(TorchReference(checkpoint.build_model(), skeleton, mode, lookahead), physics=physics).run(imu)
     return {key: out[key] for key in OUTPUT_KEYS}
 
 
@@ -164,12 +168,13 @@ def sequence_names() -> list[str]:
     return [s.name for s in SPECS] + [RAW_NAME]
 
 
-def write_files(out_dir: Path, checkpoint: Checkpoint, names=None, progress=None) -> list[Path]:
-    """Write the sequences and expected outputs of `names` (default: all) under out_dir."""
+def write_files(out_dir: Path, checkpoint: Checkpoint, names=None, progress=None,
+                configs=EXPECTED_CONFIGS) -> list[Path]:
+    """Write the sequences and the expected outputs of `configs` of `names` (default: all) under out_dir."""
     skeleton = resolve_skeleton_for(checkpoint)
     names = list(names or sequence_names())
     specs = {s.name: s for s in SPECS}
-    work = [(name, cfg) for name in names for cfg in [None, *EXPECTED_CONFIGS]]
+    work = [(name, cfg) for name in names for cfg in [None, *configs]]
     written = []
     imu: dict[str, np.ndarray] = {}
     for name, cfg in (progress(work) if progress else work):
@@ -217,16 +222,26 @@ def generate(out_dir: Path = GOLDEN_DIR, checkpoint_path: Path = DEMO_CHECKPOINT
     files = sorted(write_files(out_dir, checkpoint, progress=progress))
     files.append(write_plan(out_dir, checkpoint, progress))
     files.append(out_dir / "budgets.toml")
+    return write_manifest(out_dir, checkpoint_path, checkpoint, files)
+
+
+def write_manifest(out_dir: Path, checkpoint_path: Path, checkpoint: Checkpoint, files, names=None,
+                   configs=EXPECTED_CONFIGS) -> dict:
+    """MANIFEST.json over `files`: the sequences `names` (default all) and the expected `configs`."""
+    names = set(names or sequence_names())
+    sequences = [{"name": s.name, "kind": s.kind, "combo": s.combo, "seed": s.seed, "frames": int(SECONDS * 30)}
+                 for s in SPECS if s.name in names]
+    if RAW_NAME in names:
+        sequences.append({"name": RAW_NAME, "kind": RAW_SPEC.kind, "combo": RAW_SPEC.combo, "seed": RAW_SPEC.seed,
+                          "frames": int(SECONDS * 30), "recording": RAW_RECORDING})
     manifest = {
         "generator": GENERATE_COMMAND,
         "checkpoint": {"path": _relative(checkpoint_path, out_dir.parent), "sha256": checkpoint.sha256},
         "skeleton": resolve_skeleton_for(checkpoint).name,
         "versions": _versions(),
         "made_on": float_fingerprint(),
-        "sequences": [{"name": s.name, "kind": s.kind, "combo": s.combo, "seed": s.seed, "frames": int(SECONDS * 30)}
-                      for s in SPECS] + [{"name": RAW_NAME, "kind": RAW_SPEC.kind, "combo": RAW_SPEC.combo,
-                                          "seed": RAW_SPEC.seed, "frames": int(SECONDS * 30), "recording": RAW_RECORDING}],
-        "expected": [{"mode": m, "physics": p} for m, p in EXPECTED_CONFIGS],
+        "sequences": sequences,
+        "expected": [{"mode": m, "physics": p} for m, p in configs],
         "files": {_relative(p, out_dir): file_sha256(p) for p in files},
     }
     atomic_write(out_dir / MANIFEST_NAME, lambda tmp: tmp.write_text(json.dumps(manifest, indent=1) + "\n"))
@@ -275,6 +290,14 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
         raise InputError(path, "model_card.source_checkpoint_sha256",
                          f"exported from checkpoint {card_sha[:12]}…, but the goldens are of {manifest['checkpoint']['sha256'][:12]}… "
                          f"({manifest['checkpoint']['path']})")
+    if backend.mode == INCREMENTAL and backend.lookahead != GOLDEN_LOOKAHEAD:
+        raise InputError(path, "model_card.lookahead",
+                         f"is {backend.lookahead}; the goldens exist for lookahead {GOLDEN_LOOKAHEAD} only "
+                         f"(export with --lookahead {GOLDEN_LOOKAHEAD} to verify)")
+    if {"mode": backend.mode, "physics": physics} not in manifest.get("expected", []):
+        raise InputError(Path(golden_dir) / MANIFEST_NAME, "expected",
+                         f"holds no expected outputs for mode {backend.mode}{' with physics' if physics else ''}; "
+                         f"regenerate the goldens with `{GENERATE_COMMAND}`")
     names = sequences or [s["name"] for s in manifest["sequences"]]
     known = {s["name"] for s in manifest["sequences"]}
     unknown = sorted(set(names) - known)
@@ -289,7 +312,7 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
                       [load_sequence(Path(golden_dir) / "sequences" / f"{name}.npz") for name in names],
                       budget_section(load_budgets(budgets_path), section, budgets_path))
     return {"artifact": str(path), "backend": backend_kind, "precision": backend.precision, "mode": backend.mode,
-            "physics": physics, "sequences": names, "budget_section": section,
+            "lookahead": backend.lookahead if backend.mode == INCREMENTAL else None, "physics": physics, "sequences": names, "budget_section": section,
             "checks": [c.to_dict() for c in result.checks], "passed": result.passed,
             "tensor": result.tensor}
 

@@ -53,19 +53,24 @@ class ArtifactRef:
 
 
 def resolve_artifact(artifact, mode: str | None = None, precision: str | None = None, fmt: str | None = None,
-                     formats: tuple[str, ...] = ONNX_FORMATS) -> ArtifactRef:
+                     formats: tuple[str, ...] = ONNX_FORMATS, lookahead: int | None = None) -> ArtifactRef:
     """The one artifact picker of both CLIs. A file (of one of `formats`, the forms the caller can
     open, in order of preference) is itself; a directory (or its manifest.json) -> the manifest entry
-    of `mode` (default stream), `precision` (default fp32) and format `fmt` (default: the first of
-    `formats` it has). Whatever a manifest lists is checked against it (sha256, bytes, inside the
-    directory) before it is opened, and a file it lists must be the precision and format asked for."""
+    of `mode` (default stream), `precision` (default fp32), format `fmt` (default: the first of
+    `formats` it has) and, for incremental, `lookahead` (default: whichever is listed first; a lookahead
+    without a mode picks incremental).
+    Whatever a manifest lists is checked against it (sha256, bytes, inside the directory) before it
+    is opened, and a file it lists must be the precision, format and lookahead asked for (an unlisted
+    file's lookahead is its card's, which the caller checks once it is open)."""
+    if lookahead is not None and mode not in (None, INCREMENTAL):
+        raise InputError(None, "--lookahead", "applies to --mode incremental only (the window modes look 4 frames ahead)")
     if fmt is not None and fmt not in formats:
         raise InputError(None, "--format", f"expected one of {', '.join(formats)}, got {fmt!r}")
     allowed = (fmt,) if fmt else formats
     suffixes = {ARTIFACT_FORMATS[f] for f in allowed}
     path = Path(artifact)
     if (path.is_dir() and path.suffix != ".mlpackage") or path.name == MANIFEST_NAME:
-        return _from_manifest(path, mode, precision or "fp32", allowed)
+        return _from_manifest(path, mode, precision or "fp32", allowed, lookahead)
     expected = " or ".join(sorted(suffixes))
     if not path.exists():
         raise InputError(path, None, f"artifact not found (expected an {expected} artifact or an export directory)")
@@ -78,17 +83,24 @@ def resolve_artifact(artifact, mode: str | None = None, precision: str | None = 
     if precision is not None and entry.precision != precision:
         raise InputError(manifest.path, f"artifacts[{path.name}].precision",
                          f"is {entry.precision!r}; --precision asked for {precision!r}")
+    if lookahead is not None and entry.lookahead != lookahead:
+        raise InputError(manifest.path, f"artifacts[{path.name}].lookahead",
+                         f"is {entry.lookahead!r}; --lookahead asked for {lookahead}")
     return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
 
 
-def _from_manifest(target: Path, mode: str | None, precision: str, formats: tuple[str, ...]) -> ArtifactRef:
+def _from_manifest(target: Path, mode: str | None, precision: str, formats: tuple[str, ...],
+                   lookahead: int | None) -> ArtifactRef:
     manifest = load_manifest(target)
-    mode = mode or "stream"
-    candidates = [e for e in manifest.entries if e.mode == mode and e.precision == precision and e.format in formats]
+    mode = mode or ("stream" if lookahead is None else INCREMENTAL)
+    candidates = [e for e in manifest.entries if e.mode == mode and e.precision == precision and e.format in formats
+                  and (lookahead is None or e.lookahead == lookahead)]
     if not candidates:
-        have = sorted({f"{e.mode}/{e.precision}/{e.format}" for e in manifest.entries})
+        have = sorted({f"{e.mode}{'' if e.lookahead is None else f' (lookahead {e.lookahead})'}/{e.precision}/{e.format}"
+                       for e in manifest.entries})
+        asked = "" if lookahead is None else f", lookahead {lookahead}"
         raise InputError(manifest.path, "artifacts", f"no {'/'.join(formats)} artifact for mode {mode!r}, precision "
-                                                     f"{precision!r}; has {', '.join(have)}")
+                                                     f"{precision!r}{asked}; has {', '.join(have)}")
     entry = min(candidates, key=lambda e: (formats.index(e.format), e.index))  # the preferred form, first listed
     return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
 

@@ -11,6 +11,7 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
+from reference_runtime.constants import INCREMENTAL, LOOKAHEADS
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import file_sha256, read_json
 
@@ -57,6 +58,7 @@ class ManifestEntry:
     mode: str
     raw: dict
     files: tuple[ListedFile, ...]  # the artifact itself first
+    lookahead: int | None = None  # an incremental artifact's (the window modes' is fixed)
 
     @property
     def sha256(self) -> str:
@@ -134,6 +136,20 @@ def _listed(manifest: Manifest, item: dict, field: str) -> ListedFile:
     return ListedFile(field, path, sha, size)
 
 
+def _lookahead(manifest_path: Path, item: dict, field: str, mode: str) -> int | None:
+    """An incremental entry's lookahead (mpx export writes it); no other mode's entry has one."""
+    if "lookahead" not in item:
+        if mode == INCREMENTAL:
+            raise InputError(manifest_path, f"{field}.lookahead", "missing: an incremental artifact states its lookahead")
+        return None
+    value = item["lookahead"]
+    if mode != INCREMENTAL:
+        raise InputError(manifest_path, f"{field}.lookahead", f"only incremental artifacts have one; this is {mode}")
+    if isinstance(value, bool) or value not in LOOKAHEADS:
+        raise InputError(manifest_path, f"{field}.lookahead", f"expected one of {', '.join(map(str, LOOKAHEADS))}, got {value!r}")
+    return value
+
+
 def load_manifest(target) -> Manifest:
     """An export directory's manifest (`target` is the directory or its manifest.json), every entry's
     shape and path checked; no file is hashed until an entry is used (`Manifest.verified`)."""
@@ -156,9 +172,10 @@ def load_manifest(target) -> Manifest:
         files = [_listed(manifest, item, field)]
         files += [_listed(manifest, value, f"{field}.{key}") for key, value in item.items()
                   if isinstance(value, dict) and "sha256" in value]
+        mode = _string(path, item, "mode", field)
         entries.append(ManifestEntry(i, files[0].path, _string(path, item, "format", field),
-                                     _string(path, item, "precision", field), _string(path, item, "mode", field),
-                                     item, tuple(files)))
+                                     _string(path, item, "precision", field), mode, item, tuple(files),
+                                     _lookahead(path, item, field, mode)))
     return Manifest(path, path.parent, raw, tuple(entries))
 
 
