@@ -38,6 +38,28 @@ def exported(tmp_path_factory):
     return out
 
 
+INCREMENTAL_ARTIFACTS = [f"incremental_{p}.onnx" for p in ("fp32", "fp16", "int8", "int8-static", "mixed")]
+
+
+@pytest.fixture(scope="module")
+def exported_incremental(tmp_path_factory, imu):
+    """The incremental graph at every ONNX precision; mixed by a plan with int8 LSTMs and fp16
+    projections (the plan a search could pick, both quantized forms side by side), int8-static
+    calibrated on the test's own frames to stay fast."""
+    from reference_runtime.artifacts.config import Precision, QuantizationPlan, write_plan
+    from reference_runtime.io.files import save_npz
+
+    tmp = tmp_path_factory.mktemp("rotations-incremental")
+    plan = write_plan(tmp / "plan.json", QuantizationPlan(
+        {}, op_types={"LSTM": Precision.INT8, "MatMul": Precision.FP16, "Gemm": Precision.FP16}))
+    calibration = save_npz(tmp / "calibration.npz", {"imu": imu})
+    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
+    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), tmp / "export", modes=("incremental",),
+                     formats=("onnx",), precisions=("fp32", "fp16", "int8", "int8-static", "mixed"),
+                     plan_path=plan, calibration_paths=[calibration], progress=False)
+    return tmp / "export"
+
+
 @pytest.fixture(scope="module")
 def imu():
     return load_sequence(GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").imu[:FRAMES]
@@ -45,7 +67,16 @@ def imu():
 
 @pytest.mark.parametrize("name", ARTIFACTS)
 def test_pose_output_is_orthonormal(exported, imu, name):
-    path = exported / name
+    check_orthonormal(exported / name, imu)
+
+
+@pytest.mark.parametrize("name", INCREMENTAL_ARTIFACTS)
+def test_incremental_pose_output_is_orthonormal(exported_incremental, imu, name):
+    check_orthonormal(exported_incremental / name, imu)
+
+
+def check_orthonormal(path, imu):
+    name = path.name
     pose = make_backend(backend_for_artifact(path), None, artifact=path).run(imu)["pose"].astype(np.float64)
     assert pose.shape == (FRAMES, 24, 3, 3)
     gram = np.swapaxes(pose, -1, -2) @ pose

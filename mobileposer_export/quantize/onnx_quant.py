@@ -351,6 +351,8 @@ def apply_plan(src, dst, plan: QuantizationPlan | dict) -> Path:
             planned = fp16 | {f"{n}_{part}" for n in fp16 for part in ("MatMul", "Add")}
             block = [n.name for n in staged.graph.node if n.name not in planned]
             staged = convert_float_to_float16(staged, keep_io_types=True, node_block_list=block)
+            # e.g. the pose decode: fp32 from node to node, or its matrices are off orthonormal by ~3e-3
+            _pass_fp32_between_blocked(staged, set(block))
     # the card records what the written graph measures; a plan entry the graph does not hold fails
     measured = measure_graph(parse_onnx(staged.SerializeToString(), dst)).nodes
     for name in sorted(set(nodes) | set(measured)):
