@@ -188,7 +188,9 @@ def test_regeneration_reproduces_the_golden_files(tmp_path, demo):
     tolerances = {physics: budget_section(budgets, "regeneration.physics" if physics else "regeneration", GOLDEN_DIR)
                   for physics in (False, True)}
     written = write_files(tmp_path, checkpoint, names=["squat_rp", "raw_walk_lw_rp_h"])
-    assert len(written) == 2 * 5 + 1
+    # per sequence: its input and one file per expected config (stream, compat, offline, stream+physics,
+    # incremental); the raw sequence also its recording
+    assert len(written) == 2 * 6 + 1
     for path in written:
         rel = path.relative_to(tmp_path).as_posix()
         problems = regeneration_differences(path, GOLDEN_DIR / rel, tolerances[rel.endswith("_physics.npz")])
