@@ -64,6 +64,26 @@ def _report_text(report):
     return "; ".join(f"{c['metric']}={c['measured']:.4g} ({c['kind']} {c['limit']:g})" for c in report["checks"])
 
 
+@pytest.fixture(scope="module")
+def incremental_exports(tmp_path_factory, demo):
+    """The incremental ONNX artifacts, once the goldens hold the incremental reference's outputs."""
+    if {"mode": "incremental", "physics": False} not in check_manifest().get("expected", []):
+        pytest.skip("the goldens predate the incremental mode's expected outputs; run `mpx golden generate`")
+    checkpoint, skeleton = demo
+    out = tmp_path_factory.mktemp("golden-incremental") / "export"
+    export_artifacts(checkpoint, skeleton, out, modes=("incremental",), formats=("onnx",),
+                     precisions=("fp32", "fp16", "int8"), progress=False)
+    return out
+
+
+@pytest.mark.parametrize("name", ["incremental_fp32.onnx", "incremental_fp16.onnx", "incremental_int8.onnx"])
+def test_incremental_artifacts_meet_golden_budgets(incremental_exports, name):
+    """Judged against the incremental torch reference (lookahead 4) under their precision's section."""
+    report = verify_artifact(incremental_exports / name)
+    assert (report["mode"], report["lookahead"]) == ("incremental", 4)
+    assert report["passed"], _report_text(report)
+
+
 @pytest.mark.parametrize("rel", ONNX_ARTIFACTS)
 def test_onnx_artifacts_meet_golden_budgets(exports, rel):
     report = verify_artifact(_resolve(exports, rel))
