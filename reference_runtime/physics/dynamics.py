@@ -127,6 +127,8 @@ class BodyState:
     wdot_cross_p: np.ndarray      # (24, 3) wdot_k x p_k
     w_cross_v: np.ndarray         # (24, 3) w_k x v_k
     offset_columns: np.ndarray    # (3, 72) [p_k]x R_k laid out as Jacobian columns (k, c)
+    rotation_columns: np.ndarray  # (3, 72) R_k laid out as Jacobian columns (k, c)
+    chain_terms: np.ndarray       # (24, 15) w, wdot, w x p, wdot x p, w x v: summed along chains by points()
 
 
 class ArticulatedBody:
@@ -145,34 +147,45 @@ class ArticulatedBody:
         for i, p in enumerate(self.parents):
             depth[i] = 0 if p < 0 else depth[p] + 1
         self._levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
+        self._level_parents = [(level, self._parent_index[level]) for level in self._levels]
+        self._offsets_column = self.offsets[:, :, None]
+        # [b, k]: bone k (from k's parent to k) lies on the way from the root to joint b
+        self._bone_chain = self._ancestor_f.copy()
+        self._bone_chain[:, self._is_root] = 0.0
+        # the ancestor mask repeated per Jacobian column (k, c), for each body
+        self._column_mask = np.repeat(self._ancestor_f, 3, axis=1)
         # body inertia I = V diag(l) V^T = (V sqrt(l)) (V sqrt(l))^T, so a world inertia is (R V sqrt(l)) (...)^T
         eigval, eigvec = np.linalg.eigh(inertia.inertia)
         self._inertia_root = eigvec * np.sqrt(np.maximum(eigval, 0.0))[:, None, :]
         self._sqrt_mass = np.sqrt(inertia.mass)
+        self._com_column = np.asarray(inertia.com_offset, dtype=np.float64)[:, :, None]
 
     # -- kinematics -----------------------------------------------------------------------
     def state(self, local_rotations: np.ndarray, root_position: np.ndarray, qdot: np.ndarray) -> BodyState:
         rotation = np.empty((N_JOINTS, 3, 3))
-        position = np.empty((N_JOINTS, 3))
         rotation[0] = local_rotations[0]
-        position[0] = root_position
-        for level in self._levels:  # all joints of one tree depth at once, parents before children
-            parent = self._parent_index[level]
+        for level, parent in self._level_parents:  # all joints of one tree depth at once, parents before children
             rotation[level] = rotation[parent] @ local_rotations[level]
-            position[level] = position[parent] + (rotation[parent] @ self.offsets[level][:, :, None])[:, :, 0]
+        # each bone in world axes, then every joint as the root plus the bones on its chain (one product)
+        bones = (rotation[self._parent_index] @ self._offsets_column)[:, :, 0]
+        position = root_position + self._bone_chain @ bones
         xi = qdot[3:].reshape(N_JOINTS, 3)
         w_rel = (rotation @ xi[:, :, None])[:, :, 0]
         omega = self._ancestor_f @ w_rel
-        omega_parent = np.where(self._is_root[:, None], 0.0, omega[self._parent_index])
+        omega_parent = omega[self._parent_index]
+        omega_parent[self._is_root] = 0.0
         w_rel_dot = cross(omega_parent, w_rel)
         alpha0 = self._ancestor_f @ w_rel_dot
         root_velocity = qdot[:3].copy()
         # v_b = v_root + sum over b's chain of w_k x (p_b - p_k) = v_root + omega_b x p_b - sum_k (w_k x p_k)
-        w_cross_p = cross(w_rel, position)
-        joint_velocity = root_velocity + cross(omega, position) - self._ancestor_f @ w_cross_p
+        crossed = cross(np.stack([w_rel, w_rel_dot, omega]), position)      # w x p, wdot x p, omega x p
+        joint_velocity = root_velocity + crossed[2] - self._ancestor_f @ crossed[0]
         offset_columns = (skew(position) @ rotation).transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)
+        w_cross_v = cross(w_rel, joint_velocity)
+        chain_terms = np.concatenate([w_rel, w_rel_dot, crossed[0], crossed[1], w_cross_v], axis=1)
         return BodyState(rotation, position, w_rel, w_rel_dot, omega, alpha0, joint_velocity, root_velocity,
-                         w_cross_p, cross(w_rel_dot, position), cross(w_rel, joint_velocity), offset_columns)
+                         crossed[0], crossed[1], w_cross_v, offset_columns,
+                         rotation.transpose(1, 0, 2).reshape(3, 3 * N_JOINTS), chain_terms)
 
     def points(self, state: BodyState, points: np.ndarray, bodies: np.ndarray):
         """Velocity, bias acceleration (Jdot qdot) and Jacobian (n, 3, 75) of world points fixed to bodies.
@@ -181,53 +194,56 @@ class ArticulatedBody:
         (mask @ ...) of per-joint terms, so nothing of size n x 24 x 3 is formed except the Jacobian.
         """
         x = np.asarray(points, dtype=np.float64)
-        mask = self._ancestor_f[bodies]                                   # (n, 24)
-        chain_omega = mask @ state.relative_omega                          # = the body's angular velocity
-        velocity = state.root_velocity + cross(chain_omega, x) - mask @ state.w_cross_p
-        chain_omega_dot = mask @ state.relative_omega_dot
-        bias = (cross(chain_omega_dot, x) - mask @ state.wdot_cross_p
-                + cross(chain_omega, velocity) - mask @ state.w_cross_v)
-        n = len(x)
-        jac = np.empty((n, 3, N_DOF))
+        sums = self._ancestor_f[bodies] @ state.chain_terms                 # every chain sum in one product
+        chain_omega = sums[:, 0:3]                                          # = the body's angular velocity
+        crossed = cross(sums[:, 0:6].reshape(-1, 2, 3).transpose(1, 0, 2), x)   # omega x x, omega_dot x x
+        velocity = state.root_velocity + crossed[0] - sums[:, 6:9]
+        bias = crossed[1] - sums[:, 9:12] + cross(chain_omega, velocity) - sums[:, 12:15]
+        jac = np.empty((len(x), 3, N_DOF))
         jac[:, :, :3] = np.eye(3)
         # column (k, c): (R_k e_c) x (x - p_k) = [p_k]x R_k e_c - [x]x R_k e_c, zero off the chain
-        rot_flat = state.rotation.transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)     # [a, (k, c)]
-        moved = (skew(x).reshape(3 * n, 3) @ rot_flat).reshape(n, 3, 3 * N_JOINTS)
-        jac[:, :, 3:] = (state.offset_columns[None] - moved) * np.repeat(mask, 3, axis=1)[:, None, :]
+        moved = skew(x) @ state.rotation_columns
+        jac[:, :, 3:] = (state.offset_columns - moved) * self._column_mask[bodies][:, None, :]
         return velocity, bias, jac
 
     def angular_jacobian(self, state: BodyState, bodies: np.ndarray) -> np.ndarray:
         """(n, 3, 75) map from qdot to the world angular velocity of each body."""
-        mask = self._ancestor_f[bodies]
         jac = np.zeros((len(bodies), 3, N_DOF))
-        rot_flat = state.rotation.transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)
-        jac[:, :, 3:] = rot_flat[None] * np.repeat(mask, 3, axis=1)[:, None, :]
+        jac[:, :, 3:] = state.rotation_columns * self._column_mask[bodies][:, None, :]
         return jac
 
     def centres_of_mass(self, state: BodyState) -> np.ndarray:
-        return state.position + np.einsum("bij,bj->bi", state.rotation, self.inertia.com_offset)
+        return state.position + (state.rotation @ self._com_column)[:, :, 0]
 
     # -- dynamics -------------------------------------------------------------------------
     def mass_matrix_and_bias(self, state: BodyState):
-        """M (75, 75) and h (75,) with M qddot + h = generalised forces (gravity is in h).
+        """M (75, 75) and h (75,) with M qddot + h = generalised forces (gravity is in h)."""
+        _, com_bias, jc = self.points(state, self.centres_of_mass(state), self._all_bodies)
+        return self._mass_and_bias(state, com_bias, jc, self.angular_jacobian(state, self._all_bodies))
 
-        M = G^T G with G stacking sqrt(m_b) Jc_b and S_b^T Jw_b, where S_b S_b^T is body b's world
-        inertia, so one symmetric product builds it.
-        """
-        bodies = self._all_bodies
-        com = self.centres_of_mass(state)
-        _, com_bias, jc = self.points(state, com, bodies)
-        jw = self.angular_jacobian(state, bodies)
-        m = self.inertia.mass
+    def frame(self, state: BodyState, bodies: np.ndarray):
+        """What one physics step needs, with one point pass for the joints and the centres of mass:
+        M, h, the angular Jacobians (24, 3, 75) of all bodies, and velocity, bias acceleration and
+        Jacobian of the joint positions of `bodies`."""
+        n = len(bodies)
+        points = np.concatenate([state.position[bodies], self.centres_of_mass(state)])
+        velocity, bias, jac = self.points(state, points, np.concatenate([bodies, self._all_bodies]))
+        jw = self.angular_jacobian(state, self._all_bodies)
+        mass, h = self._mass_and_bias(state, bias[n:], jac[n:], jw)
+        return mass, h, jw, velocity[:n], bias[:n], jac[:n]
+
+    def _mass_and_bias(self, state: BodyState, com_bias, jc, jw):
+        """M = G^T G with G stacking sqrt(m_b) Jc_b and S_b^T Jw_b, where S_b S_b^T is body b's world
+        inertia, so one symmetric product builds it; h from the same Jacobians."""
         root = state.rotation @ self._inertia_root                         # (24, 3, 3): S_b
         stacked = np.concatenate([jc * self._sqrt_mass[:, None, None],
                                   root.transpose(0, 2, 1) @ jw]).reshape(-1, N_DOF)
         mass_matrix = stacked.T @ stacked
         world_inertia = root @ root.transpose(0, 2, 1)
-        spin = (world_inertia @ state.omega[:, :, None])[:, :, 0]
-        force = m[:, None] * (com_bias - GRAVITY)
-        torque = (world_inertia @ state.alpha0[:, :, None])[:, :, 0] + cross(state.omega, spin)
-        bias = jc.reshape(-1, N_DOF).T @ force.reshape(-1) + jw.reshape(-1, N_DOF).T @ torque.reshape(-1)
+        spin, torque = (world_inertia @ np.stack([state.omega, state.alpha0], axis=2)).transpose(2, 0, 1)
+        force = self.inertia.mass[:, None] * (com_bias - GRAVITY)
+        torque = torque + cross(state.omega, spin)
+        bias = np.concatenate([jc, jw]).reshape(-1, N_DOF).T @ np.concatenate([force, torque]).reshape(-1)
         return mass_matrix, bias
 
 

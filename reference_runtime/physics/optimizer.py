@@ -298,7 +298,7 @@ class PhysicsOptimizer:
         # rows of its own; that leaves a dense (qddot, beta) cost block and a few bound rows, which
         # OSQP solves in far fewer iterations than the badly scaled equality-constrained form.
         P = BlockPattern((self.n_var, self.n_var), upper_triangular=True)
-        self._p_all = P.add(np.arange(self.n_var), np.arange(self.n_var))
+        P.add(np.arange(self.n_var), np.arange(self.n_var))  # the whole upper triangle
         A = BlockPattern((self.n_con, self.n_var))
         self._a_beta = A.add_entries(np.arange(self.n_beta), self.n_acc + np.arange(self.n_beta))
         # one entry list for all guard rows, with the (guard, axis, dof) each value is gathered from;
@@ -326,15 +326,35 @@ class PhysicsOptimizer:
         self._feet_chains = np.array(chains).T if len(chains[0]) == len(chains[1]) else None
         self._guard_rows = slice(guard_row0, guard_row0 + n_guard_rows)
         self._beta_rows = slice(0, self.n_beta)
-        self._P, self._A = P, A
         self._P_matrix, self._A_matrix = P.build(), A.build()
         A.set(self._a_beta, np.ones(self.n_beta))
         self._point_joints = np.array(sorted(set(self.guard_joints) | set(TRACKED_VELOCITY_JOINTS) | set(self.force_joints)))
         self._point_index = {j: i for i, j in enumerate(self._point_joints)}
-        self._track_weights = np.where(np.array(TRACKED_VELOCITY_JOINTS) == 0, s.root_velocity_weight,
-                                       s.velocity_weight)
+        self._track_weights = np.repeat(np.where(np.array(TRACKED_VELOCITY_JOINTS) == 0, s.root_velocity_weight,
+                                                 s.velocity_weight), 3)
         self._qp_rot = self._qp_column[np.setdiff1d(np.arange(3, N_DOF), self._leaf_dofs)]
         self.solver: osqp.OSQP | None = None
+        # per-frame index work done once: the rows of the point pass, the index grids, the cost's
+        # constant part, and where each changing value lands in OSQP's data arrays
+        self._track_joints = np.array(TRACKED_VELOCITY_JOINTS)
+        self._track_rows = np.array([self._point_index[j] for j in TRACKED_VELOCITY_JOINTS])
+        self._force_array = np.array(self.force_joints, dtype=np.int64)
+        self._force_rows = np.array([self._point_index[j] for j in self.force_joints], dtype=np.int64)
+        self._force_foot_side = np.array([FEET.index(j) if j in FEET else 0 for j in self.force_joints], dtype=np.int64)
+        self._guard_array = np.array(self.guard_joints, dtype=np.int64)
+        self._guard_rows_index = np.array([self._point_index[j] for j in self.guard_joints], dtype=np.int64)
+        self._qp_qp = np.ix_(self._qp_dofs, self._qp_dofs)
+        self._qp_leaf = np.ix_(self._qp_dofs, self._leaf_dofs)
+        self._hessian_base = np.zeros((self.n_var, self.n_var))
+        self._hessian_base[self._qp_rot, self._qp_rot] = 1.0
+        self._root_diagonal = (np.arange(3), np.arange(3))
+        self._lower = np.zeros(self.n_con)
+        self._upper = np.zeros(self.n_con)
+        P_csc = self._P_matrix
+        self._p_flat = P_csc.indices * self.n_var + np.repeat(np.arange(self.n_var), np.diff(P_csc.indptr))
+        self._p_data = np.zeros(P_csc.nnz)
+        self._a_data = A.data()
+        self._a_guard_positions = A.positions(self._a_guard)
 
     def _generators(self, points: np.ndarray) -> np.ndarray:
         """(n, 6, 16) wrenches about each joint of the 16 (point, pyramid edge) unit forces; points (n, 4, 3)
@@ -375,8 +395,8 @@ class PhysicsOptimizer:
         solver = osqp.OSQP()
         P = self._P_matrix.copy()
         A = self._A_matrix.copy()
-        P.data = self._P.data()
-        A.data = self._A.data()
+        P.data = self._p_data
+        A.data = self._a_data
         n = self.n_con
         # no clock by default; the deadline, when asked for, is set before each solve to what is
         # left of the frame's budget
@@ -525,10 +545,7 @@ class PhysicsOptimizer:
         s = self.settings
         dt = self.dt
         state = self.body.state(self.rotations, self.root, self.qdot)
-        mass, bias = self.body.mass_matrix_and_bias(state)
-        joints = self._point_joints
-        velocity, point_bias, jac = self.body.points(state, state.position[joints], joints)
-        idx = self._point_index
+        mass, bias, ang, velocity, point_bias, jac = self.body.frame(state, self._point_joints)
         floor = self.floor_y
         qp, leaf = self._qp_dofs, self._leaf_dofs
 
@@ -539,13 +556,11 @@ class PhysicsOptimizer:
         xi = self.qdot[3:]
         pd = (s.kp_angle * (angle_error - dt * xi) - s.kd_angle * xi) / (1.0 + s.kd_angle * dt + s.kp_angle * dt * dt)
         pd_target = np.concatenate([np.zeros(3), pd])
-        qddot = np.zeros(N_DOF)
-        qddot[leaf] = pd_target[leaf]
-        hessian = np.zeros((self.n_var, self.n_var))
-        hessian[self._qp_rot, self._qp_rot] = 1.0
+        leaf_acc = pd_target[leaf]
         gradient = np.zeros(self.n_var)
         gradient[:self.n_acc] = -pd_target[qp]
         gradient[:3] = 0.0
+        hessian = self._hessian_base.copy()
         if tran_ref is not None and s.translation_weight > 0:
             # the root towards the kinematic translation, the same stable PD law
             error = tran_ref + self._tran_offset - self.root
@@ -553,69 +568,59 @@ class PhysicsOptimizer:
             kp, kd = s.kp_translation, s.kd_translation
             target = (kp * (error - dt * lag) - kd * lag) / (1.0 + kd * dt + kp * dt * dt)
             w2 = s.translation_weight ** 2
-            hessian[np.arange(3), np.arange(3)] += w2
+            hessian[self._root_diagonal] += w2
             gradient[:3] = -w2 * target
 
-        # joint-velocity tracking through point Jacobians
-        tracked = [idx[j] for j in TRACKED_VELOCITY_JOINTS]
-        j_track, v_track, bias_track = jac[tracked], velocity[tracked], point_bias[tracked]
-        target = velocity_targets[list(TRACKED_VELOCITY_JOINTS)]
+        # joint-velocity tracking through point Jacobians: Jacobian, velocity, Jdot qdot and target of
+        # each tracked joint, as one row block
+        n_track = len(TRACKED_VELOCITY_JOINTS)
+        rows = np.concatenate([jac[self._track_rows].reshape(n_track, -1), velocity[self._track_rows],
+                               point_bias[self._track_rows], velocity_targets[self._track_joints]], axis=1)
         if self.velocity_frame == "root_relative":
             # the joints' velocities relative to the root (the network's own quantity) and the root's
             # velocity as separate terms: compared in world axes, every joint would pull the root
             # towards the network's root velocity 20 times over, and the legs would bend instead
             # wherever a planted foot holds the root back
-            j_track, v_track, bias_track, target = (_relative_to_root(a)
-                                                    for a in (j_track, v_track, bias_track, target))
-        j_track = j_track.reshape(-1, N_DOF)
+            rows = _relative_to_root(rows)
+        j_track = rows[:, :3 * N_DOF].reshape(-1, N_DOF)
+        v_track, bias_track, target = (rows[:, 3 * N_DOF + 3 * k:3 * N_DOF + 3 * k + 3] for k in range(3))
         # PIP's law reaches the target velocity in one 1/60 s step; a longer step may reach it, not overshoot
         gain = min(1.0, 1.0 / (s.kd_velocity * dt))
         desired = gain * (s.kp_velocity * VELOCITY_TARGET_HORIZON_S * target - s.kd_velocity * v_track)
-        b_track = (desired - bias_track).reshape(-1) - j_track[:, leaf] @ qddot[leaf]
-        weights = np.repeat(self._track_weights, 3)
-        j_track = j_track[:, qp] * weights[:, None]
-        b_track = b_track * weights
+        b_track = ((desired - bias_track).reshape(-1) - j_track[:, leaf] @ leaf_acc) * self._track_weights
+        j_track = j_track[:, qp] * self._track_weights[:, None]
         hessian[:self.n_acc, :self.n_acc] += j_track.T @ j_track
         gradient[:self.n_acc] -= j_track.T @ b_track
 
         # contacts: which candidate joints touch, their force weights, and B (generalised force per beta)
-        lower = np.empty(self.n_con)
-        upper = np.empty(self.n_con)
-        beta_upper = np.zeros(self.n_beta)
+        lower, upper = self._lower, self._upper
         contacts = []
         force_map = np.zeros((N_DOF, self.n_beta))
         if self.force_joints:
-            ang = self.body.angular_jacobian(state, np.array(self.force_joints))
-            generators = self._generators(self._support_points(state.position))
-        for i, joint in enumerate(self.force_joints):
-            y = state.position[joint, 1]
-            touching = y <= floor + s.contact_tolerance_m
-            if joint in FEET:
-                side = FEET.index(joint)
-                touching |= (contact[side] > s.contact_probability_threshold) and (y <= floor + s.foot_contact_margin_m)
-            cols = slice(self.n_acc + 16 * i, self.n_acc + 16 * i + 16)
-            if touching:
-                beta_upper[16 * i:16 * i + 16] = np.inf
-                contacts.append(joint)
-            weight = (s.contact_force_weight * max(y - floor, s.min_contact_height_m)) ** 2
-            hessian[cols, cols] += weight * self._beta_gram
-            wrench_jac = np.concatenate([jac[idx[joint]], ang[i]], axis=0)                # (6, 75)
-            force_map[:, 16 * i:16 * i + 16] = wrench_jac.T @ generators[i]
-        lower[self._beta_rows] = 0.0
-        upper[self._beta_rows] = beta_upper
+            height = state.position[self._force_array, 1]
+            touching = height <= floor + s.contact_tolerance_m
+            probable = contact[self._force_foot_side] > s.contact_probability_threshold
+            touching |= self._is_foot & probable & (height <= floor + s.foot_contact_margin_m)
+            contacts = [joint for joint, touches in zip(self.force_joints, touching) if touches]
+            upper[self._beta_rows] = np.repeat(np.where(touching, np.inf, 0.0), 16)
+            weights = (s.contact_force_weight * np.maximum(height - floor, s.min_contact_height_m)) ** 2
+            for i, weight in enumerate(weights):
+                cols = slice(self.n_acc + 16 * i, self.n_acc + 16 * i + 16)
+                hessian[cols, cols] += weight * self._beta_gram
+            generators = self._generators(self._support_points(state.position))           # (n, 6, 16)
+            wrench_jac = np.concatenate([jac[self._force_rows], ang[self._force_array]], axis=1)  # (n, 6, 75)
+            force_map[:] = (np.swapaxes(wrench_jac, 1, 2) @ generators).transpose(1, 0, 2).reshape(N_DOF, -1)
 
         # torques and virtual root wrench: tau = M qddot - B beta + h, weighted (the kinematic
         # leaves' own torques are free: they carry a negligible inertia and nothing else)
-        dynamics = np.concatenate([mass[np.ix_(qp, qp)], -force_map[qp]], axis=1)              # (n_acc, n_var)
-        tau_offset = bias[qp] + mass[np.ix_(qp, leaf)] @ qddot[leaf]
+        dynamics = np.concatenate([mass[self._qp_qp], -force_map[qp]], axis=1)              # (n_acc, n_var)
+        tau_offset = bias[qp] + mass[self._qp_leaf] @ leaf_acc
         scaled = dynamics * self._tau_sqrt_weights[:, None]
         hessian += scaled.T @ scaled
         gradient += scaled.T @ (tau_offset * self._tau_sqrt_weights)
-        self._P.set(self._p_all, hessian)
 
         # guard joints: bounds on the next velocity v + dt (J qddot + Jdot qdot)
-        guard_index = [idx[j] for j in self.guard_joints]
-        height = state.position[list(self.guard_joints), 1]
+        height = state.position[self._guard_array, 1]
         rise = (floor - height) / dt                                  # next height >= floor
         below = height <= floor
         side = np.where(self._guard_is_foot, np.maximum(np.minimum(contact[self._guard_foot_side],
@@ -626,14 +631,15 @@ class PhysicsOptimizer:
         rise_cap = np.where(self._guard_is_foot, np.maximum(foot_slide, rise) + 1e-6, np.inf)
         guard_lower = np.stack([-slide, rise, -slide], axis=1)
         guard_upper = np.stack([slide, rise_cap, slide], axis=1)
-        predicted = velocity[guard_index] + dt * point_bias[guard_index]
+        predicted = velocity[self._guard_rows_index] + dt * point_bias[self._guard_rows_index]
         lower[self._guard_rows] = (guard_lower - predicted).reshape(-1)
         upper[self._guard_rows] = (guard_upper - predicted).reshape(-1)
-        self._A.set(self._a_guard, dt * jac[guard_index][self._guard_gather])
+        self._a_data[self._a_guard_positions] = dt * jac[self._guard_rows_index][self._guard_gather]
+        self._p_data = hessian.ravel()[self._p_flat]
 
         if self.solver is None:  # set up once, on the first real frame, with that frame's values
             self.solver = self._new_solver()
-        values = dict(q=gradient, l=lower, u=upper, Px=self._P.data(), Ax=self._A.data())
+        values = dict(q=gradient, l=lower, u=upper, Px=self._p_data, Ax=self._a_data)
         if not (np.isfinite(values["q"]).all() and np.isfinite(values["Px"]).all() and np.isfinite(values["Ax"]).all()
                 and not np.isnan(lower).any() and not np.isnan(upper).any()):
             return None, "invalid problem data", 0.0, tuple(contacts)
@@ -665,5 +671,7 @@ class PhysicsOptimizer:
         if not ok:
             return None, status, solve_ms, tuple(contacts)
         self._warm_x, self._warm_y = x, y
+        qddot = np.zeros(N_DOF)
+        qddot[leaf] = leaf_acc
         qddot[qp] = x[:self.n_acc]
         return qddot, status, solve_ms, tuple(contacts)

@@ -72,6 +72,12 @@ class BlockPattern:
             raise ValueError(f"block {handle}: expected {self._keep[handle].size} values, got {values.size}")
         self._values[self._starts[handle]:self._starts[handle + 1]] = values[self._keep[handle]]
 
+    def positions(self, handle: int) -> np.ndarray:
+        """Where the values of `handle` (as set() takes them, below-diagonal ones left out) land in data()."""
+        where = np.empty(self._order.size, dtype=np.int64)
+        where[self._order] = np.arange(self._order.size)
+        return where[self._starts[handle]:self._starts[handle + 1]]
+
     def data(self) -> np.ndarray:
         """The CSC data array for the values set so far."""
         return self._values[self._order]
