@@ -261,3 +261,46 @@ def test_nonsense_input_falls_back_and_physics_recovers(skeleton):
     rest = np.broadcast_to(np.eye(3), (24, 3, 3))
     results = [optimizer.step(rest, np.zeros((24, 3)), np.array([0.95, 0.95])) for _ in range(40)]
     assert not any(r.fell_back for r in results[5:])
+
+
+def test_reduced_qp_gives_the_whole_qps_physics_and_costs_less(skeleton, walk):
+    # arms and head minimised in closed form (Schur complement): the same physics as the whole QP to
+    # OSQP's tolerance, in clearly less OSQP time. Both run interleaved in this process, so the
+    # machine's load falls on both alike
+    estimate = walk[1]
+    whole_settings = PhysicsSettings(reduced_joints=())
+    poses, qp_cpu = {}, {"reduced": [], "whole": []}
+    for _ in range(2):
+        for name, settings in (("reduced", PhysicsSettings()), ("whole", whole_settings)):
+            pose, tran, optimizer, _ = run_physics(estimate, skeleton, settings)
+            assert optimizer.fallbacks == 0
+            poses[name] = pose, tran
+            qp_cpu[name] += optimizer.solve_cpu_times_ms
+    reduced = PhysicsOptimizer(skeleton).problem_size
+    assert reduced["variables"] == 95 and reduced["osqp_variables"] == 65
+    assert PhysicsOptimizer(skeleton, settings=whole_settings).problem_size["osqp_variables"] == 95
+    np.testing.assert_allclose(poses["reduced"][0], poses["whole"][0], atol=2e-3)
+    np.testing.assert_allclose(poses["reduced"][1], poses["whole"][1], atol=2e-3)
+    assert np.median(qp_cpu["reduced"]) < 0.8 * np.median(qp_cpu["whole"])
+    with pytest.raises(ValueError, match="reduced_joints"):
+        PhysicsOptimizer(skeleton, settings=PhysicsSettings(reduced_joints=(10,)))
+
+
+def test_a_hand_at_the_floor_is_held_by_the_whole_qp(skeleton):
+    # lying face down on straight arms (a push-up): the hands lowest. The input sinks the body 5 cm a
+    # frame into the floor; the hands' no-sinking rows are not in the reduced QP, so those frames are
+    # solved whole, and the hands stay on the floor
+    from reference_runtime.physics.dynamics import exp_so3
+    pose = np.broadcast_to(np.eye(3), (24, 3, 3)).copy()
+    pose[0] = exp_so3(np.array([np.pi / 2, 0.0, 0.0]))
+    pose[16], pose[17] = exp_so3(np.array([0.0, -np.pi / 2, 0.0])), exp_so3(np.array([0.0, np.pi / 2, 0.0]))
+    optimizer = PhysicsOptimizer(skeleton, settings=UNTIMED)
+    tran = optimizer.step(pose, np.zeros((24, 3)), np.zeros(2), np.array([0.0, -0.5, 0.0])).tran.copy()
+    _, joints = global_joints(pose[None], tran[None], skeleton)
+    assert joints[0, [22, 23], 1] == pytest.approx(skeleton.floor_y, abs=1e-6)  # lifted onto its hands
+    for _ in range(10):
+        tran[1] -= 0.05
+        result = optimizer.step(pose, np.zeros((24, 3)), np.zeros(2), tran)
+        _, joints = global_joints(result.pose[None], result.tran[None], skeleton)
+        assert joints[0, [22, 23], 1].min() > skeleton.floor_y - 5e-3
+    assert optimizer.fallbacks == 0 and optimizer.whole_solves > 0

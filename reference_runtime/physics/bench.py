@@ -108,6 +108,7 @@ def run_benchmark(seconds: float = 6.0, seed: int = 0, skeleton: Skeleton | None
             "frames": optimizer.frames,
             "qp_per_frame": optimizer.substeps,
             "fallbacks": optimizer.fallbacks,
+            "whole_solves": optimizer.whole_solves,
             "fallback_rate": optimizer.fallbacks / max(optimizer.frames - 1, 1),
         },
         "stage": {"wall_ms": _percentiles(optimizer.stage_ms), "cpu_ms": _percentiles(optimizer.stage_cpu_ms),

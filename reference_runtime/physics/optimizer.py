@@ -88,6 +88,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
+import scipy.sparse as sp
 
 from reference_runtime.physics.inertia import DEFAULT_BODY_MASS_KG, segment_inertia
 from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
@@ -170,6 +171,11 @@ class PhysicsSettings:
     # leaf bodies so light (toes 0.13 kg, fingertips 0.08 kg of 75 kg) that they follow their PD law
     # outside the QP with free torques; this takes 12 of the 75 accelerations out of the dense QP
     kinematic_leaves: tuple[int, ...] = (10, 11, 22, 23)
+    # joints (arms, neck and head: no contact force acts on them) whose accelerations are minimised
+    # in closed form before OSQP sees the problem (a Schur complement of the cost); their no-sinking
+    # rows are checked on the result, and only a frame that breaks one is solved whole. Exact either
+    # way; OSQP's dense block goes from 95 to 65 variables. () solves the whole problem every frame.
+    reduced_joints: tuple[int, ...] = (12, 13, 14, 15, 16, 17, 18, 19, 20, 21)
     # OSQP: a frame whose QP needs more than max_iter iterations falls back. No wall-clock limit by
     # default, so the same input gives the same bytes however loaded the machine is.
     max_iter: int = 400
@@ -267,8 +273,14 @@ class PhysicsOptimizer:
         for joint in s.kinematic_leaves:
             if joint in parents:
                 raise ValueError(f"kinematic_leaves: joint {joint} has children; only leaf bodies can leave the QP")
+        if set(s.reduced_joints) & (set(s.kinematic_leaves) | {0}):
+            raise ValueError("reduced_joints: not the root, nor a kinematic leaf")
         self._leaf_dofs = np.array(sorted(d for j in s.kinematic_leaves for d in joint_dofs(j)), dtype=np.int64)
-        self._qp_dofs = np.setdiff1d(np.arange(N_DOF), self._leaf_dofs)
+        reduced = np.array(sorted(d for j in s.reduced_joints for d in joint_dofs(j)), dtype=np.int64)
+        # the cost's accelerations: those OSQP keeps first, then the reduced ones
+        self._qp_dofs = np.concatenate([np.setdiff1d(np.arange(N_DOF), np.concatenate([self._leaf_dofs, reduced])),
+                                        reduced])
+        self.n_kept = self._qp_dofs.size - reduced.size
         self._qp_column = np.full(N_DOF, -1)
         self._qp_column[self._qp_dofs] = np.arange(self._qp_dofs.size)
         self.n_acc = self._qp_dofs.size
@@ -355,6 +367,28 @@ class PhysicsOptimizer:
         self._p_data = np.zeros(P_csc.nnz)
         self._a_data = A.data()
         self._a_guard_positions = A.positions(self._a_guard)
+        # the reduced problem OSQP solves every frame: variables kept accelerations and betas, rows
+        # the betas' and those of the guards whose chains hold no reduced joint (the others are checked)
+        reduced_cols = np.arange(self.n_kept, self.n_acc)
+        self._keep_vars = np.setdiff1d(np.arange(self.n_var), reduced_cols)
+        checked = np.array([np.isin(self._qp_column[chain_dofs(parents, parents[j])], reduced_cols).any()
+                            for j in self.guard_joints], dtype=bool)
+        self._checked_guards = np.nonzero(checked)[0]
+        self._keep_rows = np.concatenate([np.arange(self.n_beta),
+                                          (guard_row0 + 3 * np.nonzero(~checked)[0][:, None] + np.arange(3)).reshape(-1)])
+        self._checked_rows = (guard_row0 + 3 * self._checked_guards[:, None] + np.arange(3)).reshape(-1)
+        positions = self._A_matrix.copy()
+        positions.data = np.arange(1.0, positions.nnz + 1.0)  # 1-based: no position reads as an explicit zero
+        kept_a = positions[self._keep_rows][:, self._keep_vars].tocsc()
+        kept_a.sort_indices()
+        self._a_kept_positions = kept_a.data.astype(np.int64) - 1
+        kept_a.data = np.ones(kept_a.nnz)
+        self._A_kept = kept_a
+        n_x = self._keep_vars.size
+        self._P_kept = sp.csc_matrix(np.triu(np.ones((n_x, n_x))))
+        self._P_kept.sort_indices()
+        self._p_kept_flat = self._P_kept.indices * n_x + np.repeat(np.arange(n_x), np.diff(self._P_kept.indptr))
+        self._full_solver: osqp.OSQP | None = None
 
     def _generators(self, points: np.ndarray) -> np.ndarray:
         """(n, 6, 16) wrenches about each joint of the 16 (point, pyramid edge) unit forces; points (n, 4, 3)
@@ -388,19 +422,21 @@ class PhysicsOptimizer:
         """Variables, constraints and non-zeros of the fixed QP pattern (for reports)."""
         return {"variables": self.n_var, "constraints": self.n_con,
                 "P_nnz": int(self._P_matrix.nnz), "A_nnz": int(self._A_matrix.nnz),
+                "osqp_variables": int(self._keep_vars.size), "osqp_constraints": int(self._keep_rows.size),
+                "reduced_joints": list(self.settings.reduced_joints),
                 "force_joints": list(self.force_joints), "guard_joints": list(self.guard_joints)}
 
-    def _new_solver(self) -> osqp.OSQP:
+    def _new_solver(self, values: dict, full: bool) -> osqp.OSQP:
         s = self.settings
         solver = osqp.OSQP()
-        P = self._P_matrix.copy()
-        A = self._A_matrix.copy()
-        P.data = self._p_data
-        A.data = self._a_data
-        n = self.n_con
+        P = (self._P_matrix if full else self._P_kept).copy()
+        A = (self._A_matrix if full else self._A_kept).copy()
+        P.data = values["Px"]
+        A.data = values["Ax"]
+        n = A.shape[0]
         # no clock by default; the deadline, when asked for, is set before each solve to what is
         # left of the frame's budget
-        solver.setup(P, np.zeros(self.n_var), A, -np.ones(n), np.ones(n), verbose=False, polishing=False,
+        solver.setup(P, np.zeros(P.shape[0]), A, -np.ones(n), np.ones(n), verbose=False, polishing=False,
                      warm_starting=True, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
                      time_limit=NO_TIME_LIMIT_S, check_termination=s.check_termination, rho=s.rho, alpha=s.alpha,
                      adaptive_rho=ADAPTIVE_RHO_ITERATIONS, adaptive_rho_interval=s.adaptive_rho_interval,
@@ -420,6 +456,7 @@ class PhysicsOptimizer:
         self.qdot = np.zeros(N_DOF)
         self.frames = 0
         self.fallbacks = 0
+        self.whole_solves = 0  # QPs solved whole because the reduced solution broke a checked guard row
         self.solve_times_ms: list[float] = []
         self.statuses: dict[str, int] = {}
         self.iterations: list[int] = []
@@ -431,6 +468,8 @@ class PhysicsOptimizer:
         # a fresh solver too: its adaptive rho carries over between frames, so a reset stream would
         # otherwise not repeat the bytes of a fresh one
         self.solver = None
+        self._full_solver = None
+        self._full_warm: tuple[np.ndarray, np.ndarray] | None = None
 
     def _reference_feet(self, pose, tran):
         """(2, 3) positions of the feet of the kinematic input, or None without a translation."""
@@ -539,6 +578,7 @@ class PhysicsOptimizer:
             if isinstance(exc, osqp.OSQPException) and not (exc.args and exc.args[0] in _DATA_ERRORS):
                 raise
             self.solver, self._warm_x, self._warm_y = None, None, None
+            self._full_solver, self._full_warm = None, None
             return None, DEGENERATE_STATUS, 0.0, ()
 
     def _build_and_solve(self, pose_ref, velocity_targets, contact, budget_ms, tran_ref):
@@ -637,8 +677,6 @@ class PhysicsOptimizer:
         self._a_data[self._a_guard_positions] = dt * jac[self._guard_rows_index][self._guard_gather]
         self._p_data = hessian.ravel()[self._p_flat]
 
-        if self.solver is None:  # set up once, on the first real frame, with that frame's values
-            self.solver = self._new_solver()
         values = dict(q=gradient, l=lower, u=upper, Px=self._p_data, Ax=self._a_data)
         if not (np.isfinite(values["q"]).all() and np.isfinite(values["Px"]).all() and np.isfinite(values["Ax"]).all()
                 and not np.isnan(lower).any() and not np.isnan(upper).any()):
@@ -647,16 +685,68 @@ class PhysicsOptimizer:
             # values this large (a broken input) leave the KKT matrix numerically indefinite; OSQP's C
             # library would refuse it with a message on stderr (polluting --json output) and an error
             return None, DEGENERATE_STATUS, 0.0, tuple(contacts)
+
+        # the reduced joints' accelerations in closed form: with H_rr z_r + H_rx x + g_r = 0 the cost
+        # over x = (kept accelerations, betas) is the Schur complement; no kept row involves z_r
+        keep, red = self._keep_vars, slice(self.n_kept, self.n_acc)
+        h_rx = hessian[red][:, keep]
+        closed = np.linalg.solve(hessian[red, red], np.concatenate([h_rx, gradient[red, None]], axis=1))
+        reduced = dict(q=gradient[keep] - h_rx.T @ closed[:, -1], l=lower[self._keep_rows], u=upper[self._keep_rows],
+                       Px=(hessian[np.ix_(keep, keep)] - h_rx.T @ closed[:, :-1]).ravel()[self._p_kept_flat],
+                       Ax=self._a_data[self._a_kept_positions])
+        x, y, status, solve_ms = self._run_osqp(reduced, budget_ms, full=False)
+        if x is not None:
+            z = np.empty(self.n_var)
+            z[keep] = x
+            z[red] = -(closed[:, :-1] @ x + closed[:, -1])
+            qddot = np.zeros(N_DOF)
+            qddot[leaf] = leaf_acc
+            qddot[qp] = z[:self.n_acc]
+            # the checked guards' next velocities: a frame that breaks one of their bounds (a hand
+            # or the head at the floor) is solved whole, from this solution
+            rows = self._checked_rows
+            value = dt * (jac[self._guard_rows_index[self._checked_guards]] @ qddot).reshape(-1)
+            tolerance = s.eps_abs + s.eps_rel * np.abs(value)
+            if np.any((value < lower[rows] - tolerance) | (value > upper[rows] + tolerance)):
+                left = None if budget_ms is None else budget_ms - solve_ms
+                if left is not None and left <= 0:
+                    return None, DEADLINE_STATUS, solve_ms, tuple(contacts)
+                if self._full_warm is None:
+                    self._full_warm = (z, np.zeros(self.n_con))
+                else:
+                    self._full_warm = (z, self._full_warm[1])
+                self.whole_solves += 1
+                z, y_full, status, full_ms = self._run_osqp(values, left, full=True)
+                solve_ms += full_ms
+                if z is None:
+                    return None, status, solve_ms, tuple(contacts)
+                self._full_warm = (z, y_full)
+                qddot[qp] = z[:self.n_acc]
+            return qddot, status, solve_ms, tuple(contacts)
+        return None, status, solve_ms, tuple(contacts)
+
+    def _run_osqp(self, values: dict, budget_ms, full: bool):
+        """Update, warm-start and solve the reduced (full=False) or whole problem; returns
+        (x or None, y, status, wall ms). The reduced solver starts from its last solution, the whole
+        one from the reduced problem's composed solution."""
+        solver = self._full_solver if full else self.solver
+        if solver is None:  # set up once, on the first frame that needs it, with that frame's values
+            solver = self._new_solver(values, full)
+            if full:
+                self._full_solver = solver
+            else:
+                self.solver = solver
         start, start_cpu = time.perf_counter(), time.thread_time()
         if budget_ms is not None:  # OSQP's clock covers the update and the solve
-            self.solver.update_settings(time_limit=budget_ms / 1e3)
-        self.solver.update(**values)
-        # always from the last frame's solution (zeros after a reset)
-        if self._warm_x is None:
-            self.solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
+            solver.update_settings(time_limit=budget_ms / 1e3)
+        solver.update(**values)
+        if full:
+            solver.warm_start(x=self._full_warm[0], y=self._full_warm[1])
+        elif self._warm_x is None:  # always from the last frame's solution (zeros after a reset)
+            solver.warm_start(x=np.zeros(values["q"].size), y=np.zeros(values["l"].size))
         else:
-            self.solver.warm_start(x=self._warm_x, y=self._warm_y)
-        run = self.solver.solve(raise_error=False)
+            solver.warm_start(x=self._warm_x, y=self._warm_y)
+        run = solver.solve(raise_error=False)
         solve_ms, cpu_ms = (time.perf_counter() - start) * 1e3, (time.thread_time() - start_cpu) * 1e3
         status, status_val, iterations = run.info.status, run.info.status_val, int(run.info.iter)
         x = None if run.x is None else run.x.copy()
@@ -666,12 +756,12 @@ class PhysicsOptimizer:
         if status_val == _TIME_LIMIT:
             status = DEADLINE_STATUS
         if status_val not in {int(v) for v in _RECOVERABLE}:
-            self.solver, self._warm_x, self._warm_y = None, None, None
-        ok = status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))
-        if not ok:
-            return None, status, solve_ms, tuple(contacts)
-        self._warm_x, self._warm_y = x, y
-        qddot = np.zeros(N_DOF)
-        qddot[leaf] = leaf_acc
-        qddot[qp] = x[:self.n_acc]
-        return qddot, status, solve_ms, tuple(contacts)
+            if full:
+                self._full_solver, self._full_warm = None, None
+            else:
+                self.solver, self._warm_x, self._warm_y = None, None, None
+        if not (status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))):
+            return None, None, status, solve_ms
+        if not full:
+            self._warm_x, self._warm_y = x, y
+        return x, y, status, solve_ms
