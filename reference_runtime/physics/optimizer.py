@@ -89,6 +89,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from scipy.linalg import lapack
 
 from reference_runtime.physics.inertia import DEFAULT_BODY_MASS_KG, segment_inertia
 from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
@@ -364,7 +365,6 @@ class PhysicsOptimizer:
         self._upper = np.zeros(self.n_con)
         P_csc = self._P_matrix
         self._p_flat = P_csc.indices * self.n_var + np.repeat(np.arange(self.n_var), np.diff(P_csc.indptr))
-        self._p_data = np.zeros(P_csc.nnz)
         self._a_data = A.data()
         self._a_guard_positions = A.positions(self._a_guard)
         # the reduced problem OSQP solves every frame: variables kept accelerations and betas, rows
@@ -675,13 +675,11 @@ class PhysicsOptimizer:
         lower[self._guard_rows] = (guard_lower - predicted).reshape(-1)
         upper[self._guard_rows] = (guard_upper - predicted).reshape(-1)
         self._a_data[self._a_guard_positions] = dt * jac[self._guard_rows_index][self._guard_gather]
-        self._p_data = hessian.ravel()[self._p_flat]
 
-        values = dict(q=gradient, l=lower, u=upper, Px=self._p_data, Ax=self._a_data)
-        if not (np.isfinite(values["q"]).all() and np.isfinite(values["Px"]).all() and np.isfinite(values["Ax"]).all()
-                and not np.isnan(lower).any() and not np.isnan(upper).any()):
+        largest = max(np.abs(gradient).max(), np.abs(hessian).max(), np.abs(self._a_data).max())  # NaN if any is
+        if not np.isfinite(largest) or np.isnan(lower).any() or np.isnan(upper).any():
             return None, "invalid problem data", 0.0, tuple(contacts)
-        if max(np.abs(values["q"]).max(), np.abs(values["Px"]).max(), np.abs(values["Ax"]).max()) > MAX_PROBLEM_VALUE:
+        if largest > MAX_PROBLEM_VALUE:
             # values this large (a broken input) leave the KKT matrix numerically indefinite; OSQP's C
             # library would refuse it with a message on stderr (polluting --json output) and an error
             return None, DEGENERATE_STATUS, 0.0, tuple(contacts)
@@ -690,7 +688,9 @@ class PhysicsOptimizer:
         # over x = (kept accelerations, betas) is the Schur complement; no kept row involves z_r
         keep, red = self._keep_vars, slice(self.n_kept, self.n_acc)
         h_rx = hessian[red][:, keep]
-        closed = np.linalg.solve(hessian[red, red], np.concatenate([h_rx, gradient[red, None]], axis=1))
+        _, closed, info = lapack.dposv(hessian[red, red], np.concatenate([h_rx, gradient[red, None]], axis=1))
+        if info != 0:  # H_rr holds the reduced joints' PD identity: only absurd values make it indefinite
+            raise np.linalg.LinAlgError("reduced joints' cost block not positive definite")
         reduced = dict(q=gradient[keep] - h_rx.T @ closed[:, -1], l=lower[self._keep_rows], u=upper[self._keep_rows],
                        Px=(hessian[np.ix_(keep, keep)] - h_rx.T @ closed[:, :-1]).ravel()[self._p_kept_flat],
                        Ax=self._a_data[self._a_kept_positions])
@@ -716,6 +716,7 @@ class PhysicsOptimizer:
                 else:
                     self._full_warm = (z, self._full_warm[1])
                 self.whole_solves += 1
+                values = dict(q=gradient, l=lower, u=upper, Px=hessian.ravel()[self._p_flat], Ax=self._a_data)
                 z, y_full, status, full_ms = self._run_osqp(values, left, full=True)
                 solve_ms += full_ms
                 if z is None:
