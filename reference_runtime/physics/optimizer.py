@@ -95,7 +95,7 @@ from reference_runtime.physics.inertia import DEFAULT_BODY_MASS_KG, segment_iner
 from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
 from reference_runtime.errors import InputError
 from reference_runtime.body.skeleton import Skeleton
-from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, chain_dofs, cross, integrate, joint_dofs, log_so3
+from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, joint_dofs, log_so3, skew
 from reference_runtime.physics.sparse import BlockPattern
 
 # PIP's contact candidates (test_contact_joints), as SMPL indices; the feet come last.
@@ -303,6 +303,11 @@ class PhysicsOptimizer:
         self._ankles = np.array([parents[j] for j in self.force_joints])
         self._is_foot = np.array([j in FEET for j in self.force_joints])
         self._beta_gram = self._force_unit ** 2 * np.kron(np.eye(4), self._edges.T @ self._edges)  # (16, 16)
+        # generator (point i, edge j) is column 4 i + j: its force, and the map from a point to its 4 moments
+        self._generator_forces = self._force_unit * np.tile(self._edges, 4)                     # (3, 16)
+        self._moment_map = self._force_unit * np.concatenate([-skew(e).T for e in self._edges.T], axis=1)  # (3, 12)
+        self._side_turn = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+        self._side_sign = np.array([1.0, -1.0, 1.0, -1.0])[None, :, None]
         tau_weights = np.full(N_DOF, s.torque_weight ** 2)
         tau_weights[:6] = s.virtual_root_weight ** 2
         self._tau_sqrt_weights = np.sqrt(tau_weights[self._qp_dofs])
@@ -393,10 +398,12 @@ class PhysicsOptimizer:
     def _generators(self, points: np.ndarray) -> np.ndarray:
         """(n, 6, 16) wrenches about each joint of the 16 (point, pyramid edge) unit forces; points (n, 4, 3)
         relative to the joint."""
-        edges = self._edges.T                                                        # (4, 3)
-        force = np.broadcast_to(edges, points.shape[:1] + (4, 4, 3))
-        moment = cross(points[:, :, None, :], edges[None, None])
-        return self._force_unit * np.concatenate([force, moment], axis=-1).reshape(-1, 16, 6).transpose(0, 2, 1)
+        n = len(points)
+        out = np.empty((n, 6, 16))
+        out[:, :3] = self._generator_forces
+        # p x e = -[e]x p for the four edges e at once: one product per support point
+        out[:, 3:] = (points.reshape(-1, 3) @ self._moment_map).reshape(n, 16, 3).transpose(0, 2, 1)
+        return out
 
     def _support_points(self, position: np.ndarray) -> np.ndarray:
         """(n, 4, 3) support points of the force joints relative to each: feet a heel-to-toe rectangle
@@ -406,15 +413,14 @@ class PhysicsOptimizer:
         points = np.broadcast_to(self._square, (len(self.force_joints), 4, 3)).copy()
         if not self._is_foot.any():
             return points
-        feet = np.array(self.force_joints)[self._is_foot]
-        ahead = position[feet] - position[self._ankles[self._is_foot]]
-        ahead[:, 1] = 0.0
-        length = np.linalg.norm(ahead, axis=1, keepdims=True)
+        ahead = (position[self._force_array[self._is_foot]] - position[self._ankles[self._is_foot]]) * [1.0, 0.0, 1.0]
+        length = np.sqrt((ahead * ahead).sum(axis=1, keepdims=True))
         forward = np.where(length > 1e-6, ahead / np.maximum(length, 1e-6), [0.0, 0.0, 1.0])
-        side = np.stack([forward[:, 2], np.zeros(len(feet)), -forward[:, 0]], axis=1) * s.foot_half_width_m
-        toe = forward * s.foot_toe_m
-        heel = -forward * (length + s.foot_heel_m)
-        points[self._is_foot] = np.stack([toe + side, toe - side, heel + side, heel - side], axis=1)
+        side = forward @ self._side_turn * s.foot_half_width_m                     # (f_z, 0, -f_x)
+        # toe, toe, heel, heel along the foot; left, right, left, right across it
+        along = np.concatenate([np.full((len(forward), 2), s.foot_toe_m),
+                                np.repeat(-(length + s.foot_heel_m), 2, axis=1)], axis=1)
+        points[self._is_foot] = along[:, :, None] * forward[:, None, :] + self._side_sign * side[:, None, :]
         return points
 
     @property
@@ -688,9 +694,11 @@ class PhysicsOptimizer:
         # over x = (kept accelerations, betas) is the Schur complement; no kept row involves z_r
         keep, red = self._keep_vars, slice(self.n_kept, self.n_acc)
         h_rx = hessian[red][:, keep]
-        _, closed, info = lapack.dposv(hessian[red, red], np.concatenate([h_rx, gradient[red, None]], axis=1))
-        if info != 0:  # H_rr holds the reduced joints' PD identity: only absurd values make it indefinite
-            raise np.linalg.LinAlgError("reduced joints' cost block not positive definite")
+        closed = np.concatenate([h_rx, gradient[red, None]], axis=1)
+        if closed.size:
+            _, closed, info = lapack.dposv(hessian[red, red], closed)
+            if info != 0:  # H_rr holds the reduced joints' PD identity: only absurd values make it indefinite
+                raise np.linalg.LinAlgError("reduced joints' cost block not positive definite")
         reduced = dict(q=gradient[keep] - h_rx.T @ closed[:, -1], l=lower[self._keep_rows], u=upper[self._keep_rows],
                        Px=(hessian[np.ix_(keep, keep)] - h_rx.T @ closed[:, :-1]).ravel()[self._p_kept_flat],
                        Ax=self._a_data[self._a_kept_positions])
