@@ -208,6 +208,7 @@ def test_benchmark_reports_its_numbers(skeleton):
     assert qp["wall_ms"]["p50"] > 0 and qp["cpu_ms"]["p99"] >= qp["cpu_ms"]["p50"]
     stage = report["stage"]  # the whole step per frame, at least its QP
     assert stage["cpu_ms"]["p50"] >= qp["cpu_ms"]["p50"] and stage["wall_ms"]["p99"] >= stage["wall_ms"]["p50"] > 0
+    assert stage["target_p99_ms"] == 1.5 and qp["whole_solves"] == 0
     assert set(report["with_physics"]) == set(report["without_physics"])
 
 

@@ -60,6 +60,10 @@ def run_physics(estimate, skeleton: Skeleton, settings: PhysicsSettings | None =
     return np.array(poses), np.array(trans), optimizer, frame_ms
 
 
+# issue 15's budget for the whole physics stage per frame on one thread (CPU time, p99)
+STAGE_P99_TARGET_MS = 1.5
+
+
 def _percentiles(values) -> dict:
     values = np.asarray(values, dtype=np.float64)
     return {f"p{q}": float(np.percentile(values, q)) for q in (50, 90, 99)} | {"max": float(values.max())}
@@ -112,7 +116,7 @@ def run_benchmark(seconds: float = 6.0, seed: int = 0, skeleton: Skeleton | None
             "fallback_rate": optimizer.fallbacks / max(optimizer.frames - 1, 1),
         },
         "stage": {"wall_ms": _percentiles(optimizer.stage_ms), "cpu_ms": _percentiles(optimizer.stage_cpu_ms),
-                  "substeps": optimizer.substeps, "loadavg": _loadavg()},
+                  "substeps": optimizer.substeps, "loadavg": _loadavg(), "target_p99_ms": STAGE_P99_TARGET_MS},
         "step_wall_ms_mean": frame_ms,
     }
     if compare_release_velocity:
@@ -153,15 +157,19 @@ def main(argv=None) -> int:
         print("physics with the release's velocity frame: "
               + ", ".join(f"{k} {v:.3f}" for k, v in rel.items()))
     qp = report["qp"]
-    print(f"QP: {qp['variables']} variables, {qp['constraints']} constraints, nnz P {qp['P_nnz']} A {qp['A_nnz']}")
+    print(f"QP: {qp['variables']} variables, {qp['constraints']} constraints, nnz P {qp['P_nnz']} A {qp['A_nnz']}; "
+          f"OSQP solves {qp['osqp_variables']} x {qp['osqp_constraints']} (arms and head in closed form)")
     for name in ("wall_ms", "cpu_ms"):
         print(f"QP {name:10s} " + " ".join(f"{k} {v:.3f}" for k, v in qp[name].items()))
     stage = report["stage"]
     for name in ("wall_ms", "cpu_ms"):
         print(f"stage {name:7s} " + " ".join(f"{k} {v:.3f}" for k, v in stage[name].items())
               + f" ({stage['substeps']} step(s) per frame, load average {stage['loadavg']})")
+    met = stage["cpu_ms"]["p99"] <= STAGE_P99_TARGET_MS
+    print(f"stage CPU p99 target {STAGE_P99_TARGET_MS} ms: {'met' if met else 'missed'}")
     print("iterations " + " ".join(f"{k} {v:.0f}" for k, v in qp["iterations"].items())
-          + f" | fallbacks {qp['fallbacks']} of {qp['frames']} frames | statuses {qp['statuses']}")
+          + f" | fallbacks {qp['fallbacks']} of {qp['frames']} frames | solved whole {qp['whole_solves']}"
+          + f" | statuses {qp['statuses']}")
     print(f"whole physics step, mean wall ms: {report['step_wall_ms_mean']:.3f}")
     return 0
 

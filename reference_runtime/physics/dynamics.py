@@ -35,14 +35,15 @@ N_DOF = 3 + 3 * N_JOINTS
 GRAVITY = np.array([0.0, -9.81, 0.0])
 
 
+# [v]x = v @ _SKEW reshaped: entry (a, b) is -epsilon_abc v_c (one product instead of six assignments)
+_SKEW = np.zeros((3, 9))
+_SKEW[2, 1], _SKEW[1, 2], _SKEW[2, 3], _SKEW[0, 5], _SKEW[1, 6], _SKEW[0, 7] = -1, 1, 1, -1, -1, 1
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """[v]x such that skew(v) @ u == cross(v, u), batched over leading axes."""
     v = np.asarray(v)
-    out = np.zeros(v.shape[:-1] + (3, 3), dtype=v.dtype)
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
+    return (v @ _SKEW).reshape(v.shape[:-1] + (3, 3))
 
 
 _NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
@@ -73,8 +74,9 @@ def log_so3(r: np.ndarray) -> np.ndarray:
     through the quaternion route of reference_runtime.body.rotations.
     """
     r = np.asarray(r, dtype=np.float64)
-    vee = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
-    cos = np.clip((r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2] - 1.0) / 2.0, -1.0, 1.0)
+    flat = r.reshape(r.shape[:-2] + (9,))
+    vee = flat[..., [7, 2, 3]] - flat[..., [5, 6, 1]]               # r21 - r12, r02 - r20, r10 - r01
+    cos = np.clip((flat[..., 0] + flat[..., 4] + flat[..., 8] - 1.0) / 2.0, -1.0, 1.0)
     theta = np.arccos(cos)
     sin = np.sqrt(np.maximum(1.0 - cos * cos, 0.0))
     small = theta < 1e-4

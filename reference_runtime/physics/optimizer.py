@@ -22,7 +22,13 @@ How the QP handed to OSQP is built (sizes for the defaults: 95 variables, 80 con
     cone is 16 bound rows per force joint; a joint not touching has its beta bounded to 0;
   * the four lightest leaf bodies (toes, fingertips) follow their PD law outside the QP with free
     torques (63 of the 75 accelerations stay in the QP);
-  * 3 rows per guard joint bound its next velocity (infinite bounds when inactive).
+  * 3 rows per guard joint bound its next velocity (infinite bounds when inactive);
+  * the arms', neck's and head's 30 accelerations (reduced_joints: no contact force acts on them)
+    are minimised in closed form first (the Schur complement of the cost), so OSQP sees 65 variables
+    and 59 rows. The guard rows of the hands, elbows, shoulders and head involve those accelerations;
+    they are checked on the composed solution, and a frame that breaks one (a hand at the floor) is
+    solved whole (whole_solves counts them). Exact either way: without those rows the reduced problem
+    is the whole one's relaxation, so a solution that keeps them solves the whole problem.
   The pattern is the largest the problem can need, fixed: OSQP is set up once per stream (after each
   reset, since its adaptive rho carries over from frame to frame) and each frame only
   updated (q, l, u, Px, Ax) and warm-started from the last frame's solution. If OSQP fails, reaches
