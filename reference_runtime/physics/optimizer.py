@@ -22,7 +22,13 @@ How the QP handed to OSQP is built (sizes for the defaults: 95 variables, 80 con
     cone is 16 bound rows per force joint; a joint not touching has its beta bounded to 0;
   * the four lightest leaf bodies (toes, fingertips) follow their PD law outside the QP with free
     torques (63 of the 75 accelerations stay in the QP);
-  * 3 rows per guard joint bound its next velocity (infinite bounds when inactive).
+  * 3 rows per guard joint bound its next velocity (infinite bounds when inactive);
+  * the arms', neck's and head's 30 accelerations (reduced_joints: no contact force acts on them)
+    are minimised in closed form first (the Schur complement of the cost), so OSQP sees 65 variables
+    and 59 rows. The guard rows of the hands, elbows, shoulders and head involve those accelerations;
+    they are checked on the composed solution, and a frame that breaks one (a hand at the floor) is
+    solved whole (whole_solves counts them). Exact either way: without those rows the reduced problem
+    is the whole one's relaxation, so a solution that keeps them solves the whole problem.
   The pattern is the largest the problem can need, fixed: OSQP is set up once per stream (after each
   reset, since its adaptive rho carries over from frame to frame) and each frame only
   updated (q, l, u, Px, Ax) and warm-started from the last frame's solution. If OSQP fails, reaches
@@ -88,12 +94,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
+import scipy.sparse as sp
+from scipy.linalg import lapack
 
 from reference_runtime.physics.inertia import DEFAULT_BODY_MASS_KG, segment_inertia
 from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
 from reference_runtime.errors import InputError
 from reference_runtime.body.skeleton import Skeleton
-from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, chain_dofs, cross, integrate, joint_dofs, log_so3
+from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, joint_dofs, log_so3, skew
 from reference_runtime.physics.sparse import BlockPattern
 
 # PIP's contact candidates (test_contact_joints), as SMPL indices; the feet come last.
@@ -170,6 +178,11 @@ class PhysicsSettings:
     # leaf bodies so light (toes 0.13 kg, fingertips 0.08 kg of 75 kg) that they follow their PD law
     # outside the QP with free torques; this takes 12 of the 75 accelerations out of the dense QP
     kinematic_leaves: tuple[int, ...] = (10, 11, 22, 23)
+    # joints (arms, neck and head: no contact force acts on them) whose accelerations are minimised
+    # in closed form before OSQP sees the problem (a Schur complement of the cost); their no-sinking
+    # rows are checked on the result, and only a frame that breaks one is solved whole. Exact either
+    # way; OSQP's dense block goes from 95 to 65 variables. () solves the whole problem every frame.
+    reduced_joints: tuple[int, ...] = (12, 13, 14, 15, 16, 17, 18, 19, 20, 21)
     # OSQP: a frame whose QP needs more than max_iter iterations falls back. No wall-clock limit by
     # default, so the same input gives the same bytes however loaded the machine is.
     max_iter: int = 400
@@ -267,8 +280,14 @@ class PhysicsOptimizer:
         for joint in s.kinematic_leaves:
             if joint in parents:
                 raise ValueError(f"kinematic_leaves: joint {joint} has children; only leaf bodies can leave the QP")
+        if set(s.reduced_joints) & (set(s.kinematic_leaves) | {0}):
+            raise ValueError("reduced_joints: not the root, nor a kinematic leaf")
         self._leaf_dofs = np.array(sorted(d for j in s.kinematic_leaves for d in joint_dofs(j)), dtype=np.int64)
-        self._qp_dofs = np.setdiff1d(np.arange(N_DOF), self._leaf_dofs)
+        reduced = np.array(sorted(d for j in s.reduced_joints for d in joint_dofs(j)), dtype=np.int64)
+        # the cost's accelerations: those OSQP keeps first, then the reduced ones
+        self._qp_dofs = np.concatenate([np.setdiff1d(np.arange(N_DOF), np.concatenate([self._leaf_dofs, reduced])),
+                                        reduced])
+        self.n_kept = self._qp_dofs.size - reduced.size
         self._qp_column = np.full(N_DOF, -1)
         self._qp_column[self._qp_dofs] = np.arange(self._qp_dofs.size)
         self.n_acc = self._qp_dofs.size
@@ -290,6 +309,11 @@ class PhysicsOptimizer:
         self._ankles = np.array([parents[j] for j in self.force_joints])
         self._is_foot = np.array([j in FEET for j in self.force_joints])
         self._beta_gram = self._force_unit ** 2 * np.kron(np.eye(4), self._edges.T @ self._edges)  # (16, 16)
+        # generator (point i, edge j) is column 4 i + j: its force, and the map from a point to its 4 moments
+        self._generator_forces = self._force_unit * np.tile(self._edges, 4)                     # (3, 16)
+        self._moment_map = self._force_unit * np.concatenate([-skew(e).T for e in self._edges.T], axis=1)  # (3, 12)
+        self._side_turn = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+        self._side_sign = np.array([1.0, -1.0, 1.0, -1.0])[None, :, None]
         tau_weights = np.full(N_DOF, s.torque_weight ** 2)
         tau_weights[:6] = s.virtual_root_weight ** 2
         self._tau_sqrt_weights = np.sqrt(tau_weights[self._qp_dofs])
@@ -298,7 +322,7 @@ class PhysicsOptimizer:
         # rows of its own; that leaves a dense (qddot, beta) cost block and a few bound rows, which
         # OSQP solves in far fewer iterations than the badly scaled equality-constrained form.
         P = BlockPattern((self.n_var, self.n_var), upper_triangular=True)
-        self._p_all = P.add(np.arange(self.n_var), np.arange(self.n_var))
+        P.add(np.arange(self.n_var), np.arange(self.n_var))  # the whole upper triangle
         A = BlockPattern((self.n_con, self.n_var))
         self._a_beta = A.add_entries(np.arange(self.n_beta), self.n_acc + np.arange(self.n_beta))
         # one entry list for all guard rows, with the (guard, axis, dof) each value is gathered from;
@@ -326,23 +350,66 @@ class PhysicsOptimizer:
         self._feet_chains = np.array(chains).T if len(chains[0]) == len(chains[1]) else None
         self._guard_rows = slice(guard_row0, guard_row0 + n_guard_rows)
         self._beta_rows = slice(0, self.n_beta)
-        self._P, self._A = P, A
         self._P_matrix, self._A_matrix = P.build(), A.build()
         A.set(self._a_beta, np.ones(self.n_beta))
         self._point_joints = np.array(sorted(set(self.guard_joints) | set(TRACKED_VELOCITY_JOINTS) | set(self.force_joints)))
         self._point_index = {j: i for i, j in enumerate(self._point_joints)}
-        self._track_weights = np.where(np.array(TRACKED_VELOCITY_JOINTS) == 0, s.root_velocity_weight,
-                                       s.velocity_weight)
+        self._track_weights = np.repeat(np.where(np.array(TRACKED_VELOCITY_JOINTS) == 0, s.root_velocity_weight,
+                                                 s.velocity_weight), 3)
         self._qp_rot = self._qp_column[np.setdiff1d(np.arange(3, N_DOF), self._leaf_dofs)]
         self.solver: osqp.OSQP | None = None
+        # per-frame index work done once: the rows of the point pass, the index grids, the cost's
+        # constant part, and where each changing value lands in OSQP's data arrays
+        self._track_joints = np.array(TRACKED_VELOCITY_JOINTS)
+        self._track_rows = np.array([self._point_index[j] for j in TRACKED_VELOCITY_JOINTS])
+        self._force_array = np.array(self.force_joints, dtype=np.int64)
+        self._force_rows = np.array([self._point_index[j] for j in self.force_joints], dtype=np.int64)
+        self._force_foot_side = np.array([FEET.index(j) if j in FEET else 0 for j in self.force_joints], dtype=np.int64)
+        self._guard_array = np.array(self.guard_joints, dtype=np.int64)
+        self._guard_rows_index = np.array([self._point_index[j] for j in self.guard_joints], dtype=np.int64)
+        self._qp_qp = np.ix_(self._qp_dofs, self._qp_dofs)
+        self._qp_leaf = np.ix_(self._qp_dofs, self._leaf_dofs)
+        self._hessian_base = np.zeros((self.n_var, self.n_var))
+        self._hessian_base[self._qp_rot, self._qp_rot] = 1.0
+        self._root_diagonal = (np.arange(3), np.arange(3))
+        self._lower = np.zeros(self.n_con)
+        self._upper = np.zeros(self.n_con)
+        P_csc = self._P_matrix
+        self._p_flat = P_csc.indices * self.n_var + np.repeat(np.arange(self.n_var), np.diff(P_csc.indptr))
+        self._a_data = A.data()
+        self._a_guard_positions = A.positions(self._a_guard)
+        # the reduced problem OSQP solves every frame: variables kept accelerations and betas, rows
+        # the betas' and those of the guards whose chains hold no reduced joint (the others are checked)
+        reduced_cols = np.arange(self.n_kept, self.n_acc)
+        self._keep_vars = np.setdiff1d(np.arange(self.n_var), reduced_cols)
+        checked = np.array([np.isin(self._qp_column[chain_dofs(parents, parents[j])], reduced_cols).any()
+                            for j in self.guard_joints], dtype=bool)
+        self._checked_guards = np.nonzero(checked)[0]
+        self._keep_rows = np.concatenate([np.arange(self.n_beta),
+                                          (guard_row0 + 3 * np.nonzero(~checked)[0][:, None] + np.arange(3)).reshape(-1)])
+        self._checked_rows = (guard_row0 + 3 * self._checked_guards[:, None] + np.arange(3)).reshape(-1)
+        positions = self._A_matrix.copy()
+        positions.data = np.arange(1.0, positions.nnz + 1.0)  # 1-based: no position reads as an explicit zero
+        kept_a = positions[self._keep_rows][:, self._keep_vars].tocsc()
+        kept_a.sort_indices()
+        self._a_kept_positions = kept_a.data.astype(np.int64) - 1
+        kept_a.data = np.ones(kept_a.nnz)
+        self._A_kept = kept_a
+        n_x = self._keep_vars.size
+        self._P_kept = sp.csc_matrix(np.triu(np.ones((n_x, n_x))))
+        self._P_kept.sort_indices()
+        self._p_kept_flat = self._P_kept.indices * n_x + np.repeat(np.arange(n_x), np.diff(self._P_kept.indptr))
+        self._full_solver: osqp.OSQP | None = None
 
     def _generators(self, points: np.ndarray) -> np.ndarray:
         """(n, 6, 16) wrenches about each joint of the 16 (point, pyramid edge) unit forces; points (n, 4, 3)
         relative to the joint."""
-        edges = self._edges.T                                                        # (4, 3)
-        force = np.broadcast_to(edges, points.shape[:1] + (4, 4, 3))
-        moment = cross(points[:, :, None, :], edges[None, None])
-        return self._force_unit * np.concatenate([force, moment], axis=-1).reshape(-1, 16, 6).transpose(0, 2, 1)
+        n = len(points)
+        out = np.empty((n, 6, 16))
+        out[:, :3] = self._generator_forces
+        # p x e = -[e]x p for the four edges e at once: one product per support point
+        out[:, 3:] = (points.reshape(-1, 3) @ self._moment_map).reshape(n, 16, 3).transpose(0, 2, 1)
+        return out
 
     def _support_points(self, position: np.ndarray) -> np.ndarray:
         """(n, 4, 3) support points of the force joints relative to each: feet a heel-to-toe rectangle
@@ -352,15 +419,14 @@ class PhysicsOptimizer:
         points = np.broadcast_to(self._square, (len(self.force_joints), 4, 3)).copy()
         if not self._is_foot.any():
             return points
-        feet = np.array(self.force_joints)[self._is_foot]
-        ahead = position[feet] - position[self._ankles[self._is_foot]]
-        ahead[:, 1] = 0.0
-        length = np.linalg.norm(ahead, axis=1, keepdims=True)
+        ahead = (position[self._force_array[self._is_foot]] - position[self._ankles[self._is_foot]]) * [1.0, 0.0, 1.0]
+        length = np.sqrt((ahead * ahead).sum(axis=1, keepdims=True))
         forward = np.where(length > 1e-6, ahead / np.maximum(length, 1e-6), [0.0, 0.0, 1.0])
-        side = np.stack([forward[:, 2], np.zeros(len(feet)), -forward[:, 0]], axis=1) * s.foot_half_width_m
-        toe = forward * s.foot_toe_m
-        heel = -forward * (length + s.foot_heel_m)
-        points[self._is_foot] = np.stack([toe + side, toe - side, heel + side, heel - side], axis=1)
+        side = forward @ self._side_turn * s.foot_half_width_m                     # (f_z, 0, -f_x)
+        # toe, toe, heel, heel along the foot; left, right, left, right across it
+        along = np.concatenate([np.full((len(forward), 2), s.foot_toe_m),
+                                np.repeat(-(length + s.foot_heel_m), 2, axis=1)], axis=1)
+        points[self._is_foot] = along[:, :, None] * forward[:, None, :] + self._side_sign * side[:, None, :]
         return points
 
     @property
@@ -368,19 +434,21 @@ class PhysicsOptimizer:
         """Variables, constraints and non-zeros of the fixed QP pattern (for reports)."""
         return {"variables": self.n_var, "constraints": self.n_con,
                 "P_nnz": int(self._P_matrix.nnz), "A_nnz": int(self._A_matrix.nnz),
+                "osqp_variables": int(self._keep_vars.size), "osqp_constraints": int(self._keep_rows.size),
+                "reduced_joints": list(self.settings.reduced_joints),
                 "force_joints": list(self.force_joints), "guard_joints": list(self.guard_joints)}
 
-    def _new_solver(self) -> osqp.OSQP:
+    def _new_solver(self, values: dict, full: bool) -> osqp.OSQP:
         s = self.settings
         solver = osqp.OSQP()
-        P = self._P_matrix.copy()
-        A = self._A_matrix.copy()
-        P.data = self._P.data()
-        A.data = self._A.data()
-        n = self.n_con
+        P = (self._P_matrix if full else self._P_kept).copy()
+        A = (self._A_matrix if full else self._A_kept).copy()
+        P.data = values["Px"]
+        A.data = values["Ax"]
+        n = A.shape[0]
         # no clock by default; the deadline, when asked for, is set before each solve to what is
         # left of the frame's budget
-        solver.setup(P, np.zeros(self.n_var), A, -np.ones(n), np.ones(n), verbose=False, polishing=False,
+        solver.setup(P, np.zeros(P.shape[0]), A, -np.ones(n), np.ones(n), verbose=False, polishing=False,
                      warm_starting=True, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
                      time_limit=NO_TIME_LIMIT_S, check_termination=s.check_termination, rho=s.rho, alpha=s.alpha,
                      adaptive_rho=ADAPTIVE_RHO_ITERATIONS, adaptive_rho_interval=s.adaptive_rho_interval,
@@ -400,6 +468,7 @@ class PhysicsOptimizer:
         self.qdot = np.zeros(N_DOF)
         self.frames = 0
         self.fallbacks = 0
+        self.whole_solves = 0  # QPs solved whole because the reduced solution broke a checked guard row
         self.solve_times_ms: list[float] = []
         self.statuses: dict[str, int] = {}
         self.iterations: list[int] = []
@@ -411,6 +480,8 @@ class PhysicsOptimizer:
         # a fresh solver too: its adaptive rho carries over between frames, so a reset stream would
         # otherwise not repeat the bytes of a fresh one
         self.solver = None
+        self._full_solver = None
+        self._full_warm: tuple[np.ndarray, np.ndarray] | None = None
 
     def _reference_feet(self, pose, tran):
         """(2, 3) positions of the feet of the kinematic input, or None without a translation."""
@@ -519,16 +590,14 @@ class PhysicsOptimizer:
             if isinstance(exc, osqp.OSQPException) and not (exc.args and exc.args[0] in _DATA_ERRORS):
                 raise
             self.solver, self._warm_x, self._warm_y = None, None, None
+            self._full_solver, self._full_warm = None, None
             return None, DEGENERATE_STATUS, 0.0, ()
 
     def _build_and_solve(self, pose_ref, velocity_targets, contact, budget_ms, tran_ref):
         s = self.settings
         dt = self.dt
         state = self.body.state(self.rotations, self.root, self.qdot)
-        mass, bias = self.body.mass_matrix_and_bias(state)
-        joints = self._point_joints
-        velocity, point_bias, jac = self.body.points(state, state.position[joints], joints)
-        idx = self._point_index
+        mass, bias, ang, velocity, point_bias, jac = self.body.frame(state, self._point_joints)
         floor = self.floor_y
         qp, leaf = self._qp_dofs, self._leaf_dofs
 
@@ -539,13 +608,11 @@ class PhysicsOptimizer:
         xi = self.qdot[3:]
         pd = (s.kp_angle * (angle_error - dt * xi) - s.kd_angle * xi) / (1.0 + s.kd_angle * dt + s.kp_angle * dt * dt)
         pd_target = np.concatenate([np.zeros(3), pd])
-        qddot = np.zeros(N_DOF)
-        qddot[leaf] = pd_target[leaf]
-        hessian = np.zeros((self.n_var, self.n_var))
-        hessian[self._qp_rot, self._qp_rot] = 1.0
+        leaf_acc = pd_target[leaf]
         gradient = np.zeros(self.n_var)
         gradient[:self.n_acc] = -pd_target[qp]
         gradient[:3] = 0.0
+        hessian = self._hessian_base.copy()
         if tran_ref is not None and s.translation_weight > 0:
             # the root towards the kinematic translation, the same stable PD law
             error = tran_ref + self._tran_offset - self.root
@@ -553,69 +620,59 @@ class PhysicsOptimizer:
             kp, kd = s.kp_translation, s.kd_translation
             target = (kp * (error - dt * lag) - kd * lag) / (1.0 + kd * dt + kp * dt * dt)
             w2 = s.translation_weight ** 2
-            hessian[np.arange(3), np.arange(3)] += w2
+            hessian[self._root_diagonal] += w2
             gradient[:3] = -w2 * target
 
-        # joint-velocity tracking through point Jacobians
-        tracked = [idx[j] for j in TRACKED_VELOCITY_JOINTS]
-        j_track, v_track, bias_track = jac[tracked], velocity[tracked], point_bias[tracked]
-        target = velocity_targets[list(TRACKED_VELOCITY_JOINTS)]
+        # joint-velocity tracking through point Jacobians: Jacobian, velocity, Jdot qdot and target of
+        # each tracked joint, as one row block
+        n_track = len(TRACKED_VELOCITY_JOINTS)
+        rows = np.concatenate([jac[self._track_rows].reshape(n_track, -1), velocity[self._track_rows],
+                               point_bias[self._track_rows], velocity_targets[self._track_joints]], axis=1)
         if self.velocity_frame == "root_relative":
             # the joints' velocities relative to the root (the network's own quantity) and the root's
             # velocity as separate terms: compared in world axes, every joint would pull the root
             # towards the network's root velocity 20 times over, and the legs would bend instead
             # wherever a planted foot holds the root back
-            j_track, v_track, bias_track, target = (_relative_to_root(a)
-                                                    for a in (j_track, v_track, bias_track, target))
-        j_track = j_track.reshape(-1, N_DOF)
+            rows = _relative_to_root(rows)
+        j_track = rows[:, :3 * N_DOF].reshape(-1, N_DOF)
+        v_track, bias_track, target = (rows[:, 3 * N_DOF + 3 * k:3 * N_DOF + 3 * k + 3] for k in range(3))
         # PIP's law reaches the target velocity in one 1/60 s step; a longer step may reach it, not overshoot
         gain = min(1.0, 1.0 / (s.kd_velocity * dt))
         desired = gain * (s.kp_velocity * VELOCITY_TARGET_HORIZON_S * target - s.kd_velocity * v_track)
-        b_track = (desired - bias_track).reshape(-1) - j_track[:, leaf] @ qddot[leaf]
-        weights = np.repeat(self._track_weights, 3)
-        j_track = j_track[:, qp] * weights[:, None]
-        b_track = b_track * weights
+        b_track = ((desired - bias_track).reshape(-1) - j_track[:, leaf] @ leaf_acc) * self._track_weights
+        j_track = j_track[:, qp] * self._track_weights[:, None]
         hessian[:self.n_acc, :self.n_acc] += j_track.T @ j_track
         gradient[:self.n_acc] -= j_track.T @ b_track
 
         # contacts: which candidate joints touch, their force weights, and B (generalised force per beta)
-        lower = np.empty(self.n_con)
-        upper = np.empty(self.n_con)
-        beta_upper = np.zeros(self.n_beta)
+        lower, upper = self._lower, self._upper
         contacts = []
         force_map = np.zeros((N_DOF, self.n_beta))
         if self.force_joints:
-            ang = self.body.angular_jacobian(state, np.array(self.force_joints))
-            generators = self._generators(self._support_points(state.position))
-        for i, joint in enumerate(self.force_joints):
-            y = state.position[joint, 1]
-            touching = y <= floor + s.contact_tolerance_m
-            if joint in FEET:
-                side = FEET.index(joint)
-                touching |= (contact[side] > s.contact_probability_threshold) and (y <= floor + s.foot_contact_margin_m)
-            cols = slice(self.n_acc + 16 * i, self.n_acc + 16 * i + 16)
-            if touching:
-                beta_upper[16 * i:16 * i + 16] = np.inf
-                contacts.append(joint)
-            weight = (s.contact_force_weight * max(y - floor, s.min_contact_height_m)) ** 2
-            hessian[cols, cols] += weight * self._beta_gram
-            wrench_jac = np.concatenate([jac[idx[joint]], ang[i]], axis=0)                # (6, 75)
-            force_map[:, 16 * i:16 * i + 16] = wrench_jac.T @ generators[i]
-        lower[self._beta_rows] = 0.0
-        upper[self._beta_rows] = beta_upper
+            height = state.position[self._force_array, 1]
+            touching = height <= floor + s.contact_tolerance_m
+            probable = contact[self._force_foot_side] > s.contact_probability_threshold
+            touching |= self._is_foot & probable & (height <= floor + s.foot_contact_margin_m)
+            contacts = [joint for joint, touches in zip(self.force_joints, touching) if touches]
+            upper[self._beta_rows] = np.repeat(np.where(touching, np.inf, 0.0), 16)
+            weights = (s.contact_force_weight * np.maximum(height - floor, s.min_contact_height_m)) ** 2
+            for i, weight in enumerate(weights):
+                cols = slice(self.n_acc + 16 * i, self.n_acc + 16 * i + 16)
+                hessian[cols, cols] += weight * self._beta_gram
+            generators = self._generators(self._support_points(state.position))           # (n, 6, 16)
+            wrench_jac = np.concatenate([jac[self._force_rows], ang[self._force_array]], axis=1)  # (n, 6, 75)
+            force_map[:] = (np.swapaxes(wrench_jac, 1, 2) @ generators).transpose(1, 0, 2).reshape(N_DOF, -1)
 
         # torques and virtual root wrench: tau = M qddot - B beta + h, weighted (the kinematic
         # leaves' own torques are free: they carry a negligible inertia and nothing else)
-        dynamics = np.concatenate([mass[np.ix_(qp, qp)], -force_map[qp]], axis=1)              # (n_acc, n_var)
-        tau_offset = bias[qp] + mass[np.ix_(qp, leaf)] @ qddot[leaf]
+        dynamics = np.concatenate([mass[self._qp_qp], -force_map[qp]], axis=1)              # (n_acc, n_var)
+        tau_offset = bias[qp] + mass[self._qp_leaf] @ leaf_acc
         scaled = dynamics * self._tau_sqrt_weights[:, None]
         hessian += scaled.T @ scaled
         gradient += scaled.T @ (tau_offset * self._tau_sqrt_weights)
-        self._P.set(self._p_all, hessian)
 
         # guard joints: bounds on the next velocity v + dt (J qddot + Jdot qdot)
-        guard_index = [idx[j] for j in self.guard_joints]
-        height = state.position[list(self.guard_joints), 1]
+        height = state.position[self._guard_array, 1]
         rise = (floor - height) / dt                                  # next height >= floor
         below = height <= floor
         side = np.where(self._guard_is_foot, np.maximum(np.minimum(contact[self._guard_foot_side],
@@ -626,31 +683,85 @@ class PhysicsOptimizer:
         rise_cap = np.where(self._guard_is_foot, np.maximum(foot_slide, rise) + 1e-6, np.inf)
         guard_lower = np.stack([-slide, rise, -slide], axis=1)
         guard_upper = np.stack([slide, rise_cap, slide], axis=1)
-        predicted = velocity[guard_index] + dt * point_bias[guard_index]
+        predicted = velocity[self._guard_rows_index] + dt * point_bias[self._guard_rows_index]
         lower[self._guard_rows] = (guard_lower - predicted).reshape(-1)
         upper[self._guard_rows] = (guard_upper - predicted).reshape(-1)
-        self._A.set(self._a_guard, dt * jac[guard_index][self._guard_gather])
+        self._a_data[self._a_guard_positions] = dt * jac[self._guard_rows_index][self._guard_gather]
 
-        if self.solver is None:  # set up once, on the first real frame, with that frame's values
-            self.solver = self._new_solver()
-        values = dict(q=gradient, l=lower, u=upper, Px=self._P.data(), Ax=self._A.data())
-        if not (np.isfinite(values["q"]).all() and np.isfinite(values["Px"]).all() and np.isfinite(values["Ax"]).all()
-                and not np.isnan(lower).any() and not np.isnan(upper).any()):
+        largest = max(np.abs(gradient).max(), np.abs(hessian).max(), np.abs(self._a_data).max())  # NaN if any is
+        if not np.isfinite(largest) or np.isnan(lower).any() or np.isnan(upper).any():
             return None, "invalid problem data", 0.0, tuple(contacts)
-        if max(np.abs(values["q"]).max(), np.abs(values["Px"]).max(), np.abs(values["Ax"]).max()) > MAX_PROBLEM_VALUE:
+        if largest > MAX_PROBLEM_VALUE:
             # values this large (a broken input) leave the KKT matrix numerically indefinite; OSQP's C
             # library would refuse it with a message on stderr (polluting --json output) and an error
             return None, DEGENERATE_STATUS, 0.0, tuple(contacts)
+
+        # the reduced joints' accelerations in closed form: with H_rr z_r + H_rx x + g_r = 0 the cost
+        # over x = (kept accelerations, betas) is the Schur complement; no kept row involves z_r
+        keep, red = self._keep_vars, slice(self.n_kept, self.n_acc)
+        h_rx = hessian[red][:, keep]
+        closed = np.concatenate([h_rx, gradient[red, None]], axis=1)
+        if closed.size:
+            _, closed, info = lapack.dposv(hessian[red, red], closed)
+            if info != 0:  # H_rr holds the reduced joints' PD identity: only absurd values make it indefinite
+                raise np.linalg.LinAlgError("reduced joints' cost block not positive definite")
+        reduced = dict(q=gradient[keep] - h_rx.T @ closed[:, -1], l=lower[self._keep_rows], u=upper[self._keep_rows],
+                       Px=(hessian[np.ix_(keep, keep)] - h_rx.T @ closed[:, :-1]).ravel()[self._p_kept_flat],
+                       Ax=self._a_data[self._a_kept_positions])
+        x, y, status, solve_ms = self._run_osqp(reduced, budget_ms, full=False)
+        if x is not None:
+            z = np.empty(self.n_var)
+            z[keep] = x
+            z[red] = -(closed[:, :-1] @ x + closed[:, -1])
+            qddot = np.zeros(N_DOF)
+            qddot[leaf] = leaf_acc
+            qddot[qp] = z[:self.n_acc]
+            # the checked guards' next velocities: a frame that breaks one of their bounds (a hand
+            # or the head at the floor) is solved whole, from this solution
+            rows = self._checked_rows
+            value = dt * (jac[self._guard_rows_index[self._checked_guards]] @ qddot).reshape(-1)
+            tolerance = s.eps_abs + s.eps_rel * np.abs(value)
+            if np.any((value < lower[rows] - tolerance) | (value > upper[rows] + tolerance)):
+                left = None if budget_ms is None else budget_ms - solve_ms
+                if left is not None and left <= 0:
+                    return None, DEADLINE_STATUS, solve_ms, tuple(contacts)
+                if self._full_warm is None:
+                    self._full_warm = (z, np.zeros(self.n_con))
+                else:
+                    self._full_warm = (z, self._full_warm[1])
+                self.whole_solves += 1
+                values = dict(q=gradient, l=lower, u=upper, Px=hessian.ravel()[self._p_flat], Ax=self._a_data)
+                z, y_full, status, full_ms = self._run_osqp(values, left, full=True)
+                solve_ms += full_ms
+                if z is None:
+                    return None, status, solve_ms, tuple(contacts)
+                self._full_warm = (z, y_full)
+                qddot[qp] = z[:self.n_acc]
+            return qddot, status, solve_ms, tuple(contacts)
+        return None, status, solve_ms, tuple(contacts)
+
+    def _run_osqp(self, values: dict, budget_ms, full: bool):
+        """Update, warm-start and solve the reduced (full=False) or whole problem; returns
+        (x or None, y, status, wall ms). The reduced solver starts from its last solution, the whole
+        one from the reduced problem's composed solution."""
+        solver = self._full_solver if full else self.solver
+        if solver is None:  # set up once, on the first frame that needs it, with that frame's values
+            solver = self._new_solver(values, full)
+            if full:
+                self._full_solver = solver
+            else:
+                self.solver = solver
         start, start_cpu = time.perf_counter(), time.thread_time()
         if budget_ms is not None:  # OSQP's clock covers the update and the solve
-            self.solver.update_settings(time_limit=budget_ms / 1e3)
-        self.solver.update(**values)
-        # always from the last frame's solution (zeros after a reset)
-        if self._warm_x is None:
-            self.solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
+            solver.update_settings(time_limit=budget_ms / 1e3)
+        solver.update(**values)
+        if full:
+            solver.warm_start(x=self._full_warm[0], y=self._full_warm[1])
+        elif self._warm_x is None:  # always from the last frame's solution (zeros after a reset)
+            solver.warm_start(x=np.zeros(values["q"].size), y=np.zeros(values["l"].size))
         else:
-            self.solver.warm_start(x=self._warm_x, y=self._warm_y)
-        run = self.solver.solve(raise_error=False)
+            solver.warm_start(x=self._warm_x, y=self._warm_y)
+        run = solver.solve(raise_error=False)
         solve_ms, cpu_ms = (time.perf_counter() - start) * 1e3, (time.thread_time() - start_cpu) * 1e3
         status, status_val, iterations = run.info.status, run.info.status_val, int(run.info.iter)
         x = None if run.x is None else run.x.copy()
@@ -660,10 +771,12 @@ class PhysicsOptimizer:
         if status_val == _TIME_LIMIT:
             status = DEADLINE_STATUS
         if status_val not in {int(v) for v in _RECOVERABLE}:
-            self.solver, self._warm_x, self._warm_y = None, None, None
-        ok = status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))
-        if not ok:
-            return None, status, solve_ms, tuple(contacts)
-        self._warm_x, self._warm_y = x, y
-        qddot[qp] = x[:self.n_acc]
-        return qddot, status, solve_ms, tuple(contacts)
+            if full:
+                self._full_solver, self._full_warm = None, None
+            else:
+                self.solver, self._warm_x, self._warm_y = None, None, None
+        if not (status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))):
+            return None, None, status, solve_ms
+        if not full:
+            self._warm_x, self._warm_y = x, y
+        return x, y, status, solve_ms
