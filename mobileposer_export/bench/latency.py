@@ -3,6 +3,8 @@
 Every engine runs in ONE process, interleaved frame by frame on the same input (so a noisy machine
 slows them alike), with the thread count pinned for torch and onnxruntime; warm-up frames are
 excluded. Peak memory is measured per configuration in a child process running the torch-free runtime.
+Several thread counts run one after another, each with its own baseline (speedups compare like with like).
+Each config also carries its multiply-adds per frame and the floor they set on this machine (bench.floor).
 """
 
 from __future__ import annotations
@@ -17,17 +19,20 @@ from pathlib import Path
 import numpy as np
 
 from reference_runtime.comparator.latency import interleaved_samples, runtime_stages, wall_clock
-from reference_runtime.constants import COMBOS, site_mask
+from reference_runtime.constants import COMBOS, DEFAULT_LOOKAHEAD, INCREMENTAL, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.runner import Runner
 from reference_runtime.stream import STAGES
+
+from mobileposer_export.bench.floor import floor_ms
 
 FRAME_BUDGET_MS = 1000.0 / 60.0
 WARMUP_FRAMES = 30
 BASELINE_NAME = "torch-eager-compat"
 
 
-def machine_info(threads: int) -> dict:
+def machine_info(threads) -> dict:
+    """The machine, its library versions and the thread count(s) measured at."""
     from reference_runtime.machine import cpu_info
 
     cpu = cpu_info()["model"]
@@ -59,22 +64,30 @@ def latency_stats(values_ms) -> dict:
 
 
 def select_artifacts(artifacts_dir: Path) -> dict[str, tuple[Path, str, str]]:
-    """name -> (path, precision, mode) of the configs the benchmark runs, from an export manifest."""
+    """name -> (path, precision, mode) of the configs the benchmark runs, from an export manifest (the
+    first entry of each mode and precision)."""
     from reference_runtime.artifacts.manifest import load_manifest
 
     manifest = load_manifest(artifacts_dir)
-    wanted = [("stream", "fp32"), ("compat", "fp32"), ("stream", "int8"), ("stream", "mixed")]
-    chosen = {f"onnx-{e.precision}-{e.mode}": (manifest.verified(e), e.precision, e.mode)
-              for e in manifest.entries if e.format == "onnx" and (e.mode, e.precision) in wanted}
+    wanted = [("stream", "fp32"), ("compat", "fp32"), ("stream", "int8"), ("stream", "mixed"),
+              (INCREMENTAL, "fp32"), (INCREMENTAL, "int8")]
+    chosen: dict[str, tuple[Path, str, str]] = {}
+    for e in manifest.entries:
+        if e.format == "onnx" and (e.mode, e.precision) in wanted:
+            chosen.setdefault(f"onnx-{e.precision}-{e.mode}", (manifest.verified(e), e.precision, e.mode))
     if "onnx-fp32-stream" not in chosen:
         raise InputError(manifest.path, "artifacts", "needs at least the stream fp32 .onnx artifact")
     return chosen
 
 
-def prepare_artifacts(checkpoint, skeleton, workdir: Path, plan_path=None) -> dict[str, tuple[Path, str, str]]:
-    """Export fp32 stream/compat, quantize int8 and (given a plan) mixed, into workdir."""
+def prepare_artifacts(checkpoint, skeleton, workdir: Path, plan_path=None,
+                      lookahead: int = DEFAULT_LOOKAHEAD) -> tuple[dict[str, tuple[Path, str, str]], list[str]]:
+    """Export fp32 stream/compat and incremental (at `lookahead`), quantize int8 and (given a plan) mixed,
+    into workdir. Returns the configs and the ones left out, with why."""
+    from mobileposer_export.export.incremental_graph import export_incremental_onnx
     from mobileposer_export.export.pipeline import export_artifacts
     from mobileposer_export.quantize import onnx_quant
+    from reference_runtime.artifacts.precision import measure_artifact
 
     export_artifacts(checkpoint, skeleton, workdir / "export", formats=("onnx",), progress=False)
     fp32 = workdir / "export" / "stream_fp32.onnx"
@@ -85,7 +98,17 @@ def prepare_artifacts(checkpoint, skeleton, workdir: Path, plan_path=None) -> di
         from reference_runtime.artifacts.config import load_plan
         chosen["onnx-mixed-stream"] = (onnx_quant.apply_plan(fp32, workdir / "stream_mixed.onnx", load_plan(plan_path)),
                                        "mixed", "stream")
-    return chosen
+    incremental = export_incremental_onnx(checkpoint.build_model(), skeleton, workdir / f"incremental_L{lookahead}_fp32.onnx",
+                                          checkpoint.sha256 or "unknown", lookahead)
+    chosen["onnx-fp32-incremental"] = (incremental, "fp32", INCREMENTAL)
+    skipped = []
+    int8 = onnx_quant.quantize_int8_dynamic(incremental, workdir / f"incremental_L{lookahead}_int8.onnx")
+    measured = measure_artifact(int8).precision
+    if measured == "int8":
+        chosen["onnx-int8-incremental"] = (int8, "int8", INCREMENTAL)
+    else:  # the runtime refuses a graph whose card claims a precision its nodes do not have
+        skipped.append(f"onnx-int8-incremental: quantize_int8_dynamic left the incremental graph {measured}, not int8")
+    return chosen, skipped
 
 
 _CHILD = """
@@ -114,62 +137,126 @@ def peak_rss_mb(artifact: Path, physics: bool, threads: int, frames: int = 120) 
     return int(lines[-1]) / 1024.0  # kB
 
 
-def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]], threads: int = 1,
-              frames: int = 600, progress=None, measure_memory: bool = True) -> dict:
+def thread_counts(threads) -> tuple[int, ...]:
+    """`--threads`: one count or several (each its own interleaved run with its own baseline)."""
+    counts = (threads,) if isinstance(threads, int) else tuple(threads)
+    if not counts or any(t < 1 for t in counts) or len(set(counts)) != len(counts):
+        raise InputError(None, "--threads", f"expected distinct thread counts of at least 1, got {list(counts)}")
+    return counts
+
+
+def _floor(multiply_adds: int, precision: str, throughput: dict) -> dict:
+    """multiply_adds, floor_ms and what the floor was divided by: int8 graphs by the int8 product's
+    throughput, everything else (mixed too, whose fp32 layers bound it) by the fp32 product's."""
+    int8 = precision == "int8"
+    rate = throughput["int8_gops"] if int8 else throughput["fp32_gflops"]
+    return {"multiply_adds": int(multiply_adds), "floor_ms": floor_ms(multiply_adds, rate),
+            "floor_basis": "int8 matmul" if int8 else "fp32 matmul"}
+
+
+def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, lookahead: int, throughput: dict,
+                 progress, measure_memory: bool) -> tuple[dict, list[dict]]:
+    """One interleaved run at `threads`: the release's eager pipeline (the baseline of this thread count),
+    the eager torch incremental mode and every artifact with and without physics."""
     import torch
 
+    from mobileposer_export.model.compute_cost import multiply_adds_per_frame
     from mobileposer_export.model.torch_backend import TorchReference
 
-    if frames < 1:
-        raise InputError(None, "--frames", f"expected at least 1, got {frames}")
     torch.set_num_threads(threads)
-    imu = bench_sequence(frames + WARMUP_FRAMES)
-    baseline = TorchReference(checkpoint.build_model(), skeleton, "compat")
+    baseline = TorchReference(model, skeleton, "compat")
+    eager_incremental = TorchReference(model, skeleton, INCREMENTAL, lookahead)
+    eager_name = f"torch-eager-incremental-L{lookahead}"
     configs = []
     for name, (path, precision, mode) in artifacts.items():
         for physics in (False, True):
-            configs.append({"name": f"{name}{'-physics' if physics else ''}", "backend": "onnxruntime",
+            runner = Runner(path, threads=threads, physics=physics)
+            label = f"{name}-L{runner.lookahead}" if mode == INCREMENTAL else name
+            configs.append({"name": f"{label}{'-physics' if physics else ''}", "backend": "onnxruntime",
                             "precision": precision, "mode": mode, "physics": physics, "threads": threads,
-                            "artifact": path, "runner": Runner(path, threads=threads, physics=physics)})
-    baseline.reset()
-    for c in configs:
-        c["runner"].reset()
-    samples = interleaved_samples(imu, {BASELINE_NAME: wall_clock(baseline.step),
+                            "artifact": path, "runner": runner, "lookahead": runner.lookahead,
+                            "pruned": bool(runner.card.raw.get("pruned", False))})
+    for stepper in (baseline, eager_incremental, *(c["runner"] for c in configs)):
+        stepper.reset()
+    samples = interleaved_samples(imu, {BASELINE_NAME: wall_clock(baseline.step), eager_name: wall_clock(eager_incremental.step),
                                         **{c["name"]: runtime_stages(c["runner"]) for c in configs}},
                                   WARMUP_FRAMES, progress)
     base = latency_stats(samples[BASELINE_NAME]["total"])
-    report = {"machine": machine_info(threads), "frames": frames, "warmup_frames": WARMUP_FRAMES,
-              "baseline": {"name": BASELINE_NAME, "backend": "torch", "mode": "compat", "threads": threads,
-                           "p50_ms": base["p50_ms"], "p99_ms": base["p99_ms"], "p95_ms": base["p95_ms"],
-                           "max_ms": base["max_ms"]},
-              "configs": []}
+    baseline_entry = {"name": BASELINE_NAME, "backend": "torch", "mode": "compat", "threads": threads, **base,
+                      **_floor(multiply_adds_per_frame(model, "compat", pruned=False)["total"], "fp32", throughput)}
+    eager = latency_stats(samples[eager_name]["total"])
+    entries = [{"name": eager_name, "backend": "torch", "precision": "fp32", "mode": INCREMENTAL, "lookahead": lookahead,
+                "physics": False, "threads": threads, "stages": {"total": eager},
+                "speedup_vs_baseline_p50": base["p50_ms"] / eager["p50_ms"],
+                **_floor(multiply_adds_per_frame(model, INCREMENTAL, lookahead, pruned=False)["total"], "fp32", throughput),
+                "budget_ms": FRAME_BUDGET_MS, "within_budget": eager["p99_ms"] < FRAME_BUDGET_MS}]
     for c in configs:
         stages = {s: latency_stats(samples[c["name"]][s]) for s in STAGES}
         entry = {k: c[k] for k in ("name", "backend", "precision", "mode", "physics", "threads")}
+        if c["mode"] == INCREMENTAL:
+            entry["lookahead"] = c["lookahead"]
+        # what the graph computes: the window graphs are pruned (card), the incremental graph is not
+        cost = multiply_adds_per_frame(model, c["mode"], c["lookahead"], pruned=c["pruned"])["total"]
         entry.update({
             "artifact": str(c["artifact"]), "stages": stages,
             "speedup_vs_baseline_p50": base["p50_ms"] / stages["total"]["p50_ms"],
+            **_floor(cost, c["precision"], throughput),
             "budget_ms": FRAME_BUDGET_MS, "within_budget": stages["total"]["p99_ms"] < FRAME_BUDGET_MS,
             "physics_fallbacks": int(getattr(c["runner"].physics, "fallbacks", 0)) if c["physics"] else 0,
         })
         if measure_memory:
             entry["peak_rss_mb"] = peak_rss_mb(c["artifact"], c["physics"], threads)
-        report["configs"].append(entry)
+        entries.append(entry)
+    return baseline_entry, entries
+
+
+def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]], threads=1, frames: int = 600,
+              progress=None, measure_memory: bool = True, skipped=(), lookahead: int = DEFAULT_LOOKAHEAD) -> dict:
+    """Every config at each thread count in `threads` (an int or several), each count its own
+    interleaved run whose speedups are against the baseline timed in it; the machine block records
+    the matrix-product throughput the floors are divided by, per thread count."""
+    from mobileposer_export.bench.floor import matmul_throughput
+
+    counts = thread_counts(threads)
+    if frames < 1:
+        raise InputError(None, "--frames", f"expected at least 1, got {frames}")
+    imu = bench_sequence(frames + WARMUP_FRAMES)
+    model = checkpoint.build_model()
+    report = {"machine": machine_info(list(counts)), "frames": frames, "warmup_frames": WARMUP_FRAMES,
+              "baselines": [], "configs": [], "skipped": list(skipped)}
+    report["machine"]["matmul"] = []
+    for count in counts:
+        throughput = matmul_throughput(count)
+        baseline, entries = _run_threads(model, skeleton, artifacts, count, imu, lookahead, throughput, progress,
+                                         measure_memory)
+        report["machine"]["matmul"].append(throughput)
+        report["baselines"].append(baseline)
+        report["configs"] += entries
     return report
 
 
 def format_table(report: dict) -> str:
-    b = report["baseline"]
-    lines = [f"machine: {report['machine']['cpu']} ({report['machine']['cores']} cores), "
-             f"{report['machine']['threads']} thread(s), {report['frames']} frames after {report['warmup_frames']} warm-up",
-             f"baseline {b['name']}: p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms (60 Hz budget {FRAME_BUDGET_MS:.2f} ms)",
-             f"{'config':30} {'net p50':>8} {'phys p99':>9} {'total p50':>10} {'total p99':>10} {'speedup':>8} {'RSS MB':>7}  budget"]
+    m = report["machine"]
+    rates = ", ".join(f"{r['threads']} thread(s): fp32 {r['fp32_gflops']:.0f} GFLOP/s, int8 {r['int8_gops']:.0f} GOP/s"
+                      for r in m["matmul"])
+    lines = [f"machine: {m['cpu']} ({m['cores']} cores), {report['frames']} frames after {report['warmup_frames']} warm-up",
+             f"matrix product {'x'.join(map(str, m['matmul'][0]['shape']))}: {rates}"]
+    for b in report["baselines"]:
+        lines.append(f"baseline {b['name']} ({b['threads']} thread(s)): p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms, "
+                     f"floor {b['floor_ms']:.2f} ms (60 Hz budget {FRAME_BUDGET_MS:.2f} ms)")
+    lines.append(f"{'config':38} {'thr':>3} {'net p50':>8} {'phys p99':>9} {'total p50':>10} {'total p99':>10} "
+                 f"{'speedup':>8} {'M madd':>7} {'floor':>6} {'RSS MB':>7}  budget")
     for c in report["configs"]:
         s = c["stages"]
+        net = f"{s['network']['p50_ms']:8.2f}" if "network" in s else f"{'-':>8}"
+        phys = f"{s['physics']['p99_ms']:9.2f}" if "physics" in s else f"{'-':>9}"
         rss = f"{c['peak_rss_mb']:.0f}" if "peak_rss_mb" in c else "-"
-        lines.append(f"{c['name']:30} {s['network']['p50_ms']:8.2f} {s['physics']['p99_ms']:9.2f} "
-                     f"{s['total']['p50_ms']:10.2f} {s['total']['p99_ms']:10.2f} {c['speedup_vs_baseline_p50']:7.2f}x "
-                     f"{rss:>7}  {'ok' if c['within_budget'] else 'OVER'}")
+        lines.append(f"{c['name']:38} {c['threads']:3d} {net} {phys} {s['total']['p50_ms']:10.2f} "
+                     f"{s['total']['p99_ms']:10.2f} {c['speedup_vs_baseline_p50']:7.2f}x {c['multiply_adds'] / 1e6:7.1f} "
+                     f"{c['floor_ms']:6.2f} {rss:>7}  {'ok' if c['within_budget'] else 'OVER'}")
+    lines += [f"left out: {s}" for s in report["skipped"]]
+    lines.append("speedup: p50 against the baseline of the same thread count, timed in the same run; floor (ms): "
+                 "multiply-adds per frame over the measured matrix-product throughput (int8 graphs: the int8 product's)")
     return "\n".join(lines)
 
 

@@ -10,7 +10,9 @@ import typer
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write, check_output_path, json_text
 
-from mobileposer_export.bench.latency import bench_workdir, format_table, prepare_artifacts, run_bench, select_artifacts
+from mobileposer_export.bench.latency import (
+    bench_workdir, format_table, prepare_artifacts, run_bench, select_artifacts, thread_counts,
+)
 from mobileposer_export.defaults import GOLDEN_DIR, resolve_checkpoint, resolve_skeleton_for
 from mobileposer_export.progress import frame_progress
 from mobileposer_export.cli_options import PickedFormat, PickedMode, PickedPrecision
@@ -25,23 +27,30 @@ def bench_command(
     mode: PickedMode = None,
     precision: PickedPrecision = None,
     fmt: PickedFormat = None,
-    threads: int = typer.Option(1, "--threads", help="Threads for every engine (torch and onnxruntime)."),
+    threads: str = typer.Option("1", "--threads", help="Threads for every engine (torch and onnxruntime); several, "
+                                                     "comma-separated (1,2), each run with its own baseline."),
     frames: int = typer.Option(600, "--frames", help="Timed frames per engine, after 30 warm-up frames."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON to this file."),
     memory: bool = typer.Option(True, "--memory/--no-memory", help="Measure peak RSS per config in a child process."),
 ):
     """Per-frame latency: the release's eager torch compat pipeline against ONNX fp32 stream and
-    compat, int8 stream and the best mixed plan, each with and without physics, interleaved in one process.
+    compat, int8 stream, the best mixed plan and incremental fp32 / int8 (L = 4), each with and without
+    physics, and the eager torch incremental mode, interleaved in one process per thread count. Each
+    config's multiply-adds per frame and its floor (over a measured matrix product) come with it.
 
-    Example: mpx bench --checkpoint golden/checkpoints/demo.pt --frames 600 --json bench.json
+    Examples:
+      mpx bench --checkpoint golden/checkpoints/demo.pt --frames 600 --json bench.json
+      mpx bench --threads 1,2 --no-memory
     """
     if json_out is not None:
         check_output_path(json_out, (checkpoint, skeleton, artifacts), option="--json")
     if artifacts is None and (mode, precision, fmt) != (None, None, None):
         raise InputError(None, "--mode" if mode else "--precision" if precision else "--format",
                          "picks from an export; give --artifacts FILE_OR_DIR")
+    counts = _thread_list(threads)
     ckpt = resolve_checkpoint(checkpoint)
     sk = resolve_skeleton_for(ckpt, skeleton)
+    skipped: list[str] = []
     with bench_workdir() as tmp:
         if artifacts is not None and artifacts.is_dir() and (mode, precision, fmt) == (None, None, None):
             chosen = select_artifacts(artifacts)
@@ -49,13 +58,20 @@ def bench_command(
             chosen = _picked(artifacts, mode, precision, fmt)
         else:
             plan = DEMO_PLAN if DEMO_PLAN.exists() and checkpoint is None else None
-            chosen = prepare_artifacts(ckpt, sk, Path(tmp), plan)
-        report = run_bench(ckpt, sk, chosen, threads=threads, frames=frames, measure_memory=memory,
+            chosen, skipped = prepare_artifacts(ckpt, sk, Path(tmp), plan)
+        report = run_bench(ckpt, sk, chosen, threads=counts, frames=frames, measure_memory=memory, skipped=skipped,
                            progress=lambda it: frame_progress(it, "bench", total=len(it)))
     typer.echo(format_table(report))
     if json_out is not None:
         atomic_write(json_out, lambda p: p.write_text(json_text(report)))
         typer.echo(f"wrote {json_out}")
+
+
+def _thread_list(text: str) -> tuple[int, ...]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items or not all(t.isdigit() for t in items):
+        raise InputError(None, "--threads", f"expected a thread count or comma-separated counts (1,2), got {text!r}")
+    return thread_counts(tuple(int(t) for t in items))
 
 
 def _picked(artifacts: Path, mode, precision, fmt) -> dict[str, tuple[Path, str, str]]:

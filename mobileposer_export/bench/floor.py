@@ -1,0 +1,74 @@
+"""The compute floor of a configuration: its multiply-adds per frame over the throughput of a plain matrix
+product on this machine (issue 15's targets table).
+
+The product has LSTM-like sizes: a window of 45 rows times a layer's four gates (inputs 512 -> 4 x 256),
+the shape of the window graphs' batched input projections. fp32 is timed with torch.mm; int8 with
+onnxruntime's MatMulInteger (uint8 x int8 -> int32), the integer kernel the int8 artifacts' dynamic
+quantization runs on. The best of a few fixed-length repeats is kept: a floor should be the machine at
+its fastest, and the repeats have a fixed iteration count (no time limit).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+MATMUL_SHAPE = (45, 512, 1024)  # rows (window frames), inner (layer input), columns (4 gates x 256)
+ITERATIONS = 200
+REPEATS = 5
+
+
+def _best_seconds(call, iterations: int = ITERATIONS, repeats: int = REPEATS) -> float:
+    call()
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(iterations):
+            call()
+        best = min(best, (time.perf_counter() - start) / iterations)
+    return best
+
+
+def _int8_session(threads: int, rows: int, inner: int, cols: int):
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    weights = np.random.default_rng(0).integers(-127, 128, (inner, cols)).astype(np.int8)
+    graph = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b"], ["y"])], "int8_matmul",
+                              [helper.make_tensor_value_info("a", TensorProto.UINT8, [rows, inner])],
+                              [helper.make_tensor_value_info("y", TensorProto.INT32, [rows, cols])],
+                              [numpy_helper.from_array(weights, "b")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+def matmul_throughput(threads: int, shape: tuple[int, int, int] = MATMUL_SHAPE) -> dict:
+    """Measured GFLOP/s (fp32, torch.mm) and GOP/s (int8, onnxruntime MatMulInteger) at `threads`;
+    one multiply-add counts as two operations."""
+    import torch
+
+    rows, inner, cols = shape
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        generator = torch.Generator().manual_seed(0)
+        a, b = torch.randn(rows, inner, generator=generator), torch.randn(inner, cols, generator=generator)
+        fp32 = _best_seconds(lambda: torch.mm(a, b))
+    finally:
+        torch.set_num_threads(previous)
+    session = _int8_session(threads, rows, inner, cols)
+    feed = {"a": np.random.default_rng(1).integers(0, 256, (rows, inner)).astype(np.uint8)}
+    int8 = _best_seconds(lambda: session.run(None, feed))
+    operations = 2.0 * rows * inner * cols
+    return {"threads": threads, "shape": list(shape), "fp32_gflops": operations / fp32 / 1e9,
+            "int8_gops": operations / int8 / 1e9, "fp32_kernel": "torch.mm",
+            "int8_kernel": "onnxruntime MatMulInteger"}
+
+
+def floor_ms(multiply_adds: int, giga_ops_per_s: float) -> float:
+    """Milliseconds a frame's multiply-adds take at the measured throughput (2 operations each)."""
+    return 2.0 * multiply_adds / (giga_ops_per_s * 1e9) * 1000.0

@@ -1,0 +1,66 @@
+"""mpx bench: incremental rows, several thread counts each against its own baseline, multiply-adds and floors.
+
+One short run (3 timed frames) of the default path, which exports every configuration now."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mobileposer_export.cli import main
+from mobileposer_export.defaults import DEMO_CHECKPOINT
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory) -> dict:
+    if not DEMO_CHECKPOINT.is_file():
+        pytest.skip("the demo checkpoint is missing")
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    try:
+        main(["bench", "--threads", "1,2", "--frames", "3", "--no-memory", "--json", str(out)])
+    except SystemExit as exc:
+        assert not exc.code, f"mpx bench exited {exc.code}"
+    return json.loads(out.read_text())
+
+
+def test_incremental_rows_are_labelled(bench):
+    incremental = [c for c in bench["configs"] if c["mode"] == "incremental"]
+    onnx = {(c["precision"], c["physics"], c["threads"]) for c in incremental if c["backend"] == "onnxruntime"}
+    assert {("fp32", physics, threads) for physics in (False, True) for threads in (1, 2)} <= onnx
+    eager = [c for c in incremental if c["backend"] == "torch"]
+    assert sorted(c["threads"] for c in eager) == [1, 2]
+    assert all(c["lookahead"] == 4 and "incremental" in c["name"] for c in incremental)
+    assert all("lookahead" not in c for c in bench["configs"] if c["mode"] != "incremental")
+    # int8 incremental runs, or the report says why it was left out
+    if not any(p == "int8" for p, _, _ in onnx):
+        assert any("int8-incremental" in s for s in bench["skipped"])
+
+
+def test_each_thread_count_is_compared_with_its_own_baseline(bench):
+    baselines = {b["threads"]: b for b in bench["baselines"]}
+    assert sorted(baselines) == [1, 2] and bench["machine"]["threads"] == [1, 2]
+    for c in bench["configs"]:
+        assert c["threads"] in (1, 2)
+        expected = baselines[c["threads"]]["p50_ms"] / c["stages"]["total"]["p50_ms"]
+        assert c["speedup_vs_baseline_p50"] == pytest.approx(expected, rel=1e-12), c["name"]
+    # the same configurations at both thread counts
+    names = {t: sorted(c["name"] for c in bench["configs"] if c["threads"] == t) for t in (1, 2)}
+    assert names[1] == names[2]
+
+
+def test_multiply_adds_and_floors(bench):
+    rates = {r["threads"]: r for r in bench["machine"]["matmul"]}
+    assert sorted(rates) == [1, 2]
+    assert all(1 < r["fp32_gflops"] < 1e5 and 1 < r["int8_gops"] < 1e6 for r in rates.values())
+    for c in bench["configs"] + bench["baselines"]:
+        assert c["multiply_adds"] > 0
+        # a floor is below what is measured (all the other work is on top of the products)
+        measured = c["stages"]["total"]["p50_ms"] if "stages" in c else c["p50_ms"]
+        assert 0 < c["floor_ms"] < measured, c["name"]
+    by_name = {(c["name"], c["threads"]): c for c in bench["configs"]}
+    stream, incremental = by_name[("onnx-fp32-stream", 1)], by_name[("onnx-fp32-incremental-L4", 1)]
+    assert incremental["multiply_adds"] * 5 < stream["multiply_adds"]  # 2 x 5 steps a layer instead of up to 90
+    int8 = by_name[("onnx-int8-stream", 1)]
+    assert int8["floor_basis"] == "int8 matmul" and stream["floor_basis"] == "fp32 matmul"
+    assert int8["multiply_adds"] == stream["multiply_adds"] and int8["floor_ms"] < stream["floor_ms"]
