@@ -17,6 +17,7 @@ from mobileposer_export.cli import main
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 
 SEQUENCES = [GOLDEN_DIR / "sequences" / f"{name}.npz" for name in ("walk_lw_rp_h", "squat_rp")]
+LOOKAHEAD_ARGS = ["--lookahead", "0,4", "--eval-sequences", "1", "--eval-seconds", "4"]
 CHROMIUM = next((p for p in (shutil.which("chromium"), shutil.which("chromium-browser"), shutil.which("google-chrome")) if p), None)
 needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (apt-get install -y chromium); "
                                                             "the browser checks of report.html need it")
@@ -38,7 +39,7 @@ def report_dir(tmp_path_factory):
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("report") / "out"
     argv = ["report", "--checkpoint", str(DEMO_CHECKPOINT), "--out", str(out), "--frames", "40", "--precision", "fp32,int8",
-            "--plan", str(GOLDEN_DIR / "plans" / "demo_stream_mixed.json")]
+            "--plan", str(GOLDEN_DIR / "plans" / "demo_stream_mixed.json"), *LOOKAHEAD_ARGS]
     for p in SEQUENCES:
         argv += ["--sequences", str(p)]
     assert _cli(argv) == 0
@@ -88,6 +89,31 @@ def test_summary_matches_mpx_compare(report_dir):
     for a in data["artifacts"]:
         lat = a["latency"]
         assert 0 < lat["total"]["p50_ms"] <= lat["total"]["p99_ms"]
+
+
+def test_lookahead_table_is_mpx_evaluate_next_to_the_latency(report_dir, report_html):
+    """Incremental at each asked lookahead beside stream: accuracy against ground truth exactly as
+    `mpx evaluate` reports it for the same held-out sequences, beside the ONNX graph's measured latency."""
+    import io
+    from contextlib import redirect_stdout
+
+    table = json.loads((report_dir / "report.json").read_text())["lookahead"]
+    rows = {r["config"]: r for r in table["rows"]}
+    assert list(rows) == ["stream", "incremental_L0", "incremental_L4"]
+    assert [rows[c]["lookahead"] for c in rows] == [4, 0, 4]
+    for r in rows.values():
+        assert r["onnx_fp32"]["p50_ms"] > 0 and r["delay_ms"] == pytest.approx(r["lookahead_ms"] + r["onnx_fp32"]["p50_ms"])
+    assert rows["incremental_L4"]["multiply_adds"] * 5 < rows["stream"]["multiply_adds"]
+    assert 'id="lookahead"' in report_html and "incremental_L0" in report_html
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert _cli(["evaluate", "--checkpoint", str(DEMO_CHECKPOINT), "--modes", "stream,incremental",
+                     "--lookahead", "0,4", "--sequences", "1", "--seconds", "4", "--json"]) == 0
+    evaluated = json.loads(out.getvalue())
+    for config, r in rows.items():
+        for n, acc in r["accuracy"].items():
+            for key in ("mpjpe", "tran", "contact"):
+                assert acc[key] == pytest.approx(evaluated["modes"][config][n][key], rel=1e-9), (config, n, key)
 
 
 def test_summary_angle_matches_an_independent_computation(report_dir):

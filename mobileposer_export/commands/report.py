@@ -26,6 +26,9 @@ def report_command(
     budget: Optional[Path] = typer.Option(None, "--budget", help="budgets.toml; default golden/budgets.toml."),
     skeleton: Optional[Path] = typer.Option(None, "--skeleton", help="Skeleton JSON."),
     threads: int = typer.Option(1, "--threads", help="Threads for torch and onnxruntime."),
+    lookahead: Optional[str] = typer.Option(None, "--lookahead", help="Comma-separated lookaheads (0-4) of the incremental mode to set against stream: accuracy against ground truth next to latency; default 0,1,2,3,4 in stream mode; none to leave the table out."),
+    eval_sequences: int = typer.Option(1, "--eval-sequences", help="Held-out sequences per device count for the lookahead table."),
+    eval_seconds: float = typer.Option(8.0, "--eval-seconds", help="Seconds of each held-out sequence for the lookahead table."),
     check: bool = typer.Option(False, "--check", help="Exit 1 when any artifact misses a budget."),
     as_json: bool = typer.Option(False, "--json", help="Print the per-artifact summary as JSON (the full data is OUT/report.json)."),
 ):
@@ -40,7 +43,9 @@ def report_command(
     from reference_runtime.errors import InputError
     from reference_runtime.io.files import check_output_path
 
+    from mobileposer_export.commands.evaluate import _lookaheads
     from mobileposer_export.report import build_report
+    from mobileposer_export.report.build import DEFAULT_LOOKAHEADS
 
     if mode not in ONLINE_MODES:
         raise InputError(None, "--mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
@@ -48,9 +53,14 @@ def report_command(
     check_output_path(out, (checkpoint, artifacts, plan, budget, skeleton, *(sequences or ())), directory=True)
     if "fp32" not in precisions:
         precisions.insert(0, "fp32")
+    if lookahead is None:
+        lookaheads = DEFAULT_LOOKAHEADS if mode == "stream" else ()
+    else:
+        lookaheads = () if lookahead.strip() == "none" else _lookaheads(lookahead)
     data = build_report(checkpoint, out, artifacts_dir=artifacts, sequence_paths=sequences, frames=frames,
                         sequence_frames=sequence_frames, precisions=tuple(precisions), plan_path=plan, mode=mode,
-                        reference=reference, budgets_path=budget, skeleton_path=skeleton, threads=threads)
+                        reference=reference, budgets_path=budget, skeleton_path=skeleton, threads=threads,
+                        lookaheads=lookaheads, eval_sequences=eval_sequences, eval_seconds=eval_seconds)
     failed = not all(a["passed"] for a in data["artifacts"])
     if as_json:
         from reference_runtime.io.files import print_json
@@ -65,6 +75,9 @@ def report_command(
         typer.echo(f"{a['name']:22} {a['bytes'] / 1e6:6.2f} MB  p99 {lat['total']['p99_ms']:6.2f} ms  "
                    f"{o['mean_angle_deg']:.3f}° mean  {o['tran_drift_cm_per_10s']:.2f} cm/10 s  "
                    f"{'pass' if a['passed'] else 'FAIL'}")
+    for r in (data["lookahead"] or {}).get("rows", ()):
+        typer.echo(f"{r['config']:22} delay {r['delay_ms']:6.1f} ms (ONNX fp32 p50 {r['onnx_fp32']['p50_ms']:.2f} ms)  "
+                   f"MPJPE cm by devices " + " / ".join(f"{a['mpjpe']:.2f}" for _, a in sorted(r["accuracy"].items())))
     typer.echo(f"wrote {data['report_path']} ({data['report_bytes'] / 1e6:.2f} MB) in {data['seconds']['total']:.0f} s")
     raise typer.Exit(1 if check and failed else 0)
 

@@ -22,6 +22,7 @@ REPORT_NAME = "report.html"
 DATA_NAME = "report.json"
 DEMO_PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
 DEFAULT_PRECISIONS = ("fp32", "int8")
+DEFAULT_LOOKAHEADS = (0, 1, 2, 3, 4)
 
 
 def _latency_summary(lat: dict, name: str, frame_budget_ms: float, budgets: dict, budgets_path) -> dict:
@@ -41,8 +42,11 @@ def _latency_summary(lat: dict, name: str, frame_budget_ms: float, budgets: dict
 def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, sequence_paths=None, frames: int = 150,
                  sequence_frames: int | None = None, precisions=DEFAULT_PRECISIONS, plan_path=None, mode: str = "stream",
                  reference: str = "torch", budgets_path=None, skeleton_path=None, threads: int = 1,
-                 progress: bool = True) -> dict:
-    """Everything the page shows, as a JSON-ready dict; writes OUT/report.html and OUT/report.json."""
+                 progress: bool = True, lookaheads=DEFAULT_LOOKAHEADS, eval_sequences: int = 1,
+                 eval_seconds: float = 8.0) -> dict:
+    """Everything the page shows, as a JSON-ready dict; writes OUT/report.html and OUT/report.json.
+    `lookaheads` (stream mode; empty for none): the incremental mode at each L against stream, accuracy
+    against ground truth on `eval_sequences` held-out sequences of `eval_seconds` per device count."""
     import torch
 
     from mobileposer_export.backends import make_backend
@@ -58,6 +62,11 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
         raise InputError(None, "--reference", f"expected torch or onnx, got {reference!r}")
     if frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {frames}")
+    if lookaheads and mode != "stream":
+        raise InputError(None, "--lookahead", f"the lookahead table compares incremental with stream; the report's mode is {mode}")
+    if eval_sequences < 1 or eval_seconds < 3.0:
+        raise InputError(None, "--eval-sequences" if eval_sequences < 1 else "--eval-seconds",
+                         f"expected at least 1 sequence of at least 3 s, got {eval_sequences} of {eval_seconds} s")
     if sequence_frames is not None and sequence_frames < 1:
         raise InputError(None, "--sequence-frames", f"expected at least 1, got {sequence_frames}")
     budgets_path = Path(budgets_path) if budgets_path is not None else GOLDEN_DIR / "budgets.toml"
@@ -108,6 +117,12 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
     lat = collect.latency(artifacts, frames, threads, progress_fn)
     lat["stages"] = list(collect.STAGES)
     seconds["latency"] = time.perf_counter() - t0
+    lookahead_table = None
+    if lookaheads:
+        t0 = time.perf_counter()
+        lookahead_table = collect.lookahead_costs(checkpoint, skeleton, artifacts[0].path, lookaheads, eval_sequences,
+                                                  eval_seconds, frames, threads, progress_fn)
+        seconds["lookahead"] = time.perf_counter() - t0
 
     time_series = {}
     for rs in sequences:
@@ -144,7 +159,7 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
                        "ground_truth": rs.gt_pose is not None} for rs in sequences],
         "budgets_file": str(budgets_path), "frame_budget_ms": frame_budget_ms, "fps": player["fps"],
         "artifacts_dir": str(artifacts_dir), "artifacts": entries, "skipped": skipped,
-        "time_series": time_series, "latency": lat, "player": player, "model_card": card, "seconds": seconds,
+        "time_series": time_series, "latency": lat, "lookahead": lookahead_table, "player": player, "model_card": card, "seconds": seconds,
     }
     page = render(data)
     machine_readable = {k: v for k, v in data.items() if k not in ("player", "time_series")}

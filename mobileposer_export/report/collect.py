@@ -253,3 +253,48 @@ def latency(artifacts: list[Artifact], frames: int, threads: int = 1, progress=N
         result["configs"].append({"name": c["name"], "artifact": c["artifact"], "physics": c["physics"],
                                   "stages": {s: latency_stats(v) for s, v in stages.items()}, "samples": stages})
     return result
+
+
+def lookahead_costs(checkpoint, skeleton: Skeleton, stream_fp32: Path, lookaheads, sequences: int, seconds: float,
+                    frames: int, threads: int = 1, progress=None) -> dict:
+    """Accuracy against ground truth per lookahead next to the latency it costs (issue 15): stream and
+    incremental at each L through `mpx evaluate`'s held-out evaluation (validation.evaluation, its
+    per-configuration accuracy and latency), and each one's fp32 ONNX step graph timed in the
+    torch-free runtime, all interleaved as `mpx bench` does (the incremental graphs exported now)."""
+    import tempfile
+
+    from reference_runtime.comparator.latency import interleaved_samples, wall_clock
+    from reference_runtime.constants import INCREMENTAL
+    from reference_runtime.runner import Runner
+
+    from mobileposer_export.bench.latency import WARMUP_FRAMES, bench_sequence, latency_stats
+    from mobileposer_export.export.incremental_graph import export_incremental_onnx
+    from mobileposer_export.validation.evaluation import config_label, evaluate
+
+    model = checkpoint.build_model()
+    evaluation = evaluate(model, ("stream", INCREMENTAL), sequences, seconds, lookaheads=tuple(lookaheads),
+                          progress=(lambda items, what: progress(items, "lookahead accuracy")) if progress else None)
+    with tempfile.TemporaryDirectory(prefix="mpx-report-") as tmp:
+        runners = {"stream": Runner(stream_fp32, threads=threads)}
+        for lookahead in lookaheads:
+            path = export_incremental_onnx(model, skeleton, Path(tmp) / f"incremental_L{lookahead}_fp32.onnx",
+                                           checkpoint.sha256 or "unknown", lookahead)
+            runners[config_label(INCREMENTAL, lookahead)] = Runner(path, threads=threads)
+        for runner in runners.values():
+            runner.reset()
+        imu = bench_sequence(frames + WARMUP_FRAMES)
+        # the graph call alone: what each lookahead adds to the frame (the other stages are the same for all)
+        samples = interleaved_samples(imu, {name: wall_clock(r.backend.step) for name, r in runners.items()},
+                                      WARMUP_FRAMES, (lambda rows: progress(rows, "lookahead latency")) if progress else None)
+    rows = []
+    for label, latency in evaluation["latency"].items():
+        groups = evaluation["modes"][label]
+        runtime = latency_stats(samples[label]["total"])
+        rows.append({"config": label, "mode": latency["mode"], "lookahead": latency["lookahead"],
+                     "lookahead_ms": latency["lookahead_ms"], "onnx_fp32": runtime,
+                     "delay_ms": latency["lookahead_ms"] + runtime["p50_ms"], "eager_compute_ms": latency["compute_ms"],
+                     "multiply_adds": latency["multiply_adds"],
+                     "accuracy": {n: {k: g[k] for k in ("mpjpe", "tran", "contact", "mpjpe_baseline", "tran_baseline")}
+                                  for n, g in groups.items()}})
+    return {"sequences": sequences, "seconds": seconds, "kinds": evaluation["kinds"], "seeds": evaluation["seeds"],
+            "frames": frames, "threads": threads, "rows": rows}

@@ -69,6 +69,35 @@ def summary_table(data: dict) -> str:
     return f'<table id="summary">{head}{"".join(rows)}</table>'
 
 
+def lookahead_section(data: dict) -> str:
+    """Accuracy against ground truth per lookahead next to what it costs (absent without --lookahead)."""
+    table = data.get("lookahead")
+    if not table:
+        return ""
+    groups = sorted(table["rows"][0]["accuracy"], key=int)
+    head = ("<tr><th class=l>config</th><th>lookahead ms</th><th>ONNX fp32 p50 ms</th><th>p99 ms</th>"
+            "<th>delay ms</th><th>eager ms</th><th>M mult-add</th>"
+            + "".join(f"<th>MPJPE cm ({n} dev)</th>" for n in groups)
+            + "".join(f"<th>1 s tran cm ({n} dev)</th>" for n in groups)
+            + "".join(f"<th>contact % ({n} dev)</th>" for n in groups) + "</tr>")
+    rows = []
+    for r in table["rows"]:
+        acc = r["accuracy"]
+        rows.append(f"<tr><td class=l><b>{escape(r['config'])}</b></td><td>{r['lookahead_ms']:.1f}</td>"
+                    f"<td>{r['onnx_fp32']['p50_ms']:.2f}</td><td>{r['onnx_fp32']['p99_ms']:.2f}</td>"
+                    f"<td>{r['delay_ms']:.1f}</td><td>{r['eager_compute_ms']:.2f}</td><td>{r['multiply_adds'] / 1e6:.1f}</td>"
+                    + "".join(f"<td>{acc[n]['mpjpe']:.2f}</td>" for n in groups)
+                    + "".join(f"<td>{acc[n]['tran']:.2f}</td>" for n in groups)
+                    + "".join(f"<td>{acc[n]['contact']:.1f}</td>" for n in groups) + "</tr>")
+    return (f"<h2>Lookahead: accuracy against what it costs</h2>"
+            f"<p class=note>stream (the window, 4 frames ahead) and incremental at each lookahead L: accuracy against "
+            f"ground truth on {table['sequences']} held-out {escape(table['kinds'])} sequence(s) of {table['seconds']:g} s per "
+            f"device count (mpx evaluate's evaluation); latency: the fp32 ONNX graph call in the torch-free runtime "
+            f"({table['frames']} frames, {table['threads']} thread(s), interleaved), delay = lookahead + its p50; "
+            f"eager = the float reference's CPU time per frame.</p>"
+            f'<table id="lookahead">{head}{"".join(rows)}</table>')
+
+
 def budget_details(data: dict) -> str:
     parts = []
     for a in data["artifacts"]:
@@ -199,6 +228,7 @@ built in {data['seconds']['total']:.0f} s</p>
 {data['latency']['warmup_frames']} warm-up, all configurations interleaved; the 60 Hz budget is {data['frame_budget_ms']:.2f} ms.
 Accuracy: each artifact against the float reference on each sequence's own devices (the figures `mpx compare` reports).</p>
 {summary_table(data)}
+{lookahead_section(data)}
 <h2>Skeleton player</h2>
 <p class="note">World joint positions by forward kinematics plus translation, orthographic; the camera follows the
 ground truth's root (the float model's without one), so translation drift shows as an offset. The ground truth shown is the
