@@ -46,9 +46,8 @@ def _int8_session(threads: int, rows: int, inner: int, cols: int):
     return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
 
 
-def matmul_throughput(threads: int, shape: tuple[int, int, int] = MATMUL_SHAPE) -> dict:
-    """Measured GFLOP/s (fp32, torch.mm) and GOP/s (int8, onnxruntime MatMulInteger) at `threads`;
-    one multiply-add counts as two operations."""
+def _measure(threads: int, shape: tuple[int, int, int]) -> tuple[float, float]:
+    """(fp32, int8) seconds of one product at exactly `threads`."""
     import torch
 
     rows, inner, cols = shape
@@ -62,11 +61,23 @@ def matmul_throughput(threads: int, shape: tuple[int, int, int] = MATMUL_SHAPE) 
         torch.set_num_threads(previous)
     session = _int8_session(threads, rows, inner, cols)
     feed = {"a": np.random.default_rng(1).integers(0, 256, (rows, inner)).astype(np.uint8)}
-    int8 = _best_seconds(lambda: session.run(None, feed))
+    return fp32, _best_seconds(lambda: session.run(None, feed))
+
+
+def matmul_throughput(threads: int, shape: tuple[int, int, int] = MATMUL_SHAPE) -> dict:
+    """GFLOP/s (fp32, torch.mm) and GOP/s (int8, onnxruntime MatMulInteger) available at `threads`;
+    one multiply-add counts as two operations. Each is the best measured at 1..threads threads: `threads`
+    can always do what fewer do, and on a loaded machine more threads can be slower (a preempted thread
+    stalls the others), which would raise the floor above what the configs achieve."""
+    rows, inner, cols = shape
     operations = 2.0 * rows * inner * cols
-    return {"threads": threads, "shape": list(shape), "fp32_gflops": operations / fp32 / 1e9,
-            "int8_gops": operations / int8 / 1e9, "fp32_kernel": "torch.mm",
-            "int8_kernel": "onnxruntime MatMulInteger"}
+    measured = {k: _measure(k, shape) for k in range(1, threads + 1)}
+    fp32_at = min(measured, key=lambda k: measured[k][0])
+    int8_at = min(measured, key=lambda k: measured[k][1])
+    return {"threads": threads, "shape": list(shape),
+            "fp32_gflops": operations / measured[fp32_at][0] / 1e9, "fp32_best_at_threads": fp32_at,
+            "int8_gops": operations / measured[int8_at][1] / 1e9, "int8_best_at_threads": int8_at,
+            "fp32_kernel": "torch.mm", "int8_kernel": "onnxruntime MatMulInteger"}
 
 
 def floor_ms(multiply_adds: int, giga_ops_per_s: float) -> float:
