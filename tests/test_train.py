@@ -194,3 +194,60 @@ def test_evaluate_novel_kinds_scores_only_kinds_never_trained_on(mpx, tmp_path):
     trained = {k for kinds_ in KIND_SETS.values() for k in kinds_}
     assert result["kinds"] == "novel" and len(kinds) == 2 and not kinds & trained
     assert mpx("evaluate", "--checkpoint", ckpt, "--kinds", "walk") == 2
+
+
+def test_batched_incremental_forward_equals_the_torch_reference(tiny_data):
+    """Chunks of calls through incremental_outputs (carried state between chunks, two streams at once)
+    give the incremental reference's per-call outputs, warm-up calls included."""
+    from mobileposer_export.model.checkpoints import load_checkpoint
+    from mobileposer_export.defaults import DEMO_CHECKPOINT
+    from mobileposer_export.model.kinematics import reduced_r6d_to_local_pose
+    from mobileposer_export.model.torch_backend import TorchReference
+    from mobileposer_export.training.train import incremental_outputs
+
+    model = load_checkpoint(DEMO_CHECKPOINT).build_model()
+    calls = 19
+    imu = np.stack([tiny_data[0].imu[:calls] * site_mask(COMBOS["lw_rp_h"]), tiny_data[1].imu[30:30 + calls]], axis=1)
+    for lookahead in (0, 4):
+        state, parts = None, []
+        with torch.no_grad():
+            for start in range(0, calls, 7):
+                out, state = incremental_outputs(model, torch.from_numpy(imu[start:start + 7]), lookahead, state)
+                parts.append(out)
+        got = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        for b in range(2):
+            ref = TorchReference(model, default_skeleton(), "incremental", lookahead)
+            rows = [ref.step(frame) for frame in imu[:, b]]
+            np.testing.assert_allclose(got["joints"][:, b].numpy(), np.stack([r.joints.reshape(-1) for r in rows]), atol=1e-5)
+            np.testing.assert_allclose(reduced_r6d_to_local_pose(got["r6d"][:, b]).numpy(), np.stack([r.pose for r in rows]),
+                                       atol=1e-5)
+            np.testing.assert_allclose(got["logits"][:, b].numpy(), np.stack([r.contact_logits for r in rows]), atol=1e-5)
+            np.testing.assert_allclose(got["velocity"][:, b].numpy(),
+                                       np.stack([r.joint_velocity.reshape(-1) for r in rows]), atol=1e-5)
+
+
+def test_incremental_finetune_is_reproducible_and_bad_flags_exit_2(mpx, tmp_path):
+    base = tmp_path / "base.pt"
+    save_checkpoint(base, seeded_model(7))
+    args = ("--init", base, "--finetune", "--mode", "incremental", "--lookahead", "2", "--steps", "2",
+            "--batch-size", "1", "--streams", "2", "--chunk", "6", "--burn-in", "4", "--sequences", "2", "--seconds", "6")
+    first, second = tmp_path / "a.pt", tmp_path / "b.pt"
+    assert mpx("train", "--out", first, *args) == 0
+    assert mpx("train", "--out", second, *args) == 0
+    tuned, again = load_checkpoint(first), load_checkpoint(second)
+    # same weights, bit for bit, and the same losses (the file also records the wall time taken)
+    assert all(torch.equal(v, again.state_dict[k]) for k, v in tuned.state_dict.items())
+    losses = [{k: v for k, v in c.metadata["training"]["last_losses"].items() if k != "seconds"} for c in (tuned, again)]
+    assert losses[0] == losses[1] and "incremental_velocity" in losses[0]
+    config = tuned.metadata["training"]["config"]
+    assert (config["mode"], config["lookahead"]) == ("incremental", 2)
+    # the carried-state fine-tune reaches every network (translation depends on contact and velocity too)
+    before = load_checkpoint(base).state_dict
+    changed = {k.split(".")[0] for k, v in tuned.state_dict.items() if not torch.equal(v, before[k])}
+    assert changed == {"joints", "pose", "foot_contact", "velocity"}
+    out = tmp_path / "bad.pt"
+    assert mpx("train", "--out", out, "--init", base, "--finetune", "--mode", "carried") == 2
+    assert mpx("train", "--out", out, "--init", base, "--finetune", "--lookahead", "2") == 2  # window mode
+    assert mpx("train", "--out", out, "--init", base, "--finetune", "--mode", "incremental", "--lookahead", "5") == 2
+    assert mpx("train", "--out", out, "--mode", "incremental") == 2  # not a fine-tune
+    assert not out.exists()

@@ -12,13 +12,18 @@ from pathlib import Path
 import torch
 import typer
 
+from typing import Optional
+
+from reference_runtime.constants import DEFAULT_LOOKAHEAD, LOOKAHEADS
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write, print_json
 
 from mobileposer_export.model.checkpoints import file_sha256, save_checkpoint
 from mobileposer_export.model.networks import parameter_count
 from mobileposer_export.progress import frame_progress
-from mobileposer_export.training.train import KIND_SETS, MODULES, TrainConfig, checkpoint_metadata, train as run_training
+from mobileposer_export.training.train import (
+    KIND_SETS, MODULES, TRAIN_MODES, TrainConfig, checkpoint_metadata, train as run_training,
+)
 from mobileposer_export.cli_options import JsonFlag
 
 FINETUNE_LR, FINETUNE_BATCH = 5e-5, 32
@@ -49,7 +54,16 @@ def train(
     threads: int = typer.Option(1, min=1, help="torch CPU threads."),
     device: str = typer.Option("auto", help="auto (GPU when present), cpu or cuda."),
     init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights."),
-    finetune: bool = typer.Option(False, help="Fine-tune as released: lr 5e-5, batch 32, joints + pose only."),
+    finetune: bool = typer.Option(False, help="Fine-tune as released: lr 5e-5, batch 32, joints + pose only "
+                                                "(--mode incremental: every module in --modules)."),
+    mode: str = typer.Option("window", help="window: the release's window losses; incremental (with --finetune): "
+                                            "also the incremental mode's losses, with carried state (truncated BPTT)."),
+    lookahead: Optional[int] = typer.Option(None, help=f"--mode incremental: the lookahead L trained for "
+                                                       f"(frames, 0-4; default {DEFAULT_LOOKAHEAD})."),
+    streams: int = typer.Option(8, min=1, help="--mode incremental: sequences run through the mode per step."),
+    chunk: int = typer.Option(60, min=1, help="--mode incremental: calls trained per step (BPTT length)."),
+    burn_in: int = typer.Option(120, min=0, help="--mode incremental: at most this many calls (random per step, "
+                                                 "no gradient) build the carried state before the chunk."),
     state: Path = typer.Option(None, help="Resumable training state (default: OUT.state)."),
     resume: bool = typer.Option(False, help="Continue from --state if it exists."),
     checkpoint_every: int = typer.Option(100, min=1, help="Save the resumable state every N steps."),
@@ -66,13 +80,25 @@ def train(
     chosen = _parse_modules(modules)
     if kinds not in KIND_SETS:
         raise InputError(None, "--kinds", f"expected one of {', '.join(KIND_SETS)}, got {kinds!r}")
-    if finetune:
+    if mode not in TRAIN_MODES:
+        raise InputError(None, "--mode", f"expected one of {', '.join(TRAIN_MODES)}, got {mode!r}")
+    incremental = mode == "incremental"
+    if incremental and not finetune:
+        raise InputError(None, "--mode", "incremental fine-tunes a trained checkpoint: needs --finetune --init CHECKPOINT")
+    if lookahead is not None and not incremental:
+        raise InputError(None, "--lookahead", "applies to --mode incremental only (the window losses look 4 frames ahead)")
+    if lookahead is not None and lookahead not in LOOKAHEADS:
+        raise InputError(None, "--lookahead", f"expected one of {','.join(map(str, LOOKAHEADS))}, got {lookahead}")
+    if finetune and not incremental:
+        # incremental keeps contact and velocity: its translation depends on their carried-state inputs too
         chosen = tuple(m for m in chosen if m in FINETUNE_MODULES)
     config = TrainConfig(steps=steps, batch_size=FINETUNE_BATCH if finetune and batch_size == 32 else batch_size,
                          lr=lr if lr is not None else (FINETUNE_LR if finetune else 1e-3), data_seed=data_seed,
                          seed=seed, sequences=sequences, seconds=seconds, modules=chosen, threads=threads,
                          checkpoint_every=checkpoint_every, noise=noise, finetune=finetune,
-                         init_from=str(init) if init else None, kinds=kinds)
+                         init_from=str(init) if init else None, kinds=kinds, mode=mode,
+                         lookahead=DEFAULT_LOOKAHEAD if lookahead is None else lookahead, streams=streams, chunk=chunk,
+                         burn_in=burn_in)
     state_path = state or out.with_name(out.name + ".state")
 
     def log(entry):

@@ -12,6 +12,16 @@ Facts followed (release train.py / data.py / models/*.py):
   batch 32, translation modules (contact, velocity) left alone.
 The release trains batch 256 on a GPU; the CPU default here is a smaller batch (--batch-size).
 
+Incremental fine-tuning (mode "incremental", issue 15): beside the window losses, each step runs
+`streams` sequences through the incremental mode (lookahead L) from a reset: a burn-in of random
+length (no gradient) builds the carried state, then a chunk of calls is trained with truncated
+backpropagation through time, each module's loss on the frames the calls output. Downstream
+blocks and the velocity net take the joints net's own (detached) outputs, as the mode computes
+them, so each loss still reaches only its own network. The carried forward state of each layer
+evolves like one continuous LSTM over the per-call values at the output frame, and everything else
+in a call is a window of L + 1 frames: a chunk of K calls runs as K batched steps per layer plus
+2L + 1 steps over all K windows at once, not K x (L + 1) separate steps.
+
 Determinism: the batch, the joint noise and dropout of step k are drawn from generators seeded
 by (seed, k), so a run resumed from its saved state continues exactly as an uninterrupted one.
 """
@@ -27,14 +37,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from reference_runtime.constants import COMBOS, N_JOINTS, REDUCED_JOINTS, SMPL_PARENTS, site_mask
+from reference_runtime.constants import COMBOS, DEFAULT_LOOKAHEAD, N_JOINTS, REDUCED_JOINTS, SMPL_PARENTS, site_mask
 from reference_runtime.io.files import atomic_write
 from reference_runtime.body.rotations import matrix_to_r6d
 from reference_runtime.body.skeleton import default_skeleton
 
 from mobileposer_export.model.checkpoints import load_checkpoint
 from mobileposer_export.model.kinematics import reduced_r6d_to_local_pose
-from mobileposer_export.model.networks import MobilePoserNetworks
+from mobileposer_export.model.networks import MobilePoserNetworks, RNNBlock
 from mobileposer_export.synth.imu import synthesize
 from mobileposer_export.synth.motion import generate
 from mobileposer_export.synth.noise import NoiseModel, apply_noise
@@ -55,6 +65,7 @@ LOCOMOTION_TRAIN_KINDS = ("walk_varied", "mixed", "turn", "march", "walk", "back
                           "crouch_walk", "walk_varied", "squat", "sit_stand", "turn", "jumping_jacks", "box", "reach",
                           "lunge", "wave", "idle")
 KIND_SETS = {"base": TRAIN_KINDS, "locomotion": LOCOMOTION_TRAIN_KINDS}
+TRAIN_MODES = ("window", "incremental")
 
 
 @dataclass
@@ -76,6 +87,11 @@ class TrainConfig:
     finetune: bool = False
     init_from: str | None = None
     kinds: str = "base"  # a KIND_SETS name: the kinds of the training sequences, in turn
+    mode: str = "window"  # TRAIN_MODES: window losses only, or also the incremental mode's
+    lookahead: int = DEFAULT_LOOKAHEAD  # incremental: frames between the newest input and the output
+    streams: int = 8  # incremental: sequences run through the mode per step
+    chunk: int = 60  # incremental: calls trained per step (truncated BPTT length)
+    burn_in: int = 120  # incremental: at most this many calls build the carried state first (random per step)
 
     def to_dict(self) -> dict:
         out = asdict(self)
@@ -188,11 +204,24 @@ def velocity_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return total
 
 
+def joints_loss(pred: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
+    return nn.functional.mse_loss(pred, joints) + SMOOTH_WEIGHT * smoothness_l1(pred)
+
+
+def pose_loss(pred: torch.Tensor, r6d: torch.Tensor, joints: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+    """r6d MSE + jerk + MSE of the forward-kinematics joints; time-major (T, B, F), rest (B, 24, 3)."""
+    mse = nn.functional.mse_loss
+    t, b, _ = pred.shape
+    loss = mse(pred, r6d) + SMOOTH_WEIGHT * jerk_l1(pred)
+    local = reduced_r6d_to_local_pose(pred.reshape(t * b, -1))
+    rest = rest.unsqueeze(0).expand(t, -1, -1, -1).reshape(t * b, N_JOINTS, 3)
+    fk = forward_kinematics_torch(local, rest).reshape(t, b, -1)
+    return loss + mse(fk, joints)
+
+
 def module_losses(model: MobilePoserNetworks, batch: dict[str, torch.Tensor], modules, generator: torch.Generator):
     """The release's loss of each requested module on one batch (time-major tensors)."""
-    mse = nn.functional.mse_loss
     imu, joints = batch["imu"], batch["joints"]
-    t, b, _ = imu.shape
     losses = {}
 
     def noisy(sigma):
@@ -200,20 +229,120 @@ def module_losses(model: MobilePoserNetworks, batch: dict[str, torch.Tensor], mo
 
     if "joints" in modules:
         pred, _ = model.joints_net(imu)
-        losses["joints"] = mse(pred, joints) + SMOOTH_WEIGHT * smoothness_l1(pred)
+        losses["joints"] = joints_loss(pred, joints)
     if "pose" in modules:
         pred, _ = model.pose_net(torch.cat((noisy(JOINT_NOISE["pose"]), imu), dim=-1))
-        loss = mse(pred, batch["r6d"]) + SMOOTH_WEIGHT * jerk_l1(pred)
-        local = reduced_r6d_to_local_pose(pred.reshape(t * b, -1))
-        rest = batch["rest"].unsqueeze(0).expand(t, -1, -1, -1).reshape(t * b, N_JOINTS, 3)
-        fk = forward_kinematics_torch(local, rest).reshape(t, b, -1)
-        losses["pose"] = loss + mse(fk, joints)
+        losses["pose"] = pose_loss(pred, batch["r6d"], joints, batch["rest"])
     if "contact" in modules:
         pred, _ = model.contact_net(torch.cat((noisy(JOINT_NOISE["contact"]), imu), dim=-1))
         losses["contact"] = nn.functional.binary_cross_entropy_with_logits(pred, batch["contact"])
     if "velocity" in modules:
         pred, _ = model.velocity_net(torch.cat((noisy(JOINT_NOISE["velocity"]), imu), dim=-1))
         losses["velocity"] = velocity_loss(pred, batch["velocity"])
+    return losses
+
+
+def _lstm_steps(x: torch.Tensor, rnn: nn.LSTM, suffix: str, state):
+    """One layer/direction of `rnn` (weights named by suffix, e.g. "_l1_reverse") over x (S, N, n_in)
+    from state (h, c), each (N, H) (None: zeros). Returns every step's h and c, each (S, N, H): the
+    state after each step is what the incremental mode carries (nn.LSTM returns only the last)."""
+    w_hh = getattr(rnn, "weight_hh" + suffix)
+    pre = nn.functional.linear(x, getattr(rnn, "weight_ih" + suffix), getattr(rnn, "bias_ih" + suffix))
+    pre = pre + getattr(rnn, "bias_hh" + suffix)
+    if state is None:
+        h = c = x.new_zeros(x.shape[1], w_hh.shape[1])
+    else:
+        h, c = state
+    hs, cs = [], []
+    for gates in pre:  # torch's gate order: input, forget, cell, output
+        i, f, g, o = (gates + h @ w_hh.t()).chunk(4, dim=-1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        hs.append(h)
+        cs.append(c)
+    return torch.stack(hs), torch.stack(cs)
+
+
+def incremental_block(block: RNNBlock, windows: torch.Tensor, carried):
+    """A bidirectional 2-layer block in the incremental mode over K calls at once.
+
+    windows (L+1, K, B, n_in): each call's frames o..i; carried: per layer the forward (h, c) (each
+    (B, H)) after the first call's frame o - 1, or None after a reset. Returns the outputs at o..i of
+    every call (L+1, K, B, n_out) and per layer the forward state after the last call's frame o."""
+    rows, k, b, _ = windows.shape
+    hidden = block.dropout(torch.relu(block.linear1(windows)))
+    kept = []
+    for layer in (0, 1):
+        rnn, h = block.rnn, block.hidden
+        # the carried state: one continuous LSTM over the calls' values at their output frame
+        h_o, c_o = _lstm_steps(hidden[0], rnn, f"_l{layer}", None if carried is None else carried[layer])
+        forward = [h_o.reshape(1, k * b, h)]
+        if rows > 1:  # frames past o, from each call's state after o (recomputed by the next call)
+            flat = hidden[1:].reshape(rows - 1, k * b, -1)
+            forward.append(_lstm_steps(flat, rnn, f"_l{layer}", (h_o.reshape(k * b, h), c_o.reshape(k * b, h)))[0])
+        backward = _lstm_steps(hidden.flip(0).reshape(rows, k * b, -1), rnn, f"_l{layer}_reverse", None)[0].flip(0)
+        hidden = torch.cat((torch.cat(forward), backward), dim=-1).reshape(rows, k, b, 2 * h)
+        kept.append((h_o[-1], c_o[-1]))
+    return block.linear2(hidden), kept
+
+
+def incremental_outputs(model: MobilePoserNetworks, imu: torch.Tensor, lookahead: int, state=None,
+                        detach_joints: bool = False):
+    """The incremental mode's network outputs (torch_backend.TorchReference, mode "incremental") for
+    K consecutive calls of B streams at once, differentiable.
+
+    imu (K, B, 60): the frames fed by the calls; state: what the previous chunk returned, or None
+    after a reset (the window repeats the first frame, as in the release). detach_joints: the
+    downstream nets take the joints net's outputs without a gradient (each loss reaches only its
+    own network). Returns per call the outputs at its output frame, {joints (K, B, 72), r6d (K, B, 96),
+    logits (K, B, 2), velocity (K, B, 72)}, and the state to continue from."""
+    if state is None:
+        state = {"frames": imu[:1].expand(lookahead, -1, -1), "blocks": {}, "velocity": None}
+    seq = torch.cat((state["frames"], imu))
+    windows = seq.unfold(0, lookahead + 1, 1).permute(3, 0, 1, 2)  # (L+1, K, B, 60): call k's frames o..i
+    blocks = state["blocks"]
+    joints, carried_joints = incremental_block(model.joints_net, windows, blocks.get("joints"))
+    features = torch.cat((joints.detach() if detach_joints else joints, windows), dim=-1)
+    r6d, carried_pose = incremental_block(model.pose_net, features, blocks.get("pose"))
+    logits, carried_contact = incremental_block(model.contact_net, features, blocks.get("contact"))
+    velocity, velocity_state = model.velocity_net(features[0], state["velocity"])
+    out = {"joints": joints[0], "r6d": r6d[0], "logits": logits[0], "velocity": velocity}
+    return out, {"frames": seq[seq.shape[0] - lookahead:], "velocity": velocity_state,
+                 "blocks": {"joints": carried_joints, "pose": carried_pose, "contact": carried_contact}}
+
+
+def detached(state):
+    """The carried state without its history: truncated backpropagation through time."""
+    if isinstance(state, torch.Tensor):
+        return state.detach()
+    if isinstance(state, dict):
+        return {k: detached(v) for k, v in state.items()}
+    if isinstance(state, (list, tuple)):
+        return type(state)(detached(v) for v in state)
+    return state
+
+
+def incremental_losses(model: MobilePoserNetworks, batch: dict[str, torch.Tensor], modules, lookahead: int,
+                       burn_in: int) -> dict[str, torch.Tensor]:
+    """Each module's loss over the calls after the first `burn_in` of streams reset at the batch's first
+    frame; the calls of the burn-in only build the carried state (no gradient)."""
+    state = None
+    if burn_in > 0:
+        with torch.no_grad():
+            _, state = incremental_outputs(model, batch["imu"][:burn_in], lookahead, detach_joints=True)
+    out, _ = incremental_outputs(model, batch["imu"][burn_in:], lookahead, detached(state), detach_joints=True)
+    calls = torch.arange(burn_in, batch["imu"].shape[0])
+    frames = (calls - lookahead).clamp(min=0)  # the frame each call outputs (warm-up calls: frame 0)
+    target = {k: batch[k][frames] for k in ("joints", "r6d", "contact", "velocity")}
+    losses = {}
+    if "joints" in modules:
+        losses["incremental_joints"] = joints_loss(out["joints"], target["joints"])
+    if "pose" in modules:
+        losses["incremental_pose"] = pose_loss(out["r6d"], target["r6d"], target["joints"], batch["rest"])
+    if "contact" in modules:
+        losses["incremental_contact"] = nn.functional.binary_cross_entropy_with_logits(out["logits"], target["contact"])
+    if "velocity" in modules:
+        losses["incremental_velocity"] = velocity_loss(out["velocity"], target["velocity"])
     return losses
 
 
@@ -278,15 +407,21 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
         state = torch.load(state_path, map_location=dev, weights_only=True)
         model.load_state_dict(state["model"])
         saved = json.loads(state["config"])
-        for key in ("data_seed", "seed", "batch_size", "window", "sequences", "seconds", "noise", "kinds"):
-            if saved.get(key, "base" if key == "kinds" else None) != getattr(config, key):
-                raise ValueError(f"cannot resume: {key} was {saved[key]} in the saved run, now {getattr(config, key)}")
+        keys = ("data_seed", "seed", "batch_size", "window", "sequences", "seconds", "noise", "kinds", "mode",
+                "lookahead", "streams", "chunk", "burn_in")
+        for key in keys:
+            was = saved.get(key, TrainConfig.__dataclass_fields__[key].default)  # older states lack newer keys
+            if was != getattr(config, key):
+                raise ValueError(f"cannot resume: {key} was {was} in the saved run, now {getattr(config, key)}")
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
         start, history, seconds_before = int(state["step"]), json.loads(state["history"]), float(state["seconds"])
     if data is None:
         data = build_dataset(config.data_seed, config.sequences, config.seconds, progress, config.kinds)
     sampler = WindowSampler(data, config.window, config.noise)
+    incremental = config.mode == "incremental"
+    if incremental:  # each stream: up to burn_in calls before the trained chunk
+        stream_sampler = WindowSampler(data, config.burn_in + config.chunk, config.noise)
     began = time.perf_counter()
     steps = range(start, config.steps)
     if progress is not None:
@@ -297,6 +432,13 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
         noise_gen = torch.Generator(device=dev).manual_seed(config.seed * 7_919 + step)
         batch = {k: v.to(dev) for k, v in sampler.batch(rng, config.batch_size).items()}
         losses = module_losses(model, batch, config.modules, noise_gen)
+        if incremental:
+            stream_rng = np.random.default_rng([config.seed, step, 1])
+            streams = {k: v.to(dev) for k, v in stream_sampler.batch(stream_rng, config.streams).items()}
+            burn_in = int(stream_rng.integers(0, config.burn_in + 1))
+            # the stream resets burn_in calls before the chunk
+            streams = {k: v if k == "rest" else v[config.burn_in - burn_in:] for k, v in streams.items()}
+            losses.update(incremental_losses(model, streams, config.modules, config.lookahead, burn_in))
         for opt in optimizers.values():
             opt.zero_grad(set_to_none=True)
         sum(losses.values()).backward()
