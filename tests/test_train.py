@@ -250,4 +250,5 @@ def test_incremental_finetune_is_reproducible_and_bad_flags_exit_2(mpx, tmp_path
     assert mpx("train", "--out", out, "--init", base, "--finetune", "--lookahead", "2") == 2  # window mode
     assert mpx("train", "--out", out, "--init", base, "--finetune", "--mode", "incremental", "--lookahead", "5") == 2
     assert mpx("train", "--out", out, "--mode", "incremental") == 2  # not a fine-tune
+    assert mpx("train", "--out", out, "--batch-size", "0") == 2  # no losses at all in window mode
     assert not out.exists()

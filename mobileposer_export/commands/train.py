@@ -41,7 +41,8 @@ def _parse_modules(text: str) -> tuple[str, ...]:
 def train(
     out: Path = typer.Option(..., "--out", help="Checkpoint to write (release key layout + metadata)."),
     steps: int = typer.Option(1000, min=1, help="Optimiser steps (fixed count: the run is reproducible)."),
-    batch_size: int = typer.Option(32, min=1, help="Windows per step (the release uses 256 on a GPU)."),
+    batch_size: int = typer.Option(32, min=0, help="Windows per step (the release uses 256 on a GPU; "
+                                                   "0 with --mode incremental: its losses only)."),
     lr: float = typer.Option(None, help="Learning rate (default 1e-3; 5e-5 with --finetune)."),
     data_seed: int = typer.Option(1, min=1, help="Seed of the procedural training sequences (>= 1: seeds below 1_000_003 stay held out)."),
     seed: int = typer.Option(0, help="Seed of initial weights, batches, noise and dropout."),
@@ -85,6 +86,8 @@ def train(
     incremental = mode == "incremental"
     if incremental and not finetune:
         raise InputError(None, "--mode", "incremental fine-tunes a trained checkpoint: needs --finetune --init CHECKPOINT")
+    if batch_size == 0 and not incremental:
+        raise InputError(None, "--batch-size", "0 (no window losses) applies to --mode incremental only")
     if lookahead is not None and not incremental:
         raise InputError(None, "--lookahead", "applies to --mode incremental only (the window losses look 4 frames ahead)")
     if lookahead is not None and lookahead not in LOOKAHEADS:

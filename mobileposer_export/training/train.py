@@ -430,8 +430,10 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
         rng = np.random.default_rng([config.seed, step])
         torch.manual_seed(config.seed * 1_000_003 + step)  # dropout of this step
         noise_gen = torch.Generator(device=dev).manual_seed(config.seed * 7_919 + step)
-        batch = {k: v.to(dev) for k, v in sampler.batch(rng, config.batch_size).items()}
-        losses = module_losses(model, batch, config.modules, noise_gen)
+        losses = {}
+        if config.batch_size > 0:  # incremental may train on its own losses only (batch size 0)
+            batch = {k: v.to(dev) for k, v in sampler.batch(rng, config.batch_size).items()}
+            losses = module_losses(model, batch, config.modules, noise_gen)
         if incremental:
             stream_rng = np.random.default_rng([config.seed, step, 1])
             streams = {k: v.to(dev) for k, v in stream_sampler.batch(stream_rng, config.streams).items()}
