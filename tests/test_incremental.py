@@ -234,7 +234,7 @@ def test_replay_refuses_a_bad_lookahead(mpx, tmp_path, imu_file, capsys, extra, 
     assert not (tmp_path / "o.npz").exists()
 
 
-def test_replay_refuses_incremental_for_an_exported_step_graph(mpx, tmp_path, imu_file, capsys):
+def test_replay_refuses_incremental_for_a_window_step_graph(mpx, tmp_path, imu_file, capsys):
     from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
     from mobileposer_export.export.pipeline import export_artifacts
     from reference_runtime.body.skeleton import default_skeleton
@@ -245,7 +245,7 @@ def test_replay_refuses_incremental_for_an_exported_step_graph(mpx, tmp_path, im
     assert mpx("replay", str(imu_file), "--artifact", str(artifact), "--mode", "incremental",
                "--out", str(tmp_path / "o.npz")) == 2
     err = capsys.readouterr().err.strip()
-    assert "no incremental step graph exported yet" in err and len(err.splitlines()) == 1
+    assert "stream" in err and "incremental" in err and len(err.splitlines()) == 1, err
 
 
 def test_evaluate_reports_each_lookahead_with_its_latency(mpx, tmp_path):
