@@ -10,12 +10,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
+from reference_runtime.artifacts.card import parse_model_card
 from reference_runtime.artifacts.manifest import CARD_KEY
+from reference_runtime.constants import IMU_DIM
 
 from mobileposer_export.export.card import card_json
 from mobileposer_export.export.step_graph import (
-    INPUT_NAMES, OUTPUT_NAMES, RESULT_OUTPUTS, StatefulStepGraph, StepGraph, example_inputs, stateful_states_entry,
+    RESULT_OUTPUTS, StateSpec, StatefulStepGraph, stateful_states_entry, step_output_names,
 )
 
 TARGETS = ("ios17", "ios18")
@@ -84,6 +87,23 @@ def _register_fixes() -> None:
     _FIXES_REGISTERED = True
 
 
+def _without_empty_concat_parts(traced) -> None:
+    """Drop, in place, the zero-size tensors a traced graph concatenates (the incremental graph at
+    lookahead 0 appends the frame to frames[1:], which is empty). MIL has no empty tensors:
+    coremltools converts such a slice to one element, and the concatenation comes out a frame longer."""
+    graph = traced.graph
+    torch._C._jit_pass_inline(graph)
+    for node in graph.findAllNodes("aten::cat"):
+        parts = node.inputsAt(0).node()
+        if parts.kind() != "prim::ListConstruct":
+            continue
+        for i in reversed(range(parts.inputsSize())):
+            kind = parts.inputsAt(i).type()
+            if parts.inputsSize() > 1 and isinstance(kind, torch._C.TensorType) and 0 in (kind.sizes() or ()):
+                parts.removeInput(i)
+    torch._C._jit_pass_dce(graph)
+
+
 # the operands that carry weights, per op type (an op's other const inputs are parameters)
 WEIGHT_INPUTS = {"linear": ("weight",), "lstm": ("weight_ih", "weight_hh"), "matmul": ("x", "y"), "conv": ("weight",)}
 
@@ -137,8 +157,11 @@ def _keeping_pose_decode_fp32(selector):
     return select
 
 
-def convert_coreml(step: StepGraph, initial: dict, skeleton, path: Path, card: dict, target: str, precision: str):
-    """Convert and save one .mlpackage. precision: fp32, fp16 or mixed (compute precision; I/O stay fp32).
+def convert_coreml(step: nn.Module, initial: dict, skeleton, path: Path, card: dict, target: str, precision: str):
+    """Convert and save one .mlpackage of a window StepGraph or an IncrementalStepGraph; the card names
+    the graph's states (and so its inputs and outputs). precision: fp32, fp16 or mixed (compute
+    precision; I/O stay fp32). `skeleton` is the one `initial` was made for (its rest feet are folded
+    into the graph already).
 
     mixed: fp16 for the networks' heavy ops, fp32 for everything else, so the running translation,
     root height and window state are not rounded to fp16 every frame.
@@ -149,21 +172,27 @@ def convert_coreml(step: StepGraph, initial: dict, skeleton, path: Path, card: d
     in_fp16 = {"fp16": lambda op: True, "mixed": lambda op: op.op_type in FP16_OPS_OF_MIXED}
     compute_precision = (ct.precision.FLOAT32 if precision == "fp32" else ct.transform.FP16ComputePrecision(
         op_selector=_keeping_pose_decode_fp32(in_fp16[precision])))
-    example = example_inputs(initial)
+    # the graph takes its states in the card's order (the runtime's card reader checks the card first)
+    specs = tuple(StateSpec(s.input, s.output, s.shape) for s in parse_model_card(card_json(card), path).states)
+    example = (torch.zeros(1, IMU_DIM),) + tuple(torch.from_numpy(np.asarray(initial[s.name], np.float32).copy())
+                                                 for s in specs)
     with _quiet(), torch.no_grad():
         if target == "ios17":
             traced = torch.jit.trace(step.eval(), example)
-            inputs = [ct.TensorType(name=n, shape=tuple(a.shape), dtype=np.float32) for n, a in zip(INPUT_NAMES, example)]
-            outputs = [ct.TensorType(name=n, dtype=np.float32) for n in OUTPUT_NAMES]
+            _without_empty_concat_parts(traced)
+            names = ("imu",) + tuple(s.name for s in specs)
+            inputs = [ct.TensorType(name=n, shape=tuple(a.shape), dtype=np.float32) for n, a in zip(names, example)]
+            outputs = [ct.TensorType(name=n, dtype=np.float32) for n in step_output_names(specs)]
             model = ct.convert(traced, inputs=inputs, outputs=outputs, states=None, convert_to="mlprogram",
                                minimum_deployment_target=ct.target.iOS17, compute_precision=compute_precision)
         else:
-            stateful = StatefulStepGraph(step, skeleton).eval()
+            stateful = StatefulStepGraph(step, initial, specs).eval()
             traced = torch.jit.trace(stateful, example[:1])
+            _without_empty_concat_parts(traced)
             # Core ML states are float16 only; StatefulStepGraph stores each as two float16 parts
             states = [ct.StateType(wrapped_type=ct.TensorType(shape=tuple(buf.shape), dtype=np.float16), name=name)
                       for name, buf in stateful.named_buffers() if "." not in name]
-            inputs = [ct.TensorType(name="imu", shape=(1, 60), dtype=np.float32)]
+            inputs = [ct.TensorType(name="imu", shape=(1, IMU_DIM), dtype=np.float32)]
             outputs = [ct.TensorType(name=n, dtype=np.float32) for n in RESULT_OUTPUTS]
             model = ct.convert(traced, inputs=inputs, outputs=outputs, states=states, convert_to="mlprogram",
                                minimum_deployment_target=ct.target.iOS18, compute_precision=compute_precision)
@@ -172,7 +201,7 @@ def convert_coreml(step: StepGraph, initial: dict, skeleton, path: Path, card: d
     model.short_description = (f"MobilePoser {card['mode']} step graph, {precision}, "
                                f"{'explicit state tensors' if target == 'ios17' else 'native MLState'}: one call per IMU frame")
     if target == "ios18":
-        card = {**card, "mlstate": stateful_states_entry()}
+        card = {**card, "mlstate": stateful_states_entry(specs)}
     model.user_defined_metadata[CARD_KEY] = card_json(card)
     with _quiet():
         model.save(str(path))

@@ -1,7 +1,8 @@
 """The per-frame step graph: one call per IMU frame, every piece of memory an explicit state tensor.
 
 `StepGraph` is what gets traced for ONNX and Core ML (iOS17). `StatefulStepGraph` holds the same
-states as registered buffers updated in place, for Core ML's native MLState (iOS18).
+states (of this graph or of the incremental one) as registered buffers updated in place, for Core ML's
+native MLState (iOS18).
 
 Pruning (exact, not approximate): results are only read at window index 40, so
 - the final linear layers of pose, contact and velocity run at index 40 only;
@@ -49,8 +50,15 @@ STATE_SPECS: tuple[StateSpec, ...] = (
 RESULT_OUTPUTS: tuple[str, ...] = ("pose", "joints", "tran", "contact_logits", "joint_velocity")
 RESULT_SHAPES = {"pose": (N_JOINTS, 3, 3), "joints": (N_JOINTS, 3), "tran": (3,), "contact_logits": (2,),
                  "joint_velocity": (N_JOINTS, 3)}
-# Graph outputs: the results, then every next state (tran doubles as the next tran_prev).
-OUTPUT_NAMES: tuple[str, ...] = RESULT_OUTPUTS + tuple(s.output for s in STATE_SPECS if s.output != "tran")
+
+
+def step_output_names(specs: tuple[StateSpec, ...]) -> tuple[str, ...]:
+    """A step graph's outputs for its states `specs`: the results, then every next state (tran doubles
+    as the next tran_prev). The window and the incremental graphs follow it."""
+    return RESULT_OUTPUTS + tuple(s.output for s in specs if s.output != "tran")
+
+
+OUTPUT_NAMES: tuple[str, ...] = step_output_names(STATE_SPECS)
 INPUT_NAMES: tuple[str, ...] = ("imu",) + tuple(s.name for s in STATE_SPECS)
 
 
@@ -190,7 +198,9 @@ def join_fp16(parts: torch.Tensor) -> torch.Tensor:
 
 
 class StatefulStepGraph(nn.Module):
-    """The same step with every state a registered buffer updated in place (Core ML MLState, iOS18).
+    """A step graph (window or incremental) with every state a registered buffer updated in place
+    (Core ML MLState, iOS18). `step` takes (imu, *states in `specs` order) and returns
+    step_output_names(specs).
 
     Core ML states hold float16 only. Rounding the window, the LSTM state and the running translation
     to float16 on every frame would make the fp32 model drift from the explicit-state one, so each
@@ -198,33 +208,27 @@ class StatefulStepGraph(nn.Module):
     before use.
     """
 
-    def __init__(self, step: StepGraph, skeleton: Skeleton):
+    def __init__(self, step: nn.Module, initial: dict[str, np.ndarray], specs: tuple[StateSpec, ...] = STATE_SPECS):
         super().__init__()
         self.step = step
-        for name, value in initial_states(skeleton).items():
-            self.register_buffer(name, split_fp16(torch.from_numpy(value.copy())))
+        self.specs = specs
+        for s in specs:
+            self.register_buffer(s.name, split_fp16(torch.from_numpy(np.asarray(initial[s.name], np.float32).copy())))
 
     def forward(self, imu):
-        (pose, joints, tran, logits, joint_velocity,
-         window_next, started_next, vel_h_next, vel_c_next, feet, root_y_next) = self.step(
-            imu, join_fp16(self.window), join_fp16(self.started), join_fp16(self.vel_h), join_fp16(self.vel_c),
-            join_fp16(self.last_feet), join_fp16(self.root_y), join_fp16(self.tran_prev))
+        outputs = dict(zip(step_output_names(self.specs),
+                           self.step(imu, *(join_fp16(getattr(self, s.name)) for s in self.specs))))
         # slice assignment (not copy_ on the buffer itself): the form Core ML's converter turns into
         # in-place state writes
-        self.window[:] = split_fp16(window_next)
-        self.started[:] = split_fp16(started_next)
-        self.vel_h[:] = split_fp16(vel_h_next)
-        self.vel_c[:] = split_fp16(vel_c_next)
-        self.last_feet[:] = split_fp16(feet)
-        self.root_y[:] = split_fp16(root_y_next)
-        self.tran_prev[:] = split_fp16(tran)
-        return pose, joints, tran, logits, joint_velocity
+        for s in self.specs:
+            getattr(self, s.name)[:] = split_fp16(outputs[s.output])
+        return tuple(outputs[name] for name in RESULT_OUTPUTS)
 
 
 STATEFUL_ENCODING = "fp16_high_low"  # state value = float32(part 0) + float32(part 1)
 
 
-def stateful_states_entry() -> list[dict]:
+def stateful_states_entry(specs: tuple[StateSpec, ...] = STATE_SPECS) -> list[dict]:
     # Core ML zero-fills new MLState buffers; the graph reads started == 0 as the first call
     return [{"name": s.name, "shape": [2, *s.shape], "dtype": "float16", "encoding": STATEFUL_ENCODING,
-             "initial": "zeros"} for s in STATE_SPECS]
+             "initial": "zeros"} for s in specs]
