@@ -237,3 +237,31 @@ def test_truncated_model_file_is_an_input_error_naming_it(packages, tmp_path):
             with pytest.raises(InputError, match="not a readable Core ML model protobuf") as error:
                 opener(package)
             assert str(package / MODEL_FILE) in str(error.value), error.value
+
+
+def test_interpreter_reverse_op(tmp_path):
+    """MIL `reverse` (what torch.flip converts to; the incremental graph's backward directions run over
+    flipped frames): along the given axes, and along every axis when none are given."""
+    import coremltools as ct
+    from coremltools.converters.mil import Builder as mb
+
+    from reference_runtime.backends.coreml_mil import MILProgram
+
+    x = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
+
+    @mb.program(input_specs=[mb.TensorSpec(shape=(2, 3, 4))], opset_version=ct.target.iOS17)
+    def program(x):
+        return mb.reverse(x=x, axes=[0]), mb.reverse(x=x, axes=[-1, 1]), mb.reverse(x=x)
+
+    model = ct.convert(program, convert_to="mlprogram", minimum_deployment_target=ct.target.iOS17,
+                       compute_precision=ct.precision.FLOAT32)
+    model.save(str(tmp_path / "reverse.mlpackage"))
+    interpreted = MILProgram(tmp_path / "reverse.mlpackage")
+    assert [op.type for op in interpreted.block.operations].count("reverse") == 3
+    first, second, every = interpreted.run({next(iter(interpreted.inputs)): x}).values()
+    np.testing.assert_array_equal(first[0, 0], [12, 13, 14, 15])
+    np.testing.assert_array_equal(first[1, 2], [8, 9, 10, 11])
+    np.testing.assert_array_equal(second[0, 0], [11, 10, 9, 8])
+    np.testing.assert_array_equal(second[1, 2], [15, 14, 13, 12])
+    np.testing.assert_array_equal(every[0, 0], [23, 22, 21, 20])
+    np.testing.assert_array_equal(every[1, 2], [3, 2, 1, 0])

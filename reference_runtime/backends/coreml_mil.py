@@ -388,6 +388,10 @@ class MILProgram:
     def _op_transpose(self, x, perm):
         return np.transpose(x, tuple(int(p) for p in perm))
 
+    def _op_reverse(self, x, axes=None):
+        # MIL: no axes reverses every axis, as np.flip(axis=None) does
+        return np.ascontiguousarray(np.flip(x, axis=_axes(axes)))
+
     def _op_tile(self, x, reps):
         return np.tile(x, tuple(int(r) for r in reps))
 
@@ -595,8 +599,9 @@ class CoreMLInterpreterModel:
 
 
 # --- precision, measured from the program (here beside the MIL parser it shares) ---------------------
-# ops whose float output says nothing about compute precision: constants, casts, MLState reads
-_NOT_COMPUTE = ("const", "cast", "read_state", "write_state")
+# ops whose float output says nothing about compute precision: constants, casts, identities (coremltools
+# gives an unused input one), MLState reads
+_NOT_COMPUTE = ("const", "cast", "identity", "read_state", "write_state")
 # weight-bearing ops and their weight arguments
 _WEIGHT_ARGS = {"linear": ("weight",), "lstm": ("weight_ih", "weight_hh"), "matmul": ("y",), "conv": ("weight",)}
 _INT_BITS = {"INT8": 8, "UINT8": 8, "INT4": 4, "UINT4": 4}
