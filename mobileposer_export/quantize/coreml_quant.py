@@ -4,7 +4,8 @@
   (constexpr_affine_dequantize on iOS17, constexpr_blockwise_shift_scale on iOS18); the linear
   projections keep float weights, the rule that fixed ONNX int8 (see quantize_int8_dynamic).
 - coreml-p6 / coreml-p4: 6- and 4-bit k-means palettization per tensor (constexpr_lut_to_dense) of
-  the LSTMs, projections float as for w8; p4 keeps more bits where translation is made (NET_BITS).
+  the LSTMs, projections float as for w8; p4 keeps more bits where translation is made (NET_BITS), and
+  both keep the incremental graph's joints net at 8 (INCREMENTAL_NET_BITS).
 Compute stays as converted (fp32 or fp16); the Linux MIL interpreter executes the constexpr ops.
 """
 
@@ -18,6 +19,7 @@ from pathlib import Path
 from reference_runtime.artifacts.config import COREML_COMPRESSIONS, Precision
 from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.artifacts.card import parse_model_card
+from reference_runtime.constants import INCREMENTAL
 
 from mobileposer_export.export.coreml_export import _quiet
 
@@ -26,12 +28,27 @@ from mobileposer_export.export.coreml_export import _quiet
 # feet that carry translation); the joints net at 6 bits 1.0 cm with contact and velocity at 8.
 PALETTE_BITS = {Precision.COREML_P6: 6, Precision.COREML_P4: 4}
 NET_BITS = {Precision.COREML_P6: {}, Precision.COREML_P4: {"joints_net": 6, "contact_net": 8, "velocity_net": 8}}
+# The incremental mode reads the joints net with at most L frames after the output (none at L = 0):
+# there its joints net at 6 bits drifts 14.7 (p6) and 15.3 (p4) cm per 10 s at L = 0 (demo checkpoint,
+# walk_lw_rp_h), at 8 bits 0.25 (p6).
+INCREMENTAL_NET_BITS = {Precision.COREML_P6: {"joints_net": 8},
+                        Precision.COREML_P4: {"joints_net": 8, "contact_net": 8, "velocity_net": 8}}
+
+
+def _network_of_weight(weight: str) -> str | None:
+    """The network ("joints_net", ...) a converted weight belongs to: <net>_linear1_weight in the window
+    graphs, blocks_<block>_linear1_weight in the incremental one (its blocks wrap <block>_net);
+    prefixed step_ inside the MLState wrapper."""
+    name = weight.removeprefix("step_")
+    if name.startswith("blocks_"):
+        return name.removeprefix("blocks_").split("_")[0] + "_net"
+    return name[:name.index("_net_") + 4] if "_net_" in name else None
 
 
 def lstm_networks(package) -> tuple[dict[str, str], set[str]]:
     """Op name -> network ("joints_net", ...) of every LSTM in a package, found by following its input
-    back to the network's first linear layer (weights named <net>_linear1_weight by the converter); and
-    the names of the constants that feed LSTM initial states."""
+    back (through slices, reversals and concatenations) to the network's first linear layer; and the
+    op names of the constants that feed LSTM initial states."""
     from reference_runtime.backends.coreml_mil import load_model_proto
 
     function = load_model_proto(package).mlProgram.functions["main"]
@@ -46,15 +63,18 @@ def lstm_networks(package) -> tuple[dict[str, str], set[str]]:
         if op is None:
             return None
         if op.type == "linear":
-            weight = operands(op, "weight")[0]
-            return weight[:weight.index("_net_") + 4].removeprefix("step_") if "_net_" in weight else None
-        return next((net for name in operands(op, "x") if (net := network(name))), None)
+            return _network_of_weight(operands(op, "weight")[0])
+        return next((net for name in operands(op, "x") + operands(op, "values") if (net := network(name))), None)
+
+    def op_name(op):  # what OptimizationConfig's op_name_configs match; a const's output may be named otherwise
+        return op.attributes["name"].immediateValue.tensor.strings.values[0]
 
     nets, states = {}, set()
     for op in ops:
         if op.type == "lstm":
-            nets[op.attributes["name"].immediateValue.tensor.strings.values[0]] = network(operands(op, "x")[0])
-            states.update(operands(op, "initial_h") + operands(op, "initial_c"))
+            nets[op_name(op)] = network(operands(op, "x")[0])
+            states.update(op_name(producer[v]) for v in operands(op, "initial_h") + operands(op, "initial_c")
+                          if producer.get(v) is not None and producer[v].type == "const")
     return nets, states
 
 
@@ -70,6 +90,7 @@ def compress_mlpackage(src, dst, precision: Precision) -> Path:
         )
 
         model = ct.models.MLModel(str(src), skip_model_load=True)
+        card = parse_model_card(model.user_defined_metadata.get(CARD_KEY), src)
         if precision is Precision.COREML_W8:
             # linear1/linear2 of every net (3% of the weights) in int8 drift 2.9 cm per 10 s over the
             # demo checkpoint's 13 golden sequences; the LSTMs alone in int8 drift 0.26-0.29 cm
@@ -81,16 +102,17 @@ def compress_mlpackage(src, dst, precision: Precision) -> Path:
 
             def palette(bits):
                 return OpPalettizerConfig(nbits=bits, mode="kmeans", granularity="per_tensor")
+            net_bits = (INCREMENTAL_NET_BITS if card.mode == INCREMENTAL else NET_BITS)[precision]
             nets, state_constants = lstm_networks(src)
-            by_name = {op: palette(NET_BITS[precision][net]) for op, net in nets.items() if net in NET_BITS[precision]}
+            by_name = {op: palette(net_bits[net]) for op, net in nets.items() if net in net_bits}
             if by_name:  # LSTM initial states share one zero constant across nets: it is left alone
                 by_name.update({name: None for name in state_constants})
             config = OptimizationConfig(global_config=palette(nbits), op_type_configs={"linear": None},
                                         op_name_configs=by_name)
             compressed = palettize_weights(model, config)
-    card = parse_model_card(model.user_defined_metadata.get(CARD_KEY), src).raw
-    card["precision"] = precision
-    compressed.user_defined_metadata[CARD_KEY] = json.dumps(card)
+    raw = dict(card.raw)
+    raw["precision"] = precision
+    compressed.user_defined_metadata[CARD_KEY] = json.dumps(raw)
     compressed.author = model.author
     compressed.version = model.version
     compressed.short_description = f"{model.short_description} Weights compressed: {precision}."
