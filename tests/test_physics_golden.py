@@ -32,11 +32,16 @@ SKATING_FLOOR_CM = 0.05
 # translation error still worse on these: the network's legs push the feet up to 7 cm into the
 # floor (lunge, squat), and the root the physics lifts out of it follows the ground truth less
 # well vertically than the network's own translation (vertical 1 s error 2.2 -> 4.6 cm on the
-# lunge, 4.3 -> 7.3 on the squat). Strict: the mark fails once a sequence passes.
+# lunge, 4.3 -> 7.3 on the squat; horizontal within 0.15 cm). Tracking the root's height harder
+# (weight 2-4) with softer leg-angle PD (0.1-0.3), so the legs bend out of the floor instead,
+# brings the vertical back (lunge 2.1, squat 4.6) but moves the squat's horizontal error up (x 5.6
+# -> 5.8, z 12.6 -> 12.9). Strict: the mark fails once a sequence passes.
 TRANSLATION_STILL_WORSE = {"lunge_lw_rp", "squat_rp"}
-# jitter and skating still worse on mixed_rw_rp (15.7 -> 16.8 m/s^3, 0.84 -> 0.86 cm/frame): a foot
+# jitter and skating still worse on mixed_rw_rp (15.7 -> 17.2 m/s^3, 0.84 -> 0.86 cm/frame): a foot
 # held while the network's contact probability is high jumps back to the network's pose in one
-# frame when the probability drops (the pose PD is nearly deadbeat, for MPJPE)
+# frame when the probability drops (the pose PD is nearly deadbeat, for MPJPE). Most of the excess
+# jerk is in a few windows: frames 110-114 (both feet held, the left's probability falling 0.78 ->
+# 0.5, so its slide bound opens), 41-45 (the right foot released, 0.98 -> 0.10) and 33-35
 SMOOTHING_STILL_WORSE = {"mixed_rw_rp"}
 
 
