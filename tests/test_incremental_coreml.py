@@ -4,9 +4,9 @@ every Core ML precision, run by the torch-free MIL interpreter against TorchRefe
 The demo checkpoint (a trained model, so the golden budgets mean what they say there) on one golden
 sequence, lookahead 4 (the default) and 0 (the edge: no frame past the output). One module fixture per
 form converts fp32, fp16 and mixed and compresses the fp32 package to coreml-w8 at both lookaheads, and
-to one palettization at lookahead 0, where a palettized joints net drifted (see coreml_quant
-INCREMENTAL_NET_BITS): k-means palettization takes 1-3 min a package on this machine, so iOS17 gets
-coreml-p6 and iOS18 coreml-p4 (each form's constexpr_lut_to_dense form is met). The conversion seconds
+to coreml-p4 on iOS18 at lookahead 0, where a palettized joints net drifted (see coreml_quant
+INCREMENTAL_NET_BITS): k-means palettization takes 1-3 min a package on this machine, so one case
+here; test_coreml_proto runs p4 in both forms' lookup-table layouts on the window graph. The conversion seconds
 are printed at the end of the module (`pytest -s`).
 """
 
@@ -24,9 +24,10 @@ from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR
 if not DEMO_CHECKPOINT.is_file():
     pytest.skip(f"needs the demo checkpoint {DEMO_CHECKPOINT}", allow_module_level=True)
 
+from mobileposer_export.export.card import build_model_card  # noqa: E402
 from mobileposer_export.export.coreml_export import convert_coreml  # noqa: E402
 from mobileposer_export.export.incremental_graph import (  # noqa: E402
-    IncrementalStepGraph, build_incremental_card, incremental_initial_states, incremental_names, incremental_state_specs,
+    IncrementalStepGraph, incremental_initial_states, incremental_names, incremental_state_specs,
 )
 from mobileposer_export.export.step_graph import RESULT_OUTPUTS  # noqa: E402
 from mobileposer_export.model.torch_backend import TorchReference  # noqa: E402
@@ -40,11 +41,13 @@ from reference_runtime.stream import StreamRunner  # noqa: E402
 
 LOOKAHEADS = (4, 0)
 CONVERTED = ("fp32", "fp16", "mixed")
-PALETTIZED = {"ios17": "coreml-p6", "ios18": "coreml-p4"}  # at lookahead 0 only
+# k-means palettization costs minutes a package: one case (iOS18, lookahead 0, where 6-bit joints drifted)
+# covers the incremental graph's LSTM lookup and bit choice; the window graphs' p6/p4 are in test_coreml_proto
+PALETTIZED = {"ios17": None, "ios18": "coreml-p4"}
 
 
 def _compressions(target: str, lookahead: int) -> tuple[str, ...]:
-    return ("coreml-w8",) + ((PALETTIZED[target],) if lookahead == 0 else ())
+    return ("coreml-w8",) + ((PALETTIZED[target],) if lookahead == 0 and PALETTIZED[target] else ())
 
 
 PRECISIONS = {(t, la): CONVERTED + _compressions(t, la) for t in PALETTIZED for la in LOOKAHEADS}
@@ -65,11 +68,11 @@ def _packages(tmp_path_factory, demo_step, target) -> dict[tuple[int, str], obje
     for lookahead in LOOKAHEADS:
         step = IncrementalStepGraph(model, skeleton, lookahead)
         initial = incremental_initial_states(skeleton, lookahead)
-        card = build_incremental_card(checkpoint.sha256, skeleton, lookahead)
         for precision in CONVERTED:
             path = root / f"incremental{lookahead}_{precision}_{target}.mlpackage"
             started = time.perf_counter()
-            convert_coreml(step, initial, skeleton, path, {**card, "precision": precision}, target, precision)
+            convert_coreml(step, initial, skeleton, path, build_model_card(mode="incremental", precision=precision, checkpoint_sha256=checkpoint.sha256,
+                                                                     skeleton=skeleton, lookahead=lookahead), target, precision)
             SECONDS[path.name] = time.perf_counter() - started
             packages[(lookahead, precision)] = path
         for precision in _compressions(target, lookahead):
