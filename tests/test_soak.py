@@ -2,9 +2,9 @@
 non-finite output, flat memory, every injected fault flagged.
 
 Memory is judged relative to the run itself, not against a number of bytes that depends on the
-machine's allocator: after a warm-up, the second half of the run may grow by no more than half what
-the first half grew (caches fill once; a leak grows the same in both halves), with a floor of an
-eighth of a frame's result bytes per frame (a leak of far less than one result a frame fails).
+machine's allocator: after a warm-up the run is cut into four stretches, and the smaller growth of
+the last two may not exceed an eighth of a frame's result bytes per frame (caches fill once, in one
+stretch; a leak grows every stretch, so a leak of far less than one result a frame fails).
 
 The suite runs SUITE_FRAMES (50 s at 30 fps). The full 10-minute soak is the same code as a script:
 
@@ -36,7 +36,10 @@ from test_runtime_support import REFERENCE, TPOSE, exported_artifacts, rss_bytes
 SUITE_FRAMES = 1500
 LEAK_FRAMES = 400
 WARMUP_FRACTION = 0.1             # RSS is measured from here on: first-touch allocations are not growth
-SECOND_HALF_FRACTION = 0.5        # second-half growth allowed, as a fraction of the first half's
+# A leak grows RSS in every stretch of frames; a one-time allocation (the runtime's, the allocator's:
+# ~600 KB, landing in a different stretch from run to run) grows it in one. So the check is on the
+# smaller growth of the last two of four stretches after warm-up.
+STRETCHES = 4
 FLOOR_RESULT_FRACTION = 1 / 8     # ... or this fraction of one frame's result bytes per frame
 
 
@@ -108,9 +111,8 @@ class SoakReport:
     ms_per_frame: float
     rss_warm_mb: float
     rss_end_mb: float
-    growth_first_half_kb: float
-    growth_second_half_kb: float
-    growth_floor_kb: float      # FLOOR_RESULT_FRACTION x result bytes x frames in the second half
+    growth_stretches_kb: list   # RSS growth over each of STRETCHES equal stretches after warm-up
+    growth_floor_kb: float      # FLOOR_RESULT_FRACTION x result bytes x frames of one stretch
     nonfinite_outputs: int
     flag_counts: dict
 
@@ -123,15 +125,15 @@ def soak(runner: Runner, plan: SoakPlan, keep_results: bool = False) -> SoakRepo
     nonfinite = 0
     kept = []
     frames = len(plan.imu)
-    warm_at, half_at = int(frames * WARMUP_FRACTION), int(frames * (1 + WARMUP_FRACTION) / 2)
-    rss_warm = rss_half = rss_bytes()
+    warm_at = int(frames * WARMUP_FRACTION)
+    stretch = (frames - warm_at) // STRETCHES
+    marks = {warm_at + k * stretch: k for k in range(STRETCHES)}
+    rss_at = [rss_bytes()] * STRETCHES
     result_bytes = 0
     start = time.perf_counter()
     for i, (frame, t) in enumerate(zip(plan.imu, plan.times)):
-        if i == warm_at:
-            rss_warm = rss_bytes()
-        if i == half_at:
-            rss_half = rss_bytes()
+        if i in marks:
+            rss_at[marks[i]] = rss_bytes()
         result = runner.step(frame, t)
         if keep_results:
             kept.append(result)
@@ -144,17 +146,17 @@ def soak(runner: Runner, plan: SoakPlan, keep_results: bool = False) -> SoakRepo
             counts[flag.split(":")[0]] += 1
     seconds = time.perf_counter() - start
     rss_end = rss_bytes()
-    floor = FLOOR_RESULT_FRACTION * result_bytes * (frames - half_at)
-    return SoakReport(frames, seconds, seconds / frames * 1000, rss_warm / 2**20, rss_end / 2**20,
-                      (rss_half - rss_warm) / 2**10, (rss_end - rss_half) / 2**10, floor / 2**10,
+    floor = FLOOR_RESULT_FRACTION * result_bytes * stretch
+    growth = [(b - a) / 2**10 for a, b in zip(rss_at, rss_at[1:] + [rss_end])]
+    return SoakReport(frames, seconds, seconds / frames * 1000, rss_at[0] / 2**20, rss_end / 2**20, growth, floor / 2**10,
                       nonfinite, dict(sorted(counts.items())))
 
 
 def check_memory(report: SoakReport) -> None:
-    allowed = max(SECOND_HALF_FRACTION * report.growth_first_half_kb, report.growth_floor_kb)
-    assert report.growth_second_half_kb <= allowed, (
-        f"memory grows: {report.growth_second_half_kb:.0f} KB in the second half after "
-        f"{report.growth_first_half_kb:.0f} KB in the first (allowed {allowed:.0f} KB)", report)
+    persistent = min(report.growth_stretches_kb[-2:])
+    assert persistent <= report.growth_floor_kb, (
+        f"memory grows: at least {persistent:.0f} KB in each of the last two stretches "
+        f"(KB per stretch: {[round(g) for g in report.growth_stretches_kb]}; allowed {report.growth_floor_kb:.0f} KB)", report)
 
 
 def check(report: SoakReport, plan: SoakPlan) -> None:
@@ -169,11 +171,13 @@ def check(report: SoakReport, plan: SoakPlan) -> None:
 
 
 def test_soak_with_faults(tmp_path_factory, release_dir):
+    """In a fresh process, as the leak check below: in the suite's long-lived worker (1.5 GB of earlier
+    tests' heap) RSS moved by a megabyte at random, failing a sound runtime."""
     export_dir = exported_artifacts(tmp_path_factory.getbasetemp())
-    plan = make_plan(SUITE_FRAMES, tmp_path_factory.mktemp("soak"))
-    report = soak(Runner(export_dir, mode="stream"), plan)
-    print(report)
-    check(report, plan)
+    proc = subprocess.run([sys.executable, __file__, "--artifact", str(export_dir), "--frames", str(SUITE_FRAMES)],
+                          capture_output=True, text=True, timeout=600)
+    print(proc.stdout)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
 
 
 def test_the_memory_check_catches_a_leak(tmp_path_factory, release_dir):
