@@ -108,3 +108,13 @@ def test_every_json_output_parses_and_has_the_one_layout(command, demo_export, i
     assert isinstance(value, dict) and value
     # indent 2, keys in the order written, exactly one trailing newline
     assert done.stdout == json.dumps(value, indent=2) + "\n"
+
+
+def test_long_work_reports_progress_off_a_terminal(imu_npz, tmp_path):
+    """Off a terminal (a pipe, as in CI) mpx still says it is alive: a plain line per tenth of the work
+    on stderr, ending at the total; stdout keeps only the result (--json parses)."""
+    done = mpx("replay", imu_npz, "--out", tmp_path / "o.npz", "--json")
+    assert done.returncode == 0, done.stderr
+    json.loads(done.stdout)
+    lines = [line for line in done.stderr.splitlines() if line.startswith("replay stream: ")]
+    assert len(lines) >= 10 and lines[-1].startswith("replay stream: 24/24 "), done.stderr

@@ -201,8 +201,9 @@ class Progress:
 
     LINE_SECONDS = 30.0
 
-    def __init__(self, total: int, label: str, stream=None):
+    def __init__(self, total: int, label: str, stream=None, unit: str = "frames"):
         self.total, self.label = total, label
+        self.unit = f" {unit}" if unit else ""
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty()
         self._start = self._last_line = time.monotonic()
@@ -211,7 +212,7 @@ class Progress:
     def update(self, done: int) -> None:
         if self.tty:
             if done % 300 == 0 or done == self.total:
-                self.stream.write(f"\r{self.label}: {done}/{self.total} frames" + ("\n" if done == self.total else ""))
+                self.stream.write(f"\r{self.label}: {done}/{self.total}{self.unit}" + ("\n" if done == self.total else ""))
                 self.stream.flush()
             return
         now = time.monotonic()
@@ -220,6 +221,6 @@ class Progress:
             while self._next_tenth * self.total <= done * 10:
                 self._next_tenth += 1
             self._last_line = now
-            self.stream.write(f"{self.label}: {done}/{self.total} frames ({100 * done / self.total:.0f}%, "
+            self.stream.write(f"{self.label}: {done}/{self.total}{self.unit} ({100 * done / self.total:.0f}%, "
                               f"{now - self._start:.0f} s)\n")
             self.stream.flush()
