@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -39,13 +40,18 @@ def run_cli(argv, entry=mpx_main) -> tuple[int, str]:
     return code, err.getvalue()
 
 
+PROGRESS_LINE = re.compile(r"^[\w .-]+: \d+/\d+( frames)? \(\d+%, \d+ s\)$")  # reference_runtime.io.streaming.Progress
+
+
 def assert_input_error(code: int, stderr: str, file, field: str | None = None) -> None:
+    """Exit 2 and one error line, the last; before it only progress lines of work already done."""
     assert code == 2, stderr
     lines = [line for line in stderr.strip().splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), stderr
-    assert str(file) in lines[0], lines[0]
+    *before, error = lines or [""]
+    assert error.startswith("error: ") and all(PROGRESS_LINE.match(line) for line in before), stderr
+    assert str(file) in error, error
     if field is not None:
-        assert f"field '{field}" in lines[0], lines[0]
+        assert f"field '{field}" in error, error
     assert "Traceback" not in stderr
 
 
