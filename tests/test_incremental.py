@@ -334,3 +334,15 @@ def test_runtime_numbers_rows_by_the_cards_lookahead(tmp_path, demo_model, imu):
     with pytest.raises(InputError) as info:
         open_artifact(forged)
     assert info.value.field == "model_card.lookahead"
+
+
+def test_demo_runs_every_mode_of_the_float_reference(mpx, capsys):
+    """`make demo`'s first command: one row per mode, incremental included, each with a finite time
+    and a travelled distance."""
+    assert mpx("demo", "--frames", "40") == 0
+    rows = {line.split("  ")[0].strip(): line.split() for line in capsys.readouterr().out.splitlines()
+            if line.startswith(("stream", "compat", "offline", "incremental"))}
+    assert set(rows) == {"stream", "compat", "offline", "incremental L=4"}, rows
+    for label, fields in rows.items():
+        numbers = [float(v.rstrip(",")) for v in fields[-6:]]
+        assert np.isfinite(numbers).all() and numbers[0] > 0, (label, fields)

@@ -1,4 +1,4 @@
-"""`mpx demo`: the bundled default checkpoint on a built-in sequence, in all three modes."""
+"""`mpx demo`: the bundled default checkpoint on a built-in sequence, in every mode of the float reference."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import torch
 import typer
 
-from reference_runtime.constants import COMBOS, FPS, MODES, site_mask
+from reference_runtime.constants import COMBOS, DEFAULT_LOOKAHEAD, FPS, INCREMENTAL, REFERENCE_MODES, site_mask
 from reference_runtime.body.skeleton import default_skeleton
 
 from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
@@ -32,7 +32,7 @@ def builtin_sequence(frames: int = 150, combo: str = "lw_rp_h") -> tuple[np.ndar
 
 
 def demo(frames: int = typer.Option(150, help="Length of the built-in sequence (30 fps).")):
-    """Run the bundled default checkpoint on a built-in sequence in stream, compat and offline modes.
+    """Run the bundled default checkpoint on a built-in sequence in stream, compat, offline and incremental modes.
 
     Example: mpx demo
     """
@@ -50,11 +50,12 @@ def demo(frames: int = typer.Option(150, help="Length of the built-in sequence (
     typer.echo(f"skeleton:   {skeleton.name}; sequence: {frames} frames of a procedural walk "
                f"({true_distance:.2f} m travelled), devices lw_rp_h (left wrist, right pocket, head)")
     model = ckpt.build_model()
-    header = f"{'mode':8} {'ms/frame':>9} {'distance m':>11} {'final tran (x, y, z) m':>26} {'left contact %':>15}"
+    header = f"{'mode':16} {'ms/frame':>9} {'distance m':>11} {'final tran (x, y, z) m':>26} {'left contact %':>15}"
     typer.echo(header)
     typer.echo("-" * len(header))
-    for mode in MODES:
+    for mode in REFERENCE_MODES:
         ref = TorchReference(model, skeleton, mode)
+        label = f"{mode} L={DEFAULT_LOOKAHEAD}" if mode == INCREMENTAL else mode
         start = time.perf_counter()
         out = ref.run(imu)
         per_frame = (time.perf_counter() - start) / frames * 1000
@@ -62,7 +63,7 @@ def demo(frames: int = typer.Option(150, help="Length of the built-in sequence (
         distance = float(np.linalg.norm(np.diff(tran[:, [0, 2]], axis=0), axis=1).sum())
         left = float((out["contact_logits"][:, 0] > 0).mean() * 100)
         final = ", ".join(f"{v:+.3f}" for v in tran[-1])
-        typer.echo(f"{mode:8} {per_frame:9.2f} {distance:11.3f} {final:>26} {left:15.1f}")
+        typer.echo(f"{label:16} {per_frame:9.2f} {distance:11.3f} {final:>26} {left:15.1f}")
 
 
 def register(app: typer.Typer) -> None:
