@@ -219,3 +219,25 @@ def test_golden_verify_judges_incremental_against_its_own_reference(mpx, exporte
     stale = _golden_dir(tmp_path / "stale", checkpoint, (("stream", False),))
     assert mpx("golden", "verify", exported / "incremental_fp32.onnx", "--golden", stale) == 2
     assert "mode incremental" in capsys.readouterr().err
+
+
+def test_a_manifest_relabelling_the_lookahead_is_refused(tmp_path, capsys):
+    """The card states what the graph does: a manifest entry claiming another lookahead (edited by
+    hand or by a tool) is refused by the runtime, naming the entry's field, not run under its label."""
+    import json
+
+    from mobileposer_export.export.pipeline import export_artifacts
+    from mobileposer_export.model.checkpoints import Checkpoint, seeded_model
+    from reference_runtime.body.skeleton import default_skeleton
+    from reference_runtime.errors import InputError
+    from reference_runtime.runner import open_artifact
+    out = tmp_path / "exp"
+    export_artifacts(Checkpoint(seeded_model(3).state_dict(), "seeded"), default_skeleton(), out,
+                     modes=("incremental",), formats=("onnx",), progress=False, lookahead=4)
+    manifest = json.loads((out / "manifest.json").read_text())
+    for entry in manifest["artifacts"]:
+        entry["lookahead"] = 2
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError) as info:
+        open_artifact(out, mode="incremental")
+    assert info.value.field == "artifacts[incremental_fp32.onnx].lookahead", info.value

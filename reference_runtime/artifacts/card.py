@@ -50,6 +50,14 @@ class ArtifactRef:
     mode: str | None        # from the manifest entry, when there was one
     precision: str | None
     manifest: Path | None
+    lookahead: int | None = None  # the manifest entry's, for incremental artifacts
+
+
+def check_listed_lookahead(ref: ArtifactRef, card: ModelCard) -> None:
+    """A manifest that relabels an artifact's lookahead is refused: the card's is what the graph does."""
+    if ref.manifest is not None and ref.lookahead is not None and ref.lookahead != card.lookahead:
+        raise InputError(ref.manifest, f"artifacts[{ref.path.name}].lookahead",
+                         f"says {ref.lookahead}, but the artifact's model card says {card.lookahead}")
 
 
 def resolve_artifact(artifact, mode: str | None = None, precision: str | None = None, fmt: str | None = None,
@@ -86,7 +94,7 @@ def resolve_artifact(artifact, mode: str | None = None, precision: str | None = 
     if lookahead is not None and entry.lookahead != lookahead:
         raise InputError(manifest.path, f"artifacts[{path.name}].lookahead",
                          f"is {entry.lookahead!r}; --lookahead asked for {lookahead}")
-    return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
+    return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path, entry.lookahead)
 
 
 def _from_manifest(target: Path, mode: str | None, precision: str, formats: tuple[str, ...],
@@ -102,7 +110,7 @@ def _from_manifest(target: Path, mode: str | None, precision: str, formats: tupl
         raise InputError(manifest.path, "artifacts", f"no {'/'.join(formats)} artifact for mode {mode!r}, precision "
                                                      f"{precision!r}{asked}; has {', '.join(have)}")
     entry = min(candidates, key=lambda e: (formats.index(e.format), e.index))  # the preferred form, first listed
-    return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path)
+    return ArtifactRef(manifest.verified(entry), entry.mode, entry.precision, manifest.path, entry.lookahead)
 
 
 def _card_field(card: dict, key: str, source, expected=None):

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.artifacts.card import ModelCard, StateEntry, parse_model_card
-from reference_runtime.artifacts.manifest import CARD_KEY
+from reference_runtime.artifacts.card import ArtifactRef, ModelCard, StateEntry, check_listed_lookahead, parse_model_card
+from reference_runtime.artifacts.manifest import CARD_KEY, listed_artifact
 from reference_runtime.backends.base import all_finite
 from reference_runtime.backends.coreml_mil import (
     CoreMLInterpreterModel, check_card_precision, load_model_proto, measure_precision, user_metadata,
@@ -53,6 +53,10 @@ class CoreMLBackend:
         if not self.path.is_dir():
             raise InputError(self.path, None, "Core ML package (.mlpackage directory) not found")
         self.card = model_card(self.path)
+        listed = listed_artifact(self.path)
+        if listed is not None:
+            manifest, entry = listed
+            check_listed_lookahead(ArtifactRef(self.path, entry.mode, entry.precision, manifest.path, entry.lookahead), self.card)
         self.measured = measure_precision(self.path)
         check_card_precision(self.path, self.card.raw, self.measured)
         self.mode = self.card.mode
