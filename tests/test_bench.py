@@ -64,3 +64,22 @@ def test_multiply_adds_and_floors(bench):
     int8 = by_name[("onnx-int8-stream", 1)]
     assert int8["floor_basis"] == "int8 matmul" and stream["floor_basis"] == "fp32 matmul"
     assert int8["multiply_adds"] == stream["multiply_adds"] and int8["floor_ms"] < stream["floor_ms"]
+
+
+def test_weight_floors_count_what_each_graph_stores(bench):
+    """Every weight is read each frame: the weight floor follows the stored bytes, measured from the artifact."""
+    from mobileposer_export.model.checkpoints import load_checkpoint
+
+    streaming = {r["threads"]: r["streaming"] for r in bench["machine"]["matmul"]}
+    assert all(0.1 < s["fp32_gb_per_s"] < 1e4 and 0.1 < s["int8_gb_per_s"] < 1e4 for s in streaming.values())
+    for c in bench["configs"] + bench["baselines"]:
+        measured = c["stages"]["total"]["p50_ms"] if "stages" in c else c["p50_ms"]
+        assert 0 < c["weight_floor_ms"] < measured, c["name"]
+    by_name = {(c["name"], c["threads"]): c for c in bench["configs"]}
+    fp32, int8 = by_name[("onnx-fp32-stream", 1)], by_name[("onnx-int8-stream", 1)]
+    # the torch model's weight matrices, counted independently of the ONNX reader
+    matrices = sum(p.numel() for p in load_checkpoint(DEMO_CHECKPOINT).build_model().parameters() if p.dim() >= 2)
+    assert set(fp32["weights"]) == {"fp32"} and fp32["weights"]["fp32"] >= matrices
+    # int8 stores the LSTMs' weights in one byte; the projections stay fp32
+    assert int8["weights"]["int8"] > 0.9 * sum(int8["weights"].values())
+    assert int8["weight_floor_ms"] < fp32["weight_floor_ms"]

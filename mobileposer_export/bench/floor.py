@@ -6,6 +6,11 @@ the shape of the window graphs' batched input projections. fp32 is timed with to
 onnxruntime's MatMulInteger (uint8 x int8 -> int32), the integer kernel the int8 artifacts' dynamic
 quantization runs on. The best of a few fixed-length repeats is kept: a floor should be the machine at
 its fastest, and the repeats have a fixed iteration count (no time limit).
+
+A second floor counts bytes instead of multiply-adds: every weight is used every frame, so a frame
+reads at least the artifact's stored weights once. A one-row product (torch.mv in fp32, MatMulInteger
+on one row in int8) over a weight matrix of the model's size measures how fast this machine streams
+weights into a product when nothing is batched, as the recurrent steps of a step graph are not.
 """
 
 from __future__ import annotations
@@ -15,6 +20,9 @@ import time
 import numpy as np
 
 MATMUL_SHAPE = (45, 512, 1024)  # rows (window frames), inner (layer input), columns (4 gates x 256)
+# the weights a one-row product streams: the demo model's size (6.7 M weights), beyond any core's L2
+STREAM_SHAPE = (6656, 1024)
+DTYPE_BYTES = {"fp32": 4, "fp16": 2, "bf16": 2, "int8": 1, "uint8": 1, "int32": 4, "int64": 8, "fp64": 8}
 ITERATIONS = 200
 REPEATS = 5
 
@@ -44,6 +52,24 @@ def _int8_session(threads: int, rows: int, inner: int, cols: int):
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+def _measure_streaming(threads: int, shape: tuple[int, int]) -> tuple[float, float]:
+    """(fp32, int8) seconds of one one-row product over a (inner, cols) weight matrix at `threads`."""
+    import torch
+
+    inner, cols = shape
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        generator = torch.Generator().manual_seed(0)
+        weights, row = torch.randn(cols, inner, generator=generator), torch.randn(inner, generator=generator)
+        fp32 = _best_seconds(lambda: torch.mv(weights, row), iterations=20)
+    finally:
+        torch.set_num_threads(previous)
+    session = _int8_session(threads, 1, inner, cols)
+    feed = {"a": np.random.default_rng(1).integers(0, 256, (1, inner)).astype(np.uint8)}
+    return fp32, _best_seconds(lambda: session.run(None, feed), iterations=20)
 
 
 def _measure(threads: int, shape: tuple[int, int, int]) -> tuple[float, float]:
@@ -78,6 +104,30 @@ def matmul_throughput(threads: int, shape: tuple[int, int, int] = MATMUL_SHAPE) 
             "fp32_gflops": operations / measured[fp32_at][0] / 1e9, "fp32_best_at_threads": fp32_at,
             "int8_gops": operations / measured[int8_at][1] / 1e9, "int8_best_at_threads": int8_at,
             "fp32_kernel": "torch.mm", "int8_kernel": "onnxruntime MatMulInteger"}
+
+
+def weight_streaming(threads: int, shape: tuple[int, int] = STREAM_SHAPE) -> dict:
+    """GB/s of weights a one-row product reads (fp32 torch.mv, int8 onnxruntime MatMulInteger), the best
+    at 1..threads threads as in matmul_throughput."""
+    inner, cols = shape
+    measured = {k: _measure_streaming(k, shape) for k in range(1, threads + 1)}
+    fp32_at = min(measured, key=lambda k: measured[k][0])
+    int8_at = min(measured, key=lambda k: measured[k][1])
+    return {"threads": threads, "shape": list(shape),
+            "fp32_gb_per_s": 4.0 * inner * cols / measured[fp32_at][0] / 1e9, "fp32_best_at_threads": fp32_at,
+            "int8_gb_per_s": 1.0 * inner * cols / measured[int8_at][1] / 1e9, "int8_best_at_threads": int8_at,
+            "fp32_kernel": "torch.mv", "int8_kernel": "onnxruntime MatMulInteger, one row"}
+
+
+def weight_floor_ms(weights: dict[str, int], streaming: dict) -> float:
+    """Milliseconds reading stored weights (elements per dtype) once takes at the measured streaming rates:
+    8-bit weights at the int8 product's, every other dtype at the fp32 product's."""
+    seconds = 0.0
+    for dtype, elements in weights.items():
+        size = DTYPE_BYTES.get(dtype, 4) * elements
+        rate = streaming["int8_gb_per_s"] if DTYPE_BYTES.get(dtype) == 1 else streaming["fp32_gb_per_s"]
+        seconds += size / (rate * 1e9)
+    return seconds * 1000.0
 
 
 def floor_ms(multiply_adds: int, giga_ops_per_s: float) -> float:

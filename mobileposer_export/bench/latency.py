@@ -24,7 +24,7 @@ from reference_runtime.errors import InputError
 from reference_runtime.runner import Runner
 from reference_runtime.stream import STAGES
 
-from mobileposer_export.bench.floor import floor_ms
+from mobileposer_export.bench.floor import DTYPE_BYTES, floor_ms, weight_floor_ms
 
 FRAME_BUDGET_MS = 1000.0 / 60.0
 WARMUP_FRAMES = 30
@@ -145,25 +145,43 @@ def thread_counts(threads) -> tuple[int, ...]:
     return counts
 
 
-def _floor(multiply_adds: int, precision: str, throughput: dict) -> dict:
-    """multiply_adds, floor_ms and what the floor was divided by: int8 graphs by the int8 product's
-    throughput, everything else (mixed too, whose fp32 layers bound it) by the fp32 product's."""
-    int8 = precision == "int8"
-    rate = throughput["int8_gops"] if int8 else throughput["fp32_gflops"]
-    return {"multiply_adds": int(multiply_adds), "floor_ms": floor_ms(multiply_adds, rate),
-            "floor_basis": "int8 matmul" if int8 else "fp32 matmul"}
+def _floors(entry: dict, throughput: dict) -> dict:
+    """floor_ms over the fastest product rate the entry's weights allow (the int8 product's when it
+    stores 8-bit weights: int8 and mixed graphs; the fp32 product's otherwise) and weight_floor_ms: its
+    weights (stored elements per dtype, every one read each frame) at the measured streaming rates.
+    A mixed graph's fp32 nodes run slower than the int8 rate, but a floor must stay below the graph:
+    on an AMD EPYC its mixed stream graph ran faster than its multiply-adds at the fp32 rate."""
+    eight_bit = any(DTYPE_BYTES.get(dtype) == 1 for dtype in entry["weights"])
+    rate, basis = ((max(throughput["int8_gops"], throughput["fp32_gflops"]), "int8 matmul") if eight_bit
+                   else (throughput["fp32_gflops"], "fp32 matmul"))
+    return {"floor_ms": floor_ms(entry["multiply_adds"], rate), "floor_basis": basis,
+            "weight_floor_ms": weight_floor_ms(entry["weights"], throughput["streaming"])}
 
 
-def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, lookahead: int, throughput: dict,
-                 progress, measure_memory: bool) -> tuple[dict, list[dict]]:
+def _best_throughput(*measured: dict) -> dict:
+    """The fastest of several measurements of the same products: a floor is the machine at its fastest,
+    and measuring before and after a run keeps a burst of load during one from raising the floors."""
+    best = dict(measured[0])
+    for key in ("fp32_gflops", "int8_gops"):
+        best[key] = max(m[key] for m in measured)
+    best["streaming"] = dict(measured[0]["streaming"])
+    for key in ("fp32_gb_per_s", "int8_gb_per_s"):
+        best["streaming"][key] = max(m["streaming"][key] for m in measured)
+    return best
+
+
+def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, lookahead: int, progress, measure_memory: bool) -> tuple[dict, list[dict]]:
     """One interleaved run at `threads`: the release's eager pipeline (the baseline of this thread count),
     the eager torch incremental mode and every artifact with and without physics."""
     import torch
+
+    from reference_runtime.artifacts.precision import measure_artifact
 
     from mobileposer_export.model.compute_cost import multiply_adds_per_frame
     from mobileposer_export.model.torch_backend import TorchReference
 
     torch.set_num_threads(threads)
+    torch_weights = {"fp32": sum(p.numel() for p in model.parameters())}
     baseline = TorchReference(model, skeleton, "compat")
     eager_incremental = TorchReference(model, skeleton, INCREMENTAL, lookahead)
     eager_name = f"torch-eager-incremental-L{lookahead}"
@@ -183,12 +201,13 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
                                   WARMUP_FRAMES, progress)
     base = latency_stats(samples[BASELINE_NAME]["total"])
     baseline_entry = {"name": BASELINE_NAME, "backend": "torch", "mode": "compat", "threads": threads, **base,
-                      **_floor(multiply_adds_per_frame(model, "compat", pruned=False)["total"], "fp32", throughput)}
+                      "multiply_adds": int(multiply_adds_per_frame(model, "compat", pruned=False)["total"]), "weights": torch_weights}
     eager = latency_stats(samples[eager_name]["total"])
     entries = [{"name": eager_name, "backend": "torch", "precision": "fp32", "mode": INCREMENTAL, "lookahead": lookahead,
                 "physics": False, "threads": threads, "stages": {"total": eager},
                 "speedup_vs_baseline_p50": base["p50_ms"] / eager["p50_ms"],
-                **_floor(multiply_adds_per_frame(model, INCREMENTAL, lookahead, pruned=False)["total"], "fp32", throughput),
+                "multiply_adds": int(multiply_adds_per_frame(model, INCREMENTAL, lookahead, pruned=False)["total"]),
+                "weights": torch_weights,
                 "budget_ms": FRAME_BUDGET_MS, "within_budget": eager["p99_ms"] < FRAME_BUDGET_MS}]
     for c in configs:
         stages = {s: latency_stats(samples[c["name"]][s]) for s in STAGES}
@@ -200,7 +219,7 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
         entry.update({
             "artifact": str(c["artifact"]), "stages": stages,
             "speedup_vs_baseline_p50": base["p50_ms"] / stages["total"]["p50_ms"],
-            **_floor(cost, c["precision"], throughput),
+            "multiply_adds": int(cost), "weights": measure_artifact(c["artifact"]).weights,
             "budget_ms": FRAME_BUDGET_MS, "within_budget": stages["total"]["p99_ms"] < FRAME_BUDGET_MS,
             "physics_fallbacks": int(getattr(c["runner"].physics, "fallbacks", 0)) if c["physics"] else 0,
         })
@@ -215,7 +234,7 @@ def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]],
     """Every config at each thread count in `threads` (an int or several), each count its own
     interleaved run whose speedups are against the baseline timed in it; the machine block records
     the matrix-product throughput the floors are divided by, per thread count."""
-    from mobileposer_export.bench.floor import matmul_throughput
+    from mobileposer_export.bench.floor import matmul_throughput, weight_streaming
 
     counts = thread_counts(threads)
     if frames < 1:
@@ -226,9 +245,11 @@ def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]],
               "baselines": [], "configs": [], "skipped": list(skipped)}
     report["machine"]["matmul"] = []
     for count in counts:
-        throughput = matmul_throughput(count)
-        baseline, entries = _run_threads(model, skeleton, artifacts, count, imu, lookahead, throughput, progress,
-                                         measure_memory)
+        before = dict(matmul_throughput(count), streaming=weight_streaming(count))
+        baseline, entries = _run_threads(model, skeleton, artifacts, count, imu, lookahead, progress, measure_memory)
+        throughput = _best_throughput(before, dict(matmul_throughput(count), streaming=weight_streaming(count)))
+        for entry in (baseline, *entries):
+            entry.update(_floors(entry, throughput))
         report["machine"]["matmul"].append(throughput)
         report["baselines"].append(baseline)
         report["configs"] += entries
@@ -237,15 +258,17 @@ def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]],
 
 def format_table(report: dict) -> str:
     m = report["machine"]
-    rates = ", ".join(f"{r['threads']} thread(s): fp32 {r['fp32_gflops']:.0f} GFLOP/s, int8 {r['int8_gops']:.0f} GOP/s"
-                      for r in m["matmul"])
+    rates = ", ".join(f"{r['threads']} thread(s): fp32 {r['fp32_gflops']:.0f} GFLOP/s, int8 {r['int8_gops']:.0f} GOP/s; "
+                      f"one row streams fp32 {r['streaming']['fp32_gb_per_s']:.1f} GB/s, "
+                      f"int8 {r['streaming']['int8_gb_per_s']:.1f} GB/s" for r in m["matmul"])
     lines = [f"machine: {m['cpu']} ({m['cores']} cores), {report['frames']} frames after {report['warmup_frames']} warm-up",
              f"matrix product {'x'.join(map(str, m['matmul'][0]['shape']))}: {rates}"]
     for b in report["baselines"]:
         lines.append(f"baseline {b['name']} ({b['threads']} thread(s)): p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms, "
-                     f"floor {b['floor_ms']:.2f} ms (60 Hz budget {FRAME_BUDGET_MS:.2f} ms)")
+                     f"floor {b['floor_ms']:.2f} ms, weights {b['weight_floor_ms']:.2f} ms "
+                     f"(60 Hz budget {FRAME_BUDGET_MS:.2f} ms)")
     lines.append(f"{'config':38} {'thr':>3} {'net p50':>8} {'phys p99':>9} {'total p50':>10} {'total p99':>10} "
-                 f"{'speedup':>8} {'M madd':>7} {'floor':>6} {'RSS MB':>7}  budget")
+                 f"{'speedup':>8} {'M madd':>7} {'floor':>6} {'wfloor':>6} {'RSS MB':>7}  budget")
     for c in report["configs"]:
         s = c["stages"]
         net = f"{s['network']['p50_ms']:8.2f}" if "network" in s else f"{'-':>8}"
@@ -253,10 +276,11 @@ def format_table(report: dict) -> str:
         rss = f"{c['peak_rss_mb']:.0f}" if "peak_rss_mb" in c else "-"
         lines.append(f"{c['name']:38} {c['threads']:3d} {net} {phys} {s['total']['p50_ms']:10.2f} "
                      f"{s['total']['p99_ms']:10.2f} {c['speedup_vs_baseline_p50']:7.2f}x {c['multiply_adds'] / 1e6:7.1f} "
-                     f"{c['floor_ms']:6.2f} {rss:>7}  {'ok' if c['within_budget'] else 'OVER'}")
+                     f"{c['floor_ms']:6.2f} {c['weight_floor_ms']:6.2f} {rss:>7}  {'ok' if c['within_budget'] else 'OVER'}")
     lines += [f"left out: {s}" for s in report["skipped"]]
     lines.append("speedup: p50 against the baseline of the same thread count, timed in the same run; floor (ms): "
-                 "multiply-adds per frame over the measured matrix-product throughput (int8 graphs: the int8 product's)")
+                 "multiply-adds per frame over the measured matrix-product throughput (int8 graphs: the int8 product's); "
+                 "wfloor (ms): the stored weights read once at the rate a one-row product streams them")
     return "\n".join(lines)
 
 
