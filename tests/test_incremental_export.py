@@ -154,6 +154,36 @@ def test_int8_static_quantizes_the_incremental_graph(mpx, exported, imu, referen
     _check_quantized(tmp_path / "static.onnx", "int8-static", imu, reference)
 
 
+def test_int8_static_keeps_the_cell_states_fp32_and_meets_the_golden_budgets(mpx, exported, tmp_path, capsys):
+    """The incremental graph carries every forward LSTM's cell state c from call to call, so an int8 c
+    is rounded again every frame. Calibrated as here (2 s of each procedural motion), int8 c measured on
+    these two goldens 4.5 deg mean, 27.6 deg p99, 34 cm per 10 s of drift (budgets 2, 8, 3); fp32 c
+    0.22 deg, 1.3 deg, 1.3 cm. The LSTMs' inputs, hidden states and weights stay static int8. 26 s here."""
+    import onnx
+
+    from mobileposer_export.quantize.calibration import procedural_sequences
+    from mobileposer_export.quantize.onnx_quant import quantize_int8_static
+
+    out = quantize_int8_static(exported / "incremental_fp32.onnx", tmp_path / "static.onnx",
+                               procedural_sequences(seconds=2.0))
+    nodes = onnx.load(str(out)).graph.node
+    dequantized = {n.output[0] for n in nodes if n.op_type == "DequantizeLinear"}
+    quantized = {n.input[0] for n in nodes if n.op_type == "QuantizeLinear"}
+    lstms = [n for n in nodes if n.op_type == "LSTM"]
+    assert len(lstms) == 20
+    for lstm in lstms:
+        x, w, r, b, _, initial_h, initial_c = lstm.input
+        assert {x, w, r, b, initial_h} <= dequantized and initial_c not in dequantized, lstm.name
+        assert lstm.output[1] in quantized and lstm.output[2] not in quantized, lstm.name  # Y_h int8, Y_c fp32
+    runner = open_artifact(out)
+    assert runner.precision == "int8-static" and runner.card.raw["int8_scheme"]["cell_states"].startswith("fp32")
+    capsys.readouterr()
+    code = mpx("golden", "verify", out, "--sequences", "walk_lw_rp_h,sit_stand_lp_h", "--json")
+    report = json.loads(capsys.readouterr().out)["reports"][0]
+    print("golden verify incremental int8-static: " + ", ".join(f"{c['metric']} {c['measured']:.3g}" for c in report["checks"]))
+    assert report["budget_section"] == "accuracy.int8-static" and code == 0
+
+
 @pytest.mark.slow
 def test_auto_plan_of_the_incremental_graph_is_applied_as_mixed(mpx, exported, imu, reference, tmp_path):
     """--auto finds a plan of the incremental graph's nodes (its forward LSTMs that share one weight

@@ -89,7 +89,10 @@ def test_int8_static_calibrates_on_step_inputs(fp32_onnx, sequences, tmp_path):
     dequantized = {o for n in model.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
     assert any(i in dequantized for n in model.graph.node if n.op_type == "LSTM" for i in n.input)
     assert not any(i in dequantized for n in model.graph.node if n.op_type in ("MatMul", "Gemm") for i in n.input)
-    assert Runner(out).card.raw["int8_scheme"]["format"] == "QDQ"
+    # a window graph keeps its LSTM cell states int8: only the incremental graph's stay fp32
+    assert all(n.input[6] in dequantized for n in model.graph.node if n.op_type == "LSTM")
+    scheme = Runner(out).card.raw["int8_scheme"]
+    assert scheme["format"] == "QDQ" and "cell_states" not in scheme
     result = Runner(out).run(sequences[0].imu)
     assert np.all(np.isfinite(result["pose"]))
 

@@ -6,7 +6,8 @@
 - int8 dynamic: onnxruntime.quantization.quantize_dynamic: LSTM -> DynamicQuantizeLSTM with weights
   int8 per output channel; the input/output projections stay fp32 (see quantize_int8_dynamic).
 - int8 static QDQ: quantize_static of the LSTMs, per-channel, calibrated by a CalibrationDataReader
-  that streams sequences through the fp32 step graph carrying its state.
+  that streams sequences through the fp32 step graph carrying its state; in the incremental graph the
+  LSTM cell states stay fp32 (quantize_int8_static says why).
 - mixed: a per-node plan (QuantizationPlan: by node name, op type, default): fp32 / fp16 / int8 per node.
 """
 
@@ -25,6 +26,7 @@ import onnx
 
 from reference_runtime.artifacts.config import Precision, QuantizationPlan
 from reference_runtime.artifacts.manifest import CARD_KEY
+from reference_runtime.constants import INCREMENTAL
 from reference_runtime.errors import InputError
 from reference_runtime.artifacts.precision import measure_graph, parse_onnx
 from reference_runtime.artifacts.card import parse_model_card
@@ -243,6 +245,7 @@ INT8_DYNAMIC_SCHEME = {"ops": list(INT8_OPS), "weights": "int8 symmetric, per ou
                        "activations": "uint8, range computed per tensor at run time"}
 INT8_STATIC_SCHEME = {"ops": list(INT8_OPS), "format": "QDQ", "weights": "int8 symmetric, per output channel",
                       "activations": "int8 symmetric, calibrated min/max per tensor"}
+INCREMENTAL_INT8_STATIC_SCHEME = dict(INT8_STATIC_SCHEME, cell_states="fp32 (every LSTM's initial_c and Y_c)")
 
 
 def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
@@ -299,11 +302,46 @@ class StepCalibrationReader:
         self._iter = iter(self._feeds)
 
 
+def _float_cell_states(model: onnx.ModelProto) -> None:
+    """Take the Q/DQ pairs quantize_static put on every LSTM's cell state (input 6 initial_c, output 2
+    Y_c) out again: their consumers read the float tensor."""
+    graph = model.graph
+    producer = {out: node for node in graph.node for out in node.output}
+    cell = set()
+    for lstm in (n for n in graph.node if n.op_type == "LSTM"):
+        dq = producer.get(lstm.input[6]) if len(lstm.input) > 6 else None
+        if dq is not None and dq.op_type == "DequantizeLinear":  # initial_c <- DQ <- Q <- the float tensor
+            cell.add(producer[dq.input[0]].input[0])
+        if len(lstm.output) > 2:
+            cell.add(lstm.output[2])
+    pairs = [q for q in graph.node if q.op_type == "QuantizeLinear" and q.input[0] in cell]
+    quantized = {q.output[0]: q.input[0] for q in pairs}
+    dequantize = [n for n in graph.node if n.op_type == "DequantizeLinear" and n.input[0] in quantized]
+    float_of = {dq.output[0]: quantized[dq.input[0]] for dq in dequantize}
+    for node in pairs + dequantize:
+        graph.node.remove(node)
+    for node in graph.node:
+        node.input[:] = [float_of.get(i, i) for i in node.input]
+    used = {i for node in graph.node for i in node.input}
+    kept = [i for i in graph.initializer if i.name in used]  # drops the pairs' scales and zero points
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+
+
 def quantize_int8_static(src, dst, sequences) -> Path:
     """QDQ int8 of the LSTMs (per-channel weights, int8 activations) calibrated on the step graph's real
     inputs. The projections stay fp32 for the reason quantize_int8_dynamic gives; measured on the demo
     checkpoint's golden sequences: 5.3 cm per 10 s of drift with them in int8, 2.2 cm without. ORT's CPU
-    provider has no int8 LSTM kernel for QDQ, so this form is for accelerator back ends, not CPU speed."""
+    provider has no int8 LSTM kernel for QDQ, so this form is for accelerator back ends, not CPU speed.
+
+    The incremental graph's LSTM cell states stay fp32 (_float_cell_states): it carries every forward
+    LSTM's c from call to call, so an int8 c is rounded again each frame. c is long-tailed (joints
+    layer 0: calibrated to +-37, an int8 step of 0.29, while its median |c| on the goldens is 0.14, half
+    of its values round to 0): int8 c measured 2.78 deg mean, 16.5 deg p99, 37 cm per 10 s of drift on
+    the goldens; calibrating on whole sequences instead of 240 frames, 3.2 deg and 43 cm (ranges are not
+    what is short); fp32 c 0.20 deg, 0.64 deg, 2.4 cm. The window graphs run their bidirectional LSTMs
+    from a zero state over each window (only the velocity LSTM carries its c); there fp32 c measured
+    the same as int8 (stream: 0.199 deg either way, 2.3 against 2.2 cm), so they keep int8 c."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     _quiet_quantizer()
@@ -313,7 +351,11 @@ def quantize_int8_static(src, dst, sequences) -> Path:
         src, out, reader, quant_format=QuantFormat.QDQ, per_channel=True, activation_type=QuantType.QInt8,
         weight_type=QuantType.QInt8, op_types_to_quantize=list(INT8_OPS), calibrate_method=CalibrationMethod.MinMax,
         extra_options={"ActivationSymmetric": True}))
-    return _finish(model, dict(card, int8_scheme=INT8_STATIC_SCHEME), "int8-static", None, Path(dst))
+    scheme = INT8_STATIC_SCHEME
+    if card.get("mode") == INCREMENTAL:
+        _float_cell_states(model)
+        scheme = INCREMENTAL_INT8_STATIC_SCHEME
+    return _finish(model, dict(card, int8_scheme=scheme), "int8-static", None, Path(dst))
 
 
 def apply_plan(src, dst, plan: QuantizationPlan | dict) -> Path:
