@@ -72,11 +72,12 @@ def incremental_exports(tmp_path_factory, demo):
     checkpoint, skeleton = demo
     out = tmp_path_factory.mktemp("golden-incremental") / "export"
     export_artifacts(checkpoint, skeleton, out, modes=("incremental",), formats=("onnx",),
-                     precisions=("fp32", "fp16", "int8"), progress=False)
+                     precisions=("fp32", "fp16", "int8", "int8-static"), progress=False)
     return out
 
 
-@pytest.mark.parametrize("name", ["incremental_fp32.onnx", "incremental_fp16.onnx", "incremental_int8.onnx"])
+@pytest.mark.parametrize("name", ["incremental_fp32.onnx", "incremental_fp16.onnx", "incremental_int8.onnx",
+                                  "incremental_int8-static.onnx"])
 def test_incremental_artifacts_meet_golden_budgets(incremental_exports, name):
     """Judged against the incremental torch reference (lookahead 4) under their precision's section."""
     report = verify_artifact(incremental_exports / name)
