@@ -46,12 +46,14 @@ def skew(v: np.ndarray) -> np.ndarray:
     return (v @ _SKEW).reshape(v.shape[:-1] + (3, 3))
 
 
-_NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
+# (a x b)_i = a_{i+1} b_{i+2} - a_{i+2} b_{i+1}: both products from one gather of each factor
+_A_TERMS, _B_TERMS = np.array([1, 2, 0, 2, 0, 1]), np.array([2, 0, 1, 1, 2, 0])
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis with broadcasting; np.cross's axis handling costs more than the maths here."""
-    return a[..., _NEXT] * b[..., _AFTER] - a[..., _AFTER] * b[..., _NEXT]
+    terms = a[..., _A_TERMS] * b[..., _B_TERMS]
+    return terms[..., :3] - terms[..., 3:]
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
@@ -60,11 +62,18 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
     theta2 = np.sum(w * w, axis=-1)[..., None, None]
     theta = np.sqrt(theta2)
     small = theta2 < 1e-12
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    if small.any():
+        safe = np.where(small, 1.0, theta)
+        a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+        b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    else:  # the same values without the series' selections
+        a = np.sin(theta) / theta
+        b = (1.0 - np.cos(theta)) / (theta * theta)
     k = skew(w)
     return np.eye(3) + a * k + b * (k @ k)
+
+
+_LOG_TERMS = np.array([7, 2, 3, 5, 6, 1, 0, 4, 8])  # the skew part's entries, then the diagonal
 
 
 def log_so3(r: np.ndarray) -> np.ndarray:
@@ -75,17 +84,29 @@ def log_so3(r: np.ndarray) -> np.ndarray:
     """
     r = np.asarray(r, dtype=np.float64)
     flat = r.reshape(r.shape[:-2] + (9,))
-    vee = flat[..., [7, 2, 3]] - flat[..., [5, 6, 1]]               # r21 - r12, r02 - r20, r10 - r01
-    cos = np.clip((flat[..., 0] + flat[..., 4] + flat[..., 8] - 1.0) / 2.0, -1.0, 1.0)
+    terms = flat[..., _LOG_TERMS]
+    vee = terms[..., :3] - terms[..., 3:6]                           # r21 - r12, r02 - r20, r10 - r01
+    cos = np.clip((terms[..., 6] + terms[..., 7] + terms[..., 8] - 1.0) / 2.0, -1.0, 1.0)
     theta = np.arccos(cos)
     sin = np.sqrt(np.maximum(1.0 - cos * cos, 0.0))
     small = theta < 1e-4
-    scale = np.where(small, 0.5 + theta * theta / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
+    if small.any():
+        scale = np.where(small, 0.5 + theta * theta / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
+    else:  # the same values without the series' selections
+        scale = theta / (2.0 * sin)
     out = vee * scale[..., None]
     near_pi = theta > np.pi - 1e-2
-    if np.any(near_pi):
+    if near_pi.any():
         out[near_pi] = matrix_to_axis_angle(r[near_pi])
     return out
+
+
+def _as_slice(index: np.ndarray):
+    """A slice for consecutive indices (a view, far cheaper than a gather), else the indices."""
+    index = np.asarray(index)
+    if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        return slice(int(index[0]), int(index[0]) + index.size)
+    return index
 
 
 def ancestor_mask(parents) -> np.ndarray:
@@ -149,7 +170,10 @@ class ArticulatedBody:
         for i, p in enumerate(self.parents):
             depth[i] = 0 if p < 0 else depth[p] + 1
         self._levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
-        self._level_parents = [(level, self._parent_index[level]) for level in self._levels]
+        self._level_parents = [(_as_slice(level), _as_slice(self._parent_index[level])) for level in self._levels]
+        # omega (the ancestors' w summed) and the parents' omega (strict ancestors) in one product
+        strict = self._ancestor_f - np.eye(N_JOINTS)
+        self._omega_masks = np.concatenate([self._ancestor_f, strict])
         self._offsets_column = self.offsets[:, :, None]
         # [b, k]: bone k (from k's parent to k) lies on the way from the root to joint b
         self._bone_chain = self._ancestor_f.copy()
@@ -161,32 +185,39 @@ class ArticulatedBody:
         self._inertia_root = eigvec * np.sqrt(np.maximum(eigval, 0.0))[:, None, :]
         self._sqrt_mass = np.sqrt(inertia.mass)
         self._com_column = np.asarray(inertia.com_offset, dtype=np.float64)[:, :, None]
+        self._sqrt_mass_column = self._sqrt_mass[:, None, None]
+        self._frame_layout = None  # (bodies' bytes, their ancestor rows, their column masks) of frame()
 
     # -- kinematics -----------------------------------------------------------------------
     def state(self, local_rotations: np.ndarray, root_position: np.ndarray, qdot: np.ndarray) -> BodyState:
         rotation = np.empty((N_JOINTS, 3, 3))
         rotation[0] = local_rotations[0]
         for level, parent in self._level_parents:  # all joints of one tree depth at once, parents before children
-            rotation[level] = rotation[parent] @ local_rotations[level]
+            if isinstance(level, slice):
+                np.matmul(rotation[parent], local_rotations[level], out=rotation[level])
+            else:
+                rotation[level] = rotation[parent] @ local_rotations[level]
         # each bone in world axes, then every joint as the root plus the bones on its chain (one product)
         bones = (rotation[self._parent_index] @ self._offsets_column)[:, :, 0]
         position = root_position + self._bone_chain @ bones
         xi = qdot[3:].reshape(N_JOINTS, 3)
         w_rel = (rotation @ xi[:, :, None])[:, :, 0]
-        omega = self._ancestor_f @ w_rel
-        omega_parent = omega[self._parent_index]
-        omega_parent[self._is_root] = 0.0
-        w_rel_dot = cross(omega_parent, w_rel)
+        w_cross_p = cross(w_rel, position)
+        # chain sums of w (omega; over strict ancestors the parent's omega) and of w x p, in one product
+        sums = self._omega_masks @ np.concatenate([w_rel, w_cross_p], axis=1)
+        omega, omega_parent = sums[:N_JOINTS, :3], sums[N_JOINTS:, :3]
+        # omega x p and w_dot = omega_parent x w
+        crossed = cross(np.stack([omega, omega_parent]), np.stack([position, w_rel]))
+        w_rel_dot = crossed[1]
         alpha0 = self._ancestor_f @ w_rel_dot
         root_velocity = qdot[:3].copy()
         # v_b = v_root + sum over b's chain of w_k x (p_b - p_k) = v_root + omega_b x p_b - sum_k (w_k x p_k)
-        crossed = cross(np.stack([w_rel, w_rel_dot, omega]), position)      # w x p, wdot x p, omega x p
-        joint_velocity = root_velocity + crossed[2] - self._ancestor_f @ crossed[0]
+        joint_velocity = root_velocity + crossed[0] - sums[:N_JOINTS, 3:]
         offset_columns = (skew(position) @ rotation).transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)
-        w_cross_v = cross(w_rel, joint_velocity)
-        chain_terms = np.concatenate([w_rel, w_rel_dot, crossed[0], crossed[1], w_cross_v], axis=1)
+        later = cross(np.stack([w_rel_dot, w_rel]), np.stack([position, joint_velocity]))  # wdot x p, w x v
+        chain_terms = np.concatenate([w_rel, w_rel_dot, w_cross_p, later[0], later[1]], axis=1)
         return BodyState(rotation, position, w_rel, w_rel_dot, omega, alpha0, joint_velocity, root_velocity,
-                         crossed[0], crossed[1], w_cross_v, offset_columns,
+                         w_cross_p, later[0], later[1], offset_columns,
                          rotation.transpose(1, 0, 2).reshape(3, 3 * N_JOINTS), chain_terms)
 
     def points(self, state: BodyState, points: np.ndarray, bodies: np.ndarray):
@@ -196,7 +227,11 @@ class ArticulatedBody:
         (mask @ ...) of per-joint terms, so nothing of size n x 24 x 3 is formed except the Jacobian.
         """
         x = np.asarray(points, dtype=np.float64)
-        sums = self._ancestor_f[bodies] @ state.chain_terms                 # every chain sum in one product
+        return self._points(state, x, self._ancestor_f[bodies], self._column_mask[bodies][:, None, :])
+
+    def _points(self, state: BodyState, x: np.ndarray, chains: np.ndarray, column_mask: np.ndarray):
+        """points() with the bodies' ancestor rows (n, 24) and column masks (n, 1, 72) given."""
+        sums = chains @ state.chain_terms                                   # every chain sum in one product
         chain_omega = sums[:, 0:3]                                          # = the body's angular velocity
         crossed = cross(sums[:, 0:6].reshape(-1, 2, 3).transpose(1, 0, 2), x)   # omega x x, omega_dot x x
         velocity = state.root_velocity + crossed[0] - sums[:, 6:9]
@@ -204,8 +239,9 @@ class ArticulatedBody:
         jac = np.empty((len(x), 3, N_DOF))
         jac[:, :, :3] = np.eye(3)
         # column (k, c): (R_k e_c) x (x - p_k) = [p_k]x R_k e_c - [x]x R_k e_c, zero off the chain
-        moved = skew(x) @ state.rotation_columns
-        jac[:, :, 3:] = (state.offset_columns - moved) * self._column_mask[bodies][:, None, :]
+        rotational = jac[:, :, 3:]
+        np.subtract(state.offset_columns, skew(x) @ state.rotation_columns, out=rotational)
+        rotational *= column_mask
         return velocity, bias, jac
 
     def angular_jacobian(self, state: BodyState, bodies: np.ndarray) -> np.ndarray:
@@ -228,9 +264,16 @@ class ArticulatedBody:
         M, h, the angular Jacobians (24, 3, 75) of all bodies, and velocity, bias acceleration and
         Jacobian of the joint positions of `bodies`."""
         n = len(bodies)
+        key = np.asarray(bodies).tobytes()
+        if self._frame_layout is None or self._frame_layout[0] != key:  # the masks of these bodies, once
+            every = np.concatenate([bodies, self._all_bodies])
+            self._frame_layout = (key, self._ancestor_f[every], self._column_mask[every][:, None, :])
+        _, chains, column_mask = self._frame_layout
         points = np.concatenate([state.position[bodies], self.centres_of_mass(state)])
-        velocity, bias, jac = self.points(state, points, np.concatenate([bodies, self._all_bodies]))
-        jw = self.angular_jacobian(state, self._all_bodies)
+        velocity, bias, jac = self._points(state, points, chains, column_mask)
+        jw = np.empty((N_JOINTS, 3, N_DOF))
+        jw[:, :, :3] = 0.0
+        np.multiply(state.rotation_columns, column_mask[n:], out=jw[:, :, 3:])
         mass, h = self._mass_and_bias(state, bias[n:], jac[n:], jw)
         return mass, h, jw, velocity[:n], bias[:n], jac[:n]
 
@@ -238,14 +281,16 @@ class ArticulatedBody:
         """M = G^T G with G stacking sqrt(m_b) Jc_b and S_b^T Jw_b, where S_b S_b^T is body b's world
         inertia, so one symmetric product builds it; h from the same Jacobians."""
         root = state.rotation @ self._inertia_root                         # (24, 3, 3): S_b
-        stacked = np.concatenate([jc * self._sqrt_mass[:, None, None],
-                                  root.transpose(0, 2, 1) @ jw]).reshape(-1, N_DOF)
+        stacked = np.empty((2 * N_JOINTS, 3, N_DOF))
+        np.multiply(jc, self._sqrt_mass_column, out=stacked[:N_JOINTS])
+        np.matmul(root.transpose(0, 2, 1), jw, out=stacked[N_JOINTS:])
+        stacked = stacked.reshape(-1, N_DOF)
         mass_matrix = stacked.T @ stacked
         world_inertia = root @ root.transpose(0, 2, 1)
         spin, torque = (world_inertia @ np.stack([state.omega, state.alpha0], axis=2)).transpose(2, 0, 1)
         force = self.inertia.mass[:, None] * (com_bias - GRAVITY)
         torque = torque + cross(state.omega, spin)
-        bias = np.concatenate([jc, jw]).reshape(-1, N_DOF).T @ np.concatenate([force, torque]).reshape(-1)
+        bias = jc.reshape(-1, N_DOF).T @ force.reshape(-1) + jw.reshape(-1, N_DOF).T @ torque.reshape(-1)
         return mass_matrix, bias
 
 

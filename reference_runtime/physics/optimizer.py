@@ -109,18 +109,21 @@ PIP_CONTACT_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 16, 17, 15, 18, 19, 
 FEET: tuple[int, ...] = (LEFT_FOOT, RIGHT_FOOT)
 TRACKED_VELOCITY_JOINTS: tuple[int, ...] = tuple(j for j in range(22) if j not in FEET)
 VELOCITY_TARGET_HORIZON_S = 1.0 / 60.0
-HORIZONTAL = [0, 2]  # x and z (y is up)
+HORIZONTAL = np.array([0, 2])  # x and z (y is up)
 MAX_ROOT_SPEED = 15.0   # m/s; a faster body state counts as a failed frame
 MAX_JOINT_SPEED = 60.0  # rad/s per axis (about 3400 deg/s)
 # statuses after which the solver may be left unusable: it is set up afresh on the next frame
-_RECOVERABLE = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-                osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED}
+_RECOVERABLE = {int(v) for v in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+                                 osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)}
 VELOCITY_FRAMES = ("root_relative", "world")
-_SOLVED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
+_HORIZONTAL_MASK = np.array([1.0, 0.0, 1.0])
+_FORWARD = np.array([0.0, 0.0, 1.0])  # a foot's heading when its joints are above each other
+_SOLVED = {int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)}
 _TIME_LIMIT = int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
 ADAPTIVE_RHO_ITERATIONS = 1    # OSQP 1.x OSQP_ADAPTIVE_RHO_UPDATE_ITERATIONS: deterministic
 # OSQP 1.x refuses time_limit 0 ("must be positive"); its default, 1e10 s, is a clock that never fires
 NO_TIME_LIMIT_S = 1e10
+_OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))  # OSQP.update clips the bounds to +-this
 # errors that bad problem values (not bad settings) make OSQP raise; such a frame falls back
 _DATA_ERRORS = {int(osqp.SolverError.OSQP_DATA_VALIDATION_ERROR), int(osqp.SolverError.OSQP_NONCVX_ERROR),
                 int(osqp.SolverError.OSQP_LINSYS_SOLVER_INIT_ERROR)}
@@ -213,8 +216,14 @@ class PhysicsResult:
 def _plausible(qdot: np.ndarray) -> bool:
     """A body state a person can have: finite, the root slower than MAX_ROOT_SPEED and every joint
     turning slower than MAX_JOINT_SPEED."""
-    return bool(np.all(np.isfinite(qdot)) and np.linalg.norm(qdot[:3]) < MAX_ROOT_SPEED
+    root = qdot[:3]
+    return bool(np.isfinite(qdot).all() and np.sqrt(root.dot(root)) < MAX_ROOT_SPEED
                 and np.abs(qdot[3:]).max() < MAX_JOINT_SPEED)
+
+
+def _abs_max(values: np.ndarray) -> float:
+    """max |values| without the temporary, NaN where any value is NaN."""
+    return max(values.max(), -values.min())
 
 
 def _relative_to_root(rows: np.ndarray) -> np.ndarray:
@@ -228,7 +237,7 @@ def _check(name: str, value, shape) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != shape:
         raise InputError(None, name, f"expected shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise InputError(None, name, "contains NaN or Inf")
     return arr
 
@@ -306,14 +315,17 @@ class PhysicsOptimizer:
         # beta is measured in units of a sixteenth of body weight so that it is of the same order as
         # the accelerations; badly scaled variables cost ADMM many iterations
         self._force_unit = self.body.inertia.total_mass * 9.81 / 16.0
-        self._ankles = np.array([parents[j] for j in self.force_joints])
-        self._is_foot = np.array([j in FEET for j in self.force_joints])
+        self._ankles = np.array([parents[j] for j in self.force_joints], dtype=np.int64)
+        self._is_foot = np.array([j in FEET for j in self.force_joints], dtype=bool)
         self._beta_gram = self._force_unit ** 2 * np.kron(np.eye(4), self._edges.T @ self._edges)  # (16, 16)
         # generator (point i, edge j) is column 4 i + j: its force, and the map from a point to its 4 moments
         self._generator_forces = self._force_unit * np.tile(self._edges, 4)                     # (3, 16)
         self._moment_map = self._force_unit * np.concatenate([-skew(e).T for e in self._edges.T], axis=1)  # (3, 12)
         self._side_turn = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
         self._side_sign = np.array([1.0, -1.0, 1.0, -1.0])[None, :, None]
+        self._square_points = np.broadcast_to(self._square, (len(self.force_joints), 4, 3)).copy()
+        self._foot_force_joints = np.array(self.force_joints, dtype=np.int64)[self._is_foot]
+        self._foot_ankles = self._ankles[self._is_foot]
         tau_weights = np.full(N_DOF, s.torque_weight ** 2)
         tau_weights[:6] = s.virtual_root_weight ** 2
         self._tau_sqrt_weights = np.sqrt(tau_weights[self._qp_dofs])
@@ -348,6 +360,8 @@ class PhysicsOptimizer:
             chains.append(chain)
         # (depth, 2): the joints below the root on the way to each foot, level by level
         self._feet_chains = np.array(chains).T if len(chains[0]) == len(chains[1]) else None
+        if self._feet_chains is not None:
+            self._feet_offsets = [self.body.offsets[joints][:, :, None] for joints in self._feet_chains]
         self._guard_rows = slice(guard_row0, guard_row0 + n_guard_rows)
         self._beta_rows = slice(0, self.n_beta)
         self._P_matrix, self._A_matrix = P.build(), A.build()
@@ -400,6 +414,32 @@ class PhysicsOptimizer:
         self._P_kept.sort_indices()
         self._p_kept_flat = self._P_kept.indices * n_x + np.repeat(np.arange(n_x), np.diff(self._P_kept.indptr))
         self._full_solver: osqp.OSQP | None = None
+        self._build_frame_constants()
+
+    def _build_frame_constants(self) -> None:
+        """What each frame would otherwise recompute: the laws' constant denominators, the cost's
+        base with the root's translation weight, and flat gather indices for the frame's values."""
+        s, dt = self.settings, self.dt
+        if not np.array_equal(self._qp_dofs[:3], np.arange(3)):
+            raise AssertionError("the root translation leads the QP's accelerations")
+        self._pd_denominator = 1.0 + s.kd_angle * dt + s.kp_angle * dt * dt
+        self._translation_denominator = 1.0 + s.kd_translation * dt + s.kp_translation * dt * dt
+        self._track_gain = min(1.0, 1.0 / (s.kd_velocity * dt))
+        self._velocity_kp_horizon = s.kp_velocity * VELOCITY_TARGET_HORIZON_S
+        self._pd_qp = self._qp_dofs[3:] - 3      # PD accelerations (of the 72 rotations) in QP order
+        self._pd_leaf = self._leaf_dofs - 3
+        self._hessian_translation = self._hessian_base.copy()
+        self._hessian_translation[self._root_diagonal] += s.translation_weight ** 2
+        self._drift_alpha = 1.0 - np.exp(-self.dt * self.substeps / s.drift_time_s) if s.drift_time_s > 0 else 0.0
+        # the guards' A values dt J[guard, axis, dof], gathered from the point Jacobians' flat array
+        guard, axis, dof = self._guard_gather
+        self._guard_jac_flat = (self._guard_rows_index[guard] * 3 + axis) * N_DOF + dof
+        self._checked_points = self._guard_rows_index[self._checked_guards]
+        # the reduced P's upper triangle, as entries of the whole (n_var, n_var) cost
+        n_x = self._keep_vars.size
+        rows, cols = np.divmod(self._p_kept_flat, n_x)
+        self._p_kept_in_full = self._keep_vars[rows] * self.n_var + self._keep_vars[cols]
+        self._red = slice(self.n_kept, self.n_acc)
 
     def _generators(self, points: np.ndarray) -> np.ndarray:
         """(n, 6, 16) wrenches about each joint of the 16 (point, pyramid edge) unit forces; points (n, 4, 3)
@@ -416,17 +456,24 @@ class PhysicsOptimizer:
         along the foot's heading (the foot joint is the ball of the foot, so a square centred on it
         would leave the heel and the centre of mass behind the support), other joints PIP's square."""
         s = self.settings
-        points = np.broadcast_to(self._square, (len(self.force_joints), 4, 3)).copy()
         if not self._is_foot.any():
-            return points
-        ahead = (position[self._force_array[self._is_foot]] - position[self._ankles[self._is_foot]]) * [1.0, 0.0, 1.0]
+            return self._square_points.copy()
+        ahead = (position[self._foot_force_joints] - position[self._foot_ankles]) * _HORIZONTAL_MASK
         length = np.sqrt((ahead * ahead).sum(axis=1, keepdims=True))
-        forward = np.where(length > 1e-6, ahead / np.maximum(length, 1e-6), [0.0, 0.0, 1.0])
+        if (length > 1e-6).all():
+            forward = ahead / length
+        else:
+            forward = np.where(length > 1e-6, ahead / np.maximum(length, 1e-6), _FORWARD)
         side = forward @ self._side_turn * s.foot_half_width_m                     # (f_z, 0, -f_x)
         # toe, toe, heel, heel along the foot; left, right, left, right across it
-        along = np.concatenate([np.full((len(forward), 2), s.foot_toe_m),
-                                np.repeat(-(length + s.foot_heel_m), 2, axis=1)], axis=1)
-        points[self._is_foot] = along[:, :, None] * forward[:, None, :] + self._side_sign * side[:, None, :]
+        along = np.empty((len(forward), 4))
+        along[:, :2] = s.foot_toe_m
+        along[:, 2:] = -(length + s.foot_heel_m)
+        feet = along[:, :, None] * forward[:, None, :] + self._side_sign * side[:, None, :]
+        if self._is_foot.all():
+            return feet
+        points = self._square_points.copy()
+        points[self._is_foot] = feet
         return points
 
     @property
@@ -489,10 +536,12 @@ class PhysicsOptimizer:
             return None
         if self._feet_chains is None:
             return self.body.state(pose, tran, np.zeros(N_DOF)).position[list(FEET)]
-        rotation, position = np.broadcast_to(pose[0], (2, 3, 3)), np.broadcast_to(tran, (2, 3))
-        for joints in self._feet_chains:  # both legs one joint at a time: far cheaper than the whole body
-            position = position + (rotation @ self.body.offsets[joints][:, :, None])[:, :, 0]
-            rotation = rotation @ pose[joints]
+        rotation, position = pose[0], tran
+        last = len(self._feet_chains) - 1
+        for depth, joints in enumerate(self._feet_chains):  # both legs one joint at a time: far cheaper than the whole body
+            position = position + (rotation @ self._feet_offsets[depth])[:, :, 0]
+            if depth < last:  # the feet's own rotations move no foot position
+                rotation = rotation @ pose[joints]
         return position
 
     def _sync_to(self, pose, root, root_velocity, tran_ref=None) -> None:
@@ -521,7 +570,7 @@ class PhysicsOptimizer:
         pose_ref = _check("pose_local", pose_local, (N_JOINTS, 3, 3))
         velocity_ref = _check("joint_velocity", joint_velocity, (N_JOINTS, 3))
         contact = _check("contact_prob", contact_prob, (2,))
-        if np.any((contact < 0) | (contact > 1)):
+        if (contact < 0).any() or (contact > 1).any():
             raise InputError(None, "contact_prob", "expected probabilities in [0, 1] (apply the sigmoid to logits)")
         hint = None if tran_hint is None else _check("tran_hint", tran_hint, (3,))
         self.frames += 1
@@ -535,7 +584,8 @@ class PhysicsOptimizer:
         # fraction of it, so holding it never fights the input pose by more than the rest
         feet_ref = self._reference_feet(pose_ref, hint)
         if feet_ref is not None and self._feet_ref is not None:
-            self._feet_speed = np.linalg.norm(feet_ref - self._feet_ref, axis=1) / (self.dt * self.substeps)
+            moved = feet_ref - self._feet_ref
+            self._feet_speed = np.sqrt((moved * moved).sum(axis=1)) / (self.dt * self.substeps)
         self._feet_ref = feet_ref
         targets = velocity_ref.copy()
         if self.velocity_frame == "root_relative":
@@ -572,7 +622,7 @@ class PhysicsOptimizer:
         tran = self.root.copy()
         if hint is not None and self.settings.drift_time_s > 0:
             # only the output: the body's own state keeps its root, so its held feet stay held
-            alpha = 1.0 - np.exp(-self.dt * self.substeps / self.settings.drift_time_s)
+            alpha = self._drift_alpha
             self._drift[HORIZONTAL] += alpha * (self.root - hint - self._tran_offset - self._drift)[HORIZONTAL]
             tran[HORIZONTAL] -= self.settings.drift_fraction * self._drift[HORIZONTAL]
         return PhysicsResult(self.rotations.copy(), tran, False, frame_ms, status, contacts)
@@ -599,29 +649,27 @@ class PhysicsOptimizer:
         state = self.body.state(self.rotations, self.root, self.qdot)
         mass, bias, ang, velocity, point_bias, jac = self.body.frame(state, self._point_joints)
         floor = self.floor_y
-        qp, leaf = self._qp_dofs, self._leaf_dofs
+        qp, leaf, n_acc = self._qp_dofs, self._leaf_dofs, self.n_acc
 
         # joint-angle PD (all 24 rotations); the kinematic leaves take their PD acceleration directly
         # (stable PD: the law holds at the step's end, a (1 + kd dt + kp dt^2) = kp (e - dt v) - kd v,
         # which semi-implicit Euler integrates stably at any step)
         angle_error = log_so3(np.swapaxes(self.rotations, 1, 2) @ pose_ref).reshape(-1)
         xi = self.qdot[3:]
-        pd = (s.kp_angle * (angle_error - dt * xi) - s.kd_angle * xi) / (1.0 + s.kd_angle * dt + s.kp_angle * dt * dt)
-        pd_target = np.concatenate([np.zeros(3), pd])
-        leaf_acc = pd_target[leaf]
+        pd = (s.kp_angle * (angle_error - dt * xi) - s.kd_angle * xi) / self._pd_denominator
+        leaf_acc = pd[self._pd_leaf]
         gradient = np.zeros(self.n_var)
-        gradient[:self.n_acc] = -pd_target[qp]
-        gradient[:3] = 0.0
-        hessian = self._hessian_base.copy()
+        gradient[3:n_acc] = -pd[self._pd_qp]  # the root translation's PD is the next term's
         if tran_ref is not None and s.translation_weight > 0:
             # the root towards the kinematic translation, the same stable PD law
             error = tran_ref + self._tran_offset - self.root
             lag = self.qdot[:3] - velocity_targets[0]
             kp, kd = s.kp_translation, s.kd_translation
-            target = (kp * (error - dt * lag) - kd * lag) / (1.0 + kd * dt + kp * dt * dt)
-            w2 = s.translation_weight ** 2
-            hessian[self._root_diagonal] += w2
-            gradient[:3] = -w2 * target
+            target = (kp * (error - dt * lag) - kd * lag) / self._translation_denominator
+            hessian = self._hessian_translation.copy()
+            gradient[:3] = -(s.translation_weight ** 2) * target
+        else:
+            hessian = self._hessian_base.copy()
 
         # joint-velocity tracking through point Jacobians: Jacobian, velocity, Jdot qdot and target of
         # each tracked joint, as one row block
@@ -637,37 +685,36 @@ class PhysicsOptimizer:
         j_track = rows[:, :3 * N_DOF].reshape(-1, N_DOF)
         v_track, bias_track, target = (rows[:, 3 * N_DOF + 3 * k:3 * N_DOF + 3 * k + 3] for k in range(3))
         # PIP's law reaches the target velocity in one 1/60 s step; a longer step may reach it, not overshoot
-        gain = min(1.0, 1.0 / (s.kd_velocity * dt))
-        desired = gain * (s.kp_velocity * VELOCITY_TARGET_HORIZON_S * target - s.kd_velocity * v_track)
+        desired = self._track_gain * (self._velocity_kp_horizon * target - s.kd_velocity * v_track)
         b_track = ((desired - bias_track).reshape(-1) - j_track[:, leaf] @ leaf_acc) * self._track_weights
         j_track = j_track[:, qp] * self._track_weights[:, None]
-        hessian[:self.n_acc, :self.n_acc] += j_track.T @ j_track
-        gradient[:self.n_acc] -= j_track.T @ b_track
+        hessian[:n_acc, :n_acc] += j_track.T @ j_track
+        gradient[:n_acc] -= j_track.T @ b_track
 
         # contacts: which candidate joints touch, their force weights, and B (generalised force per beta)
         lower, upper = self._lower, self._upper
         contacts = []
-        force_map = np.zeros((N_DOF, self.n_beta))
+        # torques and virtual root wrench: tau = M qddot - B beta + h, weighted (the kinematic
+        # leaves' own torques are free: they carry a negligible inertia and nothing else)
+        mass_qp = mass[qp]
+        scaled = np.empty((n_acc, self.n_var))
+        np.multiply(mass_qp[:, qp], self._tau_sqrt_weights[:, None], out=scaled[:, :n_acc])
         if self.force_joints:
             height = state.position[self._force_array, 1]
             touching = height <= floor + s.contact_tolerance_m
             probable = contact[self._force_foot_side] > s.contact_probability_threshold
             touching |= self._is_foot & probable & (height <= floor + s.foot_contact_margin_m)
-            contacts = [joint for joint, touches in zip(self.force_joints, touching) if touches]
+            contacts = [joint for joint, touches in zip(self.force_joints, touching.tolist()) if touches]
             upper[self._beta_rows] = np.repeat(np.where(touching, np.inf, 0.0), 16)
             weights = (s.contact_force_weight * np.maximum(height - floor, s.min_contact_height_m)) ** 2
-            for i, weight in enumerate(weights):
-                cols = slice(self.n_acc + 16 * i, self.n_acc + 16 * i + 16)
+            for i, weight in enumerate(weights.tolist()):
+                cols = slice(n_acc + 16 * i, n_acc + 16 * i + 16)
                 hessian[cols, cols] += weight * self._beta_gram
             generators = self._generators(self._support_points(state.position))           # (n, 6, 16)
             wrench_jac = np.concatenate([jac[self._force_rows], ang[self._force_array]], axis=1)  # (n, 6, 75)
-            force_map[:] = (np.swapaxes(wrench_jac, 1, 2) @ generators).transpose(1, 0, 2).reshape(N_DOF, -1)
-
-        # torques and virtual root wrench: tau = M qddot - B beta + h, weighted (the kinematic
-        # leaves' own torques are free: they carry a negligible inertia and nothing else)
-        dynamics = np.concatenate([mass[self._qp_qp], -force_map[qp]], axis=1)              # (n_acc, n_var)
-        tau_offset = bias[qp] + mass[self._qp_leaf] @ leaf_acc
-        scaled = dynamics * self._tau_sqrt_weights[:, None]
+            force_map = (np.swapaxes(wrench_jac, 1, 2) @ generators).transpose(1, 0, 2).reshape(N_DOF, -1)
+            np.multiply(-force_map[qp], self._tau_sqrt_weights[:, None], out=scaled[:, n_acc:])
+        tau_offset = bias[qp] + mass_qp[:, leaf] @ leaf_acc
         hessian += scaled.T @ scaled
         gradient += scaled.T @ (tau_offset * self._tau_sqrt_weights)
 
@@ -681,14 +728,16 @@ class PhysicsOptimizer:
                       + s.foot_slide_fraction * self._feet_speed[self._guard_foot_side])
         slide = np.where(self._guard_is_foot, foot_slide, np.where(below, s.guard_slide_speed, np.inf))
         rise_cap = np.where(self._guard_is_foot, np.maximum(foot_slide, rise) + 1e-6, np.inf)
-        guard_lower = np.stack([-slide, rise, -slide], axis=1)
-        guard_upper = np.stack([slide, rise_cap, slide], axis=1)
         predicted = velocity[self._guard_rows_index] + dt * point_bias[self._guard_rows_index]
-        lower[self._guard_rows] = (guard_lower - predicted).reshape(-1)
-        upper[self._guard_rows] = (guard_upper - predicted).reshape(-1)
-        self._a_data[self._a_guard_positions] = dt * jac[self._guard_rows_index][self._guard_gather]
+        guard_lower = np.stack([-slide, rise, -slide], axis=1)
+        guard_lower -= predicted
+        guard_upper = np.stack([slide, rise_cap, slide], axis=1)
+        guard_upper -= predicted
+        lower[self._guard_rows] = guard_lower.reshape(-1)
+        upper[self._guard_rows] = guard_upper.reshape(-1)
+        self._a_data[self._a_guard_positions] = dt * jac.reshape(-1)[self._guard_jac_flat]
 
-        largest = max(np.abs(gradient).max(), np.abs(hessian).max(), np.abs(self._a_data).max())  # NaN if any is
+        largest = max(_abs_max(gradient), _abs_max(hessian), _abs_max(self._a_data))  # NaN if any is
         if not np.isfinite(largest) or np.isnan(lower).any() or np.isnan(upper).any():
             return None, "invalid problem data", 0.0, tuple(contacts)
         if largest > MAX_PROBLEM_VALUE:
@@ -698,7 +747,7 @@ class PhysicsOptimizer:
 
         # the reduced joints' accelerations in closed form: with H_rr z_r + H_rx x + g_r = 0 the cost
         # over x = (kept accelerations, betas) is the Schur complement; no kept row involves z_r
-        keep, red = self._keep_vars, slice(self.n_kept, self.n_acc)
+        keep, red = self._keep_vars, self._red
         h_rx = hessian[red][:, keep]
         closed = np.concatenate([h_rx, gradient[red, None]], axis=1)
         if closed.size:
@@ -706,22 +755,22 @@ class PhysicsOptimizer:
             if info != 0:  # H_rr holds the reduced joints' PD identity: only absurd values make it indefinite
                 raise np.linalg.LinAlgError("reduced joints' cost block not positive definite")
         reduced = dict(q=gradient[keep] - h_rx.T @ closed[:, -1], l=lower[self._keep_rows], u=upper[self._keep_rows],
-                       Px=(hessian[np.ix_(keep, keep)] - h_rx.T @ closed[:, :-1]).ravel()[self._p_kept_flat],
+                       Px=hessian.reshape(-1)[self._p_kept_in_full] - (h_rx.T @ closed[:, :-1]).reshape(-1)[self._p_kept_flat],
                        Ax=self._a_data[self._a_kept_positions])
         x, y, status, solve_ms = self._run_osqp(reduced, budget_ms, full=False)
         if x is not None:
             z = np.empty(self.n_var)
             z[keep] = x
             z[red] = -(closed[:, :-1] @ x + closed[:, -1])
-            qddot = np.zeros(N_DOF)
+            qddot = np.empty(N_DOF)
             qddot[leaf] = leaf_acc
-            qddot[qp] = z[:self.n_acc]
+            qddot[qp] = z[:n_acc]
             # the checked guards' next velocities: a frame that breaks one of their bounds (a hand
             # or the head at the floor) is solved whole, from this solution
             rows = self._checked_rows
-            value = dt * (jac[self._guard_rows_index[self._checked_guards]] @ qddot).reshape(-1)
+            value = dt * (jac[self._checked_points] @ qddot).reshape(-1)
             tolerance = s.eps_abs + s.eps_rel * np.abs(value)
-            if np.any((value < lower[rows] - tolerance) | (value > upper[rows] + tolerance)):
+            if ((value < lower[rows] - tolerance) | (value > upper[rows] + tolerance)).any():
                 left = None if budget_ms is None else budget_ms - solve_ms
                 if left is not None and left <= 0:
                     return None, DEADLINE_STATUS, solve_ms, tuple(contacts)
@@ -754,28 +803,35 @@ class PhysicsOptimizer:
         start, start_cpu = time.perf_counter(), time.thread_time()
         if budget_ms is not None:  # OSQP's clock covers the update and the solve
             solver.update_settings(time_limit=budget_ms / 1e3)
-        solver.update(**values)
+        # the extension's solver under osqp.OSQP, called as OSQP.update / solve call it (bounds
+        # clipped to OSQP_INFTY, vectors before matrices) without the wrapper's per-call constant
+        # look-ups and result namespaces (a tenth of the QP's time)
+        ext = solver._solver
+        ext.update_data_vec(values["q"], np.maximum(values["l"], -_OSQP_INFTY), np.minimum(values["u"], _OSQP_INFTY))
+        ext.update_data_mat(values["Px"], None, values["Ax"], None)
         if full:
-            solver.warm_start(x=self._full_warm[0], y=self._full_warm[1])
+            ext.warm_start(self._full_warm[0], self._full_warm[1])
         elif self._warm_x is None:  # always from the last frame's solution (zeros after a reset)
-            solver.warm_start(x=np.zeros(values["q"].size), y=np.zeros(values["l"].size))
+            ext.warm_start(np.zeros(values["q"].size), np.zeros(values["l"].size))
         else:
-            solver.warm_start(x=self._warm_x, y=self._warm_y)
-        run = solver.solve(raise_error=False)
+            ext.warm_start(self._warm_x, self._warm_y)
+        ext.solve()
         solve_ms, cpu_ms = (time.perf_counter() - start) * 1e3, (time.thread_time() - start_cpu) * 1e3
-        status, status_val, iterations = run.info.status, run.info.status_val, int(run.info.iter)
-        x = None if run.x is None else run.x.copy()
-        y = None if run.y is None else run.y.copy()
+        info = ext.info
+        status, status_val, iterations = info.status, info.status_val, int(info.iter)
+        x, y = ext.solution.x, ext.solution.y
+        x = None if x is None else x.copy()
+        y = None if y is None else y.copy()
         self.solve_cpu_times_ms.append(cpu_ms)
         self.iterations.append(iterations)
         if status_val == _TIME_LIMIT:
             status = DEADLINE_STATUS
-        if status_val not in {int(v) for v in _RECOVERABLE}:
+        if status_val not in _RECOVERABLE:
             if full:
                 self._full_solver, self._full_warm = None, None
             else:
                 self.solver, self._warm_x, self._warm_y = None, None, None
-        if not (status_val in {int(v) for v in _SOLVED} and x is not None and np.all(np.isfinite(x))):
+        if not (status_val in _SOLVED and x is not None and np.isfinite(x).all()):
             return None, None, status, solve_ms
         if not full:
             self._warm_x, self._warm_y = x, y
