@@ -52,14 +52,14 @@ _A_TERMS, _B_TERMS = np.array([1, 2, 0, 2, 0, 1]), np.array([2, 0, 1, 1, 2, 0])
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis with broadcasting; np.cross's axis handling costs more than the maths here."""
-    terms = a[..., _A_TERMS] * b[..., _B_TERMS]
+    terms = a.take(_A_TERMS, axis=-1) * b.take(_B_TERMS, axis=-1)  # take: a gather without fancy indexing's overhead
     return terms[..., :3] - terms[..., 3:]
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
     """Rotation matrices exp([w]x), batched; Rodrigues with a series near zero."""
     w = np.asarray(w, dtype=np.float64)
-    theta2 = np.sum(w * w, axis=-1)[..., None, None]
+    theta2 = (w * w).sum(axis=-1)[..., None, None]
     theta = np.sqrt(theta2)
     small = theta2 < 1e-12
     if small.any():
@@ -70,9 +70,11 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
         a = np.sin(theta) / theta
         b = (1.0 - np.cos(theta)) / (theta * theta)
     k = skew(w)
-    return np.eye(3) + a * k + b * (k @ k)
+    return _EYE3 + a * k + b * (k @ k)
 
 
+_EYE3 = np.eye(3)
+_AXIS_SKEWS = np.concatenate([skew(e) for e in np.eye(3)])  # (9, 3): [e_0]x, [e_1]x, [e_2]x stacked
 _LOG_TERMS = np.array([7, 2, 3, 5, 6, 1, 0, 4, 8])  # the skew part's entries, then the diagonal
 
 
@@ -84,9 +86,9 @@ def log_so3(r: np.ndarray) -> np.ndarray:
     """
     r = np.asarray(r, dtype=np.float64)
     flat = r.reshape(r.shape[:-2] + (9,))
-    terms = flat[..., _LOG_TERMS]
+    terms = flat.take(_LOG_TERMS, axis=-1)
     vee = terms[..., :3] - terms[..., 3:6]                           # r21 - r12, r02 - r20, r10 - r01
-    cos = np.clip((terms[..., 6] + terms[..., 7] + terms[..., 8] - 1.0) / 2.0, -1.0, 1.0)
+    cos = np.minimum(np.maximum((terms[..., 6] + terms[..., 7] + terms[..., 8] - 1.0) / 2.0, -1.0), 1.0)  # np.clip, cheaper
     theta = np.arccos(cos)
     sin = np.sqrt(np.maximum(1.0 - cos * cos, 0.0))
     small = theta < 1e-4
@@ -198,7 +200,7 @@ class ArticulatedBody:
             else:
                 rotation[level] = rotation[parent] @ local_rotations[level]
         # each bone in world axes, then every joint as the root plus the bones on its chain (one product)
-        bones = (rotation[self._parent_index] @ self._offsets_column)[:, :, 0]
+        bones = (rotation.take(self._parent_index, axis=0) @ self._offsets_column)[:, :, 0]
         position = root_position + self._bone_chain @ bones
         xi = qdot[3:].reshape(N_JOINTS, 3)
         w_rel = (rotation @ xi[:, :, None])[:, :, 0]
@@ -207,14 +209,14 @@ class ArticulatedBody:
         sums = self._omega_masks @ np.concatenate([w_rel, w_cross_p], axis=1)
         omega, omega_parent = sums[:N_JOINTS, :3], sums[N_JOINTS:, :3]
         # omega x p and w_dot = omega_parent x w
-        crossed = cross(np.stack([omega, omega_parent]), np.stack([position, w_rel]))
+        crossed = cross(np.concatenate([omega, omega_parent]), np.concatenate([position, w_rel])).reshape(2, N_JOINTS, 3)
         w_rel_dot = crossed[1]
         alpha0 = self._ancestor_f @ w_rel_dot
         root_velocity = qdot[:3].copy()
         # v_b = v_root + sum over b's chain of w_k x (p_b - p_k) = v_root + omega_b x p_b - sum_k (w_k x p_k)
         joint_velocity = root_velocity + crossed[0] - sums[:N_JOINTS, 3:]
         offset_columns = (skew(position) @ rotation).transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)
-        later = cross(np.stack([w_rel_dot, w_rel]), np.stack([position, joint_velocity]))  # wdot x p, w x v
+        later = cross(np.concatenate([w_rel_dot, w_rel]), np.concatenate([position, joint_velocity])).reshape(2, N_JOINTS, 3)  # wdot x p, w x v
         chain_terms = np.concatenate([w_rel, w_rel_dot, w_cross_p, later[0], later[1]], axis=1)
         return BodyState(rotation, position, w_rel, w_rel_dot, omega, alpha0, joint_velocity, root_velocity,
                          w_cross_p, later[0], later[1], offset_columns,
@@ -237,11 +239,16 @@ class ArticulatedBody:
         velocity = state.root_velocity + crossed[0] - sums[:, 6:9]
         bias = crossed[1] - sums[:, 9:12] + cross(chain_omega, velocity) - sums[:, 12:15]
         jac = np.empty((len(x), 3, N_DOF))
-        jac[:, :, :3] = np.eye(3)
-        # column (k, c): (R_k e_c) x (x - p_k) = [p_k]x R_k e_c - [x]x R_k e_c, zero off the chain
-        rotational = jac[:, :, 3:]
-        np.subtract(state.offset_columns, skew(x) @ state.rotation_columns, out=rotational)
-        rotational *= column_mask
+        jac[:, :, :3] = _EYE3
+        # column (k, c): (R_k e_c) x (x - p_k) = [p_k]x R_k e_c - [x]x R_k e_c, zero off the chain;
+        # [x]x R = sum_d x_d [e_d]x R, so all points' columns are one product of [1, x] with
+        # [[p_k]x R_k; [e_d]x R_k for d = 0, 1, 2]
+        lifted = np.empty((len(x), 4))
+        lifted[:, 0] = 1.0
+        lifted[:, 1:] = -x
+        columns = np.concatenate([state.offset_columns, (_AXIS_SKEWS @ state.rotation_columns)])
+        np.multiply((lifted @ columns.reshape(4, -1)).reshape(len(x), 3, 3 * N_JOINTS), column_mask,
+                    out=jac[:, :, 3:])
         return velocity, bias, jac
 
     def angular_jacobian(self, state: BodyState, bodies: np.ndarray) -> np.ndarray:
@@ -269,7 +276,7 @@ class ArticulatedBody:
             every = np.concatenate([bodies, self._all_bodies])
             self._frame_layout = (key, self._ancestor_f[every], self._column_mask[every][:, None, :])
         _, chains, column_mask = self._frame_layout
-        points = np.concatenate([state.position[bodies], self.centres_of_mass(state)])
+        points = np.concatenate([state.position.take(bodies, axis=0), self.centres_of_mass(state)])
         velocity, bias, jac = self._points(state, points, chains, column_mask)
         jw = np.empty((N_JOINTS, 3, N_DOF))
         jw[:, :, :3] = 0.0
@@ -287,7 +294,9 @@ class ArticulatedBody:
         stacked = stacked.reshape(-1, N_DOF)
         mass_matrix = stacked.T @ stacked
         world_inertia = root @ root.transpose(0, 2, 1)
-        spin, torque = (world_inertia @ np.stack([state.omega, state.alpha0], axis=2)).transpose(2, 0, 1)
+        rates = np.empty((N_JOINTS, 3, 2))
+        rates[:, :, 0], rates[:, :, 1] = state.omega, state.alpha0
+        spin, torque = (world_inertia @ rates).transpose(2, 0, 1)
         force = self.inertia.mass[:, None] * (com_bias - GRAVITY)
         torque = torque + cross(state.omega, spin)
         bias = jc.reshape(-1, N_DOF).T @ force.reshape(-1) + jw.reshape(-1, N_DOF).T @ torque.reshape(-1)

@@ -435,6 +435,8 @@ class PhysicsOptimizer:
         guard, axis, dof = self._guard_gather
         self._guard_jac_flat = (self._guard_rows_index[guard] * 3 + axis) * N_DOF + dof
         self._checked_points = self._guard_rows_index[self._checked_guards]
+        self._force_heights = 3 * self._force_array + 1   # flat indices of y in (24, 3) positions
+        self._guard_heights = 3 * self._guard_array + 1
         # the reduced P's upper triangle, as entries of the whole (n_var, n_var) cost
         n_x = self._keep_vars.size
         rows, cols = np.divmod(self._p_kept_flat, n_x)
@@ -657,9 +659,9 @@ class PhysicsOptimizer:
         angle_error = log_so3(np.swapaxes(self.rotations, 1, 2) @ pose_ref).reshape(-1)
         xi = self.qdot[3:]
         pd = (s.kp_angle * (angle_error - dt * xi) - s.kd_angle * xi) / self._pd_denominator
-        leaf_acc = pd[self._pd_leaf]
+        leaf_acc = pd.take(self._pd_leaf)
         gradient = np.zeros(self.n_var)
-        gradient[3:n_acc] = -pd[self._pd_qp]  # the root translation's PD is the next term's
+        gradient[3:n_acc] = -pd.take(self._pd_qp)  # the root translation's PD is the next term's
         if tran_ref is not None and s.translation_weight > 0:
             # the root towards the kinematic translation, the same stable PD law
             error = tran_ref + self._tran_offset - self.root
@@ -674,8 +676,9 @@ class PhysicsOptimizer:
         # joint-velocity tracking through point Jacobians: Jacobian, velocity, Jdot qdot and target of
         # each tracked joint, as one row block
         n_track = len(TRACKED_VELOCITY_JOINTS)
-        rows = np.concatenate([jac[self._track_rows].reshape(n_track, -1), velocity[self._track_rows],
-                               point_bias[self._track_rows], velocity_targets[self._track_joints]], axis=1)
+        track = self._track_rows
+        rows = np.concatenate([jac.take(track, axis=0).reshape(n_track, -1), velocity.take(track, axis=0),
+                               point_bias.take(track, axis=0), velocity_targets.take(self._track_joints, axis=0)], axis=1)
         if self.velocity_frame == "root_relative":
             # the joints' velocities relative to the root (the network's own quantity) and the root's
             # velocity as separate terms: compared in world axes, every joint would pull the root
@@ -686,8 +689,8 @@ class PhysicsOptimizer:
         v_track, bias_track, target = (rows[:, 3 * N_DOF + 3 * k:3 * N_DOF + 3 * k + 3] for k in range(3))
         # PIP's law reaches the target velocity in one 1/60 s step; a longer step may reach it, not overshoot
         desired = self._track_gain * (self._velocity_kp_horizon * target - s.kd_velocity * v_track)
-        b_track = ((desired - bias_track).reshape(-1) - j_track[:, leaf] @ leaf_acc) * self._track_weights
-        j_track = j_track[:, qp] * self._track_weights[:, None]
+        b_track = ((desired - bias_track).reshape(-1) - j_track.take(leaf, axis=1) @ leaf_acc) * self._track_weights
+        j_track = j_track.take(qp, axis=1) * self._track_weights[:, None]
         hessian[:n_acc, :n_acc] += j_track.T @ j_track
         gradient[:n_acc] -= j_track.T @ b_track
 
@@ -696,13 +699,13 @@ class PhysicsOptimizer:
         contacts = []
         # torques and virtual root wrench: tau = M qddot - B beta + h, weighted (the kinematic
         # leaves' own torques are free: they carry a negligible inertia and nothing else)
-        mass_qp = mass[qp]
+        mass_qp = mass.take(qp, axis=0)
         scaled = np.empty((n_acc, self.n_var))
-        np.multiply(mass_qp[:, qp], self._tau_sqrt_weights[:, None], out=scaled[:, :n_acc])
+        np.multiply(mass_qp.take(qp, axis=1), self._tau_sqrt_weights[:, None], out=scaled[:, :n_acc])
         if self.force_joints:
-            height = state.position[self._force_array, 1]
+            height = state.position.take(self._force_heights)
             touching = height <= floor + s.contact_tolerance_m
-            probable = contact[self._force_foot_side] > s.contact_probability_threshold
+            probable = contact.take(self._force_foot_side) > s.contact_probability_threshold
             touching |= self._is_foot & probable & (height <= floor + s.foot_contact_margin_m)
             contacts = [joint for joint, touches in zip(self.force_joints, touching.tolist()) if touches]
             upper[self._beta_rows] = np.repeat(np.where(touching, np.inf, 0.0), 16)
@@ -711,31 +714,31 @@ class PhysicsOptimizer:
                 cols = slice(n_acc + 16 * i, n_acc + 16 * i + 16)
                 hessian[cols, cols] += weight * self._beta_gram
             generators = self._generators(self._support_points(state.position))           # (n, 6, 16)
-            wrench_jac = np.concatenate([jac[self._force_rows], ang[self._force_array]], axis=1)  # (n, 6, 75)
+            wrench_jac = np.concatenate([jac.take(self._force_rows, axis=0), ang.take(self._force_array, axis=0)], axis=1)  # (n, 6, 75)
             force_map = (np.swapaxes(wrench_jac, 1, 2) @ generators).transpose(1, 0, 2).reshape(N_DOF, -1)
-            np.multiply(-force_map[qp], self._tau_sqrt_weights[:, None], out=scaled[:, n_acc:])
-        tau_offset = bias[qp] + mass_qp[:, leaf] @ leaf_acc
+            np.multiply(-force_map.take(qp, axis=0), self._tau_sqrt_weights[:, None], out=scaled[:, n_acc:])
+        tau_offset = bias.take(qp) + mass_qp.take(leaf, axis=1) @ leaf_acc
         hessian += scaled.T @ scaled
         gradient += scaled.T @ (tau_offset * self._tau_sqrt_weights)
 
         # guard joints: bounds on the next velocity v + dt (J qddot + Jdot qdot)
-        height = state.position[self._guard_array, 1]
+        height = state.position.take(self._guard_heights)
         rise = (floor - height) / dt                                  # next height >= floor
         below = height <= floor
-        side = np.where(self._guard_is_foot, np.maximum(np.minimum(contact[self._guard_foot_side],
+        side = np.where(self._guard_is_foot, np.maximum(np.minimum(contact.take(self._guard_foot_side),
                                                                    s.stable_probability - 1e-5), 1e-12), 1.0)
         foot_slide = (-np.log(side / s.stable_probability)
-                      + s.foot_slide_fraction * self._feet_speed[self._guard_foot_side])
+                      + s.foot_slide_fraction * self._feet_speed.take(self._guard_foot_side))
         slide = np.where(self._guard_is_foot, foot_slide, np.where(below, s.guard_slide_speed, np.inf))
         rise_cap = np.where(self._guard_is_foot, np.maximum(foot_slide, rise) + 1e-6, np.inf)
-        predicted = velocity[self._guard_rows_index] + dt * point_bias[self._guard_rows_index]
+        predicted = velocity.take(self._guard_rows_index, axis=0) + dt * point_bias.take(self._guard_rows_index, axis=0)
         guard_lower = np.stack([-slide, rise, -slide], axis=1)
         guard_lower -= predicted
         guard_upper = np.stack([slide, rise_cap, slide], axis=1)
         guard_upper -= predicted
         lower[self._guard_rows] = guard_lower.reshape(-1)
         upper[self._guard_rows] = guard_upper.reshape(-1)
-        self._a_data[self._a_guard_positions] = dt * jac.reshape(-1)[self._guard_jac_flat]
+        self._a_data[self._a_guard_positions] = dt * jac.take(self._guard_jac_flat)
 
         largest = max(_abs_max(gradient), _abs_max(hessian), _abs_max(self._a_data))  # NaN if any is
         if not np.isfinite(largest) or np.isnan(lower).any() or np.isnan(upper).any():
@@ -748,15 +751,15 @@ class PhysicsOptimizer:
         # the reduced joints' accelerations in closed form: with H_rr z_r + H_rx x + g_r = 0 the cost
         # over x = (kept accelerations, betas) is the Schur complement; no kept row involves z_r
         keep, red = self._keep_vars, self._red
-        h_rx = hessian[red][:, keep]
+        h_rx = hessian[red].take(keep, axis=1)
         closed = np.concatenate([h_rx, gradient[red, None]], axis=1)
         if closed.size:
             _, closed, info = lapack.dposv(hessian[red, red], closed)
             if info != 0:  # H_rr holds the reduced joints' PD identity: only absurd values make it indefinite
                 raise np.linalg.LinAlgError("reduced joints' cost block not positive definite")
-        reduced = dict(q=gradient[keep] - h_rx.T @ closed[:, -1], l=lower[self._keep_rows], u=upper[self._keep_rows],
-                       Px=hessian.reshape(-1)[self._p_kept_in_full] - (h_rx.T @ closed[:, :-1]).reshape(-1)[self._p_kept_flat],
-                       Ax=self._a_data[self._a_kept_positions])
+        reduced = dict(q=gradient.take(keep) - h_rx.T @ closed[:, -1], l=lower.take(self._keep_rows), u=upper.take(self._keep_rows),
+                       Px=hessian.take(self._p_kept_in_full) - (h_rx.T @ closed[:, :-1]).take(self._p_kept_flat),
+                       Ax=self._a_data.take(self._a_kept_positions))
         x, y, status, solve_ms = self._run_osqp(reduced, budget_ms, full=False)
         if x is not None:
             z = np.empty(self.n_var)
@@ -768,9 +771,9 @@ class PhysicsOptimizer:
             # the checked guards' next velocities: a frame that breaks one of their bounds (a hand
             # or the head at the floor) is solved whole, from this solution
             rows = self._checked_rows
-            value = dt * (jac[self._checked_points] @ qddot).reshape(-1)
+            value = dt * (jac.take(self._checked_points, axis=0) @ qddot).reshape(-1)
             tolerance = s.eps_abs + s.eps_rel * np.abs(value)
-            if ((value < lower[rows] - tolerance) | (value > upper[rows] + tolerance)).any():
+            if ((value < lower.take(rows) - tolerance) | (value > upper.take(rows) + tolerance)).any():
                 left = None if budget_ms is None else budget_ms - solve_ms
                 if left is not None and left <= 0:
                     return None, DEADLINE_STATUS, solve_ms, tuple(contacts)
