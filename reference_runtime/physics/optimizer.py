@@ -101,7 +101,8 @@ from reference_runtime.physics.inertia import DEFAULT_BODY_MASS_KG, segment_iner
 from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
 from reference_runtime.errors import InputError
 from reference_runtime.body.skeleton import Skeleton
-from reference_runtime.physics.dynamics import N_DOF, ArticulatedBody, chain_dofs, integrate, joint_dofs, log_so3, skew
+from reference_runtime.physics.dynamics import (N_DOF, ArticulatedBody, _as_slice, chain_dofs, integrate, joint_dofs,
+                                                log_so3, skew)
 from reference_runtime.physics.sparse import BlockPattern
 
 # PIP's contact candidates (test_contact_joints), as SMPL indices; the feet come last.
@@ -109,7 +110,7 @@ PIP_CONTACT_JOINTS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 9, 16, 17, 15, 18, 19, 
 FEET: tuple[int, ...] = (LEFT_FOOT, RIGHT_FOOT)
 TRACKED_VELOCITY_JOINTS: tuple[int, ...] = tuple(j for j in range(22) if j not in FEET)
 VELOCITY_TARGET_HORIZON_S = 1.0 / 60.0
-HORIZONTAL = np.array([0, 2])  # x and z (y is up)
+HORIZONTAL = slice(0, 3, 2)  # x and z (y is up)
 MAX_ROOT_SPEED = 15.0   # m/s; a faster body state counts as a failed frame
 MAX_JOINT_SPEED = 60.0  # rad/s per axis (about 3400 deg/s)
 # statuses after which the solver may be left unusable: it is set up afresh on the next frame
@@ -326,6 +327,7 @@ class PhysicsOptimizer:
         self._square_points = np.broadcast_to(self._square, (len(self.force_joints), 4, 3)).copy()
         self._foot_force_joints = np.array(self.force_joints, dtype=np.int64)[self._is_foot]
         self._foot_ankles = self._ankles[self._is_foot]
+        self._any_foot, self._all_feet = bool(self._is_foot.any()), bool(self._is_foot.all())
         tau_weights = np.full(N_DOF, s.torque_weight ** 2)
         tau_weights[:6] = s.virtual_root_weight ** 2
         self._tau_sqrt_weights = np.sqrt(tau_weights[self._qp_dofs])
@@ -442,6 +444,8 @@ class PhysicsOptimizer:
         rows, cols = np.divmod(self._p_kept_flat, n_x)
         self._p_kept_in_full = self._keep_vars[rows] * self.n_var + self._keep_vars[cols]
         self._red = slice(self.n_kept, self.n_acc)
+        self._kept_dofs = _as_slice(self._qp_dofs[:self.n_kept])  # consecutive by default: views, not gathers
+        self._reduced_dofs = _as_slice(self._qp_dofs[self.n_kept:])
 
     def _generators(self, points: np.ndarray) -> np.ndarray:
         """(n, 6, 16) wrenches about each joint of the 16 (point, pyramid edge) unit forces; points (n, 4, 3)
@@ -458,9 +462,9 @@ class PhysicsOptimizer:
         along the foot's heading (the foot joint is the ball of the foot, so a square centred on it
         would leave the heel and the centre of mass behind the support), other joints PIP's square."""
         s = self.settings
-        if not self._is_foot.any():
+        if not self._any_foot:
             return self._square_points.copy()
-        ahead = (position[self._foot_force_joints] - position[self._foot_ankles]) * _HORIZONTAL_MASK
+        ahead = (position.take(self._foot_force_joints, axis=0) - position.take(self._foot_ankles, axis=0)) * _HORIZONTAL_MASK
         length = np.sqrt((ahead * ahead).sum(axis=1, keepdims=True))
         if (length > 1e-6).all():
             forward = ahead / length
@@ -472,7 +476,7 @@ class PhysicsOptimizer:
         along[:, :2] = s.foot_toe_m
         along[:, 2:] = -(length + s.foot_heel_m)
         feet = along[:, :, None] * forward[:, None, :] + self._side_sign * side[:, None, :]
-        if self._is_foot.all():
+        if self._all_feet:
             return feet
         points = self._square_points.copy()
         points[self._is_foot] = feet
@@ -572,7 +576,8 @@ class PhysicsOptimizer:
         pose_ref = _check("pose_local", pose_local, (N_JOINTS, 3, 3))
         velocity_ref = _check("joint_velocity", joint_velocity, (N_JOINTS, 3))
         contact = _check("contact_prob", contact_prob, (2,))
-        if (contact < 0).any() or (contact > 1).any():
+        probabilities = contact.tolist()
+        if min(probabilities) < 0 or max(probabilities) > 1:
             raise InputError(None, "contact_prob", "expected probabilities in [0, 1] (apply the sigmoid to logits)")
         hint = None if tran_hint is None else _check("tran_hint", tran_hint, (3,))
         self.frames += 1
@@ -708,7 +713,7 @@ class PhysicsOptimizer:
             probable = contact.take(self._force_foot_side) > s.contact_probability_threshold
             touching |= self._is_foot & probable & (height <= floor + s.foot_contact_margin_m)
             contacts = [joint for joint, touches in zip(self.force_joints, touching.tolist()) if touches]
-            upper[self._beta_rows] = np.repeat(np.where(touching, np.inf, 0.0), 16)
+            upper[self._beta_rows].reshape(-1, 16)[:] = np.where(touching, np.inf, 0.0)[:, None]
             weights = (s.contact_force_weight * np.maximum(height - floor, s.min_contact_height_m)) ** 2
             for i, weight in enumerate(weights.tolist()):
                 cols = slice(n_acc + 16 * i, n_acc + 16 * i + 16)
@@ -732,16 +737,20 @@ class PhysicsOptimizer:
         slide = np.where(self._guard_is_foot, foot_slide, np.where(below, s.guard_slide_speed, np.inf))
         rise_cap = np.where(self._guard_is_foot, np.maximum(foot_slide, rise) + 1e-6, np.inf)
         predicted = velocity.take(self._guard_rows_index, axis=0) + dt * point_bias.take(self._guard_rows_index, axis=0)
-        guard_lower = np.stack([-slide, rise, -slide], axis=1)
+        guard_lower = lower[self._guard_rows].reshape(-1, 3)  # views: the bounds are written in place
+        guard_upper = upper[self._guard_rows].reshape(-1, 3)
+        np.negative(slide, out=guard_lower[:, 0])
+        guard_lower[:, 1] = rise
+        guard_lower[:, 2] = guard_lower[:, 0]
+        guard_upper[:, 0] = slide
+        guard_upper[:, 1] = rise_cap
+        guard_upper[:, 2] = slide
         guard_lower -= predicted
-        guard_upper = np.stack([slide, rise_cap, slide], axis=1)
         guard_upper -= predicted
-        lower[self._guard_rows] = guard_lower.reshape(-1)
-        upper[self._guard_rows] = guard_upper.reshape(-1)
         self._a_data[self._a_guard_positions] = dt * jac.take(self._guard_jac_flat)
 
         largest = max(_abs_max(gradient), _abs_max(hessian), _abs_max(self._a_data))  # NaN if any is
-        if not np.isfinite(largest) or np.isnan(lower).any() or np.isnan(upper).any():
+        if not np.isfinite(largest) or np.isnan(lower.min()) or np.isnan(upper.max()):  # min/max: NaN if any is
             return None, "invalid problem data", 0.0, tuple(contacts)
         if largest > MAX_PROBLEM_VALUE:
             # values this large (a broken input) leave the KKT matrix numerically indefinite; OSQP's C
@@ -752,9 +761,12 @@ class PhysicsOptimizer:
         # over x = (kept accelerations, betas) is the Schur complement; no kept row involves z_r
         keep, red = self._keep_vars, self._red
         h_rx = hessian[red].take(keep, axis=1)
-        closed = np.concatenate([h_rx, gradient[red, None]], axis=1)
+        # LAPACK's own (Fortran) order, so dposv solves in place without copying its arguments
+        closed = np.empty((h_rx.shape[0], h_rx.shape[1] + 1), order="F")
+        closed[:, :-1] = h_rx
+        closed[:, -1] = gradient[red]
         if closed.size:
-            _, closed, info = lapack.dposv(hessian[red, red], closed)
+            _, closed, info = lapack.dposv(np.asfortranarray(hessian[red, red]), closed, overwrite_a=1, overwrite_b=1)
             if info != 0:  # H_rr holds the reduced joints' PD identity: only absurd values make it indefinite
                 raise np.linalg.LinAlgError("reduced joints' cost block not positive definite")
         reduced = dict(q=gradient.take(keep) - h_rx.T @ closed[:, -1], l=lower.take(self._keep_rows), u=upper.take(self._keep_rows),
@@ -762,18 +774,20 @@ class PhysicsOptimizer:
                        Ax=self._a_data.take(self._a_kept_positions))
         x, y, status, solve_ms = self._run_osqp(reduced, budget_ms, full=False)
         if x is not None:
-            z = np.empty(self.n_var)
-            z[keep] = x
-            z[red] = -(closed[:, :-1] @ x + closed[:, -1])
+            reduced_acc = -(closed[:, :-1] @ x + closed[:, -1])
             qddot = np.empty(N_DOF)
             qddot[leaf] = leaf_acc
-            qddot[qp] = z[:n_acc]
+            qddot[self._kept_dofs] = x[:self.n_kept]
+            qddot[self._reduced_dofs] = reduced_acc
             # the checked guards' next velocities: a frame that breaks one of their bounds (a hand
             # or the head at the floor) is solved whole, from this solution
             rows = self._checked_rows
             value = dt * (jac.take(self._checked_points, axis=0) @ qddot).reshape(-1)
             tolerance = s.eps_abs + s.eps_rel * np.abs(value)
             if ((value < lower.take(rows) - tolerance) | (value > upper.take(rows) + tolerance)).any():
+                z = np.empty(self.n_var)
+                z[keep] = x
+                z[red] = reduced_acc
                 left = None if budget_ms is None else budget_ms - solve_ms
                 if left is not None and left <= 0:
                     return None, DEADLINE_STATUS, solve_ms, tuple(contacts)
