@@ -129,3 +129,32 @@ def test_exp_and_log_are_inverse():
     assert np.abs(log_so3(exp_so3(w)) - w).max() < 1e-9
     tiny = np.full((1, 3), 1e-9)
     assert np.abs(exp_so3(tiny) - np.eye(3)).max() < 1e-8
+
+
+def test_small_angle_series_and_the_plain_formula_agree_bit_for_bit():
+    # exp_so3 / log_so3 skip the small-angle selections when no angle in the batch is small: the
+    # rows of a batch that holds a zero rotation (the series path) equal those computed without it
+    rng = np.random.default_rng(6)
+    w = rng.normal(0, 0.8, (23, 3))
+    mixed = np.concatenate([w, np.zeros((1, 3))])
+    np.testing.assert_array_equal(exp_so3(mixed)[:23], exp_so3(w))
+    np.testing.assert_array_equal(exp_so3(mixed)[23], np.eye(3))
+    rotations = exp_so3(w)
+    np.testing.assert_array_equal(log_so3(np.concatenate([rotations, np.eye(3)[None]]))[:23], log_so3(rotations))
+
+
+def test_frame_gives_what_the_separate_calls_give(body, configuration):
+    # frame() (the optimizer's one pass for joints and centres of mass, with its masks cached per
+    # set of bodies) against points(), angular_jacobian() and mass_matrix_and_bias()
+    rotations, root, qdot = configuration
+    state = body.state(rotations, root, qdot)
+    mass, bias = body.mass_matrix_and_bias(state)
+    jw = body.angular_jacobian(state, np.arange(N_JOINTS))
+    for bodies in (np.arange(N_JOINTS), np.array([7, 8, 20]), np.arange(N_JOINTS)):
+        f_mass, f_bias, f_jw, velocity, point_bias, jac = body.frame(state, bodies)
+        expected = body.points(state, state.position[bodies], bodies)
+        scale = np.abs(mass).max()
+        assert np.abs(f_mass - mass).max() < 1e-12 * scale and np.abs(f_bias - bias).max() < 1e-12 * np.abs(bias).max()
+        np.testing.assert_array_equal(f_jw, jw)
+        for got, want in zip((velocity, point_bias, jac), expected):
+            assert got.shape == want.shape and np.abs(got - want).max() < 1e-12 * max(1.0, np.abs(want).max())
