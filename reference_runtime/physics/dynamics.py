@@ -88,7 +88,8 @@ def log_so3(r: np.ndarray) -> np.ndarray:
     flat = r.reshape(r.shape[:-2] + (9,))
     terms = flat.take(_LOG_TERMS, axis=-1)
     vee = terms[..., :3] - terms[..., 3:6]                           # r21 - r12, r02 - r20, r10 - r01
-    cos = np.minimum(np.maximum((terms[..., 6] + terms[..., 7] + terms[..., 8] - 1.0) / 2.0, -1.0), 1.0)  # np.clip, cheaper
+    # np.clip to [-1, 1], cheaper
+    cos = np.minimum(np.maximum((terms[..., 6] + terms[..., 7] + terms[..., 8] - 1.0) / 2.0, -1.0), 1.0)
     theta = np.arccos(cos)
     sin = np.sqrt(np.maximum(1.0 - cos * cos, 0.0))
     small = theta < 1e-4
@@ -103,7 +104,7 @@ def log_so3(r: np.ndarray) -> np.ndarray:
     return out
 
 
-def _as_slice(index: np.ndarray):
+def consecutive_slice(index: np.ndarray):
     """A slice for consecutive indices (a view, far cheaper than a gather), else the indices."""
     index = np.asarray(index)
     if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
@@ -172,7 +173,8 @@ class ArticulatedBody:
         for i, p in enumerate(self.parents):
             depth[i] = 0 if p < 0 else depth[p] + 1
         self._levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
-        self._level_parents = [(_as_slice(level), _as_slice(self._parent_index[level])) for level in self._levels]
+        self._level_parents = [(consecutive_slice(level), consecutive_slice(self._parent_index[level]))
+                               for level in self._levels]
         # omega (the ancestors' w summed) and the parents' omega (strict ancestors) in one product
         strict = self._ancestor_f - np.eye(N_JOINTS)
         self._omega_masks = np.concatenate([self._ancestor_f, strict])
@@ -209,14 +211,16 @@ class ArticulatedBody:
         sums = self._omega_masks @ np.concatenate([w_rel, w_cross_p], axis=1)
         omega, omega_parent = sums[:N_JOINTS, :3], sums[N_JOINTS:, :3]
         # omega x p and w_dot = omega_parent x w
-        crossed = cross(np.concatenate([omega, omega_parent]), np.concatenate([position, w_rel])).reshape(2, N_JOINTS, 3)
+        crossed = cross(np.concatenate([omega, omega_parent]),
+                        np.concatenate([position, w_rel])).reshape(2, N_JOINTS, 3)
         w_rel_dot = crossed[1]
         alpha0 = self._ancestor_f @ w_rel_dot
         root_velocity = qdot[:3].copy()
         # v_b = v_root + sum over b's chain of w_k x (p_b - p_k) = v_root + omega_b x p_b - sum_k (w_k x p_k)
         joint_velocity = root_velocity + crossed[0] - sums[:N_JOINTS, 3:]
         offset_columns = (skew(position) @ rotation).transpose(1, 0, 2).reshape(3, 3 * N_JOINTS)
-        later = cross(np.concatenate([w_rel_dot, w_rel]), np.concatenate([position, joint_velocity])).reshape(2, N_JOINTS, 3)  # wdot x p, w x v
+        later = cross(np.concatenate([w_rel_dot, w_rel]),                # wdot x p, w x v
+                      np.concatenate([position, joint_velocity])).reshape(2, N_JOINTS, 3)
         chain_terms = np.concatenate([w_rel, w_rel_dot, w_cross_p, later[0], later[1]], axis=1)
         return BodyState(rotation, position, w_rel, w_rel_dot, omega, alpha0, joint_velocity, root_velocity,
                          w_cross_p, later[0], later[1], offset_columns,

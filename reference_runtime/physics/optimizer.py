@@ -101,8 +101,8 @@ from reference_runtime.physics.inertia import DEFAULT_BODY_MASS_KG, segment_iner
 from reference_runtime.constants import LEFT_FOOT, N_JOINTS, RIGHT_FOOT
 from reference_runtime.errors import InputError
 from reference_runtime.body.skeleton import Skeleton
-from reference_runtime.physics.dynamics import (N_DOF, ArticulatedBody, _as_slice, chain_dofs, integrate, joint_dofs,
-                                                log_so3, skew)
+from reference_runtime.physics.dynamics import (N_DOF, ArticulatedBody, chain_dofs, consecutive_slice, integrate,
+                                                joint_dofs, log_so3, skew)
 from reference_runtime.physics.sparse import BlockPattern
 
 # PIP's contact candidates (test_contact_joints), as SMPL indices; the feet come last.
@@ -383,8 +383,6 @@ class PhysicsOptimizer:
         self._force_foot_side = np.array([FEET.index(j) if j in FEET else 0 for j in self.force_joints], dtype=np.int64)
         self._guard_array = np.array(self.guard_joints, dtype=np.int64)
         self._guard_rows_index = np.array([self._point_index[j] for j in self.guard_joints], dtype=np.int64)
-        self._qp_qp = np.ix_(self._qp_dofs, self._qp_dofs)
-        self._qp_leaf = np.ix_(self._qp_dofs, self._leaf_dofs)
         self._hessian_base = np.zeros((self.n_var, self.n_var))
         self._hessian_base[self._qp_rot, self._qp_rot] = 1.0
         self._root_diagonal = (np.arange(3), np.arange(3))
@@ -422,13 +420,13 @@ class PhysicsOptimizer:
         """What each frame would otherwise recompute: the laws' constant denominators, the cost's
         base with the root's translation weight, and flat gather indices for the frame's values."""
         s, dt = self.settings, self.dt
-        if not np.array_equal(self._qp_dofs[:3], np.arange(3)):
-            raise AssertionError("the root translation leads the QP's accelerations")
         self._pd_denominator = 1.0 + s.kd_angle * dt + s.kp_angle * dt * dt
         self._translation_denominator = 1.0 + s.kd_translation * dt + s.kp_translation * dt * dt
         self._track_gain = min(1.0, 1.0 / (s.kd_velocity * dt))
         self._velocity_kp_horizon = s.kp_velocity * VELOCITY_TARGET_HORIZON_S
-        self._pd_qp = self._qp_dofs[3:] - 3      # PD accelerations (of the 72 rotations) in QP order
+        # PD accelerations (of the 72 rotations) in QP order: the QP's first 3 are the root translation
+        # (sorted dofs; no leaf nor reduced joint owns them)
+        self._pd_qp = self._qp_dofs[3:] - 3
         self._pd_leaf = self._leaf_dofs - 3
         self._hessian_translation = self._hessian_base.copy()
         self._hessian_translation[self._root_diagonal] += s.translation_weight ** 2
@@ -444,8 +442,8 @@ class PhysicsOptimizer:
         rows, cols = np.divmod(self._p_kept_flat, n_x)
         self._p_kept_in_full = self._keep_vars[rows] * self.n_var + self._keep_vars[cols]
         self._red = slice(self.n_kept, self.n_acc)
-        self._kept_dofs = _as_slice(self._qp_dofs[:self.n_kept])  # consecutive by default: views, not gathers
-        self._reduced_dofs = _as_slice(self._qp_dofs[self.n_kept:])
+        self._kept_dofs = consecutive_slice(self._qp_dofs[:self.n_kept])  # consecutive by default: views, not gathers
+        self._reduced_dofs = consecutive_slice(self._qp_dofs[self.n_kept:])
 
     def _generators(self, points: np.ndarray) -> np.ndarray:
         """(n, 6, 16) wrenches about each joint of the 16 (point, pyramid edge) unit forces; points (n, 4, 3)
@@ -464,7 +462,8 @@ class PhysicsOptimizer:
         s = self.settings
         if not self._any_foot:
             return self._square_points.copy()
-        ahead = (position.take(self._foot_force_joints, axis=0) - position.take(self._foot_ankles, axis=0)) * _HORIZONTAL_MASK
+        ahead = position.take(self._foot_force_joints, axis=0) - position.take(self._foot_ankles, axis=0)
+        ahead *= _HORIZONTAL_MASK
         length = np.sqrt((ahead * ahead).sum(axis=1, keepdims=True))
         if (length > 1e-6).all():
             forward = ahead / length
@@ -719,7 +718,8 @@ class PhysicsOptimizer:
                 cols = slice(n_acc + 16 * i, n_acc + 16 * i + 16)
                 hessian[cols, cols] += weight * self._beta_gram
             generators = self._generators(self._support_points(state.position))           # (n, 6, 16)
-            wrench_jac = np.concatenate([jac.take(self._force_rows, axis=0), ang.take(self._force_array, axis=0)], axis=1)  # (n, 6, 75)
+            wrench_jac = np.concatenate([jac.take(self._force_rows, axis=0),
+                                         ang.take(self._force_array, axis=0)], axis=1)           # (n, 6, 75)
             force_map = (np.swapaxes(wrench_jac, 1, 2) @ generators).transpose(1, 0, 2).reshape(N_DOF, -1)
             np.multiply(-force_map.take(qp, axis=0), self._tau_sqrt_weights[:, None], out=scaled[:, n_acc:])
         tau_offset = bias.take(qp) + mass_qp.take(leaf, axis=1) @ leaf_acc
@@ -766,10 +766,12 @@ class PhysicsOptimizer:
         closed[:, :-1] = h_rx
         closed[:, -1] = gradient[red]
         if closed.size:
-            _, closed, info = lapack.dposv(np.asfortranarray(hessian[red, red]), closed, overwrite_a=1, overwrite_b=1)
+            _, closed, info = lapack.dposv(np.asfortranarray(hessian[red, red]), closed,
+                                           overwrite_a=1, overwrite_b=1)
             if info != 0:  # H_rr holds the reduced joints' PD identity: only absurd values make it indefinite
                 raise np.linalg.LinAlgError("reduced joints' cost block not positive definite")
-        reduced = dict(q=gradient.take(keep) - h_rx.T @ closed[:, -1], l=lower.take(self._keep_rows), u=upper.take(self._keep_rows),
+        reduced = dict(q=gradient.take(keep) - h_rx.T @ closed[:, -1],
+                       l=lower.take(self._keep_rows), u=upper.take(self._keep_rows),
                        Px=hessian.take(self._p_kept_in_full) - (h_rx.T @ closed[:, :-1]).take(self._p_kept_flat),
                        Ax=self._a_data.take(self._a_kept_positions))
         x, y, status, solve_ms = self._run_osqp(reduced, budget_ms, full=False)
