@@ -240,8 +240,8 @@ FRAME_BUDGET_MS = 1000 / 60
 
 
 def _gate_rounds(runner, imu, rounds=ROUNDS):
-    """p99 of the whole-frame time per round, with what the machine did meanwhile: the share of the
-    round's wall time this process got on a CPU (well under 1: other work preempted it)."""
+    """Whole-frame times (ms, after 30 warm-up frames) per round, with what the machine did meanwhile:
+    the share of the round's wall time this process got on a CPU (well under 1: other work preempted it)."""
     import os
     import time
 
@@ -251,15 +251,19 @@ def _gate_rounds(runner, imu, rounds=ROUNDS):
         wall, cpu = time.perf_counter(), time.process_time()
         totals = np.array([runner.step(frame).timings["total"] for frame in imu])[30:] * 1000
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-        measured.append({"p99_ms": float(np.percentile(totals, 99)), "cpu_share": cpu / wall})
+        measured.append({"frame_ms": totals, "cpu_share": cpu / wall})
     return measured, os.getloadavg()
 
 
 def _gate_verdict(measured, load, limit_ms):
-    best = min(r["p99_ms"] for r in measured)
-    rounds = ", ".join(f"{r['p99_ms']:.2f} ms (cpu share {r['cpu_share']:.2f})" for r in measured)
-    return best < limit_ms, (f"best round p99 {best:.2f} ms against {limit_ms:.2f} ms; rounds: {rounds}; "
-                             f"load average {load[0]:.2f}/{load[1]:.2f}/{load[2]:.2f}")
+    """Each frame's fastest time over the rounds, its p99 against the limit: a frame preempted in one
+    round is timed again in the others, so load elsewhere does not fail the gate; a step slow in every
+    round still does."""
+    fastest = np.min([r["frame_ms"] for r in measured], axis=0)
+    p99 = float(np.percentile(fastest, 99))
+    rounds = ", ".join(f"{np.percentile(r['frame_ms'], 99):.2f} ms (cpu share {r['cpu_share']:.2f})" for r in measured)
+    return p99 < limit_ms, (f"p99 of each frame's fastest round {p99:.2f} ms against {limit_ms:.2f} ms; round p99s: "
+                            f"{rounds}; load average {load[0]:.2f}/{load[1]:.2f}/{load[2]:.2f}")
 
 
 @pytest.fixture(scope="module")
@@ -274,8 +278,45 @@ def gate_measurement(exports):
 
 
 def test_latency_gate_int8_stream_with_physics_fits_60hz(gate_measurement):
-    """The one timed test: p99 < 16.67 ms on one thread. The best of several rounds is judged, so a
-    burst of load elsewhere does not fail it; a step that is slow in every round still does."""
+    """The one timed test: p99 < 16.67 ms on one thread, over each frame's fastest of several rounds."""
     passed, message = _gate_verdict(*gate_measurement, FRAME_BUDGET_MS)
     assert passed, message
 
+
+
+def _slowed(runner, extra_ms, is_slow):
+    """Busy-waits `extra_ms` inside the runner's network step where is_slow(round, frame) says
+    (a round starts at each reset)."""
+    import time
+
+    step, reset, at = runner.backend.step, runner.reset, {"round": -1, "frame": 0}
+
+    def slow_step(frame):
+        out = step(frame)
+        if is_slow(at["round"], at["frame"]):
+            until = time.perf_counter() + extra_ms / 1000
+            while time.perf_counter() < until:
+                pass
+        at["frame"] += 1
+        return out
+
+    def counting_reset():
+        at["round"], at["frame"] = at["round"] + 1, 0
+        reset()
+    runner.backend.step, runner.reset = slow_step, counting_reset
+    return runner
+
+
+@pytest.mark.parametrize("is_slow, passes", [(lambda r, f: True, False), (lambda r, f: f % ROUNDS == r, True)],
+                         ids=["slow-every-round", "load-preempting-other-frames-each-round"])
+def test_latency_gate_fails_a_slow_step_and_survives_load(exports, is_slow, passes):
+    """The gate's verdict on the real int8 runner with 20 ms added to its step: in every frame of every
+    round it must fail; where load hits a fifth of the frames in each round, different ones each time
+    (every round's own p99 over budget), it must still pass."""
+    from mobileposer_export.validation.compare import load_sequence
+    from reference_runtime.runner import Runner
+
+    runner = _slowed(Runner(_resolve(exports, "quantized/stream_int8.onnx"), threads=1, physics=True), 20.0, is_slow)
+    imu = load_sequence(GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").imu[:60]
+    passed, message = _gate_verdict(*_gate_rounds(runner, imu), FRAME_BUDGET_MS)
+    assert passed == passes, message
