@@ -24,9 +24,10 @@ report: setup
 
 # Two workers: CI and the reference machine have 2 cores, and most tests run one thread each.
 # --dist loadfile keeps a file's tests (and its export fixtures) in one worker, so none is built twice.
+# --durations lists the slowest tests: the suite must stay under 20 minutes on 2 cores (CI).
 TEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25
 
 bench: setup
 	$(MPX) bench --json bench.json
