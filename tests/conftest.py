@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import fcntl
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +13,23 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
 RELEASE_DIR = SHARED / "fixtures" / "release_layout"
+
+
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """The directory `build(directory)` writes, built once per test session however many xdist workers
+    ask: the first builds it under a lock, the others wait and reuse it. Several files need the same
+    exports (a minute or more each), and a session fixture alone is per worker."""
+    basetemp = tmp_path_factory.getbasetemp()
+    root = (basetemp.parent if os.environ.get("PYTEST_XDIST_WORKER") else basetemp) / "built-once"
+    root.mkdir(exist_ok=True)
+    directory, done = root / name, root / f"{name}.done"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(directory, ignore_errors=True)  # what a worker that failed part-way left
+            build(directory)
+            done.touch()
+    return directory
 
 
 def _need_shared():
@@ -80,20 +100,15 @@ def seeded_coreml_export(tmp_path_factory, seeded_checkpoint) -> Path:
     from mobileposer_export.export.pipeline import export_artifacts
     from reference_runtime.body.skeleton import default_skeleton
 
-    out = tmp_path_factory.mktemp("seeded_coreml") / "export"
-    export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("coreml",),
-                     precisions=("fp32", "coreml-w8", "coreml-p4"), progress=False)
-    return out
+    return built_once(tmp_path_factory, "seeded-coreml", lambda out: export_artifacts(
+        seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("coreml",),
+        precisions=("fp32", "coreml-w8", "coreml-p4"), progress=False))
 
 
 @pytest.fixture(scope="session")
 def demo():
     """(checkpoint, skeleton) of the bundled demo checkpoint."""
-    from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
-    from mobileposer_export.model.checkpoints import load_checkpoint
-
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    return checkpoint, resolve_skeleton_for(checkpoint)
+    return _demo_checkpoint()
 
 
 @pytest.fixture(scope="session")
@@ -103,21 +118,62 @@ def demo_model(demo):
     return checkpoint.build_model(), skeleton
 
 
-@pytest.fixture(scope="session")
-def demo_export(tmp_path_factory) -> Path:
-    """The demo checkpoint's stream graphs, ONNX fp32 and int8 (so golden verify has its goldens), exported
-    once per session. Read-only: a test that changes files copies it first."""
+def _demo_checkpoint():
     from mobileposer_export.defaults import DEMO_CHECKPOINT, resolve_skeleton_for
-    from mobileposer_export.export.pipeline import export_artifacts
     from mobileposer_export.model.checkpoints import load_checkpoint
 
     if not DEMO_CHECKPOINT.is_file():
         pytest.skip(f"needs the demo checkpoint {DEMO_CHECKPOINT}")
     checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    out = tmp_path_factory.mktemp("demo_export") / "export"
-    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx",),
-                     precisions=("fp32", "int8"), progress=False)
-    return out
+    return checkpoint, resolve_skeleton_for(checkpoint)
+
+
+def _demo_built_once(tmp_path_factory, name, **export_options) -> Path:
+    from mobileposer_export.export.pipeline import export_artifacts
+
+    checkpoint, skeleton = _demo_checkpoint()
+    return built_once(tmp_path_factory, name, lambda out: export_artifacts(
+        checkpoint, skeleton, out, progress=False, **export_options))
+
+
+@pytest.fixture(scope="session")
+def demo_export(tmp_path_factory) -> Path:
+    """The demo checkpoint's stream graphs, ONNX fp32 and int8 (so golden verify has its goldens), exported
+    once per session. Read-only: a test that changes files copies it first."""
+    return _demo_built_once(tmp_path_factory, "demo-stream-onnx", modes=("stream",), formats=("onnx",),
+                            precisions=("fp32", "int8"))
+
+
+# The demo checkpoint's graphs at every precision (window: ONNX and Core ML, mixed by the golden plan;
+# incremental: ONNX), shared by the golden suite and the orthonormality checks. Read-only.
+DEMO_STREAM_PRECISIONS = ("fp32", "fp16", "int8", "int8-static", "mixed")
+DEMO_INCREMENTAL_PRECISIONS = ("fp32", "fp16", "int8", "int8-static")
+
+
+@pytest.fixture(scope="session")
+def demo_stream_all(tmp_path_factory) -> Path:
+    from mobileposer_export.defaults import GOLDEN_DIR
+
+    return _demo_built_once(tmp_path_factory, "demo-stream-all", modes=("stream",), formats=("onnx", "coreml"),
+                            precisions=DEMO_STREAM_PRECISIONS, plan_path=GOLDEN_DIR / "plans" / "demo_stream_mixed.json")
+
+
+@pytest.fixture(scope="session")
+def demo_compat_fp32(tmp_path_factory) -> Path:
+    return _demo_built_once(tmp_path_factory, "demo-compat-fp32", modes=("compat",), formats=("onnx", "coreml"),
+                            precisions=("fp32",))
+
+
+@pytest.fixture(scope="session")
+def demo_artifact(demo_stream_all, demo_compat_fp32):
+    """name -> path of a demo artifact: compat fp32, or stream at any precision (ONNX, .ort, Core ML)."""
+    return lambda name: (demo_compat_fp32 if name.startswith("compat_") else demo_stream_all) / name
+
+
+@pytest.fixture(scope="session")
+def demo_incremental_all(tmp_path_factory) -> Path:
+    return _demo_built_once(tmp_path_factory, "demo-incremental-all", modes=("incremental",), formats=("onnx",),
+                            precisions=DEMO_INCREMENTAL_PRECISIONS)
 
 
 @pytest.fixture(autouse=True, scope="session")

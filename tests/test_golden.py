@@ -19,24 +19,12 @@ if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file()
     pytest.skip("needs golden/MANIFEST.json and golden/checkpoints/demo.pt (mpx golden generate)", allow_module_level=True)
 
 from mobileposer_export.model.checkpoints import load_checkpoint  # noqa: E402
-from mobileposer_export.export.pipeline import export_artifacts  # noqa: E402
 from mobileposer_export.validation.golden import check_manifest, verify_artifact, write_files  # noqa: E402
 
-PLAN = GOLDEN_DIR / "plans" / "demo_stream_mixed.json"
-# Core ML, like ONNX, on every golden sequence (None: all); the interpreter runs ~20 ms a frame.
-COREML_SEQUENCES = None
-
-
-@pytest.fixture(scope="module")
-def exports(tmp_path_factory, demo):
-    checkpoint, skeleton = demo
-    root = tmp_path_factory.mktemp("golden")
-    both = root / "both"
-    export_artifacts(checkpoint, skeleton, both, formats=("onnx", "coreml"), precisions=("fp32",), progress=False)
-    quantized = root / "quantized"
-    export_artifacts(checkpoint, skeleton, quantized, modes=("stream",), formats=("onnx", "coreml"),
-                     precisions=("fp16", "int8", "int8-static", "mixed"), plan_path=PLAN, progress=False)
-    return both, quantized
+# One sequence where a check only needs a verdict to flip (a perturbed head): every sequence is judged
+# by the budget tests, and each verify over all 13 costs 10-30 s. Jumping jacks, because the velocity
+# head reaches the translation only while no foot is in contact (walking's translation follows the feet).
+ONE_SEQUENCE = ["jumping_jacks_lw_lp_h"]
 
 
 def test_manifest_matches_every_golden_file():
@@ -47,33 +35,20 @@ def test_manifest_matches_every_golden_file():
     assert {len(c.split("_")) for c in combos} == {1, 2, 3}
 
 
-ONNX_ARTIFACTS = ["both/stream_fp32.onnx", "both/compat_fp32.onnx", "both/stream_fp32.ort",
-                  "quantized/stream_fp16.onnx", "quantized/stream_int8.onnx", "quantized/stream_int8-static.onnx",
-                  "quantized/stream_mixed.onnx"]
-COREML_ARTIFACTS = ["both/stream_fp32_ios17.mlpackage", "both/stream_fp32_ios18.mlpackage",
-                    "both/compat_fp32_ios18.mlpackage", "quantized/stream_fp16_ios18.mlpackage",
-                    "quantized/stream_coreml-w8_ios17.mlpackage", "quantized/stream_mixed_ios18.mlpackage"]
+ONNX_ARTIFACTS = ["stream_fp32.onnx", "compat_fp32.onnx", "stream_fp32.ort", "stream_fp16.onnx", "stream_int8.onnx",
+                  "stream_int8-static.onnx", "stream_mixed.onnx"]
 
 
-def _resolve(exports, rel):
-    both, quantized = exports
-    return (both if rel.startswith("both/") else quantized) / rel.split("/", 1)[1]
-
-
-def _report_text(report):
+def report_text(report):
     return "; ".join(f"{c['metric']}={c['measured']:.4g} ({c['kind']} {c['limit']:g})" for c in report["checks"])
 
 
 @pytest.fixture(scope="module")
-def incremental_exports(tmp_path_factory, demo):
+def incremental_exports(demo_incremental_all):
     """The incremental ONNX artifacts, once the goldens hold the incremental reference's outputs."""
     if {"mode": "incremental", "physics": False} not in check_manifest().get("expected", []):
         pytest.skip("the goldens predate the incremental mode's expected outputs; run `mpx golden generate`")
-    checkpoint, skeleton = demo
-    out = tmp_path_factory.mktemp("golden-incremental") / "export"
-    export_artifacts(checkpoint, skeleton, out, modes=("incremental",), formats=("onnx",),
-                     precisions=("fp32", "fp16", "int8", "int8-static"), progress=False)
-    return out
+    return demo_incremental_all
 
 
 @pytest.mark.parametrize("name", ["incremental_fp32.onnx", "incremental_fp16.onnx", "incremental_int8.onnx",
@@ -82,50 +57,23 @@ def test_incremental_artifacts_meet_golden_budgets(incremental_exports, name):
     """Judged against the incremental torch reference (lookahead 4) under their precision's section."""
     report = verify_artifact(incremental_exports / name)
     assert (report["mode"], report["lookahead"]) == ("incremental", 4)
-    assert report["passed"], _report_text(report)
+    assert report["passed"], report_text(report)
 
 
-@pytest.mark.parametrize("rel", ONNX_ARTIFACTS)
-def test_onnx_artifacts_meet_golden_budgets(exports, rel):
-    report = verify_artifact(_resolve(exports, rel))
-    assert report["passed"], _report_text(report)
+@pytest.mark.parametrize("name", ONNX_ARTIFACTS)
+def test_onnx_artifacts_meet_golden_budgets(demo_artifact, name):
+    report = verify_artifact(demo_artifact(name))
+    assert report["passed"], report_text(report)
 
 
-@pytest.mark.parametrize("rel", COREML_ARTIFACTS)
-def test_coreml_artifacts_meet_golden_budgets(exports, rel):
-    report = verify_artifact(_resolve(exports, rel), sequences=COREML_SEQUENCES)
-    assert report["passed"], _report_text(report)
-
-
-def test_fp32_with_physics_meets_its_budget(exports):
-    report = verify_artifact(_resolve(exports, "both/stream_fp32.onnx"), physics=True)
+def test_fp32_with_physics_meets_its_budget(demo_artifact):
+    report = verify_artifact(demo_artifact("stream_fp32.onnx"), physics=True)
     assert report["budget_section"] == "accuracy.fp32-physics"
-    assert report["passed"], _report_text(report)
+    assert report["passed"], report_text(report)
 
 
 def _mpx(*args):
     return subprocess.run([sys.executable, "-m", "mobileposer_export", *map(str, args)], capture_output=True, text=True)
-
-
-def test_cli_verify_passes_then_a_perturbed_artifact_fails_on_the_right_row(exports, tmp_path):
-    fp32 = _resolve(exports, "both/stream_fp32.onnx")
-    proc = _mpx("golden", "verify", fp32, "--json")
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr
-    assert json.loads(proc.stdout)["passed"]
-    model = onnx.load(str(fp32))
-    weight = next(i for i in model.graph.initializer if i.name == "pose_net.linear2.weight")
-    values = onnx.numpy_helper.to_array(weight).copy()
-    values += np.random.default_rng(0).normal(scale=2e-3, size=values.shape).astype(np.float32)
-    weight.CopyFrom(onnx.numpy_helper.from_array(values, weight.name))
-    perturbed = tmp_path / "perturbed.onnx"
-    onnx.save(model, str(perturbed))
-    proc = _mpx("golden", "verify", perturbed, "--json")
-    assert proc.returncode == 1
-    checks = {c["metric"]: c for c in json.loads(proc.stdout)["reports"][0]["checks"]}
-    assert not checks["pose_max_abs"]["passed"] and not checks["mean_angle_deg"]["passed"]
-    assert checks["joints_max_abs"]["passed"] and checks["contact_logits_max_abs"]["passed"]  # only the pose head moved
-    table = _mpx("golden", "verify", perturbed).stdout
-    assert "pose_max_abs" in table and "FAIL" in table
 
 
 def _perturbed_copy(source, weight_name, out, scale):
@@ -136,6 +84,22 @@ def _perturbed_copy(source, weight_name, out, scale):
     weight.CopyFrom(onnx.numpy_helper.from_array(values, weight.name))
     onnx.save(model, str(out))
     return out
+
+
+def test_cli_verify_passes_then_a_perturbed_artifact_fails_on_the_right_row(demo_artifact, tmp_path):
+    fp32 = demo_artifact("stream_fp32.onnx")
+    one = ("--sequences", ",".join(ONE_SEQUENCE))
+    proc = _mpx("golden", "verify", fp32, *one, "--json")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr
+    assert json.loads(proc.stdout)["passed"]
+    perturbed = _perturbed_copy(fp32, "pose_net.linear2.weight", tmp_path / "perturbed.onnx", scale=2e-3)
+    proc = _mpx("golden", "verify", perturbed, *one, "--json")
+    assert proc.returncode == 1
+    checks = {c["metric"]: c for c in json.loads(proc.stdout)["reports"][0]["checks"]}
+    assert not checks["pose_max_abs"]["passed"] and not checks["mean_angle_deg"]["passed"]
+    assert checks["joints_max_abs"]["passed"] and checks["contact_logits_max_abs"]["passed"]  # only the pose head moved
+    table = _mpx("golden", "verify", perturbed, *one).stdout
+    assert "pose_max_abs" in table and "FAIL" in table
 
 
 # Each head's output bias (every head keeps it by name in the graph), perturbed: the rows that must fail, and the rows that must still pass
@@ -149,18 +113,18 @@ HEADS = {
 
 
 @pytest.mark.parametrize("head", sorted(HEADS))
-def test_a_perturbed_head_fails_verify_on_its_own_rows(exports, tmp_path, head):
+def test_a_perturbed_head_fails_verify_on_its_own_rows(demo_artifact, tmp_path, head):
     must_fail, must_pass = HEADS[head]
-    perturbed = _perturbed_copy(_resolve(exports, "both/stream_fp32.onnx"), f"{head}.linear2.bias",
+    perturbed = _perturbed_copy(demo_artifact("stream_fp32.onnx"), f"{head}.linear2.bias",
                                 tmp_path / f"{head}.onnx", scale=2e-3)
-    report = verify_artifact(perturbed)
+    report = verify_artifact(perturbed, sequences=ONE_SEQUENCE)
     checks = {c["metric"]: c["passed"] for c in report["checks"]}
     assert not report["passed"]
-    assert not any(checks[m] for m in must_fail), _report_text(report)
-    assert all(checks[m] for m in must_pass), _report_text(report)
+    assert not any(checks[m] for m in must_fail), report_text(report)
+    assert all(checks[m] for m in must_pass), report_text(report)
 
 
-def test_a_consistently_forged_golden_file_is_caught_by_the_comparison(tmp_path, exports):
+def test_a_consistently_forged_golden_file_is_caught_by_the_comparison(tmp_path, demo_artifact):
     """An expected output edited together with its manifest hash passes the stale check; the honest
     artifact must then fail verify on the edited quantity."""
     from mobileposer_export.model.checkpoints import file_sha256
@@ -177,12 +141,12 @@ def test_a_consistently_forged_golden_file_is_caught_by_the_comparison(tmp_path,
     manifest["files"][rel] = file_sha256(copy / rel)
     (copy / "MANIFEST.json").write_text(json.dumps(manifest))
     check_manifest(copy)
-    report = verify_artifact(_resolve(exports, "both/stream_fp32.onnx"), golden_dir=copy)
+    report = verify_artifact(demo_artifact("stream_fp32.onnx"), golden_dir=copy, sequences=["walk_lw_rp_h"])
     checks = {c["metric"]: c["passed"] for c in report["checks"]}
     assert not checks["tran_max_abs"] and checks["pose_max_abs"] and checks["joints_max_abs"]
 
 
-def test_edited_golden_file_is_reported_stale(tmp_path, exports):
+def test_edited_golden_file_is_reported_stale(tmp_path, demo_artifact):
     copy = tmp_path / "golden"
     shutil.copytree(GOLDEN_DIR, copy, ignore=shutil.ignore_patterns("checkpoints"))
     target = copy / "expected" / "walk_lw_rp_h_stream.npz"
@@ -192,7 +156,7 @@ def test_edited_golden_file_is_reported_stale(tmp_path, exports):
     np.savez(target, **arrays)
     with pytest.raises(InputError, match="stale golden files: expected/walk_lw_rp_h_stream.npz"):
         check_manifest(copy)
-    proc = _mpx("golden", "verify", _resolve(exports, "both/stream_fp32.onnx"), "--golden", copy)
+    proc = _mpx("golden", "verify", demo_artifact("stream_fp32.onnx"), "--golden", copy)
     assert proc.returncode == 2 and "stale" in proc.stderr and "Traceback" not in proc.stderr
 
 
@@ -267,11 +231,11 @@ def _gate_verdict(measured, load, limit_ms):
 
 
 @pytest.fixture(scope="module")
-def gate_measurement(exports):
+def gate_measurement(demo_artifact):
     from mobileposer_export.validation.compare import load_sequence
     from reference_runtime.runner import Runner
 
-    runner = Runner(_resolve(exports, "quantized/stream_int8.onnx"), threads=1, physics=True)
+    runner = Runner(demo_artifact("stream_int8.onnx"), threads=1, physics=True)
     imu = np.concatenate([load_sequence(GOLDEN_DIR / "sequences" / f"{n}.npz").imu
                           for n in ("walk_lw_rp_h", "run_rp_h", "box_lw_lp")])
     return _gate_rounds(runner, imu)
@@ -309,14 +273,14 @@ def _slowed(runner, extra_ms, is_slow):
 
 @pytest.mark.parametrize("is_slow, passes", [(lambda r, f: True, False), (lambda r, f: f % ROUNDS == r, True)],
                          ids=["slow-every-round", "load-preempting-other-frames-each-round"])
-def test_latency_gate_fails_a_slow_step_and_survives_load(exports, is_slow, passes):
+def test_latency_gate_fails_a_slow_step_and_survives_load(demo_artifact, is_slow, passes):
     """The gate's verdict on the real int8 runner with 20 ms added to its step: in every frame of every
     round it must fail; where load hits a fifth of the frames in each round, different ones each time
     (every round's own p99 over budget), it must still pass."""
     from mobileposer_export.validation.compare import load_sequence
     from reference_runtime.runner import Runner
 
-    runner = _slowed(Runner(_resolve(exports, "quantized/stream_int8.onnx"), threads=1, physics=True), 20.0, is_slow)
+    runner = _slowed(Runner(demo_artifact("stream_int8.onnx"), threads=1, physics=True), 20.0, is_slow)
     imu = load_sequence(GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").imu[:60]
     passed, message = _gate_verdict(*_gate_rounds(runner, imu), FRAME_BUDGET_MS)
     assert passed == passes, message

@@ -28,36 +28,22 @@ ARTIFACTS = ["stream_fp32.onnx", "stream_fp16.onnx", "stream_int8.onnx", "stream
              "stream_fp16_ios18.mlpackage", "stream_mixed_ios17.mlpackage", "stream_coreml-w8_ios17.mlpackage"]
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    checkpoint = load_checkpoint(DEMO_CHECKPOINT)
-    out = tmp_path_factory.mktemp("rotations") / "export"
-    export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), out, modes=("stream",), formats=("onnx", "coreml"),
-                     precisions=("fp32", "fp16", "int8", "int8-static", "mixed"),
-                     plan_path=GOLDEN_DIR / "plans" / "demo_stream_mixed.json", progress=False)
-    return out
-
-
 INCREMENTAL_ARTIFACTS = [f"incremental_{p}.onnx" for p in ("fp32", "fp16", "int8", "int8-static", "mixed")]
 
 
 @pytest.fixture(scope="module")
-def exported_incremental(tmp_path_factory, imu):
-    """The incremental graph at every ONNX precision; mixed by a plan with int8 LSTMs and fp16
-    projections (the plan a search could pick, both quantized forms side by side), int8-static
-    calibrated on the test's own frames to stay fast."""
+def incremental_mixed(tmp_path_factory):
+    """The incremental graph mixed by a plan with int8 LSTMs and fp16 projections (the plan a search
+    could pick, both quantized forms side by side); the other precisions are the session's shared export."""
     from reference_runtime.artifacts.config import Precision, QuantizationPlan, write_plan
-    from reference_runtime.io.files import save_npz
 
     tmp = tmp_path_factory.mktemp("rotations-incremental")
     plan = write_plan(tmp / "plan.json", QuantizationPlan(
         {}, op_types={"LSTM": Precision.INT8, "MatMul": Precision.FP16, "Gemm": Precision.FP16}))
-    calibration = save_npz(tmp / "calibration.npz", {"imu": imu})
     checkpoint = load_checkpoint(DEMO_CHECKPOINT)
     export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), tmp / "export", modes=("incremental",),
-                     formats=("onnx",), precisions=("fp32", "fp16", "int8", "int8-static", "mixed"),
-                     plan_path=plan, calibration_paths=[calibration], progress=False)
-    return tmp / "export"
+                     formats=("onnx",), precisions=("mixed",), plan_path=plan, progress=False)
+    return tmp / "export" / "incremental_mixed.onnx"
 
 
 @pytest.fixture(scope="module")
@@ -66,13 +52,13 @@ def imu():
 
 
 @pytest.mark.parametrize("name", ARTIFACTS)
-def test_pose_output_is_orthonormal(exported, imu, name):
-    check_orthonormal(exported / name, imu)
+def test_pose_output_is_orthonormal(demo_stream_all, imu, name):
+    check_orthonormal(demo_stream_all / name, imu)
 
 
 @pytest.mark.parametrize("name", INCREMENTAL_ARTIFACTS)
-def test_incremental_pose_output_is_orthonormal(exported_incremental, imu, name):
-    check_orthonormal(exported_incremental / name, imu)
+def test_incremental_pose_output_is_orthonormal(demo_incremental_all, incremental_mixed, imu, name):
+    check_orthonormal(incremental_mixed if name == incremental_mixed.name else demo_incremental_all / name, imu)
 
 
 def check_orthonormal(path, imu):
