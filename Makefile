@@ -23,7 +23,8 @@ report: setup
 	$(MPX) report --out build/report
 
 # Two workers: CI and the reference machine have 2 cores, and most tests run one thread each.
-# --dist loadfile keeps a file's tests (and its export fixtures) in one worker, so none is built twice.
+# --dist loadfile keeps a file's tests (and its module fixtures) in one worker; exports that several files
+# read are built once per session whichever worker asks first (tests/conftest.py, built_once).
 # --durations lists the slowest tests: the suite must stay under 20 minutes on 2 cores (CI).
 TEST_WORKERS ?= 2
 test: setup

@@ -7,12 +7,31 @@ import os
 import shutil
 from pathlib import Path
 
-import numpy as np
-import pytest
+# One thread per OpenMP / BLAS pool in every test process and the mpx subprocesses they start, set
+# before numpy loads: `make test` runs two workers on two cores, and pools sized to the machine then
+# oversubscribe it (a k-means palettization beside a busy worker: 32 s wall with the default pool,
+# 23 s with one thread). Torch and onnxruntime take their thread counts from each test explicitly.
+for _pool in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_pool, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
 RELEASE_DIR = SHARED / "fixtures" / "release_layout"
+
+
+# Files of several CPU-minutes each (measured on 2 cores), longest first, handed to the test workers
+# before the rest: `make test` gives each worker whole files (--dist loadfile) in collection order, so
+# one of these collected last would run alone after the other worker had finished.
+LONG_FILES = ("test_golden.py", "test_golden_coreml.py", "test_incremental_coreml.py", "test_measured_precision.py",
+              "test_report.py", "test_export.py", "test_incremental_export.py", "test_quantize.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable: order within a file is kept
 
 
 def built_once(tmp_path_factory, name: str, build) -> Path:

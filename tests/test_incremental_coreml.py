@@ -71,7 +71,7 @@ def _packages(tmp_path_factory, demo_step, target) -> dict[tuple[int, str], obje
         for precision in CONVERTED:
             path = root / f"incremental{lookahead}_{precision}_{target}.mlpackage"
             started = time.perf_counter()
-            convert_coreml(step, initial, skeleton, path, build_model_card(mode="incremental", precision=precision, checkpoint_sha256=checkpoint.sha256,
+            convert_coreml(step, initial, path, build_model_card(mode="incremental", precision=precision, checkpoint_sha256=checkpoint.sha256,
                                                                      skeleton=skeleton, lookahead=lookahead), target, precision)
             SECONDS[path.name] = time.perf_counter() - started
             packages[(lookahead, precision)] = path

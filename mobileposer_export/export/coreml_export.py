@@ -157,11 +157,10 @@ def _keeping_pose_decode_fp32(selector):
     return select
 
 
-def convert_coreml(step: nn.Module, initial: dict, skeleton, path: Path, card: dict, target: str, precision: str):
+def convert_coreml(step: nn.Module, initial: dict, path: Path, card: dict, target: str, precision: str):
     """Convert and save one .mlpackage of a window StepGraph or an IncrementalStepGraph; the card names
     the graph's states (and so its inputs and outputs). precision: fp32, fp16 or mixed (compute
-    precision; I/O stay fp32). `skeleton` is the one `initial` was made for (its rest feet are folded
-    into the graph already).
+    precision; I/O stay fp32).
 
     mixed: fp16 for the networks' heavy ops, fp32 for everything else, so the running translation,
     root height and window state are not rounded to fp16 every frame.

@@ -145,13 +145,13 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
         from mobileposer_export.export.coreml_export import convert_coreml
         path = staging / f"{mode}_{precision}_{target}.mlpackage"
         if precision in COREML_CONVERTED:
-            convert_coreml(steps[mode], initial[mode], skeleton, path, card_for(mode, precision), target, precision)
+            convert_coreml(steps[mode], initial[mode], path, card_for(mode, precision), target, precision)
         else:
             from mobileposer_export.quantize.coreml_quant import compress_mlpackage
             source = fp32_path(mode, f"_{target}.mlpackage")
             if not source.exists():
                 source.parent.mkdir(exist_ok=True)
-                convert_coreml(steps[mode], initial[mode], skeleton, source, card_for(mode, "fp32"), target, "fp32")
+                convert_coreml(steps[mode], initial[mode], source, card_for(mode, "fp32"), target, "fp32")
             compress_mlpackage(source, path, precision)
         return [listed(path, "coreml", precision, mode, state, target=target)]
 
