@@ -27,7 +27,7 @@ AUTHOR = "mobileposer-export"
 
 
 @contextlib.contextmanager
-def _quiet():
+def quiet_coremltools():
     """coremltools warns about the untested torch version and prints progress bars; neither helps a user here."""
     logger = logging.getLogger("coremltools")
     level = logger.level
@@ -41,7 +41,7 @@ def _quiet():
 
 
 def _ct():
-    with _quiet():
+    with quiet_coremltools():
         import coremltools as ct
     _register_fixes()
     return ct
@@ -175,7 +175,7 @@ def convert_coreml(step: nn.Module, initial: dict, path: Path, card: dict, targe
     specs = tuple(StateSpec(s.input, s.output, s.shape) for s in parse_model_card(card_json(card), path).states)
     example = (torch.zeros(1, IMU_DIM),) + tuple(torch.from_numpy(np.asarray(initial[s.name], np.float32).copy())
                                                  for s in specs)
-    with _quiet(), torch.no_grad():
+    with quiet_coremltools(), torch.no_grad():
         if target == "ios17":
             traced = torch.jit.trace(step.eval(), example)
             _without_empty_concat_parts(traced)
@@ -202,6 +202,6 @@ def convert_coreml(step: nn.Module, initial: dict, path: Path, card: dict, targe
     if target == "ios18":
         card = {**card, "mlstate": stateful_states_entry(specs)}
     model.user_defined_metadata[CARD_KEY] = card_json(card)
-    with _quiet():
+    with quiet_coremltools():
         model.save(str(path))
     return Path(path)

@@ -21,7 +21,7 @@ from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.artifacts.card import parse_model_card
 from reference_runtime.constants import INCREMENTAL
 
-from mobileposer_export.export.coreml_export import _quiet
+from mobileposer_export.export.coreml_export import quiet_coremltools
 
 # Bits per network where a palettization keeps more than its own. Measured on the demo checkpoint's 13
 # golden sequences (stream): every LSTM at 4 bits drifts 10.8 cm per 10 s (the joints net places the
@@ -83,7 +83,7 @@ def compress_mlpackage(src, dst, precision: Precision) -> Path:
     if precision not in COREML_COMPRESSIONS:
         raise ValueError(f"unknown Core ML compression {precision!r}; expected one of {COREML_COMPRESSIONS}")
     precision = Precision(precision)
-    with _quiet():
+    with quiet_coremltools():
         import coremltools as ct
         from coremltools.optimize.coreml import (
             OpLinearQuantizerConfig, OpPalettizerConfig, OptimizationConfig, linear_quantize_weights, palettize_weights,
@@ -119,7 +119,7 @@ def compress_mlpackage(src, dst, precision: Precision) -> Path:
     dst = Path(dst)
     staging = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", dir=dst.parent))
     try:
-        with _quiet():
+        with quiet_coremltools():
             compressed.save(str(staging / dst.name))
         if dst.exists():
             shutil.rmtree(dst)
