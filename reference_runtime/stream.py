@@ -77,14 +77,16 @@ def load_physics(skeleton: Skeleton, floor_y: float, deadline_ms: float | None =
     return PhysicsOptimizer(skeleton, fps=FPS, floor_y=floor_y, settings=settings)
 
 
-def _limit_blas_threads(threads: int) -> None:
-    """The physics step's numpy BLAS would otherwise spin a thread per core beside the backend's
-    (measured: 11.4 -> 6.6 ms CPU per frame at the same wall time). threadpoolctl is optional."""
+def _blas_on_one_thread_for_physics() -> None:
+    """The physics step's numpy matrices are at most 75 x 75, so BLAS threads only wake, spin and take
+    a core from the backend: at --threads 1 a machine-sized pool cost 11.4 instead of 6.6 ms CPU per
+    frame, and a pool of two beside onnxruntime's two threads made the physics p99 23.7 ms instead of
+    1.6 (2 cores). Process-wide, as BLAS pools are. threadpoolctl is optional."""
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:
         return
-    threadpool_limits(limits=threads, user_api="blas")
+    threadpool_limits(limits=1, user_api="blas")
 
 
 def refine_result(result: FrameResult, optimizer) -> FrameResult:
@@ -119,7 +121,7 @@ class StreamRunner:
         self.guard = FrameGuard()
         self.physics = load_physics(self.skeleton, self.card.floor_y, physics_deadline_ms) if physics else None
         if physics and backend.name != "torch":  # torch sizes its own pools (torch.set_num_threads)
-            _limit_blas_threads(threads)
+            _blas_on_one_thread_for_physics()
         self.stage_seconds = dict.fromkeys(STAGES, 0.0)  # cumulative, for benchmarks
         self.reset()
         if warmup_frames:
