@@ -26,14 +26,13 @@ class Runner(StreamRunner):
         check_physics_deadline(physics_deadline_ms, physics)  # before the artifact is opened
         backend = OnnxRuntimeBackend(artifact, mode, precision, threads)
         self.ref, self.session, self.measured = backend.ref, backend.session, backend.measured
-        super().__init__(backend, physics=physics, physics_deadline_ms=physics_deadline_ms, threads=threads,
-                         warmup_frames=warmup_frames)
+        super().__init__(backend, physics=physics, physics_deadline_ms=physics_deadline_ms, warmup_frames=warmup_frames)
 
 
 def open_artifact(artifact, mode: str | None = None, precision: str | None = None, threads: int = 1,
                   physics: bool = False, warmup_frames: int = 3, physics_deadline_ms: float | None = None) -> StreamRunner:
     """A .mlpackage -> the Core ML backend (checked against its export's manifest when one lists it);
-    anything else as Runner takes it. Either way the stream runner around it."""
+    anything else as Runner takes it (`threads` are onnxruntime's). Either way the stream runner around it."""
     path = Path(artifact)
     if path.suffix.lower() != ".mlpackage":
         return Runner(path, mode, precision, threads, physics, warmup_frames, physics_deadline_ms)
@@ -43,5 +42,4 @@ def open_artifact(artifact, mode: str | None = None, precision: str | None = Non
     backend = CoreMLBackend(verify_listed(path))
     if mode is not None and backend.mode != mode:
         raise InputError(path, "model_card.mode", f"the artifact is a {backend.mode!r} graph, not {mode!r}")
-    return StreamRunner(backend, physics=physics, physics_deadline_ms=physics_deadline_ms, threads=threads,
-                        warmup_frames=warmup_frames)
+    return StreamRunner(backend, physics=physics, physics_deadline_ms=physics_deadline_ms, warmup_frames=warmup_frames)

@@ -81,7 +81,7 @@ def _blas_on_one_thread_for_physics() -> None:
     """The physics step's numpy matrices are at most 75 x 75, so BLAS threads only wake, spin and take
     a core from the backend: at --threads 1 a machine-sized pool cost 11.4 instead of 6.6 ms CPU per
     frame, and a pool of two beside onnxruntime's two threads made the physics p99 23.7 ms instead of
-    1.6 (2 cores). Process-wide, as BLAS pools are. threadpoolctl is optional."""
+    1.4 (2 cores). Process-wide, as BLAS pools are. threadpoolctl is optional."""
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:
@@ -107,7 +107,7 @@ class StreamRunner:
     """Any StepBackend, frame by frame, with the runtime's guards, kinematics, timings and physics."""
 
     def __init__(self, backend, physics: bool = False, physics_deadline_ms: float | None = None,
-                 threads: int = 1, warmup_frames: int = 0):
+                 warmup_frames: int = 0):
         check_physics_deadline(physics_deadline_ms, physics)
         self.backend = backend
         self.name = backend.name
@@ -116,7 +116,6 @@ class StreamRunner:
         self.skeleton = backend.skeleton
         self.card = backend.card
         self.lookahead = backend.lookahead
-        self.threads = threads
         self._fk = _LevelFK(self.skeleton)
         self.guard = FrameGuard()
         self.physics = load_physics(self.skeleton, self.card.floor_y, physics_deadline_ms) if physics else None

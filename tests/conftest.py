@@ -39,7 +39,8 @@ def built_once(tmp_path_factory, name: str, build) -> Path:
     ask: the first builds it under a lock, the others wait and reuse it. Several files need the same
     exports (a minute or more each), and a session fixture alone is per worker."""
     basetemp = tmp_path_factory.getbasetemp()
-    root = (basetemp.parent if os.environ.get("PYTEST_XDIST_WORKER") else basetemp) / "built-once"
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")  # the same in one session's workers, new each session
+    root = basetemp.parent / f"built-once-{run}" if run else basetemp / "built-once"
     root.mkdir(exist_ok=True)
     directory, done = root / name, root / f"{name}.done"
     with open(root / f"{name}.lock", "w") as lock:

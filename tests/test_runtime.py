@@ -418,7 +418,7 @@ def test_physics_refines_the_network_output(export_dir, runners):
 
 def test_physics_keeps_blas_on_one_thread_at_any_runner_thread_count(demo_export):
     """The physics step's matrices are at most 75 x 75: a BLAS pool of two beside onnxruntime's two
-    threads made its p99 23.7 ms instead of 1.6 (demo int8 stream, 2 cores, 660 frames)."""
+    threads made its p99 23.7 ms instead of 1.4 (demo int8 stream, 2 cores, 660 frames)."""
     from threadpoolctl import threadpool_info, threadpool_limits
 
     with threadpool_limits(limits=2, user_api="blas"):  # what a machine-sized pool would be here
