@@ -73,7 +73,7 @@ def test_export_lists_every_precision_with_mode_and_lookahead(exported):
     for path, *_ in listed:
         runner = open_artifact(exported / path)
         card = runner.card.raw
-        assert (card["mode"], card["lookahead"], card["output_lag_frames"], card["pruned"]) == ("incremental", 4, 4, False)
+        assert (card["mode"], card["lookahead"], card["output_lag_frames"], card["pruned"]) == ("incremental", 4, 4, True)
         assert runner.precision == path.split("_")[1].split(".")[0]
         # the card lists the incremental graph's own states, in its input order
         assert [s.name for s in runner.card.states] == card["input_order"][1:]
@@ -170,7 +170,9 @@ def test_int8_static_keeps_the_cell_states_fp32_and_meets_the_golden_budgets(mpx
     dequantized = {n.output[0] for n in nodes if n.op_type == "DequantizeLinear"}
     quantized = {n.input[0] for n in nodes if n.op_type == "QuantizeLinear"}
     lstms = [n for n in nodes if n.op_type == "LSTM"]
-    assert len(lstms) == 20
+    # per block and layer a forward step at o and a backward run; the forward past o for all but the
+    # pruned top layers of pose and contact (4); the velocity LSTM's two layers (2)
+    assert len(lstms) == 3 * 2 * 2 + 4 + 2
     for lstm in lstms:
         x, w, r, b, _, initial_h, initial_c = lstm.input
         assert {x, w, r, b, initial_h} <= dequantized and initial_c not in dequantized, lstm.name

@@ -214,7 +214,7 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
         entry = {k: c[k] for k in ("name", "backend", "precision", "mode", "physics", "threads")}
         if c["mode"] == INCREMENTAL:
             entry["lookahead"] = c["lookahead"]
-        # what the graph computes: the window graphs are pruned (card), the incremental graph is not
+        # what the graph computes: pruned or not, as its card says
         cost = multiply_adds_per_frame(model, c["mode"], c["lookahead"], pruned=c["pruned"])["total"]
         entry.update({
             "artifact": str(c["artifact"]), "stages": stages,

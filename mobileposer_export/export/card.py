@@ -55,7 +55,8 @@ def states_entry(skeleton: Skeleton, mode: str = "stream", lookahead: int | None
 def build_model_card(*, mode: str, precision: str, checkpoint_sha256: str, skeleton: Skeleton,
                      pruned: bool = True, lookahead: int | None = None) -> dict:
     """The card of the step graph of `mode` (incremental: of `lookahead`, default 4): its inputs,
-    outputs and states as graph_layout gives them. The incremental graph has no window to prune."""
+    outputs and states as graph_layout gives them. pruned: the graph computes only what its output frame
+    needs (the window graphs: step_graph's StepGraph; incremental: IncrementalStepGraph)."""
     specs, _, inputs, outputs = graph_layout(mode, skeleton, lookahead)
     incremental = mode == INCREMENTAL
     card = {
@@ -70,7 +71,7 @@ def build_model_card(*, mode: str, precision: str, checkpoint_sha256: str, skele
         "trained_combos": {name: list(sites) for name, sites in COMBOS.items()},
         "mode": mode,
         "precision": precision,
-        "pruned": pruned and not incremental,
+        "pruned": pruned,
         "source_checkpoint_sha256": checkpoint_sha256,
         "skeleton": skeleton.to_dict(),
         "floor_y": skeleton.floor_y,

@@ -56,14 +56,19 @@ class IncrementalStepGraph(OnlineStep):
     """(imu, frames, started, <block>_h/_c..., vel_h, vel_c, last_feet, root_y, tran_prev) ->
     (pose, joints, tran, contact_logits, joint_velocity, next states...)."""
 
-    def __init__(self, model: MobilePoserNetworks, skeleton: Skeleton, lookahead: int = DEFAULT_LOOKAHEAD):
+    def __init__(self, model: MobilePoserNetworks, skeleton: Skeleton, lookahead: int = DEFAULT_LOOKAHEAD,
+                 pruned: bool = True):
+        """pruned: the pose and contact blocks compute their output at o only (IncrementalBlock's
+        output_o_only); the joints block's outputs at o..i all feed them. pruned=False keeps the
+        reference's computation, to measure the saving."""
         super().__init__(skeleton)
         if lookahead not in LOOKAHEADS:
             raise ValueError(f"lookahead {lookahead!r}; expected one of {LOOKAHEADS}")
         model = model.eval()
         self.mode = INCREMENTAL
         self.lookahead = lookahead
-        self.blocks = nn.ModuleDict({name: IncrementalBlock(net) for name, net in
+        self.pruned = pruned
+        self.blocks = nn.ModuleDict({name: IncrementalBlock(net, output_o_only=pruned and name != "joints") for name, net in
                                      zip(INCREMENTAL_BLOCKS, (model.joints_net, model.pose_net, model.contact_net))})
         self.velocity_net = model.velocity_net
 

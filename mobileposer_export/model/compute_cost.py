@@ -7,9 +7,10 @@ pruned=False counts what TorchReference computes. pruned=True counts only what t
 needs, exactly (no approximation):
 - window modes: what export.step_graph's pruned StepGraph runs (pose/contact top layer forward over
   indices 0..40, backward over 44..40; their output layer, and compat's velocity output, at 40 only);
-- incremental: pose/contact output layer at o only, their top layer forward one step (only its step
-  at o is read), and the joints net's layer-0 forward one step per call (its input is the raw frames
-  and its state is carried exactly, so its outputs at o..i-1 are those of the previous call).
+- incremental: what export.incremental_graph's pruned IncrementalStepGraph runs: pose/contact output
+  layer at o only and their top layer forward one step (only its step at o is read). The joints net's
+  layer-0 forward could advance one step per call (its outputs at o..i-1 are the previous call's), but
+  not on the first call, whose frames o..i are all frame 0: a static graph would need a branch for it.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def multiply_adds_per_frame(model: MobilePoserNetworks, mode: str, lookahead: in
         n = lookahead + 1  # frames o..i
         top_forward = 1 if pruned else n
         parts = {
-            "joints": _block(joints, n, 1 if pruned else n, n, n, n, n),
+            "joints": _block(joints, n, n, n, n, n, n),  # all L + 1 outputs feed the other nets
             "pose": _block(pose, n, n, n, top_forward, n, 1 if pruned else n),
             "contact": _block(contact, n, n, n, top_forward, n, 1 if pruned else n),
         }

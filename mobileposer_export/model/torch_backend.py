@@ -50,12 +50,17 @@ def _direction(block: RNNBlock, layer: int, reverse: bool) -> nn.LSTM:
 
 
 class IncrementalBlock(nn.Module):
-    """A bidirectional 2-layer RNNBlock over frames o..i with carried forward and zero backward states."""
+    """A bidirectional 2-layer RNNBlock over frames o..i with carried forward and zero backward states.
 
-    def __init__(self, block: RNNBlock):
+    output_o_only: compute only the output at o (the pose and contact blocks, whose outputs are read at
+    o alone): layer 1's forward runs one step and the output layer one row. The same numbers at o, fewer
+    steps; the eager reference keeps every row."""
+
+    def __init__(self, block: RNNBlock, output_o_only: bool = False):
         super().__init__()
         if not block.bidirectional:
             raise ValueError("incremental evaluation is for the bidirectional blocks")
+        self.output_o_only = output_o_only
         self.linear1, self.linear2 = block.linear1, block.linear2
         self.forward_layers = nn.ModuleList(_direction(block, layer, reverse=False) for layer in (0, 1))
         self.backward_layers = nn.ModuleList(_direction(block, layer, reverse=True) for layer in (0, 1))
@@ -67,16 +72,19 @@ class IncrementalBlock(nn.Module):
     def forward(self, x: torch.Tensor, carried):
         """x (L+1, 1, n_in): frames o..i; carried: per layer the forward (h, c) after frame o - 1.
 
-        Returns the outputs at o..i, (L+1, 1, n_out), and per layer the forward (h, c) after frame o.
+        Returns the outputs at o..i, (L+1, 1, n_out) (output_o_only: at o, (1, 1, n_out)), and per layer
+        the forward (h, c) after frame o.
         """
         hidden = torch.relu(self.linear1(x))  # dropout is identity in eval
         kept = []
-        for forward_lstm, backward_lstm, state in zip(self.forward_layers, self.backward_layers, carried):
+        top = len(self.forward_layers) - 1
+        for layer, (forward_lstm, backward_lstm, state) in enumerate(zip(self.forward_layers, self.backward_layers, carried)):
             forward, after_o = forward_lstm(hidden[:1], state)
-            if len(hidden) > 1:  # the steps past o are recomputed next call, their state dropped
+            at_o_only = self.output_o_only and layer == top
+            if len(hidden) > 1 and not at_o_only:  # the steps past o are recomputed next call, their state dropped
                 forward = torch.cat((forward, forward_lstm(hidden[1:], after_o)[0]))
             backward = backward_lstm(hidden.flip(0))[0].flip(0)  # zero state at frame i
-            hidden = torch.cat((forward, backward), dim=-1)
+            hidden = torch.cat((forward, backward[:1] if at_o_only else backward), dim=-1)
             kept.append(after_o)
         return self.linear2(hidden), kept
 
