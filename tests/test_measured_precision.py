@@ -143,8 +143,8 @@ def test_a_gemm_planned_int8_is_int8_in_the_written_graph(fp32_onnx, tmp_path):
     model = onnx.load(str(out))
     ops = {n.name: n.op_type for n in model.graph.node}
     assert ops.get(f"{GEMM}_MatMul_quant") == "MatMulInteger", sorted(n for n in ops if "linear2" in n)
-    int8 = {i.name for i in model.graph.initializer if i.data_type == onnx.TensorProto.INT8}
-    assert int8 == {f"{VELOCITY_WEIGHT.replace('velocity', 'pose')}_Transposed_quantized",
+    integer = {i.name for i in model.graph.initializer if i.data_type == onnx.TensorProto.UINT8}
+    assert integer == {f"{VELOCITY_WEIGHT.replace('velocity', 'pose')}_Transposed_quantized",
                     f"{VELOCITY_WEIGHT.replace('velocity', 'pose')}_Transposed_zero_point"}
     card = card_of(model)
     assert card["node_precision"][GEMM] == "int8"

@@ -63,8 +63,61 @@ def test_int8_dynamic_is_small_and_close(fp32_onnx, sequences, tmp_path):
     assert out.stat().st_size <= 0.30 * fp32_onnx.stat().st_size
     card = Runner(out).card
     assert card.precision == "int8" and card.raw["int8_scheme"]["ops"] == ["LSTM"]
+    assert integer_weights(out) == {"uint8"}  # kernels that cannot saturate (the test below)
     d = drift(fp32_onnx, out, sequences)
     assert 0 < d["mean_angle_deg"] < 3.0, d["mean_angle_deg"]
+
+
+def integer_weights(path) -> set[str]:
+    """The element types of every integer kernel's weight and zero point, and checks the zero points:
+    128 for uint8 weights."""
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    initializers = {i.name: i for i in model.graph.initializer}
+    types = set()
+    for node in model.graph.node:
+        for weight, zero in onnx_quant.INTEGER_WEIGHT_SLOTS.get(node.op_type, ()):
+            names = (node.input[weight], node.input[zero])
+            types |= {onnx.TensorProto.DataType.Name(initializers[n].data_type).lower() for n in names}
+            if initializers[names[0]].data_type == onnx.TensorProto.UINT8:
+                assert (numpy_helper.to_array(initializers[names[1]]) == 128).all(), node.name
+    return types
+
+
+def _matmul_integer(weights: np.ndarray, zero_point: np.ndarray) -> onnx.ModelProto:
+    from onnx import TensorProto, helper, numpy_helper
+
+    rows, cols = weights.shape
+    node = helper.make_node("MatMulInteger", ["a", "b", "", "b_zero"], ["y"], name="product")
+    graph = helper.make_graph([node], "product", [helper.make_tensor_value_info("a", TensorProto.UINT8, [1, rows])],
+                              [helper.make_tensor_value_info("y", TensorProto.INT32, [1, cols])],
+                              [numpy_helper.from_array(weights, "b"), numpy_helper.from_array(zero_point, "b_zero")])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+
+
+def test_uint8_weights_give_the_exact_integer_sums_where_int8_ones_may_saturate():
+    """Large activations times large weights of one sign: the sum a.w computed exactly (int64 numpy)
+    against onnxruntime's kernel on the stored form. int8 weights go through uint8 x int8 kernels that
+    on x86 without VNNI clip each pair of products at int16 (printed: whether this CPU does); the
+    stored uint8 form must be exact on every CPU."""
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(5)
+    weights = rng.integers(100, 128, (64, 8)).astype(np.int8) * np.where(rng.random(8) < 0.5, 1, -1).astype(np.int8)
+    activations = rng.integers(200, 256, (1, 64)).astype(np.uint8)
+    exact = activations.astype(np.int64) @ weights.astype(np.int64)
+    int8_model = _matmul_integer(weights, np.zeros(8, np.int8))
+    stored = onnx.ModelProto()
+    stored.CopyFrom(int8_model)
+    onnx_quant.store_weights_as_uint8(stored)
+    results = {}
+    for name, model in (("int8", int8_model), ("uint8", stored)):
+        session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+        results[name] = session.run(None, {"a": activations})[0]
+    print(f"int8 weights on this CPU: {'exact' if np.array_equal(results['int8'], exact) else 'saturated'}")
+    assert {onnx.TensorProto.DataType.Name(i.data_type) for i in stored.graph.initializer} == {"UINT8"}
+    np.testing.assert_array_equal(results["uint8"], exact)
 
 
 def test_fp16_keeps_fp32_io_and_stays_close(fp32_onnx, sequences, tmp_path):

@@ -3,9 +3,10 @@ product on this machine (issue 15's targets table).
 
 The product has LSTM-like sizes: a window of 45 rows times a layer's four gates (inputs 512 -> 4 x 256),
 the shape of the window graphs' batched input projections. fp32 is timed with torch.mm; int8 with
-onnxruntime's MatMulInteger (uint8 x int8 -> int32), the integer kernel the int8 artifacts' dynamic
-quantization runs on. The best of a few fixed-length repeats is kept: a floor should be the machine at
-its fastest, and the repeats have a fixed iteration count (no time limit).
+onnxruntime's MatMulInteger (uint8 x uint8 with a weight zero point -> int32), the integer kernel the
+int8 artifacts' dynamic quantization runs on (their weights are stored as uint8:
+quantize.onnx_quant.store_weights_as_uint8). The best of a few fixed-length repeats is kept: a floor
+should be the machine at its fastest, and the repeats have a fixed iteration count (no time limit).
 
 A second floor counts bytes instead of multiply-adds: every weight is used every frame, so a frame
 reads at least the artifact's stored weights once. A one-row product (torch.mv in fp32, MatMulInteger
@@ -42,11 +43,12 @@ def _int8_session(threads: int, rows: int, inner: int, cols: int):
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 
-    weights = np.random.default_rng(0).integers(-127, 128, (inner, cols)).astype(np.int8)
-    graph = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b"], ["y"])], "int8_matmul",
+    # int8 values stored as the artifacts store them (uint8 + 128, zero point 128): the kernel they run
+    weights = np.random.default_rng(0).integers(1, 256, (inner, cols)).astype(np.uint8)
+    graph = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b", "", "b_zero"], ["y"])], "int8_matmul",
                               [helper.make_tensor_value_info("a", TensorProto.UINT8, [rows, inner])],
                               [helper.make_tensor_value_info("y", TensorProto.INT32, [rows, cols])],
-                              [numpy_helper.from_array(weights, "b")])
+                              [numpy_helper.from_array(weights, "b"), numpy_helper.from_array(np.uint8(128), "b_zero")])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads

@@ -4,7 +4,8 @@
   typed state outputs of these graphs; onnxconverter-common's own inserts mistyped casts here),
   graph inputs/outputs kept fp32, optional node block list.
 - int8 dynamic: onnxruntime.quantization.quantize_dynamic: LSTM -> DynamicQuantizeLSTM with weights
-  int8 per output channel; the input/output projections stay fp32 (see quantize_int8_dynamic).
+  int8 per output channel, stored as uint8 + 128 so that no CPU's kernel saturates
+  (store_weights_as_uint8); the input/output projections stay fp32 (see quantize_int8_dynamic).
 - int8 static QDQ: quantize_static of the LSTMs, per-channel, calibrated by a CalibrationDataReader
   that streams sequences through the fp32 step graph carrying its state; in the incremental graph the
   LSTM cell states stay fp32 (quantize_int8_static says why).
@@ -241,11 +242,40 @@ def _quiet_quantizer():
 
 
 INT8_OPS = ("LSTM",)  # what the int8 and int8-static precisions quantize; plans may name any node
-INT8_DYNAMIC_SCHEME = {"ops": list(INT8_OPS), "weights": "int8 symmetric, per output channel",
+INT8_DYNAMIC_SCHEME = {"ops": list(INT8_OPS),
+                       "weights": "int8 symmetric per output channel, stored as uint8 with zero point 128",
                        "activations": "uint8, range computed per tensor at run time"}
 INT8_STATIC_SCHEME = {"ops": list(INT8_OPS), "format": "QDQ", "weights": "int8 symmetric, per output channel",
                       "activations": "int8 symmetric, calibrated min/max per tensor"}
 INCREMENTAL_INT8_STATIC_SCHEME = dict(INT8_STATIC_SCHEME, cell_states="fp32 (every LSTM's initial_c and Y_c)")
+
+# (weight, its zero point) input slots of the integer kernels quantize_dynamic writes
+INTEGER_WEIGHT_SLOTS = {"DynamicQuantizeLSTM": ((1, 9), (2, 11)), "MatMulInteger": ((1, 3),)}
+
+
+def store_weights_as_uint8(model: onnx.ModelProto) -> None:
+    """Every int8 weight of an integer kernel becomes uint8 + 128 with its zero point + 128: the same
+    integer sums, by kernels that cannot saturate. onnxruntime's x86 kernels for uint8 x int8 without
+    VNNI (AVX2: Zen 1-3, Intel before Ice Lake) multiply with VPMADDUBSW, which clips each pair of
+    products at int16, so int8 weights computed another function there: the demo's stream int8 on a
+    Zen 3 drifted 4.56 cm per 10 s (0.146 mean logit error), against the 0.47 cm measured when its
+    budget was set, and failed it. uint8 x uint8 widens to 16 bits first: with uint8 weights the same
+    Zen 3 measures 0.47 cm (0.011). Weights shared by several nodes are converted once."""
+    from onnx import numpy_helper
+
+    initializers = {i.name: i for i in model.graph.initializer}
+    converted = set()
+    for node in model.graph.node:
+        for weight_slot, zero_slot in INTEGER_WEIGHT_SLOTS.get(node.op_type, ()):
+            if len(node.input) <= zero_slot or not node.input[zero_slot]:
+                raise ValueError(f"{node.name}: an integer weight without a zero point; uint8 weights need one")
+            for name in (node.input[weight_slot], node.input[zero_slot]):
+                tensor = initializers[name]
+                if name in converted or tensor.data_type != onnx.TensorProto.INT8:
+                    continue
+                values = numpy_helper.to_array(tensor).astype(np.int16) + 128
+                tensor.CopyFrom(numpy_helper.from_array(values.astype(np.uint8), name))
+                converted.add(name)
 
 
 def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
@@ -271,6 +301,7 @@ def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
         src, out, weight_type=QuantType.QInt8, per_channel=True,
         op_types_to_quantize=list(QUANTIZABLE_OPS if nodes is not None else INT8_OPS),
         nodes_to_quantize=list(nodes) if nodes is not None else None))
+    store_weights_as_uint8(model)
     if nodes is None:
         card = dict(card, int8_scheme=INT8_DYNAMIC_SCHEME)
     return _finish(model, card, "int8", None, Path(dst))
