@@ -80,6 +80,6 @@ def test_weight_floors_count_what_each_graph_stores(bench):
     # the torch model's weight matrices, counted independently of the ONNX reader
     matrices = sum(p.numel() for p in load_checkpoint(DEMO_CHECKPOINT).build_model().parameters() if p.dim() >= 2)
     assert set(fp32["weights"]) == {"fp32"} and fp32["weights"]["fp32"] >= matrices
-    # int8 stores the LSTMs' weights in one byte; the projections stay fp32
-    assert int8["weights"]["int8"] > 0.9 * sum(int8["weights"].values())
+    # int8 stores the LSTMs' weights in one byte (as uint8 + 128); the projections stay fp32
+    assert int8["weights"]["uint8"] > 0.9 * sum(int8["weights"].values())
     assert int8["weight_floor_ms"] < fp32["weight_floor_ms"]
