@@ -271,3 +271,38 @@ def test_quantize_cli_auto_plan_then_mixed_export(fp32_onnx, tmp_path):
     assert Runner(mixed).card.raw["precision_plan"]["nodes"] == load_plan(plan).nodes
     proc = mpx("--precision", "mixed", "--out", tmp_path / "none.onnx")
     assert proc.returncode == 2 and "--plan" in proc.stderr and not (tmp_path / "none.onnx").exists()
+
+
+def _optimal_sse(values: np.ndarray, entries: int) -> float:
+    """The least squared error of any partition of sorted `values` into `entries` runs (exact dynamic
+    programming, O(entries n^2)): an independent optimum for small arrays."""
+    ordered = np.sort(values).astype(np.float64)
+    n = len(ordered)
+    s1, s2 = np.concatenate(([0.0], np.cumsum(ordered))), np.concatenate(([0.0], np.cumsum(ordered ** 2)))
+
+    def cost(i, j):  # the run ordered[i:j] around its mean
+        return s2[j] - s2[i] - (s1[j] - s1[i]) ** 2 / (j - i)
+    best = np.array([cost(0, j) if j else 0.0 for j in range(n + 1)])
+    for _ in range(entries - 1):
+        best = np.array([min(best[i] + cost(i, j) for i in range(j)) if j else 0.0 for j in range(n + 1)])
+    return float(best[n])
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_palette_is_near_the_optimal_one_dimensional_kmeans(seed):
+    """The Core ML palettization's lut_function on heavy-tailed weights: every value maps to its nearest
+    entry, and the squared error is within 15% of the exact optimum (a local optimum, like the
+    scikit-learn k-means coremltools runs: 1.00-1.11 times the optimum on these seeds, ours 1.00-1.12);
+    a tensor with few values keeps them."""
+    from mobileposer_export.quantize.coreml_quant import kmeans_palette
+
+    values = (np.random.default_rng(seed).standard_t(3, (12, 10)) * 0.1).astype(np.float32)
+    lut, indices = kmeans_palette(2)(values)
+    assert lut.shape == (4,) and indices.shape == (values.size,) and indices.dtype == np.uint8
+    nearest = np.abs(values.reshape(-1, 1) - lut.reshape(1, -1)).argmin(axis=1)
+    np.testing.assert_array_equal(lut[indices], lut[nearest])
+    sse = float(((lut[indices].astype(np.float64) - values.reshape(-1)) ** 2).sum())
+    assert sse <= 1.15 * _optimal_sse(values.reshape(-1), 4)
+    few = np.array([0.5, -0.25, 0.5, 0.125], dtype=np.float32)
+    lut, indices = kmeans_palette(4)(few)
+    np.testing.assert_array_equal(lut[indices], few)

@@ -3,8 +3,8 @@
 - coreml-w8: weight-only int8 of the LSTMs, linear symmetric, per output channel
   (constexpr_affine_dequantize on iOS17, constexpr_blockwise_shift_scale on iOS18); the linear
   projections keep float weights, the rule that fixed ONNX int8 (see quantize_int8_dynamic).
-- coreml-p6 / coreml-p4: 6- and 4-bit k-means palettization per tensor (constexpr_lut_to_dense) of
-  the LSTMs, projections float as for w8; p4 keeps more bits where translation is made (NET_BITS), and
+- coreml-p6 / coreml-p4: 6- and 4-bit 1-D k-means palettization per tensor (kmeans_palette;
+  constexpr_lut_to_dense) of the LSTMs, projections float as for w8; p4 keeps more bits where translation is made (NET_BITS), and
   both keep the incremental graph's joints net at 8 (INCREMENTAL_NET_BITS).
 Compute stays as converted (fp32 or fp16); the Linux MIL interpreter executes the constexpr ops.
 """
@@ -78,6 +78,45 @@ def lstm_networks(package) -> tuple[dict[str, str], set[str]]:
     return nets, states
 
 
+PALETTE_ITERATIONS = 1000  # Lloyd steps at most; each is O(entries log n) on the sorted values
+
+
+def kmeans_palette(bits: int):
+    """A coremltools lut_function: 1-D k-means (Lloyd's iterations from the equal-count quantiles) of a
+    tensor's values into 2**bits entries; the tensor's own values when it has no more than that.
+    coremltools' kmeans mode runs scikit-learn's k-means on fp32 weights, whose every step measures
+    every value against every entry: 75 s for the incremental graph's coreml-p4 on a 2-core Zen 3,
+    most of it the 256-entry palettes of its 8-bit networks. On sorted values a cluster is a run and
+    its mean a difference of prefix sums, so a step costs a binary search per entry. Deterministic
+    (no random start), with an iteration limit rather than a time limit."""
+    import numpy as np
+
+    def lut_function(weight):
+        values = weight.reshape(-1).astype(np.float64)
+        ordered = np.sort(values)
+        distinct = np.unique(ordered)
+        lut = np.zeros(1 << bits, dtype=weight.dtype)
+        if len(distinct) <= len(lut):
+            lut[:len(distinct)] = distinct
+            return lut, np.searchsorted(distinct, values).astype(np.uint8)
+        prefix = np.concatenate(([0.0], np.cumsum(ordered)))
+        # start where a mean-square quantizer of many entries puts them: density ~ p(x)^(1/3)
+        counts, edges = np.histogram(ordered, bins=16 * len(lut))
+        share = np.concatenate(([0.0], np.cumsum(np.cbrt(counts))))
+        centres = np.interp((np.arange(len(lut)) + 0.5) / len(lut) * share[-1], share, edges)
+        for _ in range(PALETTE_ITERATIONS):
+            cuts = np.searchsorted(ordered, (centres[1:] + centres[:-1]) / 2)
+            starts, ends = np.concatenate(([0], cuts)), np.concatenate((cuts, [len(ordered)]))
+            counts = ends - starts
+            moved = np.where(counts > 0, (prefix[ends] - prefix[starts]) / np.maximum(counts, 1), centres)
+            if np.array_equal(moved, centres):
+                break
+            centres = moved
+        lut[:] = centres
+        return lut, np.searchsorted((centres[1:] + centres[:-1]) / 2, values).astype(np.uint8)
+    return lut_function
+
+
 def compress_mlpackage(src, dst, precision: Precision) -> Path:
     """Write `dst` (.mlpackage) as `src` with weights compressed per `precision`; atomic."""
     if precision not in COREML_COMPRESSIONS:
@@ -101,7 +140,7 @@ def compress_mlpackage(src, dst, precision: Precision) -> Path:
             nbits = PALETTE_BITS[precision]
 
             def palette(bits):
-                return OpPalettizerConfig(nbits=bits, mode="kmeans", granularity="per_tensor")
+                return OpPalettizerConfig(mode="custom", lut_function=kmeans_palette(bits), granularity="per_tensor")
             net_bits = (INCREMENTAL_NET_BITS if card.mode == INCREMENTAL else NET_BITS)[precision]
             nets, state_constants = lstm_networks(src)
             by_name = {op: palette(net_bits[net]) for op, net in nets.items() if net in net_bits}
