@@ -291,8 +291,8 @@ def _optimal_sse(values: np.ndarray, entries: int) -> float:
 @pytest.mark.parametrize("seed", range(8))
 def test_palette_is_near_the_optimal_one_dimensional_kmeans(seed):
     """The Core ML palettization's lut_function on heavy-tailed weights: every value maps to its nearest
-    entry, and the squared error is within 15% of the exact optimum (a local optimum, like the
-    scikit-learn k-means coremltools runs: 1.00-1.11 times the optimum on these seeds, ours 1.00-1.12);
+    entry, and the squared error is within 10% of the exact optimum (a local optimum, like the
+    scikit-learn k-means coremltools runs: 1.00-1.11 times the optimum on these seeds, ours 1.00-1.06);
     a tensor with few values keeps them."""
     from mobileposer_export.quantize.coreml_quant import kmeans_palette
 
@@ -302,7 +302,7 @@ def test_palette_is_near_the_optimal_one_dimensional_kmeans(seed):
     nearest = np.abs(values.reshape(-1, 1) - lut.reshape(1, -1)).argmin(axis=1)
     np.testing.assert_array_equal(lut[indices], lut[nearest])
     sse = float(((lut[indices].astype(np.float64) - values.reshape(-1)) ** 2).sum())
-    assert sse <= 1.15 * _optimal_sse(values.reshape(-1), 4)
+    assert sse <= 1.10 * _optimal_sse(values.reshape(-1), 4)
     few = np.array([0.5, -0.25, 0.5, 0.125], dtype=np.float32)
     lut, indices = kmeans_palette(4)(few)
     np.testing.assert_array_equal(lut[indices], few)

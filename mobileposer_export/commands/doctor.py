@@ -20,7 +20,7 @@ REQUIRED = (("torch", "torch", "everything on the torch side"), ("numpy", "numpy
             ("onnx", "onnx", "ONNX export"), ("onnxruntime", "onnxruntime", "the runtime, compare, bench"),
             ("coremltools", "coremltools", "Core ML export"), ("osqp", "osqp", "physics refinement"),
             ("scipy", "scipy", "physics QP matrices"), ("onnxconverter_common", "onnxconverter-common", "ONNX fp16"),
-            ("onnxscript", "onnxscript", "ONNX export (dynamo)"), ("sklearn", "scikit-learn", "Core ML palettization"),
+            ("onnxscript", "onnxscript", "ONNX export (dynamo)"),
             ("threadpoolctl", "threadpoolctl", "Core ML interpreter threads"), ("typer", "typer", "the CLI"),
             ("rich", "rich", "the CLI"))
 OPTIONAL = (("pytest", "pytest", "make test"), ("hypothesis", "hypothesis", "property tests"))

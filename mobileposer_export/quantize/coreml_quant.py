@@ -81,14 +81,32 @@ def lstm_networks(package) -> tuple[dict[str, str], set[str]]:
 PALETTE_ITERATIONS = 1000  # Lloyd steps at most; each is O(entries log n) on the sorted values
 
 
+def _kmeans_plus_plus(ordered, entries: int, rng):
+    """Greedy k-means++ starting entries (as scikit-learn seeds): each next one the best, by squared
+    error, of 2 + log(entries) values drawn in proportion to their squared distance to the nearest."""
+    import numpy as np
+
+    centres = [ordered[rng.integers(len(ordered))]]
+    nearest = (ordered - centres[0]) ** 2
+    draws = 2 + int(np.log(entries))
+    for _ in range(entries - 1):
+        picks = np.minimum(np.searchsorted(np.cumsum(nearest), rng.random(draws) * nearest.sum()), len(ordered) - 1)
+        after = np.minimum(nearest[None], (ordered[None] - ordered[picks][:, None]) ** 2)
+        best = int(after.sum(axis=1).argmin())
+        centres.append(ordered[picks[best]])
+        nearest = after[best]
+    return np.sort(np.array(centres))
+
+
 def kmeans_palette(bits: int):
-    """A coremltools lut_function: 1-D k-means (Lloyd's iterations from the equal-count quantiles) of a
-    tensor's values into 2**bits entries; the tensor's own values when it has no more than that.
-    coremltools' kmeans mode runs scikit-learn's k-means on fp32 weights, whose every step measures
-    every value against every entry: 75 s for the incremental graph's coreml-p4 on a 2-core Zen 3,
-    most of it the 256-entry palettes of its 8-bit networks. On sorted values a cluster is a run and
-    its mean a difference of prefix sums, so a step costs a binary search per entry. Deterministic
-    (no random start), with an iteration limit rather than a time limit."""
+    """A coremltools lut_function: 1-D k-means of a tensor's values into 2**bits entries (Lloyd's
+    iterations from two starts); the tensor's own values when it has no more than that.
+    coremltools' kmeans mode runs scikit-learn's k-means on fp32 weights, whose every Lloyd step
+    measures every value against every entry: 76 s for the incremental graph's coreml-p4 on a 2-core
+    Zen 3, most of it the 256-entry palettes of its 8-bit networks; 27 s here, with a lower squared
+    error on every LSTM weight of the demo checkpoint. On sorted values a cluster is a run and its mean
+    a difference of prefix sums, so a Lloyd step costs a binary search per entry. Deterministic (a fixed
+    seed), with an iteration limit rather than a time limit."""
     import numpy as np
 
     def lut_function(weight):
@@ -100,18 +118,28 @@ def kmeans_palette(bits: int):
             lut[:len(distinct)] = distinct
             return lut, np.searchsorted(distinct, values).astype(np.uint8)
         prefix = np.concatenate(([0.0], np.cumsum(ordered)))
-        # start where a mean-square quantizer of many entries puts them: density ~ p(x)^(1/3)
-        counts, edges = np.histogram(ordered, bins=16 * len(lut))
-        share = np.concatenate(([0.0], np.cumsum(np.cbrt(counts))))
-        centres = np.interp((np.arange(len(lut)) + 0.5) / len(lut) * share[-1], share, edges)
-        for _ in range(PALETTE_ITERATIONS):
-            cuts = np.searchsorted(ordered, (centres[1:] + centres[:-1]) / 2)
-            starts, ends = np.concatenate(([0], cuts)), np.concatenate((cuts, [len(ordered)]))
-            counts = ends - starts
-            moved = np.where(counts > 0, (prefix[ends] - prefix[starts]) / np.maximum(counts, 1), centres)
-            if np.array_equal(moved, centres):
-                break
-            centres = moved
+        squares = np.concatenate(([0.0], np.cumsum(ordered ** 2)))
+
+        def lloyd(centres):
+            """Centres at a fixed point (or the iteration limit) and their squared error."""
+            for _ in range(PALETTE_ITERATIONS):
+                cuts = np.searchsorted(ordered, (centres[1:] + centres[:-1]) / 2)
+                starts, ends = np.concatenate(([0], cuts)), np.concatenate((cuts, [len(ordered)]))
+                counts = ends - starts
+                moved = np.where(counts > 0, (prefix[ends] - prefix[starts]) / np.maximum(counts, 1), centres)
+                if np.array_equal(moved, centres):
+                    break
+                centres = moved
+            sums = prefix[ends] - prefix[starts]
+            return centres, float(np.sum(squares[ends] - squares[starts] - 2 * centres * sums + counts * centres ** 2))
+
+        # two starts, the better kept: k-means++ (best on the networks' 256-entry palettes) and where a
+        # mean-square quantizer of many entries puts them, density ~ p(x)^(1/3) (best on a few entries)
+        histogram, edges = np.histogram(ordered, bins=16 * len(lut))
+        share = np.concatenate(([0.0], np.cumsum(np.cbrt(histogram))))
+        starts = (_kmeans_plus_plus(ordered, len(lut), np.random.default_rng(0)),
+                  np.interp((np.arange(len(lut)) + 0.5) / len(lut) * share[-1], share, edges))
+        centres = min((lloyd(start) for start in starts), key=lambda fitted: fitted[1])[0]
         lut[:] = centres
         return lut, np.searchsorted((centres[1:] + centres[:-1]) / 2, values).astype(np.uint8)
     return lut_function
