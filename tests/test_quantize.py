@@ -85,17 +85,6 @@ def integer_weights(path) -> set[str]:
     return types
 
 
-def _matmul_integer(weights: np.ndarray, zero_point: np.ndarray) -> onnx.ModelProto:
-    from onnx import TensorProto, helper, numpy_helper
-
-    rows, cols = weights.shape
-    node = helper.make_node("MatMulInteger", ["a", "b", "", "b_zero"], ["y"], name="product")
-    graph = helper.make_graph([node], "product", [helper.make_tensor_value_info("a", TensorProto.UINT8, [1, rows])],
-                              [helper.make_tensor_value_info("y", TensorProto.INT32, [1, cols])],
-                              [numpy_helper.from_array(weights, "b"), numpy_helper.from_array(zero_point, "b_zero")])
-    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
-
-
 def test_uint8_weights_give_the_exact_integer_sums_where_int8_ones_may_saturate():
     """Large activations times large weights of one sign: the sum a.w computed exactly (int64 numpy)
     against onnxruntime's kernel on the stored form. int8 weights go through uint8 x int8 kernels that
@@ -103,11 +92,13 @@ def test_uint8_weights_give_the_exact_integer_sums_where_int8_ones_may_saturate(
     stored uint8 form must be exact on every CPU."""
     import onnxruntime as ort
 
+    from mobileposer_export.bench.floor import matmul_integer_model
+
     rng = np.random.default_rng(5)
     weights = rng.integers(100, 128, (64, 8)).astype(np.int8) * np.where(rng.random(8) < 0.5, 1, -1).astype(np.int8)
     activations = rng.integers(200, 256, (1, 64)).astype(np.uint8)
     exact = activations.astype(np.int64) @ weights.astype(np.int64)
-    int8_model = _matmul_integer(weights, np.zeros(8, np.int8))
+    int8_model = matmul_integer_model(weights, np.zeros(8, np.int8), rows=1)
     stored = onnx.ModelProto()
     stored.CopyFrom(int8_model)
     onnx_quant.store_weights_as_uint8(stored)

@@ -39,17 +39,26 @@ def _best_seconds(call, iterations: int = ITERATIONS, repeats: int = REPEATS) ->
     return best
 
 
-def _int8_session(threads: int, rows: int, inner: int, cols: int):
-    import onnxruntime as ort
+def matmul_integer_model(weights: np.ndarray, zero_point: np.ndarray, rows: int):
+    """One MatMulInteger (uint8 activations of `rows` rows times `weights` with `zero_point` -> int32)."""
     from onnx import TensorProto, helper, numpy_helper
 
-    # int8 values stored as the artifacts store them (uint8 + 128, zero point 128): the kernel they run
-    weights = np.random.default_rng(0).integers(1, 256, (inner, cols)).astype(np.uint8)
-    graph = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b", "", "b_zero"], ["y"])], "int8_matmul",
-                              [helper.make_tensor_value_info("a", TensorProto.UINT8, [rows, inner])],
+    inner, cols = weights.shape
+    graph = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b", "", "b_zero"], ["y"], name="product")],
+                              "int8_matmul", [helper.make_tensor_value_info("a", TensorProto.UINT8, [rows, inner])],
                               [helper.make_tensor_value_info("y", TensorProto.INT32, [rows, cols])],
-                              [numpy_helper.from_array(weights, "b"), numpy_helper.from_array(np.uint8(128), "b_zero")])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+                              [numpy_helper.from_array(weights, "b"), numpy_helper.from_array(zero_point, "b_zero")])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+
+
+def _int8_session(threads: int, rows: int, inner: int, cols: int):
+    import onnxruntime as ort
+
+    from mobileposer_export.quantize.onnx_quant import store_weights_as_uint8
+
+    weights = np.random.default_rng(0).integers(-127, 128, (inner, cols)).astype(np.int8)
+    model = matmul_integer_model(weights, np.int8(0), rows)
+    store_weights_as_uint8(model)  # as the artifacts store them: the kernel they run
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1

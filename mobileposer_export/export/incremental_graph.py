@@ -111,7 +111,7 @@ def export_incremental_onnx(model: MobilePoserNetworks, skeleton: Skeleton, path
 
     step = IncrementalStepGraph(model, skeleton, lookahead).eval()
     card = build_model_card(mode=INCREMENTAL, precision="fp32", checkpoint_sha256=checkpoint_sha256,
-                            skeleton=skeleton, lookahead=lookahead)
+                            skeleton=skeleton, pruned=step.pruned, lookahead=lookahead)
     initial = incremental_initial_states(skeleton, lookahead)
     # a failed export leaves nothing half-written
     return atomic_write(Path(path), lambda tmp: export_onnx(step, initial, tmp, card))

@@ -16,6 +16,8 @@ import shutil
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from reference_runtime.artifacts.config import COREML_COMPRESSIONS, Precision
 from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.artifacts.card import parse_model_card
@@ -84,17 +86,19 @@ PALETTE_ITERATIONS = 1000  # Lloyd steps at most; each is O(entries log n) on th
 def _kmeans_plus_plus(ordered, entries: int, rng):
     """Greedy k-means++ starting entries (as scikit-learn seeds): each next one the best, by squared
     error, of 2 + log(entries) values drawn in proportion to their squared distance to the nearest."""
-    import numpy as np
-
     centres = [ordered[rng.integers(len(ordered))]]
     nearest = (ordered - centres[0]) ** 2
     draws = 2 + int(np.log(entries))
     for _ in range(entries - 1):
         picks = np.minimum(np.searchsorted(np.cumsum(nearest), rng.random(draws) * nearest.sum()), len(ordered) - 1)
-        after = np.minimum(nearest[None], (ordered[None] - ordered[picks][:, None]) ** 2)
-        best = int(after.sum(axis=1).argmin())
-        centres.append(ordered[picks[best]])
-        nearest = after[best]
+        best_error, best_pick, best_nearest = np.inf, None, None
+        for pick in picks:  # one draw at a time: memory stays one array of the tensor's size
+            after = np.minimum(nearest, (ordered - ordered[pick]) ** 2)
+            error = after.sum()
+            if error < best_error:
+                best_error, best_pick, best_nearest = error, pick, after
+        centres.append(ordered[best_pick])
+        nearest = best_nearest
     return np.sort(np.array(centres))
 
 
@@ -107,7 +111,6 @@ def kmeans_palette(bits: int):
     error on every LSTM weight of the demo checkpoint. On sorted values a cluster is a run and its mean
     a difference of prefix sums, so a Lloyd step costs a binary search per entry. Deterministic (a fixed
     seed), with an iteration limit rather than a time limit."""
-    import numpy as np
 
     def lut_function(weight):
         values = weight.reshape(-1).astype(np.float64)
@@ -120,17 +123,22 @@ def kmeans_palette(bits: int):
         prefix = np.concatenate(([0.0], np.cumsum(ordered)))
         squares = np.concatenate(([0.0], np.cumsum(ordered ** 2)))
 
+        def runs(centres):
+            """Each entry's run of the sorted values (the values nearest it): (starts, ends)."""
+            cuts = np.searchsorted(ordered, (centres[1:] + centres[:-1]) / 2)
+            return np.concatenate(([0], cuts)), np.concatenate((cuts, [len(ordered)]))
+
         def lloyd(centres):
             """Centres at a fixed point (or the iteration limit) and their squared error."""
             for _ in range(PALETTE_ITERATIONS):
-                cuts = np.searchsorted(ordered, (centres[1:] + centres[:-1]) / 2)
-                starts, ends = np.concatenate(([0], cuts)), np.concatenate((cuts, [len(ordered)]))
+                starts, ends = runs(centres)
                 counts = ends - starts
                 moved = np.where(counts > 0, (prefix[ends] - prefix[starts]) / np.maximum(counts, 1), centres)
                 if np.array_equal(moved, centres):
                     break
                 centres = moved
-            sums = prefix[ends] - prefix[starts]
+            starts, ends = runs(centres)
+            sums, counts = prefix[ends] - prefix[starts], ends - starts
             return centres, float(np.sum(squares[ends] - squares[starts] - 2 * centres * sums + counts * centres ** 2))
 
         # two starts, the better kept: k-means++ (best on the networks' 256-entry palettes) and where a
