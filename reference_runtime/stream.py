@@ -31,29 +31,48 @@ RUN_KEYS = ("pose", "joints", "tran", "contact_logits", "frame_index", "flags", 
 
 
 class _LevelFK:
-    """Forward kinematics by tree depth: one batched matmul per level instead of a loop over joints."""
+    """Forward kinematics by tree depth: one batched product per level instead of a loop over joints.
+
+    Joints are kept in depth order, those with children first within a depth, so each level is a slice
+    and the leaves' global rotations (which no position needs) are never computed; gathers use take
+    (a third of fancy indexing's cost). Per joint the same products as a loop, so the same bits."""
 
     def __init__(self, skeleton: Skeleton):
         parents = skeleton.parents
         depth = [0] * len(parents)
         for i, p in enumerate(parents):
             depth[i] = 0 if p < 0 else depth[p] + 1
-        self.levels = [(np.array([j for j in range(len(parents)) if depth[j] == d]),
-                        np.array([parents[j] for j in range(len(parents)) if depth[j] == d]))
-                       for d in range(1, max(depth) + 1)]
-        self.offsets = skeleton.bone_offsets.astype(np.float32)
-        self.rotations = np.zeros((len(parents), 3, 3), dtype=np.float32)
+        has_child = {p for p in parents if p >= 0}
+        order = sorted(range(len(parents)), key=lambda j: (depth[j], j not in has_child))
+        rank = {joint: k for k, joint in enumerate(order)}
+        self.order = np.array(order)
+        self.unsort = np.argsort(self.order)
+        self.position_levels, self.rotation_levels = [], []
+        for d in range(1, max(depth) + 1):
+            level = [k for k, joint in enumerate(order) if depth[joint] == d]
+            inner = [k for k in level if order[k] in has_child]
+            for ranks, levels in ((level, self.position_levels), (inner, self.rotation_levels)):
+                if ranks:
+                    levels.append((slice(ranks[0], ranks[-1] + 1), np.array([rank[parents[order[k]]] for k in ranks])))
+        self.parent_rank = np.array([rank[parents[joint]] for joint in order[1:]])
+        self.offsets = skeleton.bone_offsets.astype(np.float32)[self.order][1:, :, None]
+        self.rotations = np.empty((len(parents), 3, 3), dtype=np.float32)
+        self.world_offsets = np.empty((len(parents) - 1, 3, 1), dtype=np.float32)
 
     def positions(self, pose: np.ndarray, root: np.ndarray) -> np.ndarray:
         """(24, 3) global joint positions of local rotations `pose` with the root at `root`."""
         rot = self.rotations
+        local = np.asarray(pose, dtype=np.float32).take(self.order, axis=0)
+        rot[0] = local[0]
+        for joints, parents in self.rotation_levels:
+            np.matmul(rot.take(parents, axis=0), local[joints], out=rot[joints])
+        np.matmul(rot.take(self.parent_rank, axis=0), self.offsets, out=self.world_offsets)
+        offsets = self.world_offsets[:, :, 0]  # row k - 1 belongs to joint rank k
         pos = np.empty((len(rot), 3), dtype=np.float32)
-        rot[0] = pose[0]
         pos[0] = root
-        for joints, parents in self.levels:
-            rot[joints] = rot[parents] @ pose[joints]
-            pos[joints] = pos[parents] + (rot[parents] @ self.offsets[joints][:, :, None])[:, :, 0]
-        return pos
+        for joints, parents in self.position_levels:
+            np.add(pos.take(parents, axis=0), offsets[joints.start - 1:joints.stop - 1], out=pos[joints])
+        return pos.take(self.unsort, axis=0)
 
 
 def check_physics_deadline(deadline_ms: float | None, physics: bool) -> None:

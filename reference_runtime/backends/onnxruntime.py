@@ -17,7 +17,6 @@ import onnxruntime as ort
 from reference_runtime.artifacts.card import ArtifactRef, check_listed_lookahead, parse_model_card, resolve_artifact
 from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.artifacts.precision import check_card, check_claim, measure_artifact, plan_nodes
-from reference_runtime.backends.base import all_finite
 from reference_runtime.backends.results import FrameResult, online_frame_index
 from reference_runtime.constants import IMU_DIM, ONLINE_MODES
 from reference_runtime.errors import InputError
@@ -97,12 +96,14 @@ class OnnxRuntimeBackend:
         self._output_shapes = {name: tuple(out.shape) for name, out in outputs.items()}
 
     def _allocate(self) -> None:
-        """Two state sets (ping-pong) and one binding per direction, all made once."""
+        """Two state sets (ping-pong) and one binding per direction, all made once. Each state set and
+        the results are views of one contiguous block, so a call's outputs are checked in two passes."""
         self._imu = np.zeros((1, IMU_DIM), dtype=np.float32)
-        self._states = [{s.name: np.zeros(s.shape, dtype=np.float32) for s in self.card.states} for _ in range(2)]
+        state_shapes = {s.name: s.shape for s in self.card.states}
+        self._state_blocks, self._states = zip(*(_views(state_shapes) for _ in range(2)))
         state_of_output = {s.output: s.name for s in self.card.states}
-        self._results = {name: np.zeros(shape, dtype=np.float32) for name, shape in self._output_shapes.items()
-                         if name not in state_of_output}
+        self._result_block, self._results = _views({name: shape for name, shape in self._output_shapes.items()
+                                                    if name not in state_of_output})
         self._bindings, self._outputs = [], []
         for current in (0, 1):
             binding = self.session.io_binding()
@@ -134,7 +135,8 @@ class OnnxRuntimeBackend:
         self._imu[0] = frame
         self.session.run_with_iobinding(self._bindings[self._current])
         outputs = self._outputs[self._current]
-        if not all_finite(outputs.values()):
+        # every output is a view of these two blocks: the next states and the results
+        if not (np.isfinite(self._state_blocks[1 - self._current]).all() and np.isfinite(self._result_block).all()):
             return None
         self._current = 1 - self._current
         result = FrameResult(pose=outputs["pose"].copy(), joints=outputs["joints"].copy(), tran=outputs["tran"].copy(),
@@ -143,3 +145,12 @@ class OnnxRuntimeBackend:
                              frame_index=online_frame_index(self.calls, self.lookahead))
         self.calls += 1
         return result
+
+
+def _views(shapes: dict[str, tuple[int, ...]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One zeroed float32 block and a C-contiguous view of it per name, in the dict's order."""
+    sizes = [int(np.prod(shape)) for shape in shapes.values()]
+    block = np.zeros(sum(sizes), dtype=np.float32)
+    starts = np.cumsum([0] + sizes)
+    return block, {name: block[start:start + size].reshape(shape)
+                   for (name, shape), start, size in zip(shapes.items(), starts, sizes)}

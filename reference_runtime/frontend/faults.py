@@ -35,6 +35,7 @@ NAN_POLICIES = ("refuse", "hold")
 SITE_SLOTS = np.array([[3 * s + k for k in range(3)] + [3 * N_SITES + 9 * s + k for k in range(9)]
                        for s in range(N_SITES)])
 _ACC_LIMIT = ACC_LIMIT_MS2 / ACC_SCALE
+_IDENTITY = np.eye(3, dtype=np.float32)
 
 
 class FrameGuard:
@@ -53,17 +54,17 @@ class FrameGuard:
 
     def bad_sites(self, sites: np.ndarray) -> np.ndarray:
         """(5, 12) site blocks -> (5,) bool: non-finite or implausible values."""
-        with np.errstate(invalid="ignore"):
-            finite = np.isfinite(sites).all(axis=1)
-            safe = np.where(finite[:, None], sites, 0.0)
-            acc_bad = np.abs(safe[:, :3]).max(axis=1) > _ACC_LIMIT
-            ori = safe[:, 3:].reshape(N_SITES, 3, 3)
-            present = np.abs(ori).max(axis=(1, 2)) > 0
-            gram = ori @ ori.transpose(0, 2, 1) - np.eye(3, dtype=np.float32)
-            ori_bad = present & (np.abs(gram).max(axis=(1, 2)) > ORTHONORMAL_TOLERANCE)
-            # acceleration without an orientation cannot come from a present device
-            half_masked = ~present & (np.abs(safe[:, :3]).max(axis=1) > 0)
-        return ~finite | acc_bad | ori_bad | half_masked
+        finite = np.isfinite(sites).all(axis=1)
+        safe = sites if finite.all() else np.where(finite[:, None], sites, 0.0)
+        magnitude = np.abs(safe)
+        acc = magnitude[:, :3].max(axis=1)
+        present = magnitude[:, 3:].max(axis=1) > 0
+        ori = safe[:, 3:].reshape(N_SITES, 3, 3)
+        gram = np.matmul(ori, ori.transpose(0, 2, 1))
+        gram -= _IDENTITY
+        ori_bad = present & (np.abs(gram).reshape(N_SITES, 9).max(axis=1) > ORTHONORMAL_TOLERANCE)
+        # acceleration without an orientation cannot come from a present device
+        return ~finite | (acc > _ACC_LIMIT) | ori_bad | (~present & (acc > 0))
 
     def sanitise(self, frame: np.ndarray, flags: list[str]) -> np.ndarray:
         """Return the clean (60,) frame (an internal buffer, valid until the next call); append flags."""
