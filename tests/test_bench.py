@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
+
+from reference_runtime.comparator.latency import interleaved_samples
 
 from mobileposer_export.cli import main
 from mobileposer_export.defaults import DEMO_CHECKPOINT
@@ -83,3 +86,26 @@ def test_weight_floors_count_what_each_graph_stores(bench):
     # int8 stores the LSTMs' weights in one byte (as uint8 + 128); the projections stay fp32
     assert int8["weights"]["uint8"] > 0.9 * sum(int8["weights"].values())
     assert int8["weight_floor_ms"] < fp32["weight_floor_ms"]
+
+
+@pytest.mark.parametrize("burst", [1, 3])
+def test_engines_take_turns_of_burst_frames(burst):
+    """--burst N: each engine runs N frames in a row, in input order, then the next engine; the
+    warm-up frames are run but not timed."""
+    calls = []
+
+    def stepper(name):
+        return lambda frame: calls.append((name, int(frame[0]))) or {"total": 1e-3}
+    imu = np.arange(7, dtype=np.float32)[:, None]
+    samples = interleaved_samples(imu, {"a": stepper("a"), "b": stepper("b")}, warmup_frames=2, burst=burst)
+    turns = [range(start, min(start + burst, 7)) for start in range(0, 7, burst)]
+    assert calls == [(name, i) for turn in turns for name in "ab" for i in turn]
+    assert {name: len(s["total"]) for name, s in samples.items()} == {"a": 5, "b": 5}
+
+
+def test_a_burst_below_one_frame_is_refused(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--burst", "0", "--no-memory"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--burst" in err[0] and "at least 1" in err[0], err

@@ -1,8 +1,8 @@
 """`mpx bench`: per-frame latency of the release's eager pipeline against the runtime's configurations.
 
 Every engine runs in ONE process, interleaved frame by frame on the same input (so a noisy machine
-slows them alike), with the thread count pinned for torch and onnxruntime; warm-up frames are
-excluded. Peak memory is measured per configuration in a child process running the torch-free runtime.
+slows them alike; `--burst N`: N frames per turn, each engine then runs with its own weights in
+cache), with the thread count pinned for torch and onnxruntime; warm-up frames are excluded. Peak memory is measured per configuration in a child process running the torch-free runtime.
 Several thread counts run one after another, each with its own baseline (speedups compare like with like).
 Each config also carries its multiply-adds per frame and the floor they set on this machine (bench.floor).
 """
@@ -170,7 +170,8 @@ def _best_throughput(*measured: dict) -> dict:
     return best
 
 
-def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, lookahead: int, progress, measure_memory: bool) -> tuple[dict, list[dict]]:
+def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, lookahead: int, progress, measure_memory: bool,
+                 burst: int) -> tuple[dict, list[dict]]:
     """One interleaved run at `threads`: the release's eager pipeline (the baseline of this thread count),
     the eager torch incremental mode and every artifact with and without physics."""
     import torch
@@ -198,7 +199,7 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
         stepper.reset()
     samples = interleaved_samples(imu, {BASELINE_NAME: wall_clock(baseline.step), eager_name: wall_clock(eager_incremental.step),
                                         **{c["name"]: runtime_stages(c["runner"]) for c in configs}},
-                                  WARMUP_FRAMES, progress)
+                                  WARMUP_FRAMES, progress, burst)
     base = latency_stats(samples[BASELINE_NAME]["total"])
     baseline_entry = {"name": BASELINE_NAME, "backend": "torch", "mode": "compat", "threads": threads, **base,
                       "multiply_adds": int(multiply_adds_per_frame(model, "compat", pruned=False)["total"]), "weights": torch_weights}
@@ -230,10 +231,12 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
 
 
 def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]], threads=1, frames: int = 600,
-              progress=None, measure_memory: bool = True, skipped=(), lookahead: int = DEFAULT_LOOKAHEAD) -> dict:
+              progress=None, measure_memory: bool = True, skipped=(), lookahead: int = DEFAULT_LOOKAHEAD,
+              burst: int = 1) -> dict:
     """Every config at each thread count in `threads` (an int or several), each count its own
     interleaved run whose speedups are against the baseline timed in it; the machine block records
-    the matrix-product throughput the floors are divided by, per thread count."""
+    the matrix-product throughput the floors are divided by, per thread count. burst: frames each engine
+    runs per turn (1: cold, each frame after every other engine's; see interleaved_samples)."""
     from mobileposer_export.bench.floor import matmul_throughput, weight_streaming
 
     counts = thread_counts(threads)
@@ -241,12 +244,12 @@ def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]],
         raise InputError(None, "--frames", f"expected at least 1, got {frames}")
     imu = bench_sequence(frames + WARMUP_FRAMES)
     model = checkpoint.build_model()
-    report = {"machine": machine_info(list(counts)), "frames": frames, "warmup_frames": WARMUP_FRAMES,
+    report = {"machine": machine_info(list(counts)), "frames": frames, "warmup_frames": WARMUP_FRAMES, "burst_frames": burst,
               "baselines": [], "configs": [], "skipped": list(skipped)}
     report["machine"]["matmul"] = []
     for count in counts:
         before = dict(matmul_throughput(count), streaming=weight_streaming(count))
-        baseline, entries = _run_threads(model, skeleton, artifacts, count, imu, lookahead, progress, measure_memory)
+        baseline, entries = _run_threads(model, skeleton, artifacts, count, imu, lookahead, progress, measure_memory, burst)
         throughput = _best_throughput(before, dict(matmul_throughput(count), streaming=weight_streaming(count)))
         for entry in (baseline, *entries):
             entry.update(_floors(entry, throughput))
@@ -261,7 +264,9 @@ def format_table(report: dict) -> str:
     rates = ", ".join(f"{r['threads']} thread(s): fp32 {r['fp32_gflops']:.0f} GFLOP/s, int8 {r['int8_gops']:.0f} GOP/s; "
                       f"one row streams fp32 {r['streaming']['fp32_gb_per_s']:.1f} GB/s, "
                       f"int8 {r['streaming']['int8_gb_per_s']:.1f} GB/s" for r in m["matmul"])
-    lines = [f"machine: {m['cpu']} ({m['cores']} cores), {report['frames']} frames after {report['warmup_frames']} warm-up",
+    turns = ("engines take turns frame by frame (cold caches)" if report["burst_frames"] == 1
+             else f"engines take turns every {report['burst_frames']} frames (warm caches)")
+    lines = [f"machine: {m['cpu']} ({m['cores']} cores), {report['frames']} frames after {report['warmup_frames']} warm-up; {turns}",
              f"matrix product {'x'.join(map(str, m['matmul'][0]['shape']))}: {rates}"]
     for b in report["baselines"]:
         lines.append(f"baseline {b['name']} ({b['threads']} thread(s)): p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms, "

@@ -30,6 +30,10 @@ def bench_command(
     threads: str = typer.Option("1", "--threads", help="Threads for every engine (torch and onnxruntime); several, "
                                                      "comma-separated (1,2), each run with its own baseline."),
     frames: int = typer.Option(600, "--frames", help="Timed frames per engine, after 30 warm-up frames."),
+    burst: int = typer.Option(1, "--burst", help="Frames each engine runs per turn: 1 times every frame right after "
+                                                 "every other engine's (cold caches, as a device idling between 60 Hz "
+                                                 "frames sees them); 60 times each back to back, its weights in cache "
+                                                 "(what the graph costs when nothing else runs)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON to this file."),
     memory: bool = typer.Option(True, "--memory/--no-memory", help="Measure peak RSS per config in a child process."),
 ):
@@ -41,6 +45,7 @@ def bench_command(
     Examples:
       mpx bench --checkpoint golden/checkpoints/demo.pt --frames 600 --json bench.json
       mpx bench --threads 1,2 --no-memory
+      mpx bench --burst 60 --no-memory
     """
     if json_out is not None:
         check_output_path(json_out, (checkpoint, skeleton, artifacts), option="--json")
@@ -48,6 +53,8 @@ def bench_command(
         raise InputError(None, "--mode" if mode else "--precision" if precision else "--format",
                          "picks from an export; give --artifacts FILE_OR_DIR")
     counts = _thread_list(threads)
+    if burst < 1:
+        raise InputError(None, "--burst", f"expected at least 1 frame per turn, got {burst}")
     ckpt = resolve_checkpoint(checkpoint)
     sk = resolve_skeleton_for(ckpt, skeleton)
     skipped: list[str] = []
@@ -60,7 +67,7 @@ def bench_command(
             plan = DEMO_PLAN if DEMO_PLAN.exists() and checkpoint is None else None
             chosen, skipped = prepare_artifacts(ckpt, sk, Path(tmp), plan)
         report = run_bench(ckpt, sk, chosen, threads=counts, frames=frames, measure_memory=memory, skipped=skipped,
-                           progress=lambda it: frame_progress(it, "bench", total=len(it)))
+                           burst=burst, progress=lambda it: frame_progress(it, "bench", total=len(it)))
     typer.echo(format_table(report))
     if json_out is not None:
         atomic_write(json_out, lambda p: p.write_text(json_text(report)))

@@ -23,17 +23,23 @@ def wall_clock(step) -> Callable[[np.ndarray], dict[str, float]]:
 
 
 def interleaved_samples(imu: np.ndarray, steppers: dict[str, Callable], warmup_frames: int,
-                        progress=None) -> dict[str, dict[str, np.ndarray]]:
-    """The one latency loop: every stepper fed frame i before any is fed frame i + 1 (so a noisy
-    machine slows them alike); milliseconds per stage and config, the first warmup_frames untimed.
+                        progress=None, burst: int = 1) -> dict[str, dict[str, np.ndarray]]:
+    """The one latency loop: the steppers take turns, each fed the next `burst` frames per turn (so a
+    noisy machine slows them alike); milliseconds per stage and config, the first warmup_frames untimed.
+    burst 1: every stepper is fed frame i before any is fed frame i + 1, so each runs with the caches the
+    others just filled (cold, as a device idling between 60 Hz frames also finds them); a longer burst
+    times each back to back with its own data in cache (warm: a lower bound).
     Steppers carry their state on from whatever reset the caller gave them."""
+    if burst < 1:
+        raise ValueError(f"burst {burst!r}; expected at least one frame per turn")
     samples: dict[str, dict[str, list]] = {name: {} for name in steppers}
-    rows = range(len(imu))
-    for i in (progress(rows) if progress else rows):
+    turns = range(0, len(imu), burst)
+    for start in (progress(turns) if progress else turns):
         for name, step in steppers.items():
-            seconds = step(imu[i])
-            if i >= warmup_frames:
-                for stage, value in seconds.items():
-                    samples[name].setdefault(stage, []).append(value * 1000)
+            for i in range(start, min(start + burst, len(imu))):
+                seconds = step(imu[i])
+                if i >= warmup_frames:
+                    for stage, value in seconds.items():
+                        samples[name].setdefault(stage, []).append(value * 1000)
     return {name: {stage: np.asarray(v, dtype=np.float64) for stage, v in stages.items()}
             for name, stages in samples.items()}
