@@ -35,13 +35,34 @@ SKATING_FLOOR_CM = 0.05
 # lunge, 4.3 -> 7.3 on the squat; horizontal within 0.15 cm). Tracking the root's height harder
 # (weight 2-4) with softer leg-angle PD (0.1-0.3), so the legs bend out of the floor instead,
 # brings the vertical back (lunge 2.1, squat 4.6) but moves the squat's horizontal error up (x 5.6
-# -> 5.8, z 12.6 -> 12.9). Strict: the mark fails once a sequence passes.
+# -> 5.8, z 12.6 -> 12.9). Measured again (issue 16 item 4; figures as 1 s translation off -> on,
+# cm): the physics root is where the network's pose puts its lowest point on the floor (its root
+# height above that point equals the network pose's to 0.5 cm), and the network's legs are straighter
+# than the truth's on the way down (squat frame 40: 89.8 cm above the lowest point, truth 71.5), so
+# the network's translation is the better height. Vertical weight 4 with leg-angle weight 0.1 on
+# hips, knees and ankles fixes the lunge (13.07 -> 12.96) but not the squat (14.92 -> 15.49: its
+# horizontal error rises, z 12.64 -> 12.88), and on the other sequences it costs MPJPE (box_lw_lp
+# 2.99 -> 4.17, sit_stand_lp_h 4.69 -> 5.70, run_rp_h 5.67 -> 6.10: soft legs lag); softening the
+# legs only while the floor holds the root above its target (a per-frame weight switch) oscillates
+# (mixed_rw_rp jitter 15.7 -> 79). Strict: the mark fails once a sequence passes.
 TRANSLATION_STILL_WORSE = {"lunge_lw_rp", "squat_rp"}
 # jitter and skating still worse on mixed_rw_rp (15.7 -> 17.2 m/s^3, 0.84 -> 0.86 cm/frame): a foot
 # held while the network's contact probability is high jumps back to the network's pose in one
 # frame when the probability drops (the pose PD is nearly deadbeat, for MPJPE). Most of the excess
 # jerk is in a few windows: frames 110-114 (both feet held, the left's probability falling 0.78 ->
-# 0.5, so its slide bound opens), 41-45 (the right foot released, 0.98 -> 0.10) and 33-35
+# 0.5, so its slide bound opens), 41-45 (the right foot released, 0.98 -> 0.10) and 33-35.
+# Measured again (issue 16 item 4): much of the excess is the root ringing for 2-3 frames after the
+# network's own translation jumps (its jerk 211 and 185 m/s^3 at jerk windows 27-28, 288 and 350 at
+# 104-105; the root's target velocity is the translation's change per frame, so the jump is a
+# one-frame velocity spike). Blending the root's target velocity (0.5-0.7 of the network's root
+# velocity output, the rest the translation's change) fixes this sequence (jitter 14.9-15.2,
+# skating 0.837-0.841) but moves sit_stand_lp_h's 1 s translation +0.19 to +0.26 cm (tolerance
+# 0.1); at 0.3, sit_stand is +0.10 and skating here 0.847. None of the drift settings tried
+# (fraction 0.8-1.0, 0.1-0.3 s) satisfies both: the correction moves held feet too (a larger or
+# faster one raises the skating here). Bounding a held foot's slide by the network foot's
+# horizontal speed (not its 3-D speed, which its sinking into the floor inflates) brings skating
+# here to 0.837 and lowers it on every other sequence but wave_rw_rp_h (equal), but raises jitter
+# (here 18.6, on run_rp_h 204.9 -> 216.0).
 SMOOTHING_STILL_WORSE = {"mixed_rw_rp"}
 
 
