@@ -8,7 +8,7 @@ import sys
 
 import typer
 
-from reference_runtime.errors import InputError
+from reference_runtime.errors import InputError, one_line_warnings
 from reference_runtime.io.interrupts import INTERRUPTS, exit_code, sigterm_raises
 
 from mobileposer_export import commands
@@ -46,6 +46,7 @@ for _info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.nam
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point: bad input becomes one clear line on stderr and exit code 2, never a traceback."""
+    one_line_warnings()
     try:
         with sigterm_raises():
             code = app(args=argv, standalone_mode=False)  # a typer.Exit comes back as its exit code here

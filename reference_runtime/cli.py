@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from reference_runtime.constants import IMU_DIM, LOOKAHEADS, ONLINE_MODES
-from reference_runtime.errors import InputError
+from reference_runtime.errors import InputError, one_line_warnings
 from reference_runtime.frontend.faults import NAN_POLICIES
 from reference_runtime.io.interrupts import INTERRUPTS, exit_code, sigterm_raises
 from reference_runtime.io.files import check_output_path, print_json, require_array, save_npz
@@ -196,7 +196,8 @@ def info(args) -> dict:
             "skeleton": card["skeleton"].get("name"), "floor_y": card["floor_y"],
             "states": [{"name": s.name, "shape": list(s.shape)} for s in runner.card.states],
             "source_checkpoint_sha256": card.get("source_checkpoint_sha256"),
-            "exporter_versions": card.get("exporter_versions")}
+            "exporter_versions": card.get("exporter_versions"),
+            "warnings": [w for w in (getattr(runner.backend, "saturation_warning", None),) if w]}
 
 
 def swinging_imu(frames: int) -> np.ndarray:
@@ -297,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    one_line_warnings()
     args = build_parser().parse_args(argv)
     if getattr(args, "threads", 1) < 1:
         print("error: --threads: expected at least 1", file=sys.stderr)

@@ -14,3 +14,10 @@ class InputError(ValueError):
         if field:
             where += f": field '{field}'"
         super().__init__(f"{where}: {problem}")
+
+
+def one_line_warnings() -> None:
+    """Warnings on the command line as one line each ("warning: ..."), not Python's two-line form."""
+    import warnings
+
+    warnings.formatwarning = lambda message, category, filename, lineno, line=None: f"warning: {message}\n"

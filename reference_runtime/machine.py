@@ -43,3 +43,11 @@ def float_fingerprint(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
     model, flags, _ = _cpuinfo(cpuinfo)
     return {"cpu": model, "machine": platform.machine(), "simd": sorted(f for f in flags if _SIMD_FLAG.match(f)),
             "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE")}
+
+
+def saturates_u8s8_products(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
+    """True on x86 without VNNI: onnxruntime's uint8 x int8 kernels there multiply with VPMADDUBSW, which
+    clips each pair of products at int16, so signed int8 weights give other sums than the model's
+    (measured on a Zen 3: stream int8 drift 4.56 against 0.47 cm per 10 s with uint8 weights)."""
+    _, flags, _ = _cpuinfo(cpuinfo)
+    return "sse2" in flags and not flags & {"avx512_vnni", "avx_vnni"}  # every x86-64 lists sse2

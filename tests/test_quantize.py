@@ -6,6 +6,7 @@ import hashlib
 import json
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import onnx
@@ -19,6 +20,7 @@ from mobileposer_export.quantize.auto_plan import build_auto_plan
 from reference_runtime.artifacts.config import load_plan, write_plan
 from reference_runtime.comparator.comparison import pose_differences, summarize
 from reference_runtime.errors import InputError
+from reference_runtime.machine import saturates_u8s8_products
 from reference_runtime.runner import Runner
 from reference_runtime.body.skeleton import default_skeleton
 from test_foundation import sinusoid_imu
@@ -106,9 +108,65 @@ def test_uint8_weights_give_the_exact_integer_sums_where_int8_ones_may_saturate(
     for name, model in (("int8", int8_model), ("uint8", stored)):
         session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
         results[name] = session.run(None, {"a": activations})[0]
-    print(f"int8 weights on this CPU: {'exact' if np.array_equal(results['int8'], exact) else 'saturated'}")
+    saturated = not np.array_equal(results["int8"], exact)
+    print(f"int8 weights on this CPU: {'saturated' if saturated else 'exact'}")
     assert {onnx.TensorProto.DataType.Name(i.data_type) for i in stored.graph.initializer} == {"UINT8"}
     np.testing.assert_array_equal(results["uint8"], exact)
+    # the runtime's warning predicts this from the CPU's flags alone
+    assert saturates_u8s8_products() == saturated
+
+
+@pytest.mark.parametrize("flags, saturates", [
+    ("fpu sse sse2 ssse3 avx avx2 fma", True),                 # Zen 3, Haswell ... Skylake
+    ("fpu sse sse2 avx2 avx512f avx512bw", True),              # AVX-512 without VNNI (Skylake-SP)
+    ("fpu sse sse2 avx2 avx512f avx512_vnni", False),          # Cascade Lake, Zen 4
+    ("fpu sse sse2 avx2 avx_vnni", False),                     # Alder Lake
+])
+def test_saturation_is_predicted_from_the_cpu_flags(tmp_path, flags, saturates):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(f"processor\t: 0\nmodel name\t: some x86\nflags\t\t: {flags}\n")
+    assert saturates_u8s8_products(cpuinfo) is saturates
+    cpuinfo.write_text("processor\t: 0\nFeatures\t: fp asimd asimddp\n")  # Arm: sdot / udot, no VPMADDUBSW
+    assert saturates_u8s8_products(cpuinfo) is False
+    assert saturates_u8s8_products(tmp_path / "missing") is False
+
+
+def test_an_old_signed_int8_artifact_is_measured_and_warned_about_where_it_saturates(fp32_onnx, tmp_path):
+    """An int8 artifact from before the uint8 storage (signed weights, zero point 0) still runs; its
+    signed weights are measured from the graph, and on a CPU that saturates their products opening it
+    warns (and `reference_runtime info` lists the warning), naming the file and the fix."""
+    from onnx import numpy_helper
+
+    from reference_runtime.artifacts.precision import measure_artifact
+    from reference_runtime.backends.onnxruntime import SaturationWarning
+
+    current = onnx_quant.quantize_int8_dynamic(fp32_onnx, tmp_path / "int8.onnx")
+    model = onnx.load(str(current))
+    initializers = {i.name: i for i in model.graph.initializer}
+    for node in model.graph.node:  # back to the old form: int8 values, zero point 0
+        for slot in (s for pair in onnx_quant.INTEGER_WEIGHT_SLOTS.get(node.op_type, ()) for s in pair):
+            tensor = initializers[node.input[slot]]
+            values = numpy_helper.to_array(tensor).astype(np.int16) - 128
+            tensor.CopyFrom(numpy_helper.from_array(values.astype(np.int8), tensor.name))
+    old = tmp_path / "old_int8.onnx"
+    onnx.save(model, str(old))
+    assert measure_artifact(current).signed_dynamic_weights == 0
+    signed = measure_artifact(old).signed_dynamic_weights
+    assert signed == measure_artifact(current).weights["uint8"] > 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        Runner(old)
+        Runner(current)
+    messages = [str(w.message) for w in caught if issubclass(w.category, SaturationWarning)]
+    shown = subprocess.run([sys.executable, "-m", "reference_runtime", "info", str(old)],
+                           capture_output=True, text=True, check=True)
+    info = json.loads(shown.stdout)
+    if saturates_u8s8_products():
+        assert len(messages) == 1 and str(old) in messages[0] and "--precision int8" in messages[0], messages
+        assert info["warnings"] == messages
+        assert shown.stderr.splitlines() == [f"warning: {messages[0]}"]  # one line on the command line
+    else:
+        assert messages == [] and info["warnings"] == [] and shown.stderr == ""
 
 
 def test_fp16_keeps_fp32_io_and_stays_close(fp32_onnx, sequences, tmp_path):

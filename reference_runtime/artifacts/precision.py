@@ -66,6 +66,9 @@ class MeasuredPrecision:
     nodes: dict[str, str]       # weight-bearing node, named as in the fp32 export -> its precision
     recurrent: frozenset[str]   # which of those nodes are recurrent (LSTM)
     weights: dict[str, int]     # stored weight elements per dtype
+    # stored int8 (signed) weight elements of dynamic-int8 kernels: their products saturate on x86
+    # without VNNI (machine.saturates_u8s8_products); the exporter stores uint8 + 128 instead
+    signed_dynamic_weights: int = 0
 
     def expected(self, node: str, claim: str) -> str:
         """What `node` would measure in a graph of precision `claim` (fp32 / fp16 / int8 / int8-static)."""
@@ -237,6 +240,7 @@ def measure_graph(graph: Graph) -> MeasuredPrecision:
     nodes: dict[str, str] = {}
     recurrent = set()
     weights: dict[str, int] = {}
+    signed_dynamic = 0
     for node in graph.nodes:
         indices = WEIGHT_INPUTS.get(node.op_type)
         if indices is None:
@@ -260,7 +264,9 @@ def measure_graph(graph: Graph) -> MeasuredPrecision:
             for d in dims:
                 count *= d
             weights[dtype] = weights.get(dtype, 0) + count
-    return MeasuredPrecision(_overall(nodes, recurrent), nodes, frozenset(recurrent), weights)
+            if dtype == "int8" and node.op_type in INT8_DYNAMIC_OPS:
+                signed_dynamic += count
+    return MeasuredPrecision(_overall(nodes, recurrent), nodes, frozenset(recurrent), weights, signed_dynamic)
 
 
 def _overall(nodes: dict[str, str], recurrent: set[str]) -> str:

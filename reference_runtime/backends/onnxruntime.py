@@ -9,6 +9,7 @@ previous state survives.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +21,23 @@ from reference_runtime.artifacts.precision import check_card, check_claim, measu
 from reference_runtime.backends.results import FrameResult, online_frame_index
 from reference_runtime.constants import IMU_DIM, ONLINE_MODES
 from reference_runtime.errors import InputError
+from reference_runtime.machine import saturates_u8s8_products
 
 RESULT_NAMES = ("pose", "joints", "tran", "contact_logits", "joint_velocity")
+
+
+class SaturationWarning(RuntimeWarning):
+    """The artifact computes another function on this CPU than the one it was verified as."""
+
+
+def saturation_warning(path: Path, measured) -> str | None:
+    """The warning for a graph whose dynamic-int8 kernels hold signed int8 weights, on a CPU whose
+    kernels saturate their products (None otherwise)."""
+    if not measured.signed_dynamic_weights or not saturates_u8s8_products():
+        return None
+    return (f"{path}: its int8 kernels hold {measured.signed_dynamic_weights} signed int8 weights, and on this "
+            f"CPU (x86 without VNNI) onnxruntime saturates their products, so the outputs are not the model's; "
+            f"re-quantize it (mpx quantize {path.name} --precision int8 stores them as uint8 + 128)")
 
 
 class OnnxRuntimeBackend:
@@ -48,6 +64,9 @@ class OnnxRuntimeBackend:
             check_claim(self.ref.manifest, f"artifacts[{self.ref.path.name}].precision", self.ref.precision,
                         self.measured, plan_nodes(self.card.raw))
         self.precision = self.measured.precision
+        self.saturation_warning = saturation_warning(self.ref.path, self.measured)
+        if self.saturation_warning:
+            warnings.warn(self.saturation_warning, SaturationWarning, stacklevel=2)
         self.skeleton = self.card.skeleton
         self.lookahead = self.card.lookahead
         self.threads = threads
