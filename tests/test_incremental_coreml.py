@@ -5,8 +5,9 @@ The demo checkpoint (a trained model, so the golden budgets mean what they say t
 sequence, lookahead 4 (the default) and 0 (the edge: no frame past the output). One module fixture per
 form converts fp32, fp16 and mixed and compresses the fp32 package to coreml-w8 at both lookaheads, and
 to coreml-p4 on iOS18 at lookahead 0, where a palettized joints net drifted (see coreml_quant
-INCREMENTAL_NET_BITS): k-means palettization takes 1-3 min a package on this machine, so one case
-here; test_coreml_proto runs p4 in both forms' lookup-table layouts on the window graph. The conversion seconds
+INCREMENTAL_NET_BITS), and on iOS17 at lookahead 4, where two LSTM ops share each forward weight:
+k-means palettization takes ~25 s a package on this machine, so two cases here; test_coreml_proto
+runs p4 in both forms' lookup-table layouts on the window graph. The conversion seconds
 are printed at the end of the module (`pytest -s`).
 """
 
@@ -41,16 +42,19 @@ from reference_runtime.stream import StreamRunner  # noqa: E402
 
 LOOKAHEADS = (4, 0)
 CONVERTED = ("fp32", "fp16", "mixed")
-# k-means palettization costs minutes a package: one case (iOS18, lookahead 0, where 6-bit joints drifted)
-# covers the incremental graph's LSTM lookup and bit choice; the window graphs' p6/p4 are in test_coreml_proto
-PALETTIZED = {"ios17": None, "ios18": "coreml-p4"}
+# two palettized cases: (iOS18, lookahead 0), where 6-bit joints drifted, covers the LSTM lookup and bit
+# choice; (iOS17, lookahead 4) the forward LSTM at o and past o sharing one weight (its palettization
+# once failed there: two configs for one weight); the window graphs' p6/p4 are in test_coreml_proto
+PALETTIZED = {("ios18", 0): "coreml-p4", ("ios17", 4): "coreml-p4"}
+TARGETS = ("ios17", "ios18")
 
 
 def _compressions(target: str, lookahead: int) -> tuple[str, ...]:
-    return ("coreml-w8",) + ((PALETTIZED[target],) if lookahead == 0 and PALETTIZED[target] else ())
+    palettized = PALETTIZED.get((target, lookahead))
+    return ("coreml-w8",) + ((palettized,) if palettized else ())
 
 
-PRECISIONS = {(t, la): CONVERTED + _compressions(t, la) for t in PALETTIZED for la in LOOKAHEADS}
+PRECISIONS = {(t, la): CONVERTED + _compressions(t, la) for t in TARGETS for la in LOOKAHEADS}
 ORTHONORMAL = 1e-5
 SECONDS: dict[str, float] = {}
 

@@ -175,8 +175,14 @@ def compress_mlpackage(src, dst, precision: Precision) -> Path:
         else:
             nbits = PALETTE_BITS[precision]
 
+            palettes = {}
+
             def palette(bits):
-                return OpPalettizerConfig(mode="custom", lut_function=kmeans_palette(bits), granularity="per_tensor")
+                # one config per bit width: ops that share a weight (the incremental graph's forward LSTM
+                # at o and past o) must carry equal configs, and a new lut_function is never equal
+                if bits not in palettes:
+                    palettes[bits] = OpPalettizerConfig(mode="custom", lut_function=kmeans_palette(bits), granularity="per_tensor")
+                return palettes[bits]
             net_bits = (INCREMENTAL_NET_BITS if card.mode == INCREMENTAL else NET_BITS)[precision]
             nets, state_constants = lstm_networks(src)
             by_name = {op: palette(net_bits[net]) for op, net in nets.items() if net in net_bits}
