@@ -1,4 +1,4 @@
-"""The same input gives the same bytes: physics replays through the runtime CLI, three times.
+"""The same input gives the same bytes: physics replays through the runtime CLI, three times; Core ML exports, twice.
 
 Physics used to stop OSQP at a 5 ms wall-clock limit, so identical runs on a loaded machine fell back
 on different frames (three runs gave three different hashes). numpy 2's savez already writes fixed
@@ -86,3 +86,21 @@ def test_mpx_replay_physics_is_reproducible_and_flags_a_deadline(tmp_path, expor
         assert sum("physics_deadline" in f for f in split_flags(data["flags"])) >= len(imu) - 2
     proc = mpx(short, "--artifact", artifact, "--physics-deadline-ms", "5", "--out", tmp_path / "x.npz")
     assert proc.returncode == 2 and "--physics-deadline-ms" in proc.stderr and not (tmp_path / "x.npz").exists()
+
+
+def test_two_core_ml_exports_write_identical_bytes(tmp_path, seeded_checkpoint):
+    """coremltools stamps each package with random item identifiers in Manifest.json, the conversion
+    date and its metadata in hash order; an export writes none of them, so two exports are byte-equal."""
+    from mobileposer_export.export.pipeline import export_artifacts
+    from reference_runtime.body.skeleton import default_skeleton
+
+    trees = []
+    for run in range(2):
+        out = tmp_path / f"export{run}"
+        export_artifacts(seeded_checkpoint, default_skeleton(), out, modes=("stream",), formats=("coreml",),
+                         precisions=("fp32", "coreml-w8"), progress=False)
+        trees.append({str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
+                      for p in sorted(out.rglob("*")) if p.is_file()})
+    assert len(trees[0]) >= 7 and trees[0] == trees[1]
+    assert all("conversion_date" not in (tmp_path / "export0" / name).read_bytes().decode("latin-1")
+               for name in trees[0] if name.endswith("model.mlmodel"))

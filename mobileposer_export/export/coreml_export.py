@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import logging
+import uuid
 import warnings
 from pathlib import Path
 
@@ -202,6 +204,34 @@ def convert_coreml(step: nn.Module, initial: dict, path: Path, card: dict, targe
     if target == "ios18":
         card = {**card, "mlstate": stateful_states_entry(specs)}
     model.user_defined_metadata[CARD_KEY] = card_json(card)
+    return save_mlpackage(model, path)
+
+
+# coremltools stamps a package with the day it was converted; same input, same bytes needs it gone
+CONVERSION_DATE_KEY = "com.github.apple.coremltools.conversion_date"
+
+
+def save_mlpackage(model, path) -> Path:
+    """Save `model` as the package `path`, the same bytes for the same model: coremltools writes the
+    conversion date, the metadata map in hash order and random item identifiers in Manifest.json."""
+    from coremltools.proto import Model_pb2
+
+    metadata = model.user_defined_metadata
+    if CONVERSION_DATE_KEY in metadata:
+        del metadata[CONVERSION_DATE_KEY]
+    path = Path(path)
     with quiet_coremltools():
         model.save(str(path))
-    return Path(path)
+    manifest_path = path / "Manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    # an item's identifier is a name for its path: derived from it, not drawn at random
+    renamed = {old: str(uuid.uuid5(uuid.NAMESPACE_URL, f"mlpackage:{item['path']}"))
+               for old, item in manifest["itemInfoEntries"].items()}
+    manifest["itemInfoEntries"] = {renamed[old]: item for old, item in manifest["itemInfoEntries"].items()}
+    manifest["rootModelIdentifier"] = renamed[manifest["rootModelIdentifier"]]
+    root = path / "Data" / manifest["itemInfoEntries"][manifest["rootModelIdentifier"]]["path"]
+    spec = Model_pb2.Model()
+    spec.ParseFromString(root.read_bytes())
+    root.write_bytes(spec.SerializeToString(deterministic=True))
+    manifest_path.write_text(json.dumps(manifest, indent=4, sort_keys=True) + "\n")
+    return path

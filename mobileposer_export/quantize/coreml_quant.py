@@ -23,7 +23,7 @@ from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.artifacts.card import parse_model_card
 from reference_runtime.constants import INCREMENTAL
 
-from mobileposer_export.export.coreml_export import quiet_coremltools
+from mobileposer_export.export.coreml_export import quiet_coremltools, save_mlpackage
 
 # Bits per network where a palettization keeps more than its own. Measured on the demo checkpoint's 13
 # golden sequences (stream): every LSTM at 4 bits drifts 10.8 cm per 10 s (the joints net places the
@@ -200,8 +200,7 @@ def compress_mlpackage(src, dst, precision: Precision) -> Path:
     dst = Path(dst)
     staging = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", dir=dst.parent))
     try:
-        with quiet_coremltools():
-            compressed.save(str(staging / dst.name))
+        save_mlpackage(compressed, staging / dst.name)
         if dst.exists():
             shutil.rmtree(dst)
         (staging / dst.name).rename(dst)
