@@ -355,3 +355,21 @@ def test_palette_is_near_the_optimal_one_dimensional_kmeans(seed):
     few = np.array([0.5, -0.25, 0.5, 0.125], dtype=np.float32)
     lut, indices = kmeans_palette(4)(few)
     np.testing.assert_array_equal(lut[indices], few)
+
+
+@pytest.mark.parametrize("precision", ["fp16", "int8-static"])
+def test_a_source_that_is_not_fp32_is_refused(fp32_onnx, tmp_path, capsys, precision):
+    """The quantizers start from fp32: from an int8 graph they wrote a graph its card mislabelled (fp16
+    over int8 kernels, which onnxruntime cannot load) and exited 0. int8 from int8 re-stores the weights."""
+    from mobileposer_export.cli import main
+
+    int8 = onnx_quant.quantize_int8_dynamic(fp32_onnx, tmp_path / "int8.onnx")
+    with pytest.raises(SystemExit) as exc:
+        main(["quantize", str(int8), "--precision", precision, "--out", str(tmp_path / "out.onnx")])
+    assert exc.value.code == 2 and not (tmp_path / "out.onnx").exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(int8) in err[0] and "measures int8" in err[0], err
+    with pytest.raises(SystemExit) as exc:
+        main(["quantize", str(int8), "--precision", "int8", "--out", str(tmp_path / "again.onnx")])
+    assert exc.value.code in (0, None)
+    assert Runner(tmp_path / "again.onnx").precision == "int8"

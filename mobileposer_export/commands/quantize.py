@@ -34,7 +34,7 @@ def quantize_command(
       mpx quantize out/stream_fp32.onnx --precision mixed --plan plan.json --out out/stream_mixed.onnx
       mpx quantize out/stream_fp32_ios18.mlpackage --precision coreml-p6 --out out/stream_p6_ios18.mlpackage
     """
-    from mobileposer_export.quantize.artifact import check_onnx_source, quantize_artifact
+    from mobileposer_export.quantize.artifact import check_float_source, check_onnx_source, quantize_artifact
     from mobileposer_export.quantize.calibration import sequences_from
 
     if not source.exists():
@@ -51,6 +51,7 @@ def quantize_command(
 
         if source.suffix != ".onnx":
             raise InputError(source, None, "--auto works on an fp32 .onnx step graph")
+        check_float_source(source, None)
         limits = budget_section(load_budgets(budget), budget_section_name, budget)
         calibration = sequences_from(sequences)
         result, timing = build_auto_plan(source, calibration, limits,

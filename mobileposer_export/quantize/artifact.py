@@ -26,6 +26,19 @@ def check_onnx_source(source: Path) -> None:
         raise InputError(source, exc.field, exc.problem) from None
 
 
+def check_float_source(source: Path, precision: Precision | None) -> None:
+    """The quantizers start from fp32 weights: another source would come out as a graph its card does
+    not describe. One exception: int8 from a dynamic-int8 graph re-stores its weights (signed int8
+    weights, as older exports hold them, become uint8 + 128), the one thing that quantizer changes there.
+    precision None: the --auto plan, which measures each layer against the fp32 graph."""
+    from reference_runtime.artifacts.precision import measure_artifact
+
+    measured = measure_artifact(source).precision
+    if measured != "fp32" and not (precision is Precision.INT8 and measured == "int8"):
+        raise InputError(source, None, f"measures {measured}; {precision or 'a plan'} is made from an fp32 step graph"
+                                       + (" (or, to re-store its weights, int8 from int8)" if precision is Precision.INT8 else ""))
+
+
 def _onnx_quantizer(precision: Precision, plan_path, sequence_paths):
     """The function writing `precision` from an fp32 .onnx (src, dst)."""
     from mobileposer_export.quantize import onnx_quant
@@ -53,6 +66,7 @@ def quantize_artifact(source: Path, out: Path, precision, plan_path=None, sequen
         return compress_mlpackage(source, out, precision)
     if source.suffix != ".onnx":
         raise InputError(source, None, f"{precision} needs an fp32 .onnx step graph")
+    check_float_source(source, precision)
     quantize = _onnx_quantizer(precision, plan_path, sequence_paths)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=Path(out).resolve().parent) as tmp:

@@ -37,7 +37,7 @@ def saturation_warning(path: Path, measured) -> str | None:
         return None
     return (f"{path}: its int8 kernels hold {measured.signed_dynamic_weights} signed int8 weights, and on this "
             f"CPU (x86 without VNNI) onnxruntime saturates their products, so the outputs are not the model's; "
-            f"re-quantize it (mpx quantize {path.name} --precision int8 stores them as uint8 + 128)")
+            f"re-quantize it: mpx quantize {path} --precision int8 --out NEW.onnx stores them as uint8 + 128")
 
 
 class OnnxRuntimeBackend:
