@@ -312,3 +312,19 @@ def test_bad_output_paths(resources, tmp_path, case):
         if problems:
             failures.append(f"{case[0]} / {kind}: {'; '.join(problems)}")
     assert not failures, "\n".join(failures)
+
+
+def test_every_command_prints_its_help(capsys):
+    """--help of every mpx command renders (compare's once raised a rich MarkupError: its help text held
+    "[/FORMAT]", which rich reads as a closing tag)."""
+    from mobileposer_export.cli import app, main
+
+    names = [c.name or c.callback.__name__ for c in app.registered_commands]
+    names += [f"{g.name} {c.name or c.callback.__name__}" for g in app.registered_groups
+              for c in g.typer_instance.registered_commands]
+    assert "compare" in names and len(names) > 10
+    for name in names:
+        with pytest.raises(SystemExit) as exc:
+            main([*name.split(), "--help"])
+        assert exc.value.code in (0, None), name
+        assert "Usage" in capsys.readouterr().out, name

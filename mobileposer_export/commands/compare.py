@@ -18,7 +18,8 @@ from mobileposer_export.cli_options import JsonFlag
 
 
 def compare_command(
-    a: str = typer.Argument(..., help="Reference: torch:CKPT, an artifact (.onnx/.ort/.mlpackage), an export DIR (its --mode fp32 graph), DIR#PRECISION[/FORMAT] or DIR/manifest.json#ENTRY."),
+    # help texts are rich markup: the backslash keeps "[/FORMAT]" from reading as a closing tag
+    a: str = typer.Argument(..., help="Reference: torch:CKPT, an artifact (.onnx/.ort/.mlpackage), an export DIR (its --mode fp32 graph), DIR#PRECISION\\[/FORMAT] or DIR/manifest.json#ENTRY."),
     b: str = typer.Argument(..., help="Candidate, same forms as A."),
     sequences: Optional[List[Path]] = typer.Option(None, "--sequences", help="IMU .npz files (key imu; optional kind, combo). Default: golden/sequences."),
     mode: Optional[str] = typer.Option(None, "--mode", help="stream or compat; default: the artifact's own mode."),
