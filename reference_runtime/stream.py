@@ -173,7 +173,7 @@ class StreamRunner:
         clean = self.guard.sanitise(frame, flags)
         self._handle_empty_run(clean, flags)
         if timestamp is not None:
-            self._handle_gap(float(timestamp), clean, flags)
+            self._handle_gap(self._check_timestamp(timestamp), clean, flags)
         self._last_clean[:] = clean
         frontend_done = time.perf_counter()
         result = self.backend.step(clean)
@@ -208,9 +208,14 @@ class StreamRunner:
         whole sequence at once through its run_sequence(imu); no guards or physics apply there."""
         imu = self._check_sequence(imu)
         if timestamps is not None:
-            timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+            try:
+                timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                raise InputError(None, "timestamps", "expected numbers (seconds)") from None
             if timestamps.shape[0] != imu.shape[0]:
                 raise InputError(None, "timestamps", f"expected {imu.shape[0]} values, got {timestamps.shape[0]}")
+            if not np.all(np.isfinite(timestamps)):
+                raise InputError(None, "timestamps", "expected finite seconds, got NaN or Inf")
         self.reset()
         if self.mode == "offline":
             return self._run_offline(imu)
@@ -297,12 +302,24 @@ class StreamRunner:
         return frame.reshape(IMU_DIM).astype(np.float32, copy=False)
 
     @staticmethod
+    def _check_timestamp(timestamp) -> float:
+        try:
+            seconds = float(timestamp)
+        except (TypeError, ValueError):
+            raise InputError(None, "timestamp", f"expected seconds as a number, got {timestamp!r}") from None
+        if not np.isfinite(seconds):
+            raise InputError(None, "timestamp", f"expected finite seconds, got {seconds}")
+        return seconds
+
+    @staticmethod
     def _check_sequence(imu) -> np.ndarray:
         imu = np.asarray(imu)
         if not (np.issubdtype(imu.dtype, np.floating) or np.issubdtype(imu.dtype, np.integer)):
             raise InputError(None, "imu", f"expected float32 numbers, got dtype {imu.dtype}")
         if imu.ndim != 2 or imu.shape[1] != IMU_DIM:
             raise InputError(None, "imu", f"expected shape (T, {IMU_DIM}), got {imu.shape}")
+        if imu.shape[0] == 0:
+            raise InputError(None, "imu", "expected at least one frame, got 0")
         return imu.astype(np.float32, copy=False)
 
 

@@ -21,13 +21,15 @@ def bench(tmp_path_factory) -> dict:
         pytest.skip("the demo checkpoint is missing")
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     try:
-        main(["bench", "--threads", "1,2", "--frames", "3", "--no-memory", "--json", str(out)])
+        # a turn longer than the run is the run: recorded as 3 timed + 30 warm-up frames
+        main(["bench", "--threads", "1,2", "--frames", "3", "--burst", "1000", "--no-memory", "--json", str(out)])
     except SystemExit as exc:
         assert not exc.code, f"mpx bench exited {exc.code}"
     return json.loads(out.read_text())
 
 
 def test_incremental_rows_are_labelled(bench):
+    assert bench["burst_frames"] == 33 == bench["frames"] + bench["warmup_frames"]
     incremental = [c for c in bench["configs"] if c["mode"] == "incremental"]
     onnx = {(c["precision"], c["physics"], c["threads"]) for c in incremental if c["backend"] == "onnxruntime"}
     assert {("fp32", physics, threads) for physics in (False, True) for threads in (1, 2)} <= onnx

@@ -205,3 +205,35 @@ def test_nan_frames_get_one_behaviour_in_both_replays(tmp_path, artifact):
     np.testing.assert_allclose(outputs["mpx"]["tran"], outputs["runtime"]["tran"], atol=1e-5)
     code, err = run_cli(["replay", source, "--artifact", artifact, "--out", tmp_path / "x.npz", "--nan", "drop"])
     assert code == 2 and "--nan" in err
+
+
+def test_float64_input_beyond_float32_is_refused_like_inf(tmp_path):
+    """A finite float64 value too large for float32 became Inf in the cast and slipped past --nan refuse
+    (masked, with numpy's overflow warning); it is refused naming the first such value."""
+    with np.load(SEQUENCE) as data:
+        imu = data["imu"][:20].astype(np.float64)
+    imu[7, 3] = 1e300
+    path = tmp_path / "huge.npz"
+    np.savez(path, imu=imu)
+    with pytest.raises(InputError) as info:
+        load_imu_sequence(path)
+    assert info.value.field == "imu" and "(7, 3)" in info.value.problem and "float32" in info.value.problem
+    held = load_imu_sequence(path, finite=False)  # --nan hold: the guard holds it as it holds an Inf
+    assert np.isinf(held[7, 3]) and np.isfinite(np.delete(held.reshape(-1), 7 * 60 + 3)).all()
+
+
+def test_the_runner_api_names_bad_sequences_and_timestamps(artifact):
+    from reference_runtime.runner import Runner
+
+    runner = Runner(artifact)
+    with np.load(SEQUENCE) as data:
+        imu = data["imu"][:5]
+    cases = [(lambda: runner.run(imu[:0]), "imu"),
+             (lambda: runner.run(imu, timestamps=["a"] * 5), "timestamps"),
+             (lambda: runner.run(imu, timestamps=[0, 1, np.nan, 3, 4]), "timestamps"),
+             (lambda: runner.step(imu[0], timestamp="abc"), "timestamp"),
+             (lambda: runner.step(imu[0], timestamp=float("nan")), "timestamp")]
+    for call, field in cases:
+        with pytest.raises(InputError) as info:
+            call()
+        assert info.value.field == field, info.value

@@ -243,6 +243,7 @@ def run_bench(checkpoint, skeleton, artifacts: dict[str, tuple[Path, str, str]],
     if frames < 1:
         raise InputError(None, "--frames", f"expected at least 1, got {frames}")
     imu = bench_sequence(frames + WARMUP_FRAMES)
+    burst = min(burst, len(imu))  # a longer turn is the whole run: recorded as what was run
     model = checkpoint.build_model()
     report = {"machine": machine_info(list(counts)), "frames": frames, "warmup_frames": WARMUP_FRAMES, "burst_frames": burst,
               "baselines": [], "configs": [], "skipped": list(skipped)}

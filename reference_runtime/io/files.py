@@ -152,7 +152,12 @@ def load_imu_sequence(path, finite: bool = True) -> np.ndarray:
     imu = require_array(data, "imu", path, shape_tail=(IMU_DIM,), ndim=2, finite=finite)
     if imu.shape[0] == 0:
         raise InputError(path, "imu", "expected at least one frame, got 0")
-    return imu.astype(np.float32)
+    with np.errstate(over="ignore"):  # a value beyond float32's range becomes Inf here: judged below
+        model_input = imu.astype(np.float32)
+    if finite and not np.all(np.isfinite(model_input)):
+        bad = np.argwhere(~np.isfinite(model_input))[0]
+        raise InputError(path, "imu", f"holds a value beyond float32's range (first at index {tuple(int(i) for i in bad)})")
+    return model_input
 
 
 def same_file(a, b) -> bool:
