@@ -148,6 +148,15 @@ def test_an_old_signed_int8_artifact_is_measured_and_warned_about_where_it_satur
             tensor = initializers[node.input[slot]]
             values = numpy_helper.to_array(tensor).astype(np.int16) - 128
             tensor.CopyFrom(numpy_helper.from_array(values.astype(np.int8), tensor.name))
+    relabelled = tmp_path / "relabelled_int8.onnx"  # signed weights under a card that says uint8
+    onnx.save(model, str(relabelled))
+    with pytest.raises(InputError) as info:
+        Runner(relabelled)
+    assert info.value.field == "model_card.int8_scheme.weights"
+    props = {p.key: p for p in model.metadata_props}
+    card = json.loads(props["model_card"].value)
+    card["int8_scheme"]["weights"] = "int8 symmetric, per output channel"  # what older exports wrote
+    props["model_card"].value = json.dumps(card)
     old = tmp_path / "old_int8.onnx"
     onnx.save(model, str(old))
     assert measure_artifact(current).signed_dynamic_weights == 0
@@ -161,12 +170,15 @@ def test_an_old_signed_int8_artifact_is_measured_and_warned_about_where_it_satur
     shown = subprocess.run([sys.executable, "-m", "reference_runtime", "info", str(old)],
                            capture_output=True, text=True, check=True)
     info = json.loads(shown.stdout)
+    inspected = subprocess.run([sys.executable, "-m", "mobileposer_export", "inspect", str(old)],
+                               capture_output=True, text=True, check=True).stdout
     if saturates_u8s8_products():
         assert len(messages) == 1 and str(old) in messages[0] and "--precision int8" in messages[0], messages
         assert info["warnings"] == messages
         assert shown.stderr.splitlines() == [f"warning: {messages[0]}"]  # one line on the command line
+        assert f"warning: {messages[0]}" in inspected.splitlines()
     else:
-        assert messages == [] and info["warnings"] == [] and shown.stderr == ""
+        assert messages == [] and info["warnings"] == [] and shown.stderr == "" and "warning" not in inspected
 
 
 def test_fp16_keeps_fp32_io_and_stays_close(fp32_onnx, sequences, tmp_path):

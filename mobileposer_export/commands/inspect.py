@@ -54,6 +54,7 @@ def inspect(
     if info["weight_precision"]:
         lines.append("weight precision: " + ", ".join(f"{k} {v}" for k, v in info["weight_precision"].items()))
     lines.append("exporter versions: " + ", ".join(f"{k} {v}" for k, v in card["exporter_versions"].items()))
+    lines += [f"warning: {w}" for w in info.get("warnings", ())]
     typer.echo("\n".join(lines))
 
 

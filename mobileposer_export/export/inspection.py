@@ -137,9 +137,12 @@ def inspect_artifact(path) -> dict:
         check_card_precision(path, card, measured)
         info["node_precision"] = measured.weights
     else:
+        from reference_runtime.backends.onnxruntime import saturation_warning
+
         measured = measure_artifact(path)
         check_card(path, card, measured)
         info["node_precision"] = measured.nodes
+        info["warnings"] = [w for w in (saturation_warning(path, measured),) if w]
     info["precision"] = measured.precision
     sha, size = artifact_digest(path)
     states = [{k: s[k] for k in ("name", "input", "output", "shape", "dtype")} for s in card.get("states", [])]

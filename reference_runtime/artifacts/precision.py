@@ -322,6 +322,12 @@ def check_claim(source, field: str, claim, measured: MeasuredPrecision, plan_nod
 def check_card(source, card: dict, measured: MeasuredPrecision) -> None:
     """A model card's precision, its plan and its per-node record must agree with the measurement."""
     check_claim(source, "model_card.precision", card.get("precision"), measured, plan_nodes(card))
+    scheme = card.get("int8_scheme")
+    stored = scheme.get("weights") if isinstance(scheme, dict) else None
+    # older int8 cards say "int8 symmetric, per output channel": those graphs hold signed weights
+    if isinstance(stored, str) and "uint8" in stored and measured.signed_dynamic_weights:
+        raise InputError(source, "model_card.int8_scheme.weights",
+                         f"says {stored!r}, but the graph's int8 kernels hold {measured.signed_dynamic_weights} signed int8 weights")
     record = card.get("node_precision")
     if record is None:
         return
