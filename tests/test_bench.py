@@ -55,6 +55,8 @@ def test_each_thread_count_is_compared_with_its_own_baseline(bench):
 
 
 def test_multiply_adds_and_floors(bench):
+    # counted from each graph, not from its card (whose `pruned` can be edited)
+    assert {c["multiply_adds_source"] for c in bench["configs"] if c["backend"] == "onnxruntime"} == {"graph"}
     rates = {r["threads"]: r for r in bench["machine"]["matmul"]}
     assert sorted(rates) == [1, 2]
     assert all(1 < r["fp32_gflops"] < 1e5 and 1 < r["int8_gops"] < 1e6 for r in rates.values())

@@ -305,33 +305,14 @@ def test_onnx_step_graph_matches_the_torch_reference(tmp_path, demo_model, imu, 
             np.testing.assert_allclose(out[key], expected[key][t], **TOL, err_msg=f"{key} at frame {t}")
 
 
-def _graph_multiply_adds(path) -> int:
-    """Multiply-adds of one call counted from the ONNX graph itself: every LSTM node's steps times
-    4h(n_in + h), every product with a weight its rows times the weight's size."""
-    import onnx
-
-    model = onnx.shape_inference.infer_shapes(onnx.load(str(path)))
-    weights = {w.name: list(w.dims) for w in model.graph.initializer}
-    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
-              for v in (*model.graph.value_info, *model.graph.input, *model.graph.output)}
-    total = 0
-    for node in model.graph.node:
-        if node.op_type == "LSTM":
-            steps, batch, n_in = shapes[node.input[0]]
-            _, gates, hidden = weights[node.input[2]]
-            total += steps * batch * gates * (n_in + hidden)
-        elif node.op_type in ("MatMul", "Gemm"):
-            weight = next((name for name in node.input[:2] if name in weights), None)
-            if weight is not None:  # products of two activations are the kinematics' 3 x 3 rotations
-                total += int(np.prod(shapes[node.input[0]][:-1])) * int(np.prod(weights[weight]))
-    return total
-
-
 @pytest.mark.parametrize("lookahead", [1, 4])
 def test_pruned_graph_computes_what_the_bench_counts_and_less_than_the_reference(tmp_path, demo_model, lookahead):
-    """The exported graph's own multiply-adds are compute_cost's pruned count (the bench's figure), and
-    fewer than the unpruned graph's, which are the reference's count."""
+    """The exported graph's own multiply-adds (counted from its nodes: the bench's figure) are
+    compute_cost's pruned count, whatever precision, and fewer than the unpruned graph's, which are the
+    reference's count."""
+    from mobileposer_export.bench.graph_cost import graph_multiply_adds
     from mobileposer_export.export.card import build_model_card
+    from mobileposer_export.quantize.onnx_quant import quantize_int8_dynamic
     from mobileposer_export.export.incremental_graph import (
         IncrementalStepGraph, export_incremental_onnx, incremental_initial_states,
     )
@@ -339,14 +320,16 @@ def test_pruned_graph_computes_what_the_bench_counts_and_less_than_the_reference
     from mobileposer_export.model.compute_cost import multiply_adds_per_frame
 
     model, skeleton = demo_model
-    pruned = _graph_multiply_adds(export_incremental_onnx(model, skeleton, tmp_path / "pruned.onnx", "demo", lookahead))
+    pruned_path = export_incremental_onnx(model, skeleton, tmp_path / "pruned.onnx", "demo", lookahead)
+    pruned = graph_multiply_adds(pruned_path)
     card = build_model_card(mode="incremental", precision="fp32", checkpoint_sha256="demo", skeleton=skeleton,
                             pruned=False, lookahead=lookahead)
-    full = _graph_multiply_adds(export_onnx(IncrementalStepGraph(model, skeleton, lookahead, pruned=False),
+    full = graph_multiply_adds(export_onnx(IncrementalStepGraph(model, skeleton, lookahead, pruned=False),
                                             incremental_initial_states(skeleton, lookahead), tmp_path / "full.onnx", card))
     assert pruned == multiply_adds_per_frame(model, "incremental", lookahead, pruned=True)["total"]
     assert full == multiply_adds_per_frame(model, "incremental", lookahead, pruned=False)["total"]
     assert pruned < full
+    assert graph_multiply_adds(quantize_int8_dynamic(pruned_path, tmp_path / "int8.onnx")) == pruned
 
 
 def test_runtime_numbers_rows_by_the_cards_lookahead(tmp_path, demo_model, imu):

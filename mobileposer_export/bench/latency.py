@@ -178,6 +178,7 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
 
     from reference_runtime.artifacts.precision import measure_artifact
 
+    from mobileposer_export.bench.graph_cost import artifact_multiply_adds
     from mobileposer_export.model.compute_cost import multiply_adds_per_frame
     from mobileposer_export.model.torch_backend import TorchReference
 
@@ -215,12 +216,15 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
         entry = {k: c[k] for k in ("name", "backend", "precision", "mode", "physics", "threads")}
         if c["mode"] == INCREMENTAL:
             entry["lookahead"] = c["lookahead"]
-        # what the graph computes: pruned or not, as its card says
-        cost = multiply_adds_per_frame(model, c["mode"], c["lookahead"], pruned=c["pruned"])["total"]
+        # what the graph computes, counted from the graph; an .ort file (not read here) as its card says
+        cost, source = artifact_multiply_adds(c["artifact"]), "graph"
+        if cost is None:
+            cost = multiply_adds_per_frame(model, c["mode"], c["lookahead"], pruned=c["pruned"])["total"]
+            source = "model card (pruned) and the checkpoint's layer sizes"
         entry.update({
             "artifact": str(c["artifact"]), "stages": stages,
             "speedup_vs_baseline_p50": base["p50_ms"] / stages["total"]["p50_ms"],
-            "multiply_adds": int(cost), "weights": measure_artifact(c["artifact"]).weights,
+            "multiply_adds": int(cost), "multiply_adds_source": source, "weights": measure_artifact(c["artifact"]).weights,
             "budget_ms": FRAME_BUDGET_MS, "within_budget": stages["total"]["p99_ms"] < FRAME_BUDGET_MS,
             "physics_fallbacks": int(getattr(c["runner"].physics, "fallbacks", 0)) if c["physics"] else 0,
         })
