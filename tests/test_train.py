@@ -12,7 +12,8 @@ import torch
 from mobileposer_export.model.checkpoints import load_checkpoint, save_checkpoint, seeded_model
 from mobileposer_export.validation.evaluation import score_sequence, standing_pose, translation_error_cm
 from mobileposer_export.training.train import (
-    TrainConfig, WindowSampler, forward_kinematics_torch, make_sequence, module_losses, train, velocity_loss,
+    TrainConfig, WindowSampler, checkpoint_metadata, forward_kinematics_torch, make_sequence, module_losses, train,
+    velocity_loss,
 )
 from reference_runtime.constants import COMBOS, site_mask
 from reference_runtime.body.rotations import forward_kinematics
@@ -86,7 +87,28 @@ def test_training_is_deterministic_and_resumes_exactly(tiny_data, tmp_path):
     straight = train(TrainConfig(steps=3, **cfg), tmp_path / "other.state", data=tiny_data)
     for (k, a), b in zip(resumed.model.state_dict().items(), straight.model.state_dict().values()):
         assert torch.equal(a, b), k
-    assert resumed.history[-1] == {**straight.history[-1], "seconds": resumed.history[-1]["seconds"]}
+    assert resumed.history[-1] == straight.history[-1]
+
+
+def test_a_checkpoint_does_not_depend_on_the_clock(tiny_data, tmp_path, monkeypatch):
+    """Two runs of one config, one of them on a clock that runs 100 times faster, saved under two names,
+    write byte-equal checkpoints: training seconds go to the train command's manifest and log, not into
+    the file, and the archive inside is not named after the random temporary file it is written to."""
+    import hashlib
+    import time
+
+    from mobileposer_export.training import train as train_module
+
+    cfg = TrainConfig(steps=2, batch_size=2, window=WINDOW, sequences=3, seconds=6.0, log_every=1)
+    digests = []
+    for speed in (1.0, 100.0):
+        clock = time.perf_counter
+        monkeypatch.setattr(train_module.time, "perf_counter", lambda: clock() * speed)
+        result = train(cfg, None, data=tiny_data)
+        monkeypatch.undo()
+        path = save_checkpoint(tmp_path / f"run{speed:g}.pt", result.model, checkpoint_metadata(cfg, result.step, result.history))
+        digests.append(hashlib.sha256(path.read_bytes()).hexdigest())
+    assert digests[0] == digests[1]
 
 
 def test_losses_fall_on_a_fixed_batch(tiny_data):

@@ -104,14 +104,14 @@ def train(
                          burn_in=burn_in)
     state_path = state or out.with_name(out.name + ".state")
 
-    def log(entry):
-        text = " ".join(f"{k}={v}" for k, v in entry.items())
+    def log(entry, seconds):
+        text = " ".join(f"{k}={v}" for k, v in entry.items()) + f" seconds={seconds:.1f}"
         typer.echo(f"[train] {text}", err=True)
         sys.stderr.flush()
 
     started = time.time()
     result = run_training(config, state_path, device=device, resume=resume, progress=frame_progress, log=log)
-    meta = checkpoint_metadata(config, result.step, result.history, result.seconds)
+    meta = checkpoint_metadata(config, result.step, result.history)
     save_checkpoint(out, result.model, meta, half=half)
     summary = {"checkpoint": str(out), "sha256": file_sha256(out), "steps": result.step,
                "train_seconds": round(result.seconds, 1), "final_losses": result.history[-1] if result.history else {},

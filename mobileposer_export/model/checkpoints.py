@@ -110,11 +110,18 @@ def save_checkpoint(path, model_or_state: MobilePoserNetworks | dict, metadata: 
         state = {k: v.half() for k, v in state.items()}
     payload = {"format": OWN_FORMAT, "format_version": OWN_FORMAT_VERSION, "state_dict": state,
                "metadata": dict(metadata or {})}
-    return atomic_write(path, lambda tmp: torch.save(payload, tmp))
+    return atomic_write(path, lambda tmp: save_torch_file(payload, tmp))
+
+
+def save_torch_file(obj, path) -> None:
+    """torch.save through a file object: given a path, torch names the archive inside after the file,
+    and atomic_write's temporary name is random, so the same payload came out as different bytes."""
+    with open(path, "wb") as f:
+        torch.save(obj, f)
 
 
 def save_release_state_dict(path, model: MobilePoserNetworks) -> Path:
-    return atomic_write(path, lambda tmp: torch.save(model.state_dict(), tmp))
+    return atomic_write(path, lambda tmp: save_torch_file(model.state_dict(), tmp))
 
 
 def seeded_model(seed: int = 1234) -> MobilePoserNetworks:

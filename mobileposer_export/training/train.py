@@ -42,7 +42,7 @@ from reference_runtime.io.files import atomic_write
 from reference_runtime.body.rotations import matrix_to_r6d
 from reference_runtime.body.skeleton import default_skeleton
 
-from mobileposer_export.model.checkpoints import load_checkpoint
+from mobileposer_export.model.checkpoints import load_checkpoint, save_torch_file
 from mobileposer_export.model.kinematics import reduced_r6d_to_local_pose
 from mobileposer_export.model.networks import MobilePoserNetworks, RNNBlock
 from mobileposer_export.synth.imu import synthesize
@@ -374,8 +374,10 @@ class TrainResult:
     resumed_from: int = 0  # step the run continued from (0: from scratch)
 
 
-def checkpoint_metadata(config: TrainConfig, step: int, history: list[dict], seconds: float) -> dict:
-    return {"training": {"config": config.to_dict(), "step": step, "seconds": round(seconds, 1),
+def checkpoint_metadata(config: TrainConfig, step: int, history: list[dict]) -> dict:
+    """What a checkpoint records of its training: a function of the run's inputs only (no wall-clock
+    time, which the train command's manifest records), so a rerun writes the same bytes."""
+    return {"training": {"config": config.to_dict(), "step": step,
                          "last_losses": history[-1] if history else {},
                          "data": {"generator": "mobileposer_export.synth.motion (procedural)",
                                   "sequence_seeds": f"data_seed * {TRAIN_SEED_STRIDE} + i, i < {config.sequences}",
@@ -388,7 +390,7 @@ def save_training_state(path: Path, model, optimizers, step: int, config: TrainC
     state = {"model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
              "optimizers": {k: o.state_dict() for k, o in optimizers.items()}, "step": step,
              "config": json.dumps(config.to_dict()), "history": json.dumps(history), "seconds": seconds}
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
+    atomic_write(path, lambda tmp: save_torch_file(state, tmp))
 
 
 def train(config: TrainConfig, state_path: Path | None = None, device: str = "auto", resume: bool = False,
@@ -449,11 +451,10 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
             optimizers[name].step()
         done = step + 1
         if done % config.log_every == 0 or done == config.steps:
-            entry = {"step": done, **{k: round(v.item(), 6) for k, v in losses.items()},
-                     "seconds": round(seconds_before + time.perf_counter() - began, 1)}
+            entry = {"step": done, **{k: round(v.item(), 6) for k, v in losses.items()}}
             history.append(entry)
             if log is not None:
-                log(entry)
+                log(entry, seconds_before + time.perf_counter() - began)
         if state_path is not None and (done % config.checkpoint_every == 0 or done == config.steps):
             save_training_state(state_path, model, optimizers, done, config, history,
                                 seconds_before + time.perf_counter() - began)
