@@ -113,3 +113,15 @@ def test_a_burst_below_one_frame_is_refused(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--burst" in err[0] and "at least 1" in err[0], err
+
+
+def test_the_weight_floor_knows_each_stored_size_or_refuses():
+    """Bytes per element from the dtype (an unknown one was counted as 4 bytes: a made-up floor)."""
+    from mobileposer_export.bench.floor import weight_floor_ms
+
+    rates = {"fp32_gb_per_s": 10.0, "int8_gb_per_s": 20.0}
+    assert weight_floor_ms({"fp16": 10_000_000}, rates) == pytest.approx(2.0)    # 20 MB at 10 GB/s
+    assert weight_floor_ms({"uint8": 10_000_000}, rates) == pytest.approx(0.5)   # 10 MB at 20 GB/s
+    assert weight_floor_ms({"int4": 10_000_000}, rates) == pytest.approx(0.25)   # 5 MB at the 8-bit rate
+    with pytest.raises(ValueError, match="type99"):
+        weight_floor_ms({"type99": 1}, rates)

@@ -23,7 +23,9 @@ import numpy as np
 MATMUL_SHAPE = (45, 512, 1024)  # rows (window frames), inner (layer input), columns (4 gates x 256)
 # the weights a one-row product streams: the demo model's size (6.7 M weights), beyond any core's L2
 STREAM_SHAPE = (6656, 1024)
-DTYPE_BYTES = {"fp32": 4, "fp16": 2, "bf16": 2, "int8": 1, "uint8": 1, "int32": 4, "int64": 8, "fp64": 8}
+# bytes per stored element of every dtype the precision reader names (artifacts.precision.DTYPES) but strings
+DTYPE_BYTES = {"fp32": 4, "fp16": 2, "bf16": 2, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4,
+               "uint32": 4, "int64": 8, "uint64": 8, "fp64": 8, "bool": 1, "int4": 0.5, "uint4": 0.5}
 ITERATIONS = 200
 REPEATS = 5
 
@@ -132,11 +134,13 @@ def weight_streaming(threads: int, shape: tuple[int, int] = STREAM_SHAPE) -> dic
 
 def weight_floor_ms(weights: dict[str, int], streaming: dict) -> float:
     """Milliseconds reading stored weights (elements per dtype) once takes at the measured streaming rates:
-    8-bit weights at the int8 product's, every other dtype at the fp32 product's."""
+    weights of 8 bits or fewer at the int8 product's, every other dtype at the fp32 product's."""
     seconds = 0.0
     for dtype, elements in weights.items():
-        size = DTYPE_BYTES.get(dtype, 4) * elements
-        rate = streaming["int8_gb_per_s"] if DTYPE_BYTES.get(dtype) == 1 else streaming["fp32_gb_per_s"]
+        if dtype not in DTYPE_BYTES:  # a floor from a guessed size would be a made-up figure
+            raise ValueError(f"weights stored as {dtype}: no size known for a floor")
+        size = DTYPE_BYTES[dtype] * elements
+        rate = streaming["int8_gb_per_s"] if DTYPE_BYTES[dtype] <= 1 else streaming["fp32_gb_per_s"]
         seconds += size / (rate * 1e9)
     return seconds * 1000.0
 

@@ -151,7 +151,7 @@ def _floors(entry: dict, throughput: dict) -> dict:
     weights (stored elements per dtype, every one read each frame) at the measured streaming rates.
     A mixed graph's fp32 nodes run slower than the int8 rate, but a floor must stay below the graph:
     on an AMD EPYC its mixed stream graph ran faster than its multiply-adds at the fp32 rate."""
-    eight_bit = any(DTYPE_BYTES.get(dtype) == 1 for dtype in entry["weights"])
+    eight_bit = any(DTYPE_BYTES.get(dtype, 4) <= 1 for dtype in entry["weights"])
     rate, basis = ((max(throughput["int8_gops"], throughput["fp32_gflops"]), "int8 matmul") if eight_bit
                    else (throughput["fp32_gflops"], "fp32 matmul"))
     return {"floor_ms": floor_ms(entry["multiply_adds"], rate), "floor_basis": basis,
