@@ -91,6 +91,14 @@ def test_budgets(tmp_path):
     path.write_text("[accuracy.int8]\nmean_angle_deg = 1.5\n")
     with pytest.raises(InputError, match="_max or _min"):
         budget_section(load_budgets(path), "accuracy.int8", path)
+    # no limit, an infinite or NaN one, or a bool (an int to Python) would let anything pass
+    for text in ("[accuracy.int8]\n", "[accuracy]\n[accuracy.int8]\nmean_angle_deg_max = 1.5\n",
+                 "[accuracy.int8]\nmean_angle_deg_max = inf\n", "[accuracy.int8]\nmean_angle_deg_max = nan\n",
+                 "[accuracy.int8]\nmean_angle_deg_max = true\n"):
+        path.write_text(text)
+        section = "accuracy" if text.startswith("[accuracy]") else "accuracy.int8"
+        with pytest.raises(InputError):
+            budget_section(load_budgets(path), section, path)
 
 
 @pytest.fixture(scope="module")
@@ -108,13 +116,18 @@ def demo_exports(tmp_path_factory):
     return root / "a", root / "b"
 
 
-def compare_cli(a, b) -> tuple[int, dict]:
-    """`mpx compare A B` on SEQUENCES against golden/budgets.toml: (exit code, JSON report)."""
+def compare_cli(a, b, *options, budget=True) -> tuple[int, dict | str]:
+    """`mpx compare A B` on SEQUENCES (against golden/budgets.toml unless budget=False): (exit code, the
+    JSON report, or on exit 2 the error line)."""
     sequences = [arg for seq in SEQUENCES for arg in ("--sequences", str(seq))]
+    budgets = ["--budget", str(GOLDEN_DIR / "budgets.toml")] if budget else []
     proc = subprocess.run([sys.executable, "-m", "mobileposer_export", "compare", str(a), str(b), *sequences,
-                           "--budget", str(GOLDEN_DIR / "budgets.toml"), "--json"], capture_output=True, text=True,
+                           *budgets, *options, "--json"], capture_output=True, text=True,
                           timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"})  # torch threads spin on a busy machine
-    assert "Traceback" not in proc.stderr and proc.returncode in (0, 1), proc.stderr
+    assert "Traceback" not in proc.stderr and proc.returncode in (0, 1, 2), proc.stderr
+    if proc.returncode == 2:
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        return 2, proc.stderr.strip()
     return proc.returncode, json.loads(proc.stdout)
 
 
@@ -134,9 +147,24 @@ def test_torch_and_its_onnx_export_agree_within_the_fp32_budget(demo_exports):
 
 def test_a_separately_exported_artifact_gives_the_same_outputs(demo_exports):
     a, b = demo_exports
-    code, report = compare_cli(f"{a / 'manifest.json'}#stream_fp32.onnx", b / "stream_fp32.onnx")
+    code, report = compare_cli(f"{a / 'manifest.json'}#stream_fp32.onnx", b / "stream_fp32.onnx", budget=False)
     assert code == 0 and report["passed"]
     assert all(e["max_abs"] == 0 for e in report["tensor"].values()), report["tensor"]
+
+
+def test_a_budget_verdict_needs_an_fp32_reference_other_than_b_and_b_s_own_section(demo_exports, tmp_path):
+    """Budgets are B's drift from an fp32 reference: B against itself (or its byte-identical twin) drifts
+    by nothing, an int8 A moves the reference, and another precision's section is looser; each was a pass."""
+    from mobileposer_export.quantize.onnx_quant import quantize_int8_dynamic
+
+    a, b = demo_exports
+    int8 = quantize_int8_dynamic(a / "stream_fp32.onnx", tmp_path / "stream_int8.onnx")
+    code, error = compare_cli(a / "stream_fp32.onnx", b / "stream_fp32.onnx")
+    assert code == 2 and "same model as A" in error
+    code, error = compare_cli(int8, int8)
+    assert code == 2 and "measures int8" in error
+    code, error = compare_cli(a / "stream_fp32.onnx", int8, "--budget-section", "accuracy.coreml-p4")
+    assert code == 2 and "accuracy.int8" in error and "--budget-section" in error
 
 
 @pytest.mark.parametrize("weight, fails, holds", [

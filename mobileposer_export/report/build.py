@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.comparator.budgets import check_budgets, load_budgets
+from reference_runtime.comparator.budgets import budget_section, check_budgets, load_budgets
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write
 
@@ -25,11 +25,20 @@ DEFAULT_PRECISIONS = ("fp32", "int8")
 DEFAULT_LOOKAHEADS = (0, 1, 2, 3, 4)
 
 
+def _frame_budget_ms(budgets: dict, budgets_path) -> float:
+    """latency.frame.hz60_ms: the frame budget the report's rows are held to (default 1000 / 60)."""
+    from mobileposer_export.bench.latency import FRAME_BUDGET_MS
+
+    value = budgets.get("latency", {}).get("frame", {}).get("hz60_ms", FRAME_BUDGET_MS)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 1000:
+        raise InputError(budgets_path, "latency.frame.hz60_ms", f"expected milliseconds in (0, 1000], got {value!r}")
+    return float(value)
+
+
 def _latency_summary(lat: dict, name: str, frame_budget_ms: float, budgets: dict, budgets_path) -> dict:
     plain = next(c for c in lat["configs"] if c["artifact"] == name and not c["physics"])
     physics = next(c for c in lat["configs"] if c["artifact"] == name and c["physics"])
-    stage_limits = budgets.get("latency", {}).get("stages", {})
-    limits = {k: v for k, v in stage_limits.items() if isinstance(v, (int, float))}
+    limits = budget_section(budgets, "latency.stages", budgets_path) if "stages" in budgets.get("latency", {}) else {}
     measured = {"physics_p99_ms": physics["stages"]["physics"]["p99_ms"],
                 "total_with_physics_p99_ms": physics["stages"]["total"]["p99_ms"]}
     checks = [c.to_dict() for c in check_budgets(limits, measured)]
@@ -50,7 +59,7 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
     import torch
 
     from mobileposer_export.backends import make_backend
-    from mobileposer_export.bench.latency import FRAME_BUDGET_MS, machine_info
+    from mobileposer_export.bench.latency import machine_info
     from mobileposer_export.export.inspection import inspect_artifact
 
     started = time.perf_counter()
@@ -71,7 +80,7 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
         raise InputError(None, "--sequence-frames", f"expected at least 1, got {sequence_frames}")
     budgets_path = Path(budgets_path) if budgets_path is not None else GOLDEN_DIR / "budgets.toml"
     budgets = load_budgets(budgets_path)
-    frame_budget_ms = float(budgets.get("latency", {}).get("frame", {}).get("hz60_ms", FRAME_BUDGET_MS))
+    frame_budget_ms = _frame_budget_ms(budgets, budgets_path)
     # every input is read and checked before anything is written
     checkpoint = resolve_checkpoint(checkpoint_path)
     skeleton = resolve_skeleton_for(checkpoint, skeleton_path)

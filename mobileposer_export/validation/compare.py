@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.comparator.budgets import budget_section
+from reference_runtime.artifacts.manifest import artifact_digest
+from reference_runtime.comparator.budgets import budget_name, budget_section
 from reference_runtime.comparator.harness import ImuSequence, evaluate
 from reference_runtime.constants import COMBOS, IMU_DIM, N_SITES
 from reference_runtime.errors import InputError
@@ -96,6 +97,25 @@ def open_spec(spec: str, mode: str | None, skeleton_path=None):
     return make_backend(ARTIFACT_BACKENDS[path.suffix], mode, artifact=path)
 
 
+def _identity(runner) -> str | None:
+    """What a runner runs, as bytes: its artifact's digest, or (the torch backend) its checkpoint's sha256."""
+    path = getattr(runner.backend, "path", None)
+    if path is not None:
+        return "artifact " + artifact_digest(path)[0]
+    checkpoint = runner.card.raw.get("source_checkpoint_sha256")
+    return None if checkpoint is None else "checkpoint " + checkpoint
+
+
+def _check_budget_judgeable(spec_a: str, spec_b: str, runner_a, runner_b) -> None:
+    """The budgets are B's drift from an fp32 reference: A must be one, and not B itself (against
+    itself any artifact drifts by nothing)."""
+    if getattr(runner_a, "precision", "fp32") != "fp32":
+        raise InputError(spec_a, "A", f"measures {runner_a.precision}; budgets judge B against an fp32 reference")
+    same = _identity(runner_a)
+    if same is not None and same == _identity(runner_b):
+        raise InputError(spec_b, "B", "is the same model as A; against itself anything meets a budget")
+
+
 def compare(spec_a: str, spec_b: str, sequence_paths, mode: str | None = None, skeleton_path=None,
             progress=None, budgets: dict | None = None, section: str | None = None, budgets_path=None) -> dict:
     """Run A and B over every sequence from a reset; B's differences from A in tensors and pose space,
@@ -108,7 +128,11 @@ def compare(spec_a: str, spec_b: str, sequence_paths, mode: str | None = None, s
     sequences = [load_sequence(p) for p in sequence_paths]
     limits = None
     if budgets is not None:
-        section = section or f"accuracy.{getattr(runner_b, 'precision', 'fp32')}"
+        _check_budget_judgeable(spec_a, spec_b, runner_a, runner_b)
+        expected = budget_name(runner_b.name, getattr(runner_b, "precision", "fp32"))
+        if section is not None and section != expected:  # a looser section would pass a worse artifact
+            raise InputError(budgets_path, "--budget-section", f"B measures {runner_b.precision}, judged by {expected}, not {section}")
+        section = expected
         limits = budget_section(budgets, section, budgets_path)
     result = evaluate(runner_a, runner_b, sequences, limits, progress=progress)
     report = {

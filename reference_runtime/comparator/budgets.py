@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,9 +55,13 @@ def budget_section(budgets: dict, dotted: str, source) -> dict[str, float]:
     if not isinstance(node, dict):
         raise InputError(source, dotted, f"expected a table of limits, got {type(node).__name__}")
     limits = {k: v for k, v in node.items() if not isinstance(v, dict)}
+    if not limits:  # a verdict with nothing to check would pass anything
+        raise InputError(source, dotted, f"holds no limits; sections with limits: {', '.join(_sections(budgets))}")
     for key, value in limits.items():
-        if not (key.endswith("_max") or key.endswith("_min")) or not isinstance(value, (int, float)):
-            raise InputError(source, f"{dotted}.{key}", "expected a number under a name ending in _max or _min")
+        # bool is an int to Python; an infinite or NaN limit is no limit
+        if (not (key.endswith("_max") or key.endswith("_min")) or isinstance(value, bool)
+                or not isinstance(value, (int, float)) or not math.isfinite(value)):
+            raise InputError(source, f"{dotted}.{key}", "expected a finite number under a name ending in _max or _min")
     return limits
 
 
