@@ -173,3 +173,22 @@ def test_every_card_reader_refuses_what_the_runtime_refuses(demo_export, tmp_pat
     out = tmp_path / "q.onnx"
     assert_refused(run("mobileposer_export", "quantize", forged, "--precision", "int8", "--out", out), forged, "model_card.fps")
     assert not out.exists()
+
+
+def test_a_manifest_that_lists_a_file_twice_or_misnames_its_mode_or_format_is_refused(demo_export, tmp_path):
+    """A second entry for stream_fp32.onnx claiming int8 made `golden verify --precision int8` pass the
+    fp32 graph under the int8 budgets; a mode or format no artifact can have was accepted as written."""
+    manifest = json.loads((demo_export / "manifest.json").read_text())
+    first = entry_index(manifest, "stream_fp32.onnx")
+    duplicate = dict(manifest["artifacts"][first], precision="int8")
+    edits = {"twice": (lambda m: m["artifacts"].append(duplicate), f"artifacts[{len(manifest['artifacts'])}]"),
+             "mode": (lambda m: m["artifacts"][first].update(mode="offline"), f"artifacts[{first}].mode"),
+             "format": (lambda m: m["artifacts"][first].update(format="coreml"), f"artifacts[{first}].format")}
+    for name, (edit, field) in edits.items():
+        export = tmp_path / name
+        shutil.copytree(demo_export, export)
+        edited = json.loads(json.dumps(manifest))
+        edit(edited)
+        (export / "manifest.json").write_text(json.dumps(edited, indent=1))
+        proc = run("mobileposer_export", "golden", "verify", export, "--precision", "int8", "--sequences", "walk_rp")
+        assert_refused(proc, export / "manifest.json", field)

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.artifacts.manifest import CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest
+from reference_runtime.artifacts.manifest import (
+    ARTIFACT_FORMATS, CARD_FORMAT_VERSION, CARD_KEY, MANIFEST_NAME, listed_artifact, load_manifest,
+)
 from reference_runtime.body.skeleton import Skeleton, skeleton_from_dict
 from reference_runtime.constants import (
     ACC_SCALE, FPS, INCREMENTAL, LOOKAHEADS, ONLINE_MODES, OUTPUT_INDEX, OUTPUT_LAG_FRAMES, SITES, VEL_SCALE, WINDOW,
@@ -20,7 +22,6 @@ from reference_runtime.constants import (
 from reference_runtime.errors import InputError
 
 # the manifest's artifact formats and their file suffixes; a picker lists those its caller can open
-ARTIFACT_FORMATS = {"onnx": ".onnx", "ort": ".ort", "coreml": ".mlpackage"}
 ONNX_FORMATS = ("onnx", "ort")
 
 

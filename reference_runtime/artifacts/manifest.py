@@ -11,9 +11,11 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from reference_runtime.constants import INCREMENTAL, LOOKAHEADS
+from reference_runtime.constants import INCREMENTAL, LOOKAHEADS, ONLINE_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import file_sha256, read_json
+
+ARTIFACT_FORMATS = {"onnx": ".onnx", "ort": ".ort", "coreml": ".mlpackage"}  # format -> file suffix
 
 MANIFEST_NAME = "manifest.json"
 CARD_KEY = "model_card"  # the metadata key of the model card in every artifact (ONNX and Core ML)
@@ -165,17 +167,28 @@ def load_manifest(target) -> Manifest:
         raise InputError(path, "artifacts", "lists no artifacts; an export holds at least one")
     manifest = Manifest(path, path.parent, raw, ())
     entries = []
+    first_listed: dict[Path, str] = {}
     for i, item in enumerate(raw["artifacts"]):
         field = f"artifacts[{i}]"
         if not isinstance(item, dict):
             raise InputError(path, field, f"expected an object, got {type(item).__name__}")
-        files = [_listed(manifest, item, field)]
-        files += [_listed(manifest, value, f"{field}.{key}") for key, value in item.items()
-                  if isinstance(value, dict) and "sha256" in value]
+        records = [(field, item)] + [(f"{field}.{key}", value) for key, value in item.items()
+                                     if isinstance(value, dict) and "sha256" in value]
+        files = [_listed(manifest, record, where) for where, record in records]
+        for (where, _), listed in zip(records, files):
+            # a second entry for one file could claim another precision or mode for it
+            if listed.path in first_listed:
+                raise InputError(path, where, f"lists {listed.path.name} again (first at {first_listed[listed.path]})")
+            first_listed[listed.path] = where
         mode = _string(path, item, "mode", field)
-        entries.append(ManifestEntry(i, files[0].path, _string(path, item, "format", field),
-                                     _string(path, item, "precision", field), mode, item, tuple(files),
-                                     _lookahead(path, item, field, mode)))
+        if mode not in ONLINE_MODES:
+            raise InputError(path, f"{field}.mode", f"expected one of {', '.join(ONLINE_MODES)}, got {mode!r}")
+        fmt = _string(path, item, "format", field)
+        if ARTIFACT_FORMATS.get(fmt) != files[0].path.suffix.lower():
+            raise InputError(path, f"{field}.format", f"{fmt!r} is not the format of {files[0].path.name}; "
+                                                      f"formats: {', '.join(f'{k} ({v})' for k, v in ARTIFACT_FORMATS.items())}")
+        entries.append(ManifestEntry(i, files[0].path, fmt, _string(path, item, "precision", field), mode, item,
+                                     tuple(files), _lookahead(path, item, field, mode)))
     return Manifest(path, path.parent, raw, tuple(entries))
 
 
