@@ -192,3 +192,20 @@ def test_a_manifest_that_lists_a_file_twice_or_misnames_its_mode_or_format_is_re
         (export / "manifest.json").write_text(json.dumps(edited, indent=1))
         proc = run("mobileposer_export", "golden", "verify", export, "--precision", "int8", "--sequences", "walk_rp")
         assert_refused(proc, export / "manifest.json", field)
+
+
+def test_a_mode_the_card_does_not_state_is_refused_by_verify_and_bench(demo_export, tmp_path):
+    """`--mode` and a manifest's mode must be the card's: an incremental graph verified with --mode
+    stream, or listed as stream, passed under the other mode's name."""
+    artifact = demo_export / "stream_fp32.onnx"
+    proc = run("mobileposer_export", "golden", "verify", artifact, "--mode", "compat", "--sequences", "walk_rp")
+    assert_refused(proc, artifact, "model_card.mode")
+    proc = run("mobileposer_export", "bench", "--artifacts", artifact, "--mode", "compat", "--frames", "2", "--no-memory")
+    assert_refused(proc, artifact, "compat")
+    export = tmp_path / "relabelled"
+    shutil.copytree(demo_export, export)
+    manifest = json.loads((export / "manifest.json").read_text())
+    manifest["artifacts"][entry_index(manifest, "stream_fp32.onnx")]["mode"] = "compat"
+    (export / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    proc = run("mobileposer_export", "golden", "verify", export, "--mode", "compat", "--sequences", "walk_rp")
+    assert_refused(proc, export / "manifest.json", "artifacts[stream_fp32.onnx].mode")

@@ -88,7 +88,7 @@ def _picked(artifacts: Path, mode, precision, fmt) -> dict[str, tuple[Path, str,
     from reference_runtime.runner import Runner
 
     path = resolve_artifact(artifacts, mode, precision, fmt).path
-    runner = Runner(path, warmup_frames=0)  # its mode and measured precision
+    runner = Runner(path, mode=mode, warmup_frames=0)  # its mode (checked against --mode) and measured precision
     return {f"onnx-{runner.precision}-{runner.mode}": (path, runner.precision, runner.mode)}
 
 

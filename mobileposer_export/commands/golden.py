@@ -67,9 +67,9 @@ def verify_command(
         from reference_runtime.artifacts.card import ARTIFACT_FORMATS, resolve_artifact
         paths = [resolve_artifact(target, mode, precision, fmt, tuple(ARTIFACT_FORMATS)).path]
     for path in frame_progress(paths, "verify"):
-        reports.append(verify_artifact(path, golden, names, manifest=manifest))
+        reports.append(verify_artifact(path, golden, names, manifest=manifest, mode=mode))
         if physics and reports[-1]["backend"] == "onnx" and reports[-1]["precision"] == "fp32" and reports[-1]["mode"] == "stream":
-            reports.append(verify_artifact(path, golden, names, physics=True, manifest=manifest))
+            reports.append(verify_artifact(path, golden, names, physics=True, manifest=manifest, mode=mode))
     passed = all(r["passed"] for r in reports)
     if as_json:
         print_json({"passed": passed, "reports": reports})

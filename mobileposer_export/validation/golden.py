@@ -278,13 +278,14 @@ def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
 
 
 def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[str] | None = None,
-                    physics: bool = False, manifest: dict | None = None) -> dict:
-    """Run one artifact over the golden sequences; every budget of its precision with its measured value."""
+                    physics: bool = False, manifest: dict | None = None, mode: str | None = None) -> dict:
+    """Run one artifact over the golden sequences; every budget of its precision with its measured value.
+    mode: the mode asked for (--mode), which the artifact's card must have."""
     from mobileposer_export.backends import backend_for_artifact, make_backend
 
     manifest = manifest or check_manifest(golden_dir)
     backend_kind = backend_for_artifact(path)
-    backend = make_backend(backend_kind, None, artifact=path, physics=physics)
+    backend = make_backend(backend_kind, mode, artifact=path, physics=physics)
     card_sha = backend.card.raw.get("source_checkpoint_sha256")
     if card_sha and card_sha != manifest["checkpoint"]["sha256"]:
         raise InputError(path, "model_card.source_checkpoint_sha256",

@@ -54,8 +54,12 @@ class ArtifactRef:
     lookahead: int | None = None  # the manifest entry's, for incremental artifacts
 
 
-def check_listed_lookahead(ref: ArtifactRef, card: ModelCard) -> None:
-    """A manifest that relabels an artifact's lookahead is refused: the card's is what the graph does."""
+def check_listed_labels(ref: ArtifactRef, card: ModelCard) -> None:
+    """A manifest that relabels an artifact's mode or lookahead is refused: the card's is what the graph
+    does (and the card's mode is checked against the graph's inputs when it is opened)."""
+    if ref.manifest is not None and ref.mode is not None and ref.mode != card.mode:
+        raise InputError(ref.manifest, f"artifacts[{ref.path.name}].mode",
+                         f"says {ref.mode}, but the artifact's model card says {card.mode}")
     if ref.manifest is not None and ref.lookahead is not None and ref.lookahead != card.lookahead:
         raise InputError(ref.manifest, f"artifacts[{ref.path.name}].lookahead",
                          f"says {ref.lookahead}, but the artifact's model card says {card.lookahead}")

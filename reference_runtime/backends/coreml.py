@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.artifacts.card import ArtifactRef, ModelCard, StateEntry, check_listed_lookahead, parse_model_card
+from reference_runtime.artifacts.card import ArtifactRef, ModelCard, StateEntry, check_listed_labels, parse_model_card
 from reference_runtime.artifacts.manifest import CARD_KEY, listed_artifact
 from reference_runtime.backends.base import all_finite
 from reference_runtime.backends.coreml_mil import (
@@ -56,7 +56,7 @@ class CoreMLBackend:
         listed = listed_artifact(self.path)
         if listed is not None:
             manifest, entry = listed
-            check_listed_lookahead(ArtifactRef(self.path, entry.mode, entry.precision, manifest.path, entry.lookahead), self.card)
+            check_listed_labels(ArtifactRef(self.path, entry.mode, entry.precision, manifest.path, entry.lookahead), self.card)
         self.measured = measure_precision(self.path)
         check_card_precision(self.path, self.card.raw, self.measured)
         self.mode = self.card.mode

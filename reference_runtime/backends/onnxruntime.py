@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from reference_runtime.artifacts.card import ArtifactRef, check_listed_lookahead, parse_model_card, resolve_artifact
+from reference_runtime.artifacts.card import ArtifactRef, check_listed_labels, parse_model_card, resolve_artifact
 from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.artifacts.precision import check_card, check_claim, measure_artifact, plan_nodes
 from reference_runtime.backends.results import FrameResult, online_frame_index
@@ -55,7 +55,7 @@ class OnnxRuntimeBackend:
         self.card = parse_model_card(meta.get(CARD_KEY), self.ref.path)
         if mode is not None and self.card.mode != mode:
             raise InputError(self.ref.path, "model_card.mode", f"the artifact is a {self.card.mode!r} graph, not {mode!r}")
-        check_listed_lookahead(self.ref, self.card)
+        check_listed_labels(self.ref, self.card)
         self.mode = self.card.mode
         # the precision is the graph's, measured; a card or manifest claiming another is refused
         self.measured = measure_artifact(self.ref.path)
