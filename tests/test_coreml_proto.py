@@ -265,3 +265,22 @@ def test_interpreter_reverse_op(tmp_path):
     np.testing.assert_array_equal(second[1, 2], [15, 14, 13, 12])
     np.testing.assert_array_equal(every[0, 0], [23, 22, 21, 20])
     np.testing.assert_array_equal(every[1, 2], [3, 2, 1, 0])
+
+
+def test_a_weight_file_outside_the_package_is_refused(packages, tmp_path):
+    """model.mlmodel names its weight file; one that leads out of the package (the manifest hashes only
+    what is inside) was read and run: verify passed, and an edit to that outside file changed the outputs."""
+    from reference_runtime.backends.coreml import CoreMLBackend
+    from reference_runtime.backends.coreml_mil import MODEL_FILE
+
+    source = packages[("fp32", "ios18")]
+    inside, outside = b"@model_path/weights/weight.bin", b"@model_path/../../../../ww.bin"  # same length
+    package = tmp_path / "a" / "b" / "escaped.mlpackage"
+    shutil.copytree(source, package)
+    data = _model_bytes(package)
+    assert inside in data and len(inside) == len(outside)
+    (package / MODEL_FILE).write_bytes(data.replace(inside, outside))
+    (package / "Data" / "com.apple.CoreML" / "weights" / "weight.bin").rename(tmp_path / "a" / "ww.bin")  # where it leads
+    with pytest.raises(InputError) as error:
+        CoreMLBackend(package).step(np.zeros(60, dtype=np.float32))
+    assert error.value.field == "blobFileValue.fileName" and "outside the package" in error.value.problem

@@ -82,8 +82,12 @@ class _Blobs:
         self.files: dict[str, bytes] = {}
 
     def read(self, file_name: str, offset: int, count: int, dtype, sub_byte) -> np.ndarray:
-        relative = file_name.replace("@model_path/", "")
+        relative = file_name.removeprefix("@model_path/")
         path = self.base_dir / relative
+        # a weight file outside the package is not what the export's manifest hashed
+        if relative == file_name or not path.resolve().is_relative_to(self.base_dir.resolve()):
+            raise InputError(self.base_dir / "model.mlmodel", "blobFileValue.fileName",
+                             f"{file_name!r} lies outside the package; expected @model_path/weights/...")
         if relative not in self.files:
             if not path.is_file():
                 raise InputError(path, None, "weight file referenced by the model is missing")
