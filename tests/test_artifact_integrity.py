@@ -209,3 +209,17 @@ def test_a_mode_the_card_does_not_state_is_refused_by_verify_and_bench(demo_expo
     (export / "manifest.json").write_text(json.dumps(manifest, indent=1))
     proc = run("mobileposer_export", "golden", "verify", export, "--mode", "compat", "--sequences", "walk_rp")
     assert_refused(proc, export / "manifest.json", "artifacts[stream_fp32.onnx].mode")
+
+
+def test_a_graph_with_external_weights_is_refused(demo_export, tmp_path):
+    """Weights in an external data file were read and run, unhashed (the manifest lists the .onnx):
+    an edit to that file changed the outputs and nothing noticed."""
+    import onnx
+
+    artifact = tmp_path / "stream_fp32.onnx"
+    onnx.save(onnx.load(str(demo_export / "stream_fp32.onnx")), str(artifact), save_as_external_data=True,
+              location="weights.bin", size_threshold=1024)
+    assert (tmp_path / "weights.bin").is_file()
+    for module, argv in (("reference_runtime", ["replay", SEQUENCE, "--artifact", artifact, "--out", tmp_path / "o.npz"]),
+                         ("mobileposer_export", ["inspect", artifact])):
+        assert_refused(run(module, *argv), artifact, "external data file")

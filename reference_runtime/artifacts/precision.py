@@ -83,11 +83,18 @@ def _text(value) -> str:
     return bytes(value).decode("utf-8")
 
 
+class ExternalData(Exception):
+    """A tensor whose values live in another file (TensorProto data_location EXTERNAL)."""
+
+
 def _tensor_type(buf) -> tuple[str, str, tuple[int, ...]]:
-    """TensorProto: name (8), data_type (2), dims (1, packed or not)."""
-    name, dtype, dims = "", 0, []
+    """TensorProto: name (8), data_type (2), dims (1, packed or not); data_location (14) EXTERNAL (1)
+    raises ExternalData: such values are in a file no manifest entry hashes."""
+    name, dtype, dims, external = "", 0, [], False
     for field, value in _fields(buf):
-        if field == 8:
+        if field == 14 and value == 1:
+            external = True
+        elif field == 8:
             name = _text(value)
         elif field == 2:
             dtype = value
@@ -99,6 +106,8 @@ def _tensor_type(buf) -> tuple[str, str, tuple[int, ...]]:
                 while pos < len(value):
                     dim, pos = _varint(value, pos)
                     dims.append(dim)
+    if external:
+        raise ExternalData(name)
     return name, DTYPES.get(dtype, f"type{dtype}"), tuple(dims)
 
 
@@ -152,6 +161,9 @@ def parse_onnx(data: bytes, source=None) -> Graph:
             _onnx_graph(graph, nodes, tensors)
     except (ValueError, IndexError, UnicodeDecodeError) as exc:
         raise InputError(source, None, f"not a readable ONNX model (truncated or corrupt?): {exc}") from None
+    except ExternalData as exc:
+        raise InputError(source, f"tensor {exc}", "stored in an external data file, which no manifest hash "
+                                                   "covers; step graphs are self-contained (as mpx export writes them)") from None
     return Graph(tuple(nodes), tensors)
 
 
