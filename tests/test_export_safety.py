@@ -301,3 +301,38 @@ def test_quantize_never_replaces_a_directory_that_is_not_an_mlpackage(demo_path,
     assert_input_error(code, err, victim, "--out")
     assert tree(victim) == mine
     assert sorted(p.name for p in tmp_path.iterdir()) == ["coreml", "victim"]
+
+
+def test_force_replaces_only_files_named_as_an_export_names_them(demo_path, exported, tmp_path):
+    """A manifest edited to list a user's files with their real digests let --force delete them (the
+    listing was the only proof the export wrote them); a name mpx export never gives is refused."""
+    out = _earlier_export(exported, tmp_path, link=True)
+    (out / "notes.txt").write_text("my notes\n")
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["artifacts"].append({"path": "notes.txt", "format": "onnx", "precision": "fp32", "mode": "stream",
+                                  "state": "explicit", "sha256": hashlib.sha256(b"my notes\n").hexdigest(), "bytes": 9})
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    before = tree(out)
+    code, err = run_cli(["export", demo_path, "--out", out, *FAST_EXPORT, "--force"])
+    assert_input_error(code, err, out / "manifest.json", "artifacts[")
+    assert "notes.txt" in err
+    assert tree(out) == before
+
+
+def test_a_second_export_through_a_symlink_meets_the_same_lock(demo_path, tmp_path):
+    """The lock was named after the path given: an export through a symlink to the directory ran beside
+    the first and left a manifest of one with files of the other."""
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path / "export", target_is_directory=True)
+    first = _export_under_way(demo_path, tmp_path)
+    try:
+        second = subprocess.run(_mpx("export", demo_path, "--out", link, *FAST_EXPORT), cwd=REPO_ROOT,
+                                capture_output=True, text=True, timeout=300)
+        first_running = first.poll() is None
+        _, first_err = first.communicate(timeout=600)
+    finally:
+        first.kill()
+    assert first_running, "the first export finished before the second asked for the lock; the test proves nothing"
+    assert second.returncode == 2 and f"pid {first.pid}" in second.stderr, second.stderr
+    assert first.returncode == 0, first_err
+    load_manifest(tmp_path / "export").verify_all()

@@ -3,6 +3,7 @@ manifest is reference_runtime.artifacts.manifest' job (the runtime and every mpx
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from reference_runtime.artifacts.manifest import MANIFEST_NAME, artifact_digest
@@ -12,6 +13,12 @@ from reference_runtime.errors import InputError
 GENERATOR = "mpx export"
 MANIFEST_FORMAT = "mobileposer-export-manifest"
 MANIFEST_FORMAT_VERSION = 1
+
+
+# the names mpx export gives its files: MODE_PRECISION(.onnx|.ort|.required_operators.config) and
+# MODE_PRECISION_TARGET.mlpackage; a listed file named otherwise is not one it wrote
+EXPORT_FILE_NAME = re.compile(r"(stream|compat|incremental)_[a-z0-9-]+"
+                              r"(\.onnx|\.ort|\.required_operators\.config|_ios1[78]\.mlpackage)")
 
 
 def is_export_manifest(manifest) -> bool:
@@ -31,6 +38,9 @@ def owned_files(export_dir: Path, manifest: dict) -> list[str]:
             if not isinstance(name, str) or Path(name).name != name or name in ("", ".", ".."):
                 raise InputError(manifest_path, f"artifacts[{index}].path",
                                  f"expected a file name in the export directory, got {name!r}; not replacing this export")
+            if not EXPORT_FILE_NAME.fullmatch(name):  # a manifest can be edited to list anyone's file
+                raise InputError(manifest_path, f"artifacts[{index}].path",
+                                 f"{name!r} is not a name mpx export gives its files; not replacing this export")
             target = export_dir / name
             if target.is_symlink() or (target.exists() and artifact_digest(target) != (item.get("sha256"), item.get("bytes"))):
                 raise InputError(target, None, "was changed after the export (not what mpx export wrote); "

@@ -193,6 +193,7 @@ def _output_lock(out_dir: Path):
 
     The lock file sits beside out_dir and is removed while still locked, so nothing is left behind;
     a process that opened it just before is told by the inode check to take a fresh one."""
+    out_dir = out_dir.resolve()  # two paths to one directory (a symlink) must meet at one lock
     lock_path = out_dir.parent / f".{out_dir.name}.mpx-lock"
     while True:
         fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -249,6 +250,8 @@ def _install(staging: Path, out_dir: Path, previous: list[str] | None) -> None:
         except OSError:
             raise InputError(out_dir, None, "appeared, not empty, while the export ran; not replacing it") from None
         return
+    if previous and _previous_export(out_dir, force=True) != previous:  # hashed again: edited while we ran?
+        raise InputError(out_dir, None, "its earlier export changed while this one ran; not replacing it")
     names = sorted((p.name for p in staging.iterdir()), key=lambda n: n == MANIFEST_NAME)
     for name in names:
         target = out_dir / name
