@@ -274,3 +274,18 @@ def test_incremental_finetune_is_reproducible_and_bad_flags_exit_2(mpx, tmp_path
     assert mpx("train", "--out", out, "--mode", "incremental") == 2  # not a fine-tune
     assert mpx("train", "--out", out, "--batch-size", "0") == 2  # no losses at all in window mode
     assert not out.exists()
+
+
+def test_train_never_overwrites_a_file_it_did_not_write(mpx, tmp_path, capsys):
+    """--out, its default .state and --manifest over a user's files replaced them; each is refused, and
+    an earlier run's own files are still replaced."""
+    tiny = ("--steps", "1", "--batch-size", "1", "--sequences", "2", "--seconds", "6")
+    out = tmp_path / "model.pt"
+    for victim, extra in ((out, ()), (tmp_path / "model.pt.state", ()), (tmp_path / "run.json", ("--manifest", tmp_path / "run.json"))):
+        victim.write_text("my precious notes\n")
+        assert mpx("train", "--out", out, *tiny, *extra) == 2
+        assert victim.read_text() == "my precious notes\n"
+        assert str(victim) in capsys.readouterr().err
+        victim.unlink()
+    assert mpx("train", "--out", out, *tiny, "--manifest", tmp_path / "run.json") == 0
+    assert mpx("train", "--out", out, *tiny, "--manifest", tmp_path / "run.json") == 0  # its own files: replaced

@@ -18,7 +18,7 @@ from reference_runtime.constants import DEFAULT_LOOKAHEAD, LOOKAHEADS
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write, print_json
 
-from mobileposer_export.model.checkpoints import file_sha256, save_checkpoint
+from mobileposer_export.model.checkpoints import OWN_FORMAT, file_sha256, save_checkpoint
 from mobileposer_export.model.networks import parameter_count
 from mobileposer_export.progress import frame_progress
 from mobileposer_export.training.train import (
@@ -103,6 +103,10 @@ def train(
                          lookahead=DEFAULT_LOOKAHEAD if lookahead is None else lookahead, streams=streams, chunk=chunk,
                          burn_in=burn_in)
     state_path = state or out.with_name(out.name + ".state")
+    _check_replaceable(out, lambda raw: raw.get("format") == OWN_FORMAT, "an mpx checkpoint")
+    _check_replaceable(state_path, lambda raw: {"model", "optimizers", "step", "config"} <= set(raw), "an mpx training state")
+    if manifest is not None and manifest.exists():
+        _check_replaceable_json(manifest)
 
     def log(entry, seconds):
         text = " ".join(f"{k}={v}" for k, v in entry.items()) + f" seconds={seconds:.1f}"
@@ -139,3 +143,24 @@ def train(
 
 def register(app: typer.Typer) -> None:
     app.command()(train)
+
+
+def _check_replaceable(path: Path, ours, what: str) -> None:
+    """mpx train replaces only its own files: an existing `path` must load as `what`."""
+    if not path.exists():
+        return
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # torch raises many types for a file that is not its own
+        raw = None
+    if not (isinstance(raw, dict) and ours(raw)):
+        raise InputError(path, None, f"exists and is not {what}; refusing to overwrite it")
+
+
+def _check_replaceable_json(path: Path) -> None:
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        raw = None
+    if not (isinstance(raw, dict) and "checkpoint" in raw and "config" in raw):
+        raise InputError(path, "--manifest", "exists and is not an mpx train manifest; refusing to overwrite it")
