@@ -223,3 +223,26 @@ def test_a_graph_with_external_weights_is_refused(demo_export, tmp_path):
     for module, argv in (("reference_runtime", ["replay", SEQUENCE, "--artifact", artifact, "--out", tmp_path / "o.npz"]),
                          ("mobileposer_export", ["inspect", artifact])):
         assert_refused(run(module, *argv), artifact, "external data file")
+
+
+def test_unusable_manifest_paths_and_sequence_fields_are_one_line(demo_export, tmp_path):
+    """A NUL byte or an over-long name in a manifest path, and an empty `combo` in a sequence file, were
+    tracebacks (exit 1, the code of a failed budget)."""
+    import numpy as np
+
+    manifest = json.loads((demo_export / "manifest.json").read_text())
+    first = entry_index(manifest, "stream_fp32.onnx")
+    for name, path in (("nul", "stream_fp32\u0000.onnx"), ("long", "x" * 5000 + ".onnx")):
+        export = tmp_path / name
+        shutil.copytree(demo_export, export)
+        edited = json.loads(json.dumps(manifest))
+        edited["artifacts"][first]["path"] = path
+        (export / "manifest.json").write_text(json.dumps(edited))
+        assert_refused(run("mobileposer_export", "golden", "verify", export, "--sequences", "walk_rp"),
+                       export / "manifest.json", f"artifacts[{first}].path")
+    sequence = dict(np.load(SEQUENCE))
+    sequence["combo"] = np.array([], dtype=str)
+    bad = tmp_path / "no_combo.npz"
+    np.savez(bad, **sequence)
+    assert_refused(run("mobileposer_export", "compare", demo_export / "stream_fp32.onnx", demo_export / "stream_int8.onnx",
+                       "--sequences", bad), bad, "combo")

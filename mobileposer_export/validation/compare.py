@@ -47,7 +47,12 @@ def load_sequence(path) -> ImuSequence:
             kind = str(values[counts.argmax()]) if len(values) == 1 else "mixed"
         else:
             kind = str(kinds[0]) if kinds.size else "unknown"
-    combo = str(np.asarray(data["combo"]).reshape(-1)[0]) if "combo" in data else combo_of(imu)
+    combo = combo_of(imu)
+    if "combo" in data:
+        stored = np.asarray(data["combo"]).reshape(-1)
+        if stored.size != 1:
+            raise InputError(path, "combo", f"expected one device-combination name, got {stored.size} values")
+        combo = str(stored[0])
     return ImuSequence(path.stem, imu, kind, combo, frame_kinds)
 
 

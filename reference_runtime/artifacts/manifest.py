@@ -95,7 +95,11 @@ class Manifest:
 
     def _check(self, listed: ListedFile) -> None:
         path = listed.path
-        if not path.exists():
+        try:
+            exists = path.exists()
+        except OSError as exc:  # a name longer than the file system allows
+            raise InputError(self.path, f"{listed.field}.path", f"not a usable file name ({exc.strerror})") from None
+        if not exists:
             raise InputError(self.path, f"{listed.field}.path", f"{path} does not exist")
         if path.is_dir():  # a package: none of its files may lead out of the directory either
             for file in path.rglob("*"):
@@ -130,7 +134,10 @@ def _listed(manifest: Manifest, item: dict, field: str) -> ListedFile:
     if Path(rel).is_absolute():
         raise InputError(manifest.path, f"{field}.path", f"expected a path relative to the export directory, got {rel!r}")
     path = manifest.root / rel
-    _inside(manifest, path, f"{field}.path")
+    try:
+        _inside(manifest, path, f"{field}.path")
+    except (OSError, ValueError) as exc:  # a NUL byte, a name longer than the file system allows
+        raise InputError(manifest.path, f"{field}.path", f"not a usable file name ({type(exc).__name__}: {exc})") from None
     sha = _string(manifest.path, item, "sha256", field)
     size = item.get("bytes")
     if not isinstance(size, int) or isinstance(size, bool) or size < 0:
