@@ -353,14 +353,16 @@ def test_runtime_numbers_rows_by_the_cards_lookahead(tmp_path, demo_model, imu):
     for key in ("pose", "joints", "tran", "contact_logits"):
         np.testing.assert_allclose(out[key], expected[key], **TOL, err_msg=key)
 
-    forged_model = onnx.load(str(path))
-    prop = next(p for p in forged_model.metadata_props if p.key == "model_card")
-    prop.value = json.dumps({**json.loads(prop.value), "lookahead": 7, "output_lag_frames": 7})
-    forged = tmp_path / "lookahead7.onnx"
-    onnx.save(forged_model, str(forged))
-    with pytest.raises(InputError) as info:
-        open_artifact(forged)
-    assert info.value.field == "model_card.lookahead"
+    # a lookahead no graph has, and one another graph has (the frames state keeps 2 frames: lookahead 1)
+    for forged_lookahead in (7, 4):
+        forged_model = onnx.load(str(path))
+        prop = next(p for p in forged_model.metadata_props if p.key == "model_card")
+        prop.value = json.dumps({**json.loads(prop.value), "lookahead": forged_lookahead, "output_lag_frames": forged_lookahead})
+        forged = tmp_path / f"lookahead{forged_lookahead}.onnx"
+        onnx.save(forged_model, str(forged))
+        with pytest.raises(InputError) as info:
+            open_artifact(forged)
+        assert info.value.field == "model_card.lookahead"
 
 
 def test_demo_runs_every_mode_of_the_float_reference(mpx, capsys):

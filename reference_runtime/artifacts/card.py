@@ -183,4 +183,9 @@ def parse_model_card(text: str | None, source) -> ModelCard:
         if initial.shape != shape:
             raise InputError(source, f"{field}.initial", f"expected shape {list(shape)}, got {list(initial.shape)}")
         states.append(StateEntry(str(s["name"]), str(s["input"]), str(s["output"]), shape, initial))
+        # the incremental graph keeps frames o..i: its lookahead is in this state's shape, where a card
+        # edited to another lookahead cannot move it
+        if mode == INCREMENTAL and s["name"] == "frames" and shape[:1] != (lookahead + 1,):
+            raise InputError(source, "model_card.lookahead", f"says {lookahead}, but the graph keeps {shape[0]} "
+                                                             f"frames (lookahead {shape[0] - 1})")
     return ModelCard(mode, str(card.get("precision", "")), lookahead, skeleton, float(floor_y), tuple(states), card)
