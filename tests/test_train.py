@@ -92,7 +92,7 @@ def test_training_is_deterministic_and_resumes_exactly(tiny_data, tmp_path):
 
 def test_a_checkpoint_does_not_depend_on_the_clock(tiny_data, tmp_path, monkeypatch):
     """Two runs of one config, one of them on a clock that runs 100 times faster, saved under two names,
-    write byte-equal checkpoints: training seconds go to the train command's manifest and log, not into
+    write byte-equal checkpoints and training states: training seconds go to the train command's manifest and log, not into
     the file, and the archive inside is not named after the random temporary file it is written to."""
     import hashlib
     import time
@@ -104,11 +104,12 @@ def test_a_checkpoint_does_not_depend_on_the_clock(tiny_data, tmp_path, monkeypa
     for speed in (1.0, 100.0):
         clock = time.perf_counter
         monkeypatch.setattr(train_module.time, "perf_counter", lambda: clock() * speed)
-        result = train(cfg, None, data=tiny_data)
+        state = tmp_path / f"run{speed:g}.state"
+        result = train(cfg, state, data=tiny_data)
         monkeypatch.undo()
         path = save_checkpoint(tmp_path / f"run{speed:g}.pt", result.model, checkpoint_metadata(cfg, result.step, result.history))
-        digests.append(hashlib.sha256(path.read_bytes()).hexdigest())
-    assert digests[0] == digests[1]
+        digests.append([hashlib.sha256(p.read_bytes()).hexdigest() for p in (path, state)])
+    assert digests[0] == digests[1]  # the checkpoint and the resumable state
 
 
 def test_losses_fall_on_a_fixed_batch(tiny_data):

@@ -370,7 +370,7 @@ class TrainResult:
     model: MobilePoserNetworks
     step: int
     history: list[dict] = field(default_factory=list)
-    seconds: float = 0.0
+    seconds: float = 0.0  # wall time of this call (a resumed run: since it resumed)
     resumed_from: int = 0  # step the run continued from (0: from scratch)
 
 
@@ -385,11 +385,12 @@ def checkpoint_metadata(config: TrainConfig, step: int, history: list[dict]) -> 
             "skeleton": default_skeleton().to_dict()}
 
 
-def save_training_state(path: Path, model, optimizers, step: int, config: TrainConfig, history, seconds: float):
-    """Everything needed to resume: fp32 weights, optimiser state, step, config and loss history."""
+def save_training_state(path: Path, model, optimizers, step: int, config: TrainConfig, history):
+    """Everything needed to resume: fp32 weights, optimiser state, step, config and loss history (no
+    wall-clock time: the same run writes the same state)."""
     state = {"model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
              "optimizers": {k: o.state_dict() for k, o in optimizers.items()}, "step": step,
-             "config": json.dumps(config.to_dict()), "history": json.dumps(history), "seconds": seconds}
+             "config": json.dumps(config.to_dict()), "history": json.dumps(history)}
     atomic_write(path, lambda tmp: save_torch_file(state, tmp))
 
 
@@ -404,7 +405,7 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
         model.load_state_dict(load_checkpoint(config.init_from).state_dict)
     model.to(dev).train()
     optimizers = make_optimizers(model, config.modules, config.lr)
-    start, history, seconds_before = 0, [], 0.0
+    start, history = 0, []
     if resume and state_path is not None and Path(state_path).is_file():
         state = torch.load(state_path, map_location=dev, weights_only=True)
         model.load_state_dict(state["model"])
@@ -417,7 +418,7 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
                 raise ValueError(f"cannot resume: {key} was {was} in the saved run, now {getattr(config, key)}")
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
-        start, history, seconds_before = int(state["step"]), json.loads(state["history"]), float(state["seconds"])
+        start, history = int(state["step"]), json.loads(state["history"])
     if data is None:
         data = build_dataset(config.data_seed, config.sequences, config.seconds, progress, config.kinds)
     sampler = WindowSampler(data, config.window, config.noise)
@@ -454,9 +455,8 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
             entry = {"step": done, **{k: round(v.item(), 6) for k, v in losses.items()}}
             history.append(entry)
             if log is not None:
-                log(entry, seconds_before + time.perf_counter() - began)
+                log(entry, time.perf_counter() - began)
         if state_path is not None and (done % config.checkpoint_every == 0 or done == config.steps):
-            save_training_state(state_path, model, optimizers, done, config, history,
-                                seconds_before + time.perf_counter() - began)
+            save_training_state(state_path, model, optimizers, done, config, history)
     model.eval()
-    return TrainResult(model.cpu(), config.steps, history, seconds_before + time.perf_counter() - began, start)
+    return TrainResult(model.cpu(), config.steps, history, time.perf_counter() - began, start)
