@@ -248,8 +248,9 @@ def test_sigterm_during_export_removes_its_staging_directory(demo_path, tmp_path
     assert list(tmp_path.iterdir()) == [], sorted(p.name for p in tmp_path.iterdir())
 
 
-def test_a_second_export_into_the_same_directory_is_refused_naming_the_first(demo_path, tmp_path):
-    out = tmp_path / "export"
+def _second_export_while_the_first_runs(demo_path, tmp_path, out) -> tuple[subprocess.Popen, subprocess.CompletedProcess]:
+    """A slow export into tmp_path/export and, while it runs, a fast one into `out`; both finished, the
+    first checked to have succeeded and to have been running when the second asked for the lock."""
     first = _export_under_way(demo_path, tmp_path)
     try:
         second = subprocess.run(_mpx("export", demo_path, "--out", out, *FAST_EXPORT), cwd=REPO_ROOT,
@@ -259,10 +260,16 @@ def test_a_second_export_into_the_same_directory_is_refused_naming_the_first(dem
     finally:
         first.kill()
     assert first_running, "the first export finished before the second asked for the lock; the test proves nothing"
+    assert first.returncode == 0, first_err
+    return first, second
+
+
+def test_a_second_export_into_the_same_directory_is_refused_naming_the_first(demo_path, tmp_path):
+    out = tmp_path / "export"
+    first, second = _second_export_while_the_first_runs(demo_path, tmp_path, out)
     assert second.returncode == 2, second.stderr
     assert f"pid {first.pid}" in second.stderr and str(out) in second.stderr, second.stderr
     assert "Traceback" not in second.stderr
-    assert first.returncode == 0, first_err
     load_manifest(out).verify_all()  # every listed file as written
     assert len(json.loads((out / "manifest.json").read_text())["artifacts"]) == 8
     assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]  # the lock file is gone too
@@ -324,15 +331,6 @@ def test_a_second_export_through_a_symlink_meets_the_same_lock(demo_path, tmp_pa
     the first and left a manifest of one with files of the other."""
     link = tmp_path / "link"
     link.symlink_to(tmp_path / "export", target_is_directory=True)
-    first = _export_under_way(demo_path, tmp_path)
-    try:
-        second = subprocess.run(_mpx("export", demo_path, "--out", link, *FAST_EXPORT), cwd=REPO_ROOT,
-                                capture_output=True, text=True, timeout=300)
-        first_running = first.poll() is None
-        _, first_err = first.communicate(timeout=600)
-    finally:
-        first.kill()
-    assert first_running, "the first export finished before the second asked for the lock; the test proves nothing"
+    first, second = _second_export_while_the_first_runs(demo_path, tmp_path, link)
     assert second.returncode == 2 and f"pid {first.pid}" in second.stderr, second.stderr
-    assert first.returncode == 0, first_err
     load_manifest(tmp_path / "export").verify_all()
