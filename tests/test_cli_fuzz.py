@@ -20,6 +20,7 @@ import pytest
 from mobileposer_export.cli import main as mpx_main
 from mobileposer_export.defaults import DEMO_CHECKPOINT
 from reference_runtime.cli import main as runtime_main
+from reference_runtime.comparator.harness import MIN_VERDICT_FRAMES
 from reference_runtime.errors import InputError
 from test_robustness import RECORDING, SEQUENCE, run_cli
 
@@ -165,7 +166,7 @@ def build_resources(root: Path) -> Path:
     from reference_runtime.body.skeleton import default_skeleton
 
     with np.load(SEQUENCE) as data:
-        np.savez(root / "seq.npz", **{k: data[k][:20] if data[k].ndim and k != "seed" else data[k] for k in data.files})
+        np.savez(root / "seq.npz", **{k: data[k][:MIN_VERDICT_FRAMES] if data[k].ndim and k != "seed" else data[k] for k in data.files})
     assert run_cli(["synth-motion", "--seconds", "1", "--out", root / "motion.npz"])[0] == 0
     (root / "skel.json").write_text(json.dumps(default_skeleton().to_dict()))
     os.link(RECORDING, root / "rec.npz")

@@ -116,10 +116,10 @@ def demo_exports(tmp_path_factory):
     return root / "a", root / "b"
 
 
-def compare_cli(a, b, *options, budget=True) -> tuple[int, dict | str]:
-    """`mpx compare A B` on SEQUENCES (against golden/budgets.toml unless budget=False): (exit code, the
+def compare_cli(a, b, *options, budget=True, sequences=SEQUENCES) -> tuple[int, dict | str]:
+    """`mpx compare A B` on `sequences` (against golden/budgets.toml unless budget=False): (exit code, the
     JSON report, or on exit 2 the error line)."""
-    sequences = [arg for seq in SEQUENCES for arg in ("--sequences", str(seq))]
+    sequences = [arg for seq in sequences for arg in ("--sequences", str(seq))]
     budgets = ["--budget", str(GOLDEN_DIR / "budgets.toml")] if budget else []
     proc = subprocess.run([sys.executable, "-m", "mobileposer_export", "compare", str(a), str(b), *sequences,
                            *budgets, *options, "--json"], capture_output=True, text=True,
@@ -165,6 +165,34 @@ def test_a_budget_verdict_needs_an_fp32_reference_other_than_b_and_b_s_own_secti
     assert code == 2 and "measures int8" in error
     code, error = compare_cli(a / "stream_fp32.onnx", int8, "--budget-section", "accuracy.coreml-p4")
     assert code == 2 and "accuracy.int8" in error and "--budget-section" in error
+
+
+def test_a_budget_verdict_needs_a_second_of_every_sequence(demo_exports, tmp_path):
+    """A graph with a broken velocity head fails its budget on a whole sequence, but met every budget on
+    that sequence's first frame (exit 0): one frame has no drift and no jitter to measure. Now refused
+    under 30 frames (1 s); without --budget such a comparison is still reported."""
+    import onnx
+
+    a, _ = demo_exports
+    model = onnx.load(str(a / "stream_fp32.onnx"))
+    init = next(i for i in model.graph.initializer if i.name == "velocity_net.linear2.weight")
+    init.CopyFrom(onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(init) * np.float32(3), init.name))
+    perturbed = tmp_path / "perturbed.onnx"
+    onnx.save(model, str(perturbed))
+    golden = dict(np.load(SEQUENCES[0]))
+    for frames in (1, 29, 30):
+        np.savez(tmp_path / f"first{frames}.npz", **{k: v[:frames] if v.shape[:1] == golden["imu"].shape[:1] else v
+                                                     for k, v in golden.items()})
+    code, report = compare_cli(a / "stream_fp32.onnx", perturbed, sequences=SEQUENCES[:1])
+    assert code == 1 and not verdicts(report)["tran_max_abs"]
+    for sequences in ([tmp_path / "first1.npz"], [SEQUENCES[1], tmp_path / "first29.npz"]):
+        code, error = compare_cli(a / "stream_fp32.onnx", perturbed, sequences=sequences)
+        frames = 1 if len(sequences) == 1 else 29
+        assert code == 2 and f"first{frames}.npz" in error and "imu" in error and "30 frames" in error, error
+    code, report = compare_cli(a / "stream_fp32.onnx", perturbed, sequences=[tmp_path / "first30.npz"])
+    assert code in (0, 1) and report["overall"]["frames"] == 30 and report["budget"]["checks"]
+    code, report = compare_cli(a / "stream_fp32.onnx", perturbed, budget=False, sequences=[tmp_path / "first1.npz"])
+    assert code == 0 and report["overall"]["frames"] == 1
 
 
 @pytest.mark.parametrize("weight, fails, holds", [

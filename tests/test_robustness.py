@@ -336,9 +336,11 @@ def test_report_refuses_artifacts_of_another_checkpoint_and_bad_options(export_d
     assert_input_error(code, err, export_dir / "stream_fp32.onnx", "model_card.source_checkpoint_sha256")
     empty = tmp_path / "empty.npz"
     np.savez(empty, imu=np.zeros((0, 60), np.float32))
+    under_a_second = tmp_path / "under_a_second.npz"  # too short for the report's verdicts
+    np.savez(under_a_second, imu=np.load(SEQUENCE)["imu"][:29])
     for argv, file, field in ((["--frames", "0"], "<input>", "--frames"), (["--reference", "tflite"], "<input>", "--reference"),
-                              (["--sequence-frames", "0"], "<input>", "--sequence-frames"),
-                              (["--sequences", empty], empty, "imu"), (["--budget", tmp_path / "none.toml"], tmp_path / "none.toml", None)):
+                              (["--sequence-frames", "29"], "<input>", "--sequence-frames"),
+                              (["--sequences", empty], empty, "imu"), (["--sequences", under_a_second], under_a_second, "imu"), (["--budget", tmp_path / "none.toml"], tmp_path / "none.toml", None)):
         code, err = run_cli(["report", "--artifacts", export_dir, "--out", out, "--reference", "onnx", *argv])
         assert_input_error(code, err, file, field)
     assert not out.exists()

@@ -18,7 +18,7 @@ def report_command(
     artifacts: Optional[Path] = typer.Option(None, "--artifacts", help="Reuse an export directory (manifest.json) instead of exporting."),
     sequences: Optional[List[Path]] = typer.Option(None, "--sequences", help="IMU .npz files (imu; optional kind, combo, gt_pose_aa, gt_tran). Default: four golden sequences."),
     frames: int = typer.Option(150, "--frames", help="Timed latency frames per configuration, after 30 warm-up frames."),
-    sequence_frames: Optional[int] = typer.Option(None, "--sequence-frames", help="Use at most this many frames of each sequence."),
+    sequence_frames: Optional[int] = typer.Option(None, "--sequence-frames", help="Use at most this many frames of each sequence (at least 30: a verdict needs 1 s)."),
     precision: str = typer.Option("fp32,int8", "--precision", help="Precisions to export (fp32 is always needed); the demo also gets its mixed plan."),
     plan: Optional[Path] = typer.Option(None, "--plan", help="Per-node plan for the mixed precision (mpx quantize --auto)."),
     mode: str = typer.Option("stream", "--mode", help="stream or compat."),

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from reference_runtime.comparator.budgets import budget_section, check_budgets, load_budgets
+from reference_runtime.comparator.harness import MIN_VERDICT_FRAMES, check_judgeable
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write
 
@@ -76,8 +77,9 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
     if eval_sequences < 1 or eval_seconds < 3.0:
         raise InputError(None, "--eval-sequences" if eval_sequences < 1 else "--eval-seconds",
                          f"expected at least 1 sequence of at least 3 s, got {eval_sequences} of {eval_seconds} s")
-    if sequence_frames is not None and sequence_frames < 1:
-        raise InputError(None, "--sequence-frames", f"expected at least 1, got {sequence_frames}")
+    if sequence_frames is not None and sequence_frames < MIN_VERDICT_FRAMES:
+        raise InputError(None, "--sequence-frames", f"expected at least {MIN_VERDICT_FRAMES} (1 s: the report's verdicts "
+                                                    f"need it), got {sequence_frames}")
     budgets_path = Path(budgets_path) if budgets_path is not None else GOLDEN_DIR / "budgets.toml"
     budgets = load_budgets(budgets_path)
     frame_budget_ms = _frame_budget_ms(budgets, budgets_path)
@@ -86,6 +88,7 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
     skeleton = resolve_skeleton_for(checkpoint, skeleton_path)
     paths = list(sequence_paths) if sequence_paths else collect.default_sequence_paths(GOLDEN_DIR)
     sequences = [collect.load_report_sequence(p, sequence_frames) for p in paths]
+    check_judgeable([rs.seq for rs in sequences])
     torch.set_num_threads(threads)
     progress_fn = (lambda items, what: frame_progress(items, what)) if progress else None
 

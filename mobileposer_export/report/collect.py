@@ -92,7 +92,7 @@ def load_report_sequence(path, max_frames: int | None = None) -> ReportSequence:
     kinds = seq.frame_kinds if seq.frame_kinds is not None else np.array([seq.kind] * frames)
     if max_frames is not None and frames > max_frames:
         seq = ImuSequence(seq.name, seq.imu[:max_frames], seq.kind, seq.combo,
-                       None if seq.frame_kinds is None else seq.frame_kinds[:max_frames])
+                          None if seq.frame_kinds is None else seq.frame_kinds[:max_frames], seq.source)
         kinds = kinds[:max_frames]
         gt_pose = None if gt_pose is None else gt_pose[:max_frames]
         gt_tran = None if gt_tran is None else gt_tran[:max_frames]

@@ -53,7 +53,7 @@ def load_sequence(path) -> ImuSequence:
         if stored.size != 1:
             raise InputError(path, "combo", f"expected one device-combination name, got {stored.size} values")
         combo = str(stored[0])
-    return ImuSequence(path.stem, imu, kind, combo, frame_kinds)
+    return ImuSequence(path.stem, imu, kind, combo, frame_kinds, str(path))
 
 
 def default_sequences() -> list[Path]:

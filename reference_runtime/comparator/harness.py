@@ -17,6 +17,13 @@ import numpy as np
 from reference_runtime.body.skeleton import Skeleton
 from reference_runtime.comparator.budgets import BudgetCheck, check_budgets
 from reference_runtime.comparator.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
+from reference_runtime.constants import FPS
+from reference_runtime.errors import InputError
+
+# A verdict is judged on at least a second of every sequence: under that, drift per 10 s is scaled up
+# more than tenfold from a few frames' displacement, and a frame or two has no jitter at all (one frame
+# met every budget whatever the model did).
+MIN_VERDICT_FRAMES = FPS
 
 
 @dataclass(frozen=True)
@@ -28,6 +35,7 @@ class ImuSequence:
     kind: str
     combo: str
     frame_kinds: np.ndarray | None = None
+    source: str | None = None  # the file it was read from, for errors
 
     def frame_labels(self, frame_index) -> np.ndarray:
         """`name:frame (kind)` of the frames an output's rows describe."""
@@ -115,6 +123,14 @@ def judge(limits: dict[str, float] | None, figures: dict[str, float]) -> tuple[l
     return checks, all(c.passed for c in checks)
 
 
+def check_judgeable(sequences: Sequence[ImuSequence]) -> None:
+    """Every sequence is long enough for a budget verdict (MIN_VERDICT_FRAMES), else InputError naming it."""
+    for seq in sequences:
+        if len(seq.imu) < MIN_VERDICT_FRAMES:
+            raise InputError(seq.source or seq.name, "imu", f"a budget verdict needs at least {MIN_VERDICT_FRAMES} frames "
+                                                             f"(1 s) of every sequence, got {len(seq.imu)}")
+
+
 def evaluate(a: Side, b: Side, sequences: list[ImuSequence], budget_section: dict[str, float] | None = None,
              skeleton: Skeleton | None = None, progress: Callable | None = None) -> Evaluation:
     """Run A and B over every sequence (each from a reset) and judge B's differences from A.
@@ -122,6 +138,8 @@ def evaluate(a: Side, b: Side, sequences: list[ImuSequence], budget_section: dic
     budget_section: the limits (`<metric>_max` / `<metric>_min`, see budgets.budget_section);
     skeleton: for forward kinematics, by default A's, else B's; progress wraps the sequence loop.
     """
+    if budget_section is not None:
+        check_judgeable(sequences)
     if skeleton is None:
         skeleton = a.skeleton if a.skeleton is not None else b.skeleton
     results = []
