@@ -304,10 +304,10 @@ def test_compare_cli_exit_codes_against_a_perturbed_artifact(fp32_onnx, sequence
                               capture_output=True, text=True)
         return proc.returncode, json.loads(proc.stdout) if proc.stdout.strip() else proc.stderr
 
-    code, report = compare(fp32_onnx)
-    assert code == 0 and report["passed"] and report["budget"]["section"] == "accuracy.fp32"
+    code, error = compare(fp32_onnx)
+    assert code == 2 and "same model as A" in error  # against itself anything meets a budget
     code, report = compare(perturbed)
-    assert code == 1 and not report["passed"]
+    assert code == 1 and not report["passed"] and report["budget"]["section"] == "accuracy.fp32"
     checks = {c["metric"]: c["passed"] for c in report["budget"]["checks"]}
     assert not checks["pose_max_abs"] and not checks["mean_angle_deg"]
     assert checks["joints_max_abs"] and checks["contact_logits_max_abs"]  # only the pose head moved
