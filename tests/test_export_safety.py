@@ -283,9 +283,12 @@ def test_runtime_interrupted_exits_cleanly(exported, tmp_path, sig, code):
     with np.load(SEQUENCE) as data:
         np.savez(long, imu=np.tile(data["imu"], (500, 1)))  # 60,000 frames: still running when signalled
     out = tmp_path / "o.npz"
+    # Ctrl-C as a terminal delivers it: a suite started in the background (`make test &`) passes its
+    # children SIGINT ignored, and Python then never raises KeyboardInterrupt
     proc = subprocess.Popen([sys.executable, "-m", "reference_runtime", "replay", str(long), "--artifact",
                              str(exported / "stream_fp32.onnx"), "--out", str(out)], cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         time.sleep(6.0)
         assert proc.poll() is None, proc.communicate()
