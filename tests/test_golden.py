@@ -4,6 +4,7 @@ stale-golden detection, deterministic regeneration, and the one 60 Hz latency ga
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -203,29 +204,55 @@ ROUNDS = 5
 FRAME_BUDGET_MS = 1000 / 60
 
 
+class _RunnableWait:
+    """Nanoseconds this thread has spent runnable but waiting for a CPU that other work held: the
+    second field of Linux's /proc/thread-self/schedstat (0 where the kernel does not keep it). Time a
+    hypervisor takes from the whole machine is not in it."""
+
+    def __init__(self):
+        try:
+            self._fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def __call__(self) -> int:
+        if self._fd is None:
+            return 0
+        fields = os.pread(self._fd, 128, 0).split()
+        return int(fields[1]) if len(fields) > 1 else 0
+
+
 def _gate_rounds(runner, imu, rounds=ROUNDS):
-    """Whole-frame times (ms, after 30 warm-up frames) per round, with what the machine did meanwhile:
-    the share of the round's wall time this process got on a CPU (well under 1: other work preempted it)."""
-    import os
+    """Per round, each frame's time (ms, after 30 warm-up frames): its wall time less the time this
+    thread waited, runnable, for a CPU other processes held. A step that computes, busy-waits or sleeps
+    is timed in full; a busy machine's preemption is not (a whole run at a CPU share of 0.5 failed the
+    gate, every round over budget). Rounds also keep the raw wall times."""
     import time
 
+    waited_ns = _RunnableWait()
     measured = []
     for _ in range(rounds):
         runner.reset()
-        wall, cpu = time.perf_counter(), time.process_time()
-        totals = np.array([runner.step(frame).timings["total"] for frame in imu])[30:] * 1000
-        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-        measured.append({"frame_ms": totals, "cpu_share": cpu / wall})
+        wall, waited = [], []
+        for frame in imu:
+            wait_before, start = waited_ns(), time.perf_counter_ns()
+            runner.step(frame)
+            end, wait_after = time.perf_counter_ns(), waited_ns()
+            wall.append((end - start) / 1e6)
+            waited.append((wait_after - wait_before) / 1e6)
+        wall, waited = np.array(wall[30:]), np.array(waited[30:])
+        measured.append({"frame_ms": np.maximum(wall - waited, 0.0), "wall_ms": wall, "waited_ms": waited})
     return measured, os.getloadavg()
 
 
 def _gate_verdict(measured, load, limit_ms):
-    """Each frame's fastest time over the rounds, its p99 against the limit: a frame preempted in one
-    round is timed again in the others, so load elsewhere does not fail the gate; a step slow in every
-    round still does."""
+    """Each frame's fastest time over the rounds, its p99 against the limit: a frame slowed in one round
+    by what the machine did (cache, memory bandwidth, interrupts) is timed again in the others; a step
+    slow in every round still fails."""
     fastest = np.min([r["frame_ms"] for r in measured], axis=0)
     p99 = float(np.percentile(fastest, 99))
-    rounds = ", ".join(f"{np.percentile(r['frame_ms'], 99):.2f} ms (cpu share {r['cpu_share']:.2f})" for r in measured)
+    rounds = ", ".join(f"{np.percentile(r['frame_ms'], 99):.2f} ms (wall {np.percentile(r['wall_ms'], 99):.2f}, "
+                       f"waited for a CPU {r['waited_ms'].sum():.0f} ms)" for r in measured)
     return p99 < limit_ms, (f"p99 of each frame's fastest round {p99:.2f} ms against {limit_ms:.2f} ms; round p99s: "
                             f"{rounds}; load average {load[0]:.2f}/{load[1]:.2f}/{load[2]:.2f}")
 
@@ -249,7 +276,7 @@ def test_latency_gate_int8_stream_with_physics_fits_60hz(gate_measurement):
 
 
 def _slowed(runner, extra_ms, is_slow):
-    """Busy-waits `extra_ms` inside the runner's network step where is_slow(round, frame) says
+    """Spins `extra_ms` of CPU time inside the runner's network step where is_slow(round, frame) says
     (a round starts at each reset)."""
     import time
 
@@ -257,9 +284,9 @@ def _slowed(runner, extra_ms, is_slow):
 
     def slow_step(frame):
         out = step(frame)
-        if is_slow(at["round"], at["frame"]):
-            until = time.perf_counter() + extra_ms / 1000
-            while time.perf_counter() < until:
+        if is_slow(at["round"], at["frame"]):  # CPU time, as slow code spends it, however busy the machine
+            until = time.thread_time() + extra_ms / 1000
+            while time.thread_time() < until:
                 pass
         at["frame"] += 1
         return out
@@ -284,3 +311,29 @@ def test_latency_gate_fails_a_slow_step_and_survives_load(demo_artifact, is_slow
     imu = load_sequence(GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").imu[:60]
     passed, message = _gate_verdict(*_gate_rounds(runner, imu), FRAME_BUDGET_MS)
     assert passed == passes, message
+
+
+def test_latency_gate_holds_on_a_saturated_machine_and_still_fails_a_slow_step(demo_artifact):
+    """Twice as many busy processes as CPUs while the gate measures: every frame of every round is
+    preempted, and the gate still passes the real runner and fails the one 20 ms slower."""
+    from mobileposer_export.validation.compare import load_sequence
+    from reference_runtime.runner import Runner
+
+    if _RunnableWait()._fd is None:
+        pytest.skip("this kernel does not report the time a thread waits for a CPU")
+    imu = load_sequence(GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").imu[:60]
+    artifact = demo_artifact("stream_int8.onnx")
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2 * (os.cpu_count() or 1))]
+    try:
+        verdicts = {}
+        for name, extra_ms in (("real", 0.0), ("slow", 20.0)):
+            runner = _slowed(Runner(artifact, threads=1, physics=True), extra_ms, lambda r, f: extra_ms > 0)
+            measured, load = _gate_rounds(runner, imu)
+            verdicts[name] = _gate_verdict(measured, load, FRAME_BUDGET_MS)
+            assert sum(r["waited_ms"].sum() for r in measured) > 0, "the busy processes never preempted the gate"
+    finally:
+        for process in busy:
+            process.kill()
+            process.wait()
+    assert verdicts["real"][0], verdicts["real"][1]
+    assert not verdicts["slow"][0], verdicts["slow"][1]
