@@ -134,6 +134,64 @@ def test_a_manifest_claiming_another_precision_is_refused(seeded_exports, tmp_pa
         Runner(out, precision="fp32")
 
 
+# ----- the int8 scheme a card states -----
+
+def _lstm_weight_quantization(model: onnx.ModelProto) -> set[tuple[str, tuple, int]]:
+    """(weight dtype, its zero points' distinct values, elements of its scale) of every integer LSTM
+    weight, read with the onnx package: DynamicQuantizeLSTM's own inputs, or a QDQ LSTM's DequantizeLinear."""
+    init = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    producer = {o: n for n in model.graph.node for o in n.output}
+    found = set()
+    for node in model.graph.node:
+        if node.op_type == "DynamicQuantizeLSTM":
+            pairs = [(node.input[1], node.input[8], node.input[9]), (node.input[2], node.input[10], node.input[11])]
+        elif node.op_type == "LSTM" and node.input[1] in producer:
+            pairs = [tuple(producer[node.input[i]].input) for i in (1, 2)]
+        else:
+            continue
+        for weight, scale, zero in pairs:
+            found.add((str(init[weight].dtype), tuple(np.unique(init[zero]).tolist()), int(init[scale].size)))
+    return found
+
+
+def test_the_card_s_int8_scheme_is_what_the_graph_holds(fp32_onnx, tmp_path):
+    """The card's int8_scheme is read off the quantized graph. The int8-static card said "per output
+    channel" over LSTM weights with one scale per tensor (onnxruntime's QDQ quantizer gives LSTMs no
+    per-channel weights); a card edited to claim another scheme (a signed or static one over the dynamic
+    uint8 kernels, fp32 cell states, any scheme on an fp32 graph) opened without a word."""
+    from reference_runtime.comparator.harness import ImuSequence
+
+    dynamic = onnx_quant.quantize_int8_dynamic(fp32_onnx, tmp_path / "int8.onnx")
+    calibration = [ImuSequence("c", sinusoid_imu(30, seed=5, combo="lw_rp_h"), "walk", "lw_rp_h")]
+    static = onnx_quant.quantize_int8_static(fp32_onnx, tmp_path / "static.onnx", calibration)
+    held_dynamic, held_static = (_lstm_weight_quantization(onnx.load(str(p))) for p in (dynamic, static))
+    assert {held[:2] for held in held_dynamic} == {("uint8", (128,))}
+    assert min(held[2] for held in held_dynamic) > 2  # a scale per output channel
+    assert held_static == {("int8", (0,), 1)}  # one scale per tensor
+    scheme_dynamic, scheme_static = (Runner(p).card.raw["int8_scheme"] for p in (dynamic, static))
+    assert scheme_dynamic["weights"] == "int8 symmetric per output channel, stored as uint8 with zero point 128"
+    assert scheme_static["weights"] == "int8 symmetric, per tensor" and scheme_static["format"] == "QDQ"
+    assert "cell_states" not in scheme_static  # a window graph quantizes its cell states
+
+    def relabelled(path, name, **scheme):
+        model = onnx.load(str(path))
+        card = card_of(model)
+        card["int8_scheme"] = {**card.get("int8_scheme", scheme_dynamic), **scheme}
+        set_card(model, card)
+        onnx.save(model, str(tmp_path / name))
+        return tmp_path / name
+
+    for path, name, claim, field in (
+            (static, "per_channel.onnx", {"weights": "int8 symmetric, per output channel"}, "weights"),
+            (dynamic, "signed.onnx", {"weights": "int8 symmetric, per output channel"}, "weights"),
+            (dynamic, "calibrated.onnx", {"activations": scheme_static["activations"]}, "activations"),
+            (static, "fp32_cells.onnx", {"cell_states": "fp32 (every LSTM's initial_c and Y_c)"}, "cell_states"),
+            (fp32_onnx, "fp32.onnx", {}, None)):
+        with pytest.raises(InputError) as info:
+            Runner(relabelled(path, name, **claim))
+        assert info.value.field == "model_card.int8_scheme" + (f".{field}" if field else ""), (name, str(info.value))
+
+
 # ----- plans that lie -----
 
 def test_a_gemm_planned_int8_is_int8_in_the_written_graph(fp32_onnx, tmp_path):

@@ -6,7 +6,7 @@
 - int8 dynamic: onnxruntime.quantization.quantize_dynamic: LSTM -> DynamicQuantizeLSTM with weights
   int8 per output channel, stored as uint8 + 128 so that no CPU's kernel saturates
   (store_weights_as_uint8); the input/output projections stay fp32 (see quantize_int8_dynamic).
-- int8 static QDQ: quantize_static of the LSTMs, per-channel, calibrated by a CalibrationDataReader
+- int8 static QDQ: quantize_static of the LSTMs (weights per tensor), calibrated by a CalibrationDataReader
   that streams sequences through the fp32 step graph carrying its state; in the incremental graph the
   LSTM cell states stay fp32 (quantize_int8_static says why).
 - mixed: a per-node plan (QuantizationPlan: by node name, op type, default): fp32 / fp16 / int8 per node.
@@ -29,7 +29,7 @@ from reference_runtime.artifacts.config import Precision, QuantizationPlan
 from reference_runtime.artifacts.manifest import CARD_KEY
 from reference_runtime.constants import INCREMENTAL
 from reference_runtime.errors import InputError
-from reference_runtime.artifacts.precision import measure_graph, parse_onnx
+from reference_runtime.artifacts.precision import INTEGER_WEIGHT_SLOTS, measure_graph, parse_onnx
 from reference_runtime.artifacts.card import parse_model_card
 
 QUANTIZABLE_OPS = ("LSTM", "MatMul", "Gemm")
@@ -242,15 +242,11 @@ def _quiet_quantizer():
 
 
 INT8_OPS = ("LSTM",)  # what the int8 and int8-static precisions quantize; plans may name any node
-INT8_DYNAMIC_SCHEME = {"ops": list(INT8_OPS),
-                       "weights": "int8 symmetric per output channel, stored as uint8 with zero point 128",
-                       "activations": "uint8, range computed per tensor at run time"}
-INT8_STATIC_SCHEME = {"ops": list(INT8_OPS), "format": "QDQ", "weights": "int8 symmetric, per output channel",
-                      "activations": "int8 symmetric, calibrated min/max per tensor"}
-INCREMENTAL_INT8_STATIC_SCHEME = dict(INT8_STATIC_SCHEME, cell_states="fp32 (every LSTM's initial_c and Y_c)")
 
-# (weight, its zero point) input slots of the integer kernels quantize_dynamic writes
-INTEGER_WEIGHT_SLOTS = {"DynamicQuantizeLSTM": ((1, 9), (2, 11)), "MatMulInteger": ((1, 3),)}
+
+def measured_int8_scheme(model: onnx.ModelProto) -> dict:
+    """The card's int8_scheme, read off the quantized graph: what it holds, not what was asked for."""
+    return measure_graph(parse_onnx(model.SerializeToString())).int8_scheme
 
 
 def store_weights_as_uint8(model: onnx.ModelProto) -> None:
@@ -303,7 +299,7 @@ def quantize_int8_dynamic(src, dst, nodes=None) -> Path:
         nodes_to_quantize=list(nodes) if nodes is not None else None))
     store_weights_as_uint8(model)
     if nodes is None:
-        card = dict(card, int8_scheme=INT8_DYNAMIC_SCHEME)
+        card = dict(card, int8_scheme=measured_int8_scheme(model))
     return _finish(model, card, "int8", None, Path(dst))
 
 
@@ -360,7 +356,7 @@ def _float_cell_states(model: onnx.ModelProto) -> None:
 
 
 def quantize_int8_static(src, dst, sequences) -> Path:
-    """QDQ int8 of the LSTMs (per-channel weights, int8 activations) calibrated on the step graph's real
+    """QDQ int8 of the LSTMs (weights per tensor, int8 activations) calibrated on the step graph's real
     inputs. The projections stay fp32 for the reason quantize_int8_dynamic gives; measured on the demo
     checkpoint's golden sequences: 5.3 cm per 10 s of drift with them in int8, 2.2 cm without. ORT's CPU
     provider has no int8 LSTM kernel for QDQ, so this form is for accelerator back ends, not CPU speed.
@@ -379,14 +375,14 @@ def quantize_int8_static(src, dst, sequences) -> Path:
     card = _card(onnx.load(str(src), load_external_data=False), src)
     reader = StepCalibrationReader(src, sequences)
     model = _quantized(src, lambda src, out: quantize_static(
-        src, out, reader, quant_format=QuantFormat.QDQ, per_channel=True, activation_type=QuantType.QInt8,
+        # per tensor: onnxruntime's QDQ quantizer gives LSTM weights one scale per tensor even when asked
+        # per channel (the same bytes either way), and the card states what the graph holds
+        src, out, reader, quant_format=QuantFormat.QDQ, per_channel=False, activation_type=QuantType.QInt8,
         weight_type=QuantType.QInt8, op_types_to_quantize=list(INT8_OPS), calibrate_method=CalibrationMethod.MinMax,
         extra_options={"ActivationSymmetric": True}))
-    scheme = INT8_STATIC_SCHEME
     if card.get("mode") == INCREMENTAL:
         _float_cell_states(model)
-        scheme = INCREMENTAL_INT8_STATIC_SCHEME
-    return _finish(model, dict(card, int8_scheme=scheme), "int8-static", None, Path(dst))
+    return _finish(model, dict(card, int8_scheme=measured_int8_scheme(model)), "int8-static", None, Path(dst))
 
 
 def apply_plan(src, dst, plan: QuantizationPlan | dict) -> Path:

@@ -21,8 +21,10 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from reference_runtime.artifacts.protobuf import _fields, _varint
 from reference_runtime.errors import InputError
@@ -58,6 +60,8 @@ class Node:
 class Graph:
     nodes: tuple[Node, ...]
     tensors: dict[str, tuple[str, tuple[int, ...]]]  # stored tensors (initializers, Constant values): dtype, dims
+    # the values of small stored 8-bit tensors: zero points, which say whether a scheme is symmetric
+    small_8bit: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,7 @@ class MeasuredPrecision:
     # stored int8 (signed) weight elements of dynamic-int8 kernels: their products saturate on x86
     # without VNNI (machine.saturates_u8s8_products); the exporter stores uint8 + 128 instead
     signed_dynamic_weights: int = 0
+    int8_scheme: dict | None = None  # what the integer nodes are (measure_int8_scheme); None without any
 
     def expected(self, node: str, claim: str) -> str:
         """What `node` would measure in a graph of precision `claim` (fp32 / fp16 / int8 / int8-static)."""
@@ -87,37 +92,65 @@ class ExternalData(Exception):
     """A tensor whose values live in another file (TensorProto data_location EXTERNAL)."""
 
 
-def _tensor_type(buf) -> tuple[str, str, tuple[int, ...]]:
-    """TensorProto: name (8), data_type (2), dims (1, packed or not); data_location (14) EXTERNAL (1)
-    raises ExternalData: such values are in a file no manifest entry hashes."""
-    name, dtype, dims, external = "", 0, [], False
-    for field, value in _fields(buf):
-        if field == 14 and value == 1:
+def _varints(value) -> list[int]:
+    """A repeated varint field: one int, or a packed run of them."""
+    if isinstance(value, int):
+        return [value]
+    out, pos = [], 0
+    while pos < len(value):
+        item, pos = _varint(value, pos)
+        out.append(item)
+    return out
+
+
+SMALL_8BIT_ELEMENTS = 1 << 14  # zero points have one value per output channel at most
+
+
+def _small_8bit(dtype: str, dims, raw, int32_data) -> tuple[int, ...] | None:
+    """The values of an int8 / uint8 tensor of at most SMALL_8BIT_ELEMENTS, else None."""
+    count = int(np.prod(dims)) if dims else 1
+    if dtype not in ("int8", "uint8") or count > SMALL_8BIT_ELEMENTS:
+        return None
+    if raw is not None:
+        values = tuple(np.frombuffer(bytes(raw), dtype=np.dtype(dtype)).tolist())
+    else:  # int32_data holds each value as a varint (negative ones as 64-bit two's complement)
+        values = tuple(v - (1 << 64) if v >= 1 << 63 else v for v in int32_data)
+    return values if len(values) == count else None
+
+
+def _tensor_type(buf) -> tuple[str, str, tuple[int, ...], tuple[int, ...] | None]:
+    """TensorProto: name (8), data_type (2), dims (1, packed or not), and a small 8-bit tensor's values
+    (raw_data 9 or int32_data 5); data_location (14) EXTERNAL (1) raises ExternalData: such values are
+    in a file no manifest entry hashes."""
+    name, dtype, dims, external, raw, int32_data = "", 0, [], False, None, []
+    for number, value in _fields(buf):
+        if number == 14 and value == 1:
             external = True
-        elif field == 8:
+        elif number == 8:
             name = _text(value)
-        elif field == 2:
+        elif number == 2:
             dtype = value
-        elif field == 1:
-            if isinstance(value, int):
-                dims.append(value)
-            else:
-                pos = 0
-                while pos < len(value):
-                    dim, pos = _varint(value, pos)
-                    dims.append(dim)
+        elif number == 1:
+            dims.extend(_varints(value))
+        elif number == 9:
+            raw = value
+        elif number == 5:
+            int32_data.extend(_varints(value))
     if external:
         raise ExternalData(name)
-    return name, DTYPES.get(dtype, f"type{dtype}"), tuple(dims)
+    dtype_name = DTYPES.get(dtype, f"type{dtype}")
+    return name, dtype_name, tuple(dims), _small_8bit(dtype_name, dims, raw, int32_data)
 
 
-def _onnx_graph(buf, nodes: list, tensors: dict) -> None:
+def _onnx_graph(buf, nodes: list, tensors: dict, small: dict) -> None:
     """GraphProto: node (1), initializer (5); subgraphs of node attributes are followed too."""
-    for field, value in _fields(buf):
-        if field == 5:
-            name, dtype, dims = _tensor_type(value)
+    for number, value in _fields(buf):
+        if number == 5:
+            name, dtype, dims, values = _tensor_type(value)
             tensors[name] = (dtype, dims)
-        elif field == 1:
+            if values is not None:
+                small[name] = values
+        elif number == 1:
             inputs, outputs, name, op_type, constant = [], [], "", "", None
             for f, v in _fields(value):
                 if f == 1:
@@ -136,12 +169,14 @@ def _onnx_graph(buf, nodes: list, tensors: dict) -> None:
                         elif af == 5:
                             tensor = _tensor_type(av)
                         elif af in (6, 11):
-                            _onnx_graph(av, nodes, tensors)
+                            _onnx_graph(av, nodes, tensors, small)
                     if attr_name == "value" and tensor is not None:
                         constant = tensor
             nodes.append(Node(name, op_type, tuple(inputs), tuple(outputs)))
             if op_type == "Constant" and constant is not None and outputs:
-                tensors[outputs[0]] = constant[1:]
+                tensors[outputs[0]] = constant[1:3]
+                if constant[3] is not None:
+                    small[outputs[0]] = constant[3]
 
 
 def read_onnx_graph(path) -> Graph:
@@ -153,18 +188,19 @@ def parse_onnx(data: bytes, source=None) -> Graph:
     """The graph of a serialized ModelProto (graph is its field 7)."""
     nodes: list[Node] = []
     tensors: dict = {}
+    small: dict = {}
     try:
-        graphs = [value for field, value in _fields(memoryview(data)) if field == 7]
+        graphs = [value for number, value in _fields(memoryview(data)) if number == 7]
         if not graphs:
             raise ValueError("no graph")
         for graph in graphs:
-            _onnx_graph(graph, nodes, tensors)
+            _onnx_graph(graph, nodes, tensors, small)
     except (ValueError, IndexError, UnicodeDecodeError) as exc:
         raise InputError(source, None, f"not a readable ONNX model (truncated or corrupt?): {exc}") from None
     except ExternalData as exc:
         raise InputError(source, f"tensor {exc}", "stored in an external data file, which no manifest hash "
                                                    "covers; step graphs are self-contained (as mpx export writes them)") from None
-    return Graph(tuple(nodes), tensors)
+    return Graph(tuple(nodes), tensors, small)
 
 
 # ----- .ort: flatbuffers -----
@@ -200,11 +236,14 @@ def read_ort_graph(path) -> Graph:
         if not fbs.InferenceSession.InferenceSession.InferenceSessionBufferHasIdentifier(data, 0):
             raise ValueError("no ORTM identifier")
         graph = fbs.InferenceSession.InferenceSession.GetRootAsInferenceSession(data, 0).Model().Graph()
-        tensors = {}
+        tensors, small = {}, {}
         for i in range(graph.InitializersLength()):
             t = graph.Initializers(i)
-            tensors[t.Name().decode()] = (DTYPES.get(t.DataType(), f"type{t.DataType()}"),
-                                          tuple(t.Dims(j) for j in range(t.DimsLength())))
+            dtype, dims = DTYPES.get(t.DataType(), f"type{t.DataType()}"), tuple(t.Dims(j) for j in range(t.DimsLength()))
+            tensors[t.Name().decode()] = (dtype, dims)
+            values = _small_8bit(dtype, dims, t.RawDataAsNumpy() if t.RawDataLength() else None, ())
+            if values is not None:
+                small[t.Name().decode()] = values
         nodes = []
         for i in range(graph.NodesLength()):
             n = graph.Nodes(i)
@@ -215,7 +254,7 @@ def read_ort_graph(path) -> Graph:
         raise InputError(path, None, f"cannot read the model ({exc.strerror})") from None
     except Exception as exc:  # flatbuffers raises plain struct/index errors on a corrupt buffer
         raise InputError(path, None, f"not a readable ORT format model (truncated or corrupt?): {exc}") from None
-    return Graph(tuple(nodes), tensors)
+    return Graph(tuple(nodes), tensors, small)
 
 
 # ----- measuring -----
@@ -245,6 +284,127 @@ def _stored(graph: Graph, producers: dict, name: str):
         dequantized |= node.op_type == "DequantizeLinear"
         name = node.inputs[0]
     return None
+
+
+# ----- the int8 scheme: how the integer weights and activations are stored -----
+
+# (integer weight, its zero point) input slots of the dynamic-int8 kernels and the QOperator ops
+INTEGER_WEIGHT_SLOTS = {"DynamicQuantizeLSTM": ((1, 9), (2, 11)), "MatMulInteger": ((1, 3),),
+                        "DynamicQuantizeMatMul": ((1, 3),), "MatMulIntegerToFloat": ((1, 5),), "ConvInteger": ((1, 3),),
+                        "QLinearMatMul": ((3, 5),), "QLinearConv": ((3, 5),), "QGemm": ((3, 5),)}
+QOPERATOR_ACTIVATION_ZERO_POINT = 2
+FLOAT_OP = {"DynamicQuantizeLSTM": "LSTM", "MatMulInteger": "MatMul", "DynamicQuantizeMatMul": "MatMul",
+            "MatMulIntegerToFloat": "MatMul", "ConvInteger": "Conv", "QLinearMatMul": "MatMul", "QLinearConv": "Conv",
+            "QGemm": "Gemm"}
+DYNAMIC_ACTIVATIONS = "uint8, range computed per tensor at run time"
+FP32_CELL_STATES = "fp32 (every LSTM's initial_c and Y_c)"
+
+
+def _dequantizer(producers: dict, name: str):
+    """The DequantizeLinear node `name` comes from (through ops that keep values as they are), or None."""
+    for _ in range(len(producers) + 1):
+        node = producers.get(name)
+        if node is None or node.op_type not in PASS_THROUGH_OPS or not node.inputs:
+            return None
+        if node.op_type == "DequantizeLinear":
+            return node
+        name = node.inputs[0]
+    return None
+
+
+def _zero_points(graph: Graph, name: str | None, dtype: str) -> tuple[int, ...] | None:
+    """A zero point's values (an absent one is 0), None when they are not stored small."""
+    if not name:
+        return (0,)
+    return graph.small_8bit.get(name)
+
+
+def _symmetric(dtype: str, zero_points) -> bool:
+    return zero_points is not None and set(zero_points) == {128 if dtype == "uint8" else 0}
+
+
+def _weights_text(dtype: str, zero_points, leading: int) -> str:
+    symmetric = _symmetric(dtype, zero_points)
+    base = "int8 symmetric" if symmetric else f"{dtype} asymmetric"
+    granularity = "per output channel" if zero_points is not None and len(zero_points) > leading else "per tensor"
+    if symmetric and dtype == "uint8":
+        return f"{base} {granularity}, stored as uint8 with zero point 128"
+    return f"{base}, {granularity}"
+
+
+def _activations_text(dtype: str, zero_points, scale_elements: int) -> str:
+    """Stored activation ranges, by value: uint8 with zero point 128 is int8 symmetric (onnxruntime's
+    optimizer turns int8 activations into that form when it writes an .ort file)."""
+    kind = "int8 symmetric" if _symmetric(dtype, zero_points) else f"{dtype} asymmetric"
+    return f"{kind}, calibrated min/max {'per tensor' if scale_elements == 1 else 'per channel'}"
+
+
+def _elements(graph: Graph, name: str) -> int:
+    dims = graph.tensors.get(name, ("", ()))[1]
+    return int(np.prod(dims)) if dims else 1
+
+
+def measure_int8_scheme(graph: Graph) -> dict | None:
+    """What a model card's int8_scheme states, measured from the graph's integer nodes: the float ops
+    they stand for, how their weights are stored (dtype, zero points: symmetric or not, one per output
+    channel or per tensor), their activations (quantized at run time, or a stored range), and for QDQ
+    LSTMs whether the cell states stay fp32. None for a graph without integer weights."""
+    producers = {out: node for node in graph.nodes for out in node.outputs}
+    quantized = {name for node in graph.nodes if node.op_type == "QuantizeLinear" for name in node.inputs[:1]}
+    ops, formats, weights, activations, cells = set(), set(), set(), set(), []
+    for node in graph.nodes:
+        slots = INTEGER_WEIGHT_SLOTS.get(node.op_type)
+        if slots is not None:
+            stored = [(graph.tensors.get(node.inputs[w], ("", ()))[0], node.inputs[w],
+                       node.inputs[z] if z < len(node.inputs) else None) for w, z in slots if w < len(node.inputs)]
+            leading = graph.tensors.get(stored[0][1], ("", (1,)))[1][:1] if node.op_type in RECURRENT_OPS else (1,)
+            for dtype, _, zero in stored:
+                weights.add(_weights_text(dtype, _zero_points(graph, zero, dtype), leading[0] if leading else 1))
+            ops.add(FLOAT_OP[node.op_type])
+            if node.op_type in INT8_STATIC_OPS:
+                formats.add("QOperator")
+                zero = node.inputs[QOPERATOR_ACTIVATION_ZERO_POINT]
+                dtype = graph.tensors.get(zero, ("uint8", ()))[0]
+                activations.add(_activations_text(dtype, _zero_points(graph, zero, dtype), _elements(graph, node.inputs[1])))
+            else:
+                activations.add(DYNAMIC_ACTIVATIONS)
+            continue
+        indices = WEIGHT_INPUTS.get(node.op_type)
+        if indices is None:
+            continue
+        dequantized = [_dequantizer(producers, node.inputs[i]) for i in indices if i < len(node.inputs) and node.inputs[i]]
+        dequantized = [dq for dq in dequantized if dq is not None
+                       and graph.tensors.get(dq.inputs[0], ("", ()))[0] in ("int8", "uint8")]
+        if not dequantized:
+            continue
+        ops.add(node.op_type)
+        formats.add("QDQ")
+        for dq in dequantized:
+            dtype, dims = graph.tensors[dq.inputs[0]]
+            leading = dims[0] if node.op_type in RECURRENT_OPS and dims else 1
+            zero = dq.inputs[2] if len(dq.inputs) > 2 else None
+            weights.add(_weights_text(dtype, _zero_points(graph, zero, dtype), leading))
+        x = _dequantizer(producers, node.inputs[0])
+        if x is None:
+            activations.add("fp32")
+        else:
+            zero = x.inputs[2] if len(x.inputs) > 2 else None
+            dtype = graph.tensors.get(zero, (graph.tensors.get(x.inputs[0], ("int8", ()))[0], ()))[0] if zero else "uint8"
+            activations.add(_activations_text(dtype, _zero_points(graph, zero, dtype), _elements(graph, x.inputs[1])))
+        if node.op_type == "LSTM":
+            initial_c = node.inputs[6] if len(node.inputs) > 6 else ""
+            y_c = node.outputs[2] if len(node.outputs) > 2 else ""
+            cells.append(not (initial_c and _dequantizer(producers, initial_c)) and not (y_c and y_c in quantized))
+    if not ops:
+        return None
+    scheme = {"ops": sorted(ops)}
+    if formats:
+        scheme["format"] = "; ".join(sorted(formats))
+    scheme["weights"] = "; ".join(sorted(weights))
+    scheme["activations"] = "; ".join(sorted(activations))
+    if cells and all(cells):
+        scheme["cell_states"] = FP32_CELL_STATES
+    return scheme
 
 
 def measure_graph(graph: Graph) -> MeasuredPrecision:
@@ -278,7 +438,8 @@ def measure_graph(graph: Graph) -> MeasuredPrecision:
             weights[dtype] = weights.get(dtype, 0) + count
             if dtype == "int8" and node.op_type in INT8_DYNAMIC_OPS:
                 signed_dynamic += count
-    return MeasuredPrecision(_overall(nodes, recurrent), nodes, frozenset(recurrent), weights, signed_dynamic)
+    return MeasuredPrecision(_overall(nodes, recurrent), nodes, frozenset(recurrent), weights, signed_dynamic,
+                             measure_int8_scheme(graph))
 
 
 def _overall(nodes: dict[str, str], recurrent: set[str]) -> str:
@@ -331,15 +492,25 @@ def check_claim(source, field: str, claim, measured: MeasuredPrecision, plan_nod
     raise InputError(source, field, f"says {claim!r}, but the graph measures {measured.precision!r}")
 
 
+def check_int8_scheme(source, claimed, measured: dict | None) -> None:
+    """A card's int8_scheme, where it has one, must be what measure_int8_scheme reads off the graph, key
+    by key (older cards of signed-int8 exports say "int8 symmetric, per output channel": so do their graphs)."""
+    if claimed is None:
+        return
+    if not isinstance(claimed, dict):
+        raise InputError(source, "model_card.int8_scheme", f"expected an object, got {type(claimed).__name__}")
+    if measured is None:
+        raise InputError(source, "model_card.int8_scheme", "describes integer weights, but the graph holds none")
+    for key in [*measured, *(k for k in claimed if k not in measured)]:
+        if claimed.get(key) != measured.get(key):
+            raise InputError(source, f"model_card.int8_scheme.{key}",
+                             f"says {claimed.get(key)!r}, but the graph measures {measured.get(key)!r}")
+
+
 def check_card(source, card: dict, measured: MeasuredPrecision) -> None:
     """A model card's precision, its plan and its per-node record must agree with the measurement."""
     check_claim(source, "model_card.precision", card.get("precision"), measured, plan_nodes(card))
-    scheme = card.get("int8_scheme")
-    stored = scheme.get("weights") if isinstance(scheme, dict) else None
-    # older int8 cards say "int8 symmetric, per output channel": those graphs hold signed weights
-    if isinstance(stored, str) and "uint8" in stored and measured.signed_dynamic_weights:
-        raise InputError(source, "model_card.int8_scheme.weights",
-                         f"says {stored!r}, but the graph's int8 kernels hold {measured.signed_dynamic_weights} signed int8 weights")
+    check_int8_scheme(source, card.get("int8_scheme"), measured.int8_scheme)
     record = card.get("node_precision")
     if record is None:
         return
