@@ -172,6 +172,17 @@ def test_the_card_s_int8_scheme_is_what_the_graph_holds(fp32_onnx, tmp_path):
     assert scheme_dynamic["weights"] == "int8 symmetric per output channel, stored as uint8 with zero point 128"
     assert scheme_static["weights"] == "int8 symmetric, per tensor" and scheme_static["format"] == "QDQ"
     assert "cell_states" not in scheme_static  # a window graph quantizes its cell states
+    # zero points written as int32_data instead of raw bytes (as onnx.helper.make_tensor does) read the same
+    from reference_runtime.artifacts.precision import measure_artifact
+
+    model = onnx.load(str(static))
+    for i, tensor in enumerate(model.graph.initializer):
+        if tensor.name.endswith("_zero_point"):
+            values = numpy_helper.to_array(tensor)
+            model.graph.initializer[i].CopyFrom(helper.make_tensor(tensor.name, tensor.data_type, values.shape,
+                                                                   values.flatten().tolist(), raw=False))
+    onnx.save(model, str(tmp_path / "typed_zero_points.onnx"))
+    assert measure_artifact(tmp_path / "typed_zero_points.onnx").int8_scheme == scheme_static
 
     def relabelled(path, name, **scheme):
         model = onnx.load(str(path))

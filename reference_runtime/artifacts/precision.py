@@ -114,7 +114,7 @@ def _small_8bit(dtype: str, dims, raw, int32_data) -> tuple[int, ...] | None:
     if raw is not None:
         values = tuple(np.frombuffer(bytes(raw), dtype=np.dtype(dtype)).tolist())
     else:  # int32_data holds each value as a varint (negative ones as 64-bit two's complement)
-        values = tuple(v - (1 << 64) if v >= 1 << 63 else v for v in int32_data)
+        values = tuple(v - (1 << 64) if v >= 1 << 63 else v for run in int32_data for v in _varints(run))
     return values if len(values) == count else None
 
 
@@ -135,7 +135,7 @@ def _tensor_type(buf) -> tuple[str, str, tuple[int, ...], tuple[int, ...] | None
         elif number == 9:
             raw = value
         elif number == 5:
-            int32_data.extend(_varints(value))
+            int32_data.append(value)  # decoded only for a small 8-bit tensor
     if external:
         raise ExternalData(name)
     dtype_name = DTYPES.get(dtype, f"type{dtype}")
