@@ -203,6 +203,44 @@ def test_the_card_s_int8_scheme_is_what_the_graph_holds(fp32_onnx, tmp_path):
         assert info.value.field == "model_card.int8_scheme" + (f".{field}" if field else ""), (name, str(info.value))
 
 
+def test_an_int8_graph_cannot_be_made_to_measure_otherwise(fp32_onnx, tmp_path):
+    """Blank node names collapsed every weight-bearing node into one entry: an int8 graph, its card
+    relabelled fp32 without its scheme, measured fp32 and stood as the fp32 reference of a budget verdict
+    (every figure 0). A zero point defined twice (the initializer onnxruntime runs, and a later Constant
+    this reader kept) let an asymmetric graph measure symmetric. An int8 card without its scheme opened."""
+    int8 = onnx_quant.quantize_int8_dynamic(fp32_onnx, tmp_path / "int8.onnx")
+
+    def edited(name, edit):
+        model = onnx.load(str(int8))
+        edit(model)
+        onnx.save(model, str(tmp_path / name))
+        return tmp_path / name
+
+    def unnamed(model):
+        for node in model.graph.node:
+            node.name = ""
+        card = card_of(model)
+        card["precision"] = "fp32"
+        del card["int8_scheme"]
+        set_card(model, card)
+
+    def zero_point_twice(model):
+        zero = next(i for i in model.graph.initializer if i.name.endswith("_zero_point"))
+        model.graph.node.append(helper.make_node("Constant", [], [zero.name], value=zero))
+
+    def no_scheme(model):
+        card = card_of(model)
+        del card["int8_scheme"]
+        set_card(model, card)
+
+    for name, edit, field in (("unnamed.onnx", unnamed, "a "),  # "a MatMul node": the first it meets
+                              ("twice.onnx", zero_point_twice, "tensor "),
+                              ("no_scheme.onnx", no_scheme, "model_card.int8_scheme")):
+        with pytest.raises(InputError) as info:
+            Runner(edited(name, edit))
+        assert info.value.field.startswith(field), (name, str(info.value))
+
+
 # ----- plans that lie -----
 
 def test_a_gemm_planned_int8_is_int8_in_the_written_graph(fp32_onnx, tmp_path):

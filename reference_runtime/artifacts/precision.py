@@ -62,6 +62,7 @@ class Graph:
     tensors: dict[str, tuple[str, tuple[int, ...]]]  # stored tensors (initializers, Constant values): dtype, dims
     # the values of small stored 8-bit tensors: zero points, which say whether a scheme is symmetric
     small_8bit: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    source: str | None = None  # the file, for errors
 
 
 @dataclass(frozen=True)
@@ -142,11 +143,12 @@ def _tensor_type(buf) -> tuple[str, str, tuple[int, ...], tuple[int, ...] | None
     return name, dtype_name, tuple(dims), _small_8bit(dtype_name, dims, raw, int32_data)
 
 
-def _onnx_graph(buf, nodes: list, tensors: dict, small: dict) -> None:
+def _onnx_graph(buf, nodes: list, tensors: dict, small: dict, initializers: list) -> None:
     """GraphProto: node (1), initializer (5); subgraphs of node attributes are followed too."""
     for number, value in _fields(buf):
         if number == 5:
             name, dtype, dims, values = _tensor_type(value)
+            initializers.append(name)
             tensors[name] = (dtype, dims)
             if values is not None:
                 small[name] = values
@@ -169,7 +171,7 @@ def _onnx_graph(buf, nodes: list, tensors: dict, small: dict) -> None:
                         elif af == 5:
                             tensor = _tensor_type(av)
                         elif af in (6, 11):
-                            _onnx_graph(av, nodes, tensors, small)
+                            _onnx_graph(av, nodes, tensors, small, initializers)
                     if attr_name == "value" and tensor is not None:
                         constant = tensor
             nodes.append(Node(name, op_type, tuple(inputs), tuple(outputs)))
@@ -177,6 +179,18 @@ def _onnx_graph(buf, nodes: list, tensors: dict, small: dict) -> None:
                 tensors[outputs[0]] = constant[1:3]
                 if constant[3] is not None:
                     small[outputs[0]] = constant[3]
+
+
+def _check_defined_once(nodes, initializers: list[str], source) -> None:
+    """Every tensor has one definition (an initializer or one node's output): with two, which one runs
+    is the runtime's choice and this reader's may differ (onnxruntime took an initializer's zero points,
+    this reader a later Constant's)."""
+    seen: set[str] = set()
+    for name in [*initializers, *(out for node in nodes for out in node.outputs if out)]:
+        if name in seen:
+            raise InputError(source, f"tensor {name}", "is defined more than once (initializers and node outputs); "
+                                                       "a graph's precision is measured from one definition per tensor")
+        seen.add(name)
 
 
 def read_onnx_graph(path) -> Graph:
@@ -189,18 +203,20 @@ def parse_onnx(data: bytes, source=None) -> Graph:
     nodes: list[Node] = []
     tensors: dict = {}
     small: dict = {}
+    initializers: list[str] = []
     try:
         graphs = [value for number, value in _fields(memoryview(data)) if number == 7]
         if not graphs:
             raise ValueError("no graph")
         for graph in graphs:
-            _onnx_graph(graph, nodes, tensors, small)
+            _onnx_graph(graph, nodes, tensors, small, initializers)
     except (ValueError, IndexError, UnicodeDecodeError) as exc:
         raise InputError(source, None, f"not a readable ONNX model (truncated or corrupt?): {exc}") from None
     except ExternalData as exc:
         raise InputError(source, f"tensor {exc}", "stored in an external data file, which no manifest hash "
                                                    "covers; step graphs are self-contained (as mpx export writes them)") from None
-    return Graph(tuple(nodes), tensors, small)
+    _check_defined_once(nodes, initializers, source)
+    return Graph(tuple(nodes), tensors, small, None if source is None else str(source))
 
 
 # ----- .ort: flatbuffers -----
@@ -236,9 +252,10 @@ def read_ort_graph(path) -> Graph:
         if not fbs.InferenceSession.InferenceSession.InferenceSessionBufferHasIdentifier(data, 0):
             raise ValueError("no ORTM identifier")
         graph = fbs.InferenceSession.InferenceSession.GetRootAsInferenceSession(data, 0).Model().Graph()
-        tensors, small = {}, {}
+        tensors, small, initializers = {}, {}, []
         for i in range(graph.InitializersLength()):
             t = graph.Initializers(i)
+            initializers.append(t.Name().decode())
             dtype, dims = DTYPES.get(t.DataType(), f"type{t.DataType()}"), tuple(t.Dims(j) for j in range(t.DimsLength()))
             tensors[t.Name().decode()] = (dtype, dims)
             values = _small_8bit(dtype, dims, t.RawDataAsNumpy() if t.RawDataLength() else None, ())
@@ -254,7 +271,8 @@ def read_ort_graph(path) -> Graph:
         raise InputError(path, None, f"cannot read the model ({exc.strerror})") from None
     except Exception as exc:  # flatbuffers raises plain struct/index errors on a corrupt buffer
         raise InputError(path, None, f"not a readable ORT format model (truncated or corrupt?): {exc}") from None
-    return Graph(tuple(nodes), tensors, small)
+    _check_defined_once(nodes, initializers, path)
+    return Graph(tuple(nodes), tensors, small, str(path))
 
 
 # ----- measuring -----
@@ -428,6 +446,10 @@ def measure_graph(graph: Graph) -> MeasuredPrecision:
         else:
             precision = "+".join(sorted({dtype for dtype, _, _ in stored}))
         name = unit_name(node.name)
+        if not name or name in nodes:  # nodes are measured, planned and recorded by name
+            raise InputError(graph.source, f"node {name!r}" if name else f"a {node.op_type} node",
+                             "weight-bearing nodes need distinct, non-empty names for their precision to be measured"
+                             if name else "has no name; weight-bearing nodes are measured by name")
         nodes[name] = precision
         if node.op_type in RECURRENT_OPS:
             recurrent.add(name)
@@ -510,6 +532,9 @@ def check_int8_scheme(source, claimed, measured: dict | None) -> None:
 def check_card(source, card: dict, measured: MeasuredPrecision) -> None:
     """A model card's precision, its plan and its per-node record must agree with the measurement."""
     check_claim(source, "model_card.precision", card.get("precision"), measured, plan_nodes(card))
+    if card.get("int8_scheme") is None and card.get("precision") in ("int8", "int8-static") and measured.int8_scheme:
+        raise InputError(source, "model_card.int8_scheme", f"missing: an {card['precision']} card states its scheme, and "
+                                                          f"the graph's integer nodes measure {measured.int8_scheme}")
     check_int8_scheme(source, card.get("int8_scheme"), measured.int8_scheme)
     record = card.get("node_precision")
     if record is None:
