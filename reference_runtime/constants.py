@@ -60,3 +60,5 @@ def site_mask(sites) -> np.ndarray:
     ori = np.repeat(mask[:, 0], 9)
     return np.concatenate([acc, ori])
 
+# the file naming an export directory's artifacts with their sha256 (artifacts.manifest reads it)
+MANIFEST_NAME = "manifest.json"

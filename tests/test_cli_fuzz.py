@@ -128,6 +128,13 @@ OUT_CASES = [
     ("replay-artifact-as-out", mpx_main, ["replay", "{SB}/seq.npz", "--artifact", ART, "--out", "{OUT}"], ART, ".npz",
      ("equal-to-input",), False),
     ("quantize", mpx_main, ["quantize", FP32, "--precision", "fp16", "--out", "{OUT}"], FP32, ".onnx", tuple(OUT_KINDS), False),
+    # an artifact given as a file is read with its export's manifest and listed files: they are inputs too
+    ("replay-manifest-as-out", mpx_main, ["replay", "{SB}/seq.npz", "--artifact", ART, "--out", "{OUT}"],
+     "{SB}/export/manifest.json", ".json", ("equal-to-input",), False),
+    ("runtime-replay-sibling-as-out", runtime_main, ["replay", "{SB}/seq.npz", "--artifact", ART, "--out", "{OUT}"],
+     "{SB}/export/stream_fp32.ort", ".ort", ("equal-to-input",), False),
+    ("quantize-manifest-as-out", mpx_main, ["quantize", FP32, "--precision", "fp16", "--out", "{OUT}"],
+     "{SB}/export/manifest.json", ".json", ("equal-to-input",), False),
     ("report", mpx_main, ["report", "--artifacts", "{SB}/export", "--sequences", "{SB}/seq.npz", "--frames", "2",
                           "--reference", "onnx", "--out", "{OUT}"], "{SB}/export",
      "", ("under-a-file", "equal-to-input", "unwritable"), True),

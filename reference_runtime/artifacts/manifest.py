@@ -11,13 +11,12 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from reference_runtime.constants import INCREMENTAL, LOOKAHEADS, ONLINE_MODES
+from reference_runtime.constants import INCREMENTAL, LOOKAHEADS, MANIFEST_NAME, ONLINE_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import file_sha256, read_json
 
 ARTIFACT_FORMATS = {"onnx": ".onnx", "ort": ".ort", "coreml": ".mlpackage"}  # format -> file suffix
 
-MANIFEST_NAME = "manifest.json"
 CARD_KEY = "model_card"  # the metadata key of the model card in every artifact (ONNX and Core ML)
 CARD_FORMAT_VERSION = 1
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.constants import IMU_DIM
+from reference_runtime.constants import IMU_DIM, MANIFEST_NAME
 from reference_runtime.errors import InputError
 
 
@@ -171,6 +171,16 @@ def same_file(a, b) -> bool:
         return False
 
 
+def _read_with(source: Path) -> list[Path]:
+    """The directories an input's files are read from: itself when it is one, and the export directory
+    (a manifest beside it) an artifact lies in, whose manifest and listed files check it (replay --out
+    DIR/manifest.json of DIR/stream_int8.onnx overwrote that manifest)."""
+    directories = [source] if source.is_dir() else []
+    if (source.parent / MANIFEST_NAME).is_file():
+        directories.append(source.parent)
+    return directories
+
+
 def check_output_path(out, inputs=(), option: str = "--out", directory: bool = False) -> Path:
     """Refuse, before any work is done, an output path that is one of the inputs, lies inside an input
     directory over an existing file, or cannot be written (an ancestor is a file, no permission)."""
@@ -181,8 +191,9 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
         source = Path(source)
         if same_file(out, source):
             raise InputError(out, option, f"is also an input ({source}); refusing to overwrite it")
-        if source.is_dir() and out.exists() and out.resolve().is_relative_to(source.resolve()):
-            raise InputError(out, option, f"is a file of the input {source}; refusing to overwrite it")
+        for directory in _read_with(source):
+            if out.exists() and out.resolve().is_relative_to(directory.resolve()):
+                raise InputError(out, option, f"is a file of the input {directory}; refusing to overwrite it")
     if directory:
         if out.exists() and not out.is_dir():
             raise InputError(out, option, "exists and is not a directory")
