@@ -161,6 +161,40 @@ def test_edited_golden_file_is_reported_stale(tmp_path, demo_artifact):
     assert proc.returncode == 2 and "stale" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_a_golden_file_dropped_from_the_manifest_is_not_read(tmp_path, demo_artifact):
+    """A perturbed artifact fails verify; with budgets.toml (or an expected output) loosened and dropped
+    from the manifest's files it passed, exit 0: verify hashed only what the manifest listed."""
+    perturbed = _perturbed_copy(demo_artifact("stream_fp32.onnx"), "pose_net.linear2.bias", tmp_path / "p.onnx", scale=2e-3)
+    assert not verify_artifact(perturbed, sequences=ONE_SEQUENCE)["passed"]
+    for rel, edit in (("budgets.toml", lambda path: path.write_text(path.read_text().replace(
+                          "mean_angle_deg_max = 0.01", "mean_angle_deg_max = 90").replace("_max_abs_max = 1e-", "_max_abs_max = 1e+"))),
+                      (f"expected/{ONE_SEQUENCE[0]}_stream.npz", lambda path: shutil.copy(path.parent / "squat_rp_stream.npz", path))):
+        copy = tmp_path / rel.replace("/", "_")
+        shutil.copytree(GOLDEN_DIR, copy, ignore=shutil.ignore_patterns("checkpoints"))
+        edit(copy / rel)
+        manifest = json.loads((copy / "MANIFEST.json").read_text())
+        del manifest["files"][rel]
+        (copy / "MANIFEST.json").write_text(json.dumps(manifest))
+        proc = _mpx("golden", "verify", perturbed, "--golden", copy, "--sequences", ",".join(ONE_SEQUENCE))
+        assert proc.returncode == 2 and f"does not list {rel}" in proc.stderr, (rel, proc.returncode, proc.stderr[-500:])
+
+
+@pytest.mark.parametrize("field, edit", [
+    (None, lambda m: list(m)), ("files", lambda m: dict(m, files=list(m["files"]))),
+    ("checkpoint", lambda m: {k: v for k, v in m.items() if k != "checkpoint"}),
+    ("sequences", lambda m: dict(m, sequences=[{"kind": "walk"}])), ("expected", lambda m: dict(m, expected="stream")),
+    ("files.../budgets.toml", lambda m: dict(m, files={**m["files"], "../budgets.toml": "0" * 64})),
+])
+def test_a_malformed_golden_manifest_is_one_line_exit_2(tmp_path, demo_artifact, field, edit):
+    """Each raised a traceback (AttributeError, KeyError, TypeError) that exited 1, read as a budget failure."""
+    copy = tmp_path / "golden"
+    shutil.copytree(GOLDEN_DIR, copy, ignore=shutil.ignore_patterns("checkpoints", "expected"))
+    (copy / "MANIFEST.json").write_text(json.dumps(edit(json.loads((GOLDEN_DIR / "MANIFEST.json").read_text()))))
+    with pytest.raises(InputError) as info:
+        check_manifest(copy)
+    assert info.value.field == field, str(info.value)
+
+
 def test_regeneration_reproduces_the_golden_files(tmp_path, demo):
     """On the machine (CPU vector units, versions) that made the goldens: the same bytes. Anywhere else
     float kernels differ by instruction set, so the same values within budgets.toml [regeneration]."""

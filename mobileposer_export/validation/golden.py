@@ -255,6 +255,37 @@ def _relative(path: Path, root: Path) -> str:
         return str(path)
 
 
+def _check_manifest_fields(manifest, path: Path) -> None:
+    """The fields verify reads, with their types (a list where an object belongs raised a traceback)."""
+    def need(ok: bool, field: str | None, expected: str) -> None:
+        if not ok:
+            raise InputError(path, field, f"expected {expected}")
+
+    need(isinstance(manifest, dict), None, "a JSON object")
+    files = manifest.get("files")
+    need(isinstance(files, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()),
+         "files", "an object mapping each golden file's relative path to its sha256")
+    checkpoint = manifest.get("checkpoint")
+    need(isinstance(checkpoint, dict) and all(isinstance(checkpoint.get(k), str) for k in ("path", "sha256")),
+         "checkpoint", "an object with the checkpoint's path and sha256")
+    sequences = manifest.get("sequences")
+    need(isinstance(sequences, list) and all(isinstance(q, dict) and isinstance(q.get("name"), str) for q in sequences),
+         "sequences", "a list of objects, each with a name")
+    expected = manifest.get("expected")
+    need(isinstance(expected, list) and all(isinstance(e, dict) and isinstance(e.get("mode"), str)
+                                            and isinstance(e.get("physics"), bool) for e in expected),
+         "expected", "a list of objects, each with a mode and physics true or false")
+
+
+def listed_file(manifest: dict, golden_dir: Path, rel: str) -> Path:
+    """A golden file verify reads: only one the manifest lists, so check_manifest has hashed it (an
+    edited budgets.toml dropped from the list loosened the verdict unnoticed)."""
+    if rel not in manifest["files"]:
+        raise InputError(Path(golden_dir) / MANIFEST_NAME, "files",
+                         f"does not list {rel}, which verify reads: every golden input must be listed with its sha256")
+    return Path(golden_dir) / rel
+
+
 def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
     """The manifest, after checking every listed file's hash; stale or edited goldens are an error."""
     path = Path(golden_dir) / MANIFEST_NAME
@@ -264,9 +295,13 @@ def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
         raise InputError(path, None, f"no golden manifest; run `{GENERATE_COMMAND}`") from None
     except json.JSONDecodeError as exc:
         raise InputError(path, None, f"not valid JSON ({exc.msg})") from None
+    _check_manifest_fields(manifest, path)
     stale = []
-    for rel, sha in manifest.get("files", {}).items():
+    root = Path(golden_dir).resolve()
+    for rel, sha in manifest["files"].items():
         file = Path(golden_dir) / rel
+        if not file.resolve().is_relative_to(root):
+            raise InputError(path, f"files.{rel}", "leads outside the golden directory")
         if not file.is_file():
             stale.append(f"{rel} (missing)")
         elif file_sha256(file) != sha:
@@ -304,13 +339,16 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
     unknown = sorted(set(names) - known)
     if unknown:
         raise InputError(None, "--sequences", f"no golden sequence {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    expected_paths = {name: listed_file(manifest, golden_dir, f"expected/{expected_name(name, backend.mode, physics)}")
+                      for name in names}
+    sequence_paths = [listed_file(manifest, golden_dir, f"sequences/{name}.npz") for name in names]
+
     def expected(seq) -> dict:
-        return load_npz(Path(golden_dir) / "expected" / expected_name(seq.name, backend.mode, physics))
+        return load_npz(expected_paths[seq.name])
 
     section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")  # measured, not the card's
-    budgets_path = Path(golden_dir) / "budgets.toml"
-    result = evaluate(Recorded(expected), backend,
-                      [load_sequence(Path(golden_dir) / "sequences" / f"{name}.npz") for name in names],
+    budgets_path = listed_file(manifest, golden_dir, "budgets.toml")
+    result = evaluate(Recorded(expected), backend, [load_sequence(p) for p in sequence_paths],
                       budget_section(load_budgets(budgets_path), section, budgets_path))
     return {"artifact": str(path), "backend": backend_kind, "precision": backend.precision, "mode": backend.mode,
             "lookahead": backend.lookahead if backend.mode == INCREMENTAL else None, "physics": physics, "sequences": names, "budget_section": section,
