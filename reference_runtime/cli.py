@@ -192,7 +192,9 @@ def replay(args) -> dict:
 def info(args) -> dict:
     runner = _runner(args, warmup_frames=0)
     card = runner.card.raw
-    return {"artifact": str(runner.backend.path), "mode": card["mode"], "precision": card.get("precision"),
+    # the precision the graph measures (a "mixed" card over an all-fp32 graph printed "mixed"), and the card's
+    return {"artifact": str(runner.backend.path), "mode": card["mode"], "precision": runner.precision,
+            "card_precision": card.get("precision"),
             "skeleton": card["skeleton"].get("name"), "floor_y": card["floor_y"],
             "states": [{"name": s.name, "shape": list(s.shape)} for s in runner.card.states],
             "source_checkpoint_sha256": card.get("source_checkpoint_sha256"),

@@ -42,6 +42,15 @@ def test_incremental_rows_are_labelled(bench):
         assert any("int8-incremental" in s for s in bench["skipped"])
 
 
+def test_a_p99_of_a_few_frames_gets_no_verdict(bench):
+    """3 timed frames said "ok" against the 60 Hz budget: a p99 of fewer than 100 frames is no p99."""
+    from reference_runtime.comparator.latency import P99_MIN_FRAMES, p99_within
+
+    assert bench["frames"] < P99_MIN_FRAMES and {c["within_budget"] for c in bench["configs"]} == {None}
+    assert p99_within(P99_MIN_FRAMES - 1, 99.0, 16.7) is None
+    assert p99_within(P99_MIN_FRAMES, 99.0, 16.7) is False and p99_within(P99_MIN_FRAMES, 1.0, 16.7) is True
+
+
 def test_each_thread_count_is_compared_with_its_own_baseline(bench):
     baselines = {b["threads"]: b for b in bench["baselines"]}
     assert sorted(baselines) == [1, 2] and bench["machine"]["threads"] == [1, 2]

@@ -241,6 +241,18 @@ def test_an_int8_graph_cannot_be_made_to_measure_otherwise(fp32_onnx, tmp_path):
         assert info.value.field.startswith(field), (name, str(info.value))
 
 
+def test_runtime_info_reports_the_measured_precision(fp32_onnx, tmp_path):
+    """A "mixed" card whose plan keeps every node fp32 is consistent with its all-fp32 graph; `reference_runtime
+    info` printed the card's "mixed" as the precision (mpx inspect showed the measured fp32)."""
+    model = onnx.load(str(fp32_onnx))
+    set_card(model, dict(card_of(model), precision="mixed", precision_plan={"nodes": {}}))
+    onnx.save(model, str(tmp_path / "mixed.onnx"))
+    shown = mpx("info", tmp_path / "mixed.onnx", module="reference_runtime")
+    assert shown.returncode == 0, shown.stderr
+    info = json.loads(shown.stdout)
+    assert info["precision"] == "fp32" and info["card_precision"] == "mixed"
+
+
 # ----- plans that lie -----
 
 def test_a_gemm_planned_int8_is_int8_in_the_written_graph(fp32_onnx, tmp_path):

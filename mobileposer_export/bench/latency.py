@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference_runtime.comparator.latency import interleaved_samples, runtime_stages, wall_clock
+from reference_runtime.comparator.latency import P99_MIN_FRAMES, interleaved_samples, p99_within, runtime_stages, wall_clock
 from reference_runtime.constants import COMBOS, DEFAULT_LOOKAHEAD, INCREMENTAL, site_mask
 from reference_runtime.errors import InputError
 from reference_runtime.runner import Runner
@@ -55,6 +55,10 @@ def bench_sequence(frames: int) -> np.ndarray:
     motion = generate("walk", frames / 30.0 + 1.0, seed=9100)
     imu = synthesize(motion.pose, motion.tran, motion.skeleton)["imu"][:frames]
     return (imu * site_mask(COMBOS["lw_rp_h"])).astype(np.float32)
+
+
+def _verdict_word(within: bool | None) -> str:
+    return {True: "ok", False: "OVER", None: f"n/a (<{P99_MIN_FRAMES} frames)"}[within]
 
 
 def latency_stats(values_ms) -> dict:
@@ -210,7 +214,8 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
                 "speedup_vs_baseline_p50": base["p50_ms"] / eager["p50_ms"],
                 "multiply_adds": int(multiply_adds_per_frame(model, INCREMENTAL, lookahead, pruned=False)["total"]),
                 "weights": torch_weights,
-                "budget_ms": FRAME_BUDGET_MS, "within_budget": eager["p99_ms"] < FRAME_BUDGET_MS}]
+                "budget_ms": FRAME_BUDGET_MS,
+                "within_budget": p99_within(len(samples[eager_name]["total"]), eager["p99_ms"], FRAME_BUDGET_MS)}]
     for c in configs:
         stages = {s: latency_stats(samples[c["name"]][s]) for s in STAGES}
         entry = {k: c[k] for k in ("name", "backend", "precision", "mode", "physics", "threads")}
@@ -225,7 +230,8 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
             "artifact": str(c["artifact"]), "stages": stages,
             "speedup_vs_baseline_p50": base["p50_ms"] / stages["total"]["p50_ms"],
             "multiply_adds": int(cost), "multiply_adds_source": source, "weights": measure_artifact(c["artifact"]).weights,
-            "budget_ms": FRAME_BUDGET_MS, "within_budget": stages["total"]["p99_ms"] < FRAME_BUDGET_MS,
+            "budget_ms": FRAME_BUDGET_MS,
+            "within_budget": p99_within(len(samples[c["name"]]["total"]), stages["total"]["p99_ms"], FRAME_BUDGET_MS),
             "physics_fallbacks": int(getattr(c["runner"].physics, "fallbacks", 0)) if c["physics"] else 0,
         })
         if measure_memory:
@@ -286,7 +292,7 @@ def format_table(report: dict) -> str:
         rss = f"{c['peak_rss_mb']:.0f}" if "peak_rss_mb" in c else "-"
         lines.append(f"{c['name']:38} {c['threads']:3d} {net} {phys} {s['total']['p50_ms']:10.2f} "
                      f"{s['total']['p99_ms']:10.2f} {c['speedup_vs_baseline_p50']:7.2f}x {c['multiply_adds'] / 1e6:7.1f} "
-                     f"{c['floor_ms']:6.2f} {c['weight_floor_ms']:6.2f} {rss:>7}  {'ok' if c['within_budget'] else 'OVER'}")
+                     f"{c['floor_ms']:6.2f} {c['weight_floor_ms']:6.2f} {rss:>7}  {_verdict_word(c['within_budget'])}")
     lines += [f"left out: {s}" for s in report["skipped"]]
     lines.append("speedup: p50 against the baseline of the same thread count, timed in the same run; floor (ms): "
                  "multiply-adds per frame over the measured matrix-product throughput (int8 graphs: the int8 product's); "

@@ -11,6 +11,7 @@ import numpy as np
 
 from reference_runtime.comparator.budgets import budget_section, check_budgets, load_budgets
 from reference_runtime.comparator.harness import MIN_VERDICT_FRAMES, check_judgeable
+from reference_runtime.comparator.latency import P99_MIN_FRAMES, p99_within
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write
 
@@ -36,15 +37,16 @@ def _frame_budget_ms(budgets: dict, budgets_path) -> float:
     return float(value)
 
 
-def _latency_summary(lat: dict, name: str, frame_budget_ms: float, budgets: dict, budgets_path) -> dict:
+def _latency_summary(lat: dict, name: str, frames: int, frame_budget_ms: float, budgets: dict, budgets_path) -> dict:
+    """The latency verdicts of one artifact; none on p99s of fewer than P99_MIN_FRAMES frames."""
     plain = next(c for c in lat["configs"] if c["artifact"] == name and not c["physics"])
     physics = next(c for c in lat["configs"] if c["artifact"] == name and c["physics"])
     limits = budget_section(budgets, "latency.stages", budgets_path) if "stages" in budgets.get("latency", {}) else {}
     measured = {"physics_p99_ms": physics["stages"]["physics"]["p99_ms"],
                 "total_with_physics_p99_ms": physics["stages"]["total"]["p99_ms"]}
-    checks = [c.to_dict() for c in check_budgets(limits, measured)]
+    checks = [c.to_dict() for c in check_budgets(limits, measured)] if frames >= P99_MIN_FRAMES else []
     return {"total": plain["stages"]["total"], "total_physics": physics["stages"]["total"],
-            "within_frame_budget": plain["stages"]["total"]["p99_ms"] < frame_budget_ms,
+            "within_frame_budget": p99_within(frames, plain["stages"]["total"]["p99_ms"], frame_budget_ms),
             "budget": {"section": "latency.stages", "checks": checks,
                        "passed": all(c["passed"] for c in checks) if checks else None}}
 
@@ -149,7 +151,7 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
     for a in artifacts:
         info = inspect_artifact(a.path)
         s = summaries[a.name]
-        lat_summary = _latency_summary(lat, a.name, frame_budget_ms, budgets, budgets_path)
+        lat_summary = _latency_summary(lat, a.name, frames, frame_budget_ms, budgets, budgets_path)
         verdicts = [s["budget"]["passed"], lat_summary["within_frame_budget"], lat_summary["budget"]["passed"]]
         entries.append({
             "name": a.name, "path": str(a.path), "precision": a.precision, "mode": a.mode, "bytes": a.bytes,

@@ -7,6 +7,7 @@ from html import escape
 
 import numpy as np
 
+from reference_runtime.comparator.latency import P99_MIN_FRAMES
 from reference_runtime.constants import JOINT_NAMES
 
 from mobileposer_export.report import charts
@@ -37,9 +38,9 @@ def _mb(n) -> str:
     return "—" if n is None else f"{n / 1e6:.2f}"
 
 
-def _verdict(passed) -> str:
+def _verdict(passed, none: str = "no budget") -> str:
     if passed is None:
-        return '<span class="none">no budget</span>'
+        return f'<span class="none">{none}</span>'
     return '<span class="pass">pass</span>' if passed else '<span class="fail">FAIL</span>'
 
 
@@ -54,17 +55,19 @@ def summary_table(data: dict) -> str:
             "<th>mean °</th><th>p99 °</th><th>MPJPE Δ cm</th><th>drift cm/10 s</th><th>contact agree</th>"
             "<th class=l>budget section</th><th>accuracy</th><th>stage budgets</th><th>overall</th></tr>")
     rows = []
+    too_few = f"n/a (under {P99_MIN_FRAMES} frames)"  # no p99 verdict on fewer
     for a in data["artifacts"]:
         o, lat = a["accuracy"]["overall"], a["latency"]
+        stages_none = too_few if lat["within_frame_budget"] is None else "no budget"
         rows.append(
             f"<tr><td class=l title=\"{escape(a['path'])}\"><b>{escape(a['name'])}</b></td>"
             f"<td>{_mb(a['bytes'])}</td><td>{_mb(a['ort_bytes'])}</td><td>{a['ops_total']}</td>"
             f"<td>{_num(lat['total']['p50_ms'], 2)}</td><td>{_num(lat['total']['p99_ms'], 2)}</td>"
-            f"<td>{_num(lat['total_physics']['p99_ms'], 2)}</td><td>{_verdict(lat['within_frame_budget'])}</td>"
+            f"<td>{_num(lat['total_physics']['p99_ms'], 2)}</td><td>{_verdict(lat['within_frame_budget'], too_few)}</td>"
             f"<td>{o['mean_angle_deg']:.3f}</td><td>{o['p99_angle_deg']:.3f}</td><td>{o['mpjpe_diff_cm']:.3f}</td>"
             f"<td>{o['tran_drift_cm_per_10s']:.3f}</td><td>{o['contact_agreement'] * 100:.2f} %</td>"
             f"<td class=l><code>{escape(a['accuracy']['budget']['section'])}</code></td>"
-            f"<td>{_verdict(a['accuracy']['budget']['passed'])}</td><td>{_verdict(lat['budget']['passed'])}</td>"
+            f"<td>{_verdict(a['accuracy']['budget']['passed'])}</td><td>{_verdict(lat['budget']['passed'], stages_none)}</td>"
             f"<td>{_verdict(a['passed'])}</td></tr>")
     return f'<table id="summary">{head}{"".join(rows)}</table>'
 

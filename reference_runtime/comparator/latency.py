@@ -8,6 +8,15 @@ from collections.abc import Callable
 import numpy as np
 
 
+# a p99 of fewer samples is only their maximum, near enough: no verdict on it (`--frames 1` said "ok")
+P99_MIN_FRAMES = 100
+
+
+def p99_within(frames: int, p99_ms: float, limit_ms: float) -> bool | None:
+    """The verdict on a p99 latency: under the limit, over it, or None over fewer than P99_MIN_FRAMES frames."""
+    return None if frames < P99_MIN_FRAMES else p99_ms < limit_ms
+
+
 def runtime_stages(runner) -> Callable[[np.ndarray], dict[str, float]]:
     """A stepper for interleaved_samples: the runtime's own per-stage seconds of each frame."""
     return lambda frame: runner.step(frame).timings
