@@ -253,6 +253,38 @@ def test_runtime_info_reports_the_measured_precision(fp32_onnx, tmp_path):
     assert info["precision"] == "fp32" and info["card_precision"] == "mixed"
 
 
+def test_a_graph_with_a_subgraph_is_refused(tmp_path):
+    """The .ort reader never looked inside If / Loop bodies (an int8 LSTM in a branch was unmeasured), and
+    sibling branches may reuse names, so a branch cannot be measured by name: step graphs have no control
+    flow, and a graph with a subgraph is refused, as .onnx and as .ort."""
+    import onnxruntime as ort
+
+    from reference_runtime.artifacts.precision import measure_artifact
+
+    weight = numpy_helper.from_array(np.ones((4, 4), np.float32), "w")
+
+    def branch(name):
+        return helper.make_graph([helper.make_node("MatMul", ["x", "w"], [f"{name}_y"], name=f"{name}_matmul")], name, [],
+                                 [helper.make_tensor_value_info(f"{name}_y", onnx.TensorProto.FLOAT, [1, 4])])
+
+    graph = helper.make_graph(
+        [helper.make_node("If", ["c"], ["y"], then_branch=branch("then"), else_branch=branch("else"), name="choice")], "g",
+        [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 4]),
+         helper.make_tensor_value_info("c", onnx.TensorProto.BOOL, [])],
+        [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, 4])], [weight])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(tmp_path / "if.onnx"))
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(tmp_path / "if.ort")
+    options.add_session_config_entry("session.save_model_format", "ORT")
+    ort.InferenceSession(str(tmp_path / "if.onnx"), options, providers=["CPUExecutionProvider"])
+    for path in (tmp_path / "if.onnx", tmp_path / "if.ort"):
+        with pytest.raises(InputError) as info:
+            measure_artifact(path)
+        assert info.value.field == "node choice" and "subgraph" in info.value.problem, str(info.value)
+
+
 # ----- plans that lie -----
 
 def test_a_gemm_planned_int8_is_int8_in_the_written_graph(fp32_onnx, tmp_path):

@@ -89,6 +89,11 @@ def _text(value) -> str:
     return bytes(value).decode("utf-8")
 
 
+class ControlFlow(Exception):
+    """A node holding a subgraph (If, Loop, Scan): step graphs have none, and a branch's weights would be
+    measured under names its sibling branch may reuse."""
+
+
 class ExternalData(Exception):
     """A tensor whose values live in another file (TensorProto data_location EXTERNAL)."""
 
@@ -171,7 +176,7 @@ def _onnx_graph(buf, nodes: list, tensors: dict, small: dict, initializers: list
                         elif af == 5:
                             tensor = _tensor_type(av)
                         elif af in (6, 11):
-                            _onnx_graph(av, nodes, tensors, small, initializers)
+                            raise ControlFlow(name or op_type)
                     if attr_name == "value" and tensor is not None:
                         constant = tensor
             nodes.append(Node(name, op_type, tuple(inputs), tuple(outputs)))
@@ -179,6 +184,9 @@ def _onnx_graph(buf, nodes: list, tensors: dict, small: dict, initializers: list
                 tensors[outputs[0]] = constant[1:3]
                 if constant[3] is not None:
                     small[outputs[0]] = constant[3]
+
+
+CONTROL_FLOW_REFUSED = "holds a subgraph (If, Loop, Scan); a step graph has no control flow, and a branch's nodes are not measured"
 
 
 def _check_defined_once(nodes, initializers: list[str], source) -> None:
@@ -212,6 +220,8 @@ def parse_onnx(data: bytes, source=None) -> Graph:
             _onnx_graph(graph, nodes, tensors, small, initializers)
     except (ValueError, IndexError, UnicodeDecodeError) as exc:
         raise InputError(source, None, f"not a readable ONNX model (truncated or corrupt?): {exc}") from None
+    except ControlFlow as exc:
+        raise InputError(source, f"node {exc}", CONTROL_FLOW_REFUSED) from None
     except ExternalData as exc:
         raise InputError(source, f"tensor {exc}", "stored in an external data file, which no manifest hash "
                                                    "covers; step graphs are self-contained (as mpx export writes them)") from None
@@ -240,6 +250,34 @@ def ort_schema():
     return importlib.import_module(name + ".fbs")
 
 
+def _ort_tensor(t, tensors: dict, small: dict, name: str | None = None) -> None:
+    name = name if name is not None else t.Name().decode()
+    dtype, dims = DTYPES.get(t.DataType(), f"type{t.DataType()}"), tuple(t.Dims(j) for j in range(t.DimsLength()))
+    tensors[name] = (dtype, dims)
+    values = _small_8bit(dtype, dims, t.RawDataAsNumpy() if t.RawDataLength() else None, ())
+    if values is not None:
+        small[name] = values
+
+
+def _ort_graph(graph, nodes: list, tensors: dict, small: dict, initializers: list) -> None:
+    """An ORT-format Graph: initializers, nodes and Constant values; a subgraph raises ControlFlow."""
+    for i in range(graph.InitializersLength()):
+        t = graph.Initializers(i)
+        initializers.append(t.Name().decode())
+        _ort_tensor(t, tensors, small)
+    for i in range(graph.NodesLength()):
+        n = graph.Nodes(i)
+        node = Node(n.Name().decode(), n.OpType().decode(), tuple(n.Inputs(j).decode() for j in range(n.InputsLength())),
+                    tuple(n.Outputs(j).decode() for j in range(n.OutputsLength())))
+        nodes.append(node)
+        for j in range(n.AttributesLength()):
+            attribute = n.Attributes(j)
+            if attribute.G() is not None or attribute.GraphsLength():
+                raise ControlFlow(node.name or node.op_type)
+            if node.op_type == "Constant" and attribute.T() is not None and node.outputs:
+                _ort_tensor(attribute.T(), tensors, small, node.outputs[0])
+
+
 def read_ort_graph(path) -> Graph:
     path = Path(path)
     try:
@@ -252,23 +290,12 @@ def read_ort_graph(path) -> Graph:
         if not fbs.InferenceSession.InferenceSession.InferenceSessionBufferHasIdentifier(data, 0):
             raise ValueError("no ORTM identifier")
         graph = fbs.InferenceSession.InferenceSession.GetRootAsInferenceSession(data, 0).Model().Graph()
-        tensors, small, initializers = {}, {}, []
-        for i in range(graph.InitializersLength()):
-            t = graph.Initializers(i)
-            initializers.append(t.Name().decode())
-            dtype, dims = DTYPES.get(t.DataType(), f"type{t.DataType()}"), tuple(t.Dims(j) for j in range(t.DimsLength()))
-            tensors[t.Name().decode()] = (dtype, dims)
-            values = _small_8bit(dtype, dims, t.RawDataAsNumpy() if t.RawDataLength() else None, ())
-            if values is not None:
-                small[t.Name().decode()] = values
-        nodes = []
-        for i in range(graph.NodesLength()):
-            n = graph.Nodes(i)
-            nodes.append(Node(n.Name().decode(), n.OpType().decode(),
-                              tuple(n.Inputs(j).decode() for j in range(n.InputsLength())),
-                              tuple(n.Outputs(j).decode() for j in range(n.OutputsLength()))))
+        tensors, small, initializers, nodes = {}, {}, [], []
+        _ort_graph(graph, nodes, tensors, small, initializers)
     except OSError as exc:
         raise InputError(path, None, f"cannot read the model ({exc.strerror})") from None
+    except ControlFlow as exc:
+        raise InputError(path, f"node {exc}", CONTROL_FLOW_REFUSED) from None
     except Exception as exc:  # flatbuffers raises plain struct/index errors on a corrupt buffer
         raise InputError(path, None, f"not a readable ORT format model (truncated or corrupt?): {exc}") from None
     _check_defined_once(nodes, initializers, path)
