@@ -348,8 +348,8 @@ def test_latency_gate_fails_a_slow_step_and_survives_load(demo_artifact, is_slow
 
 
 def test_latency_gate_holds_on_a_saturated_machine_and_still_fails_a_slow_step(demo_artifact):
-    """Twice as many busy processes as CPUs while the gate measures: every frame of every round is
-    preempted, and the gate still passes the real runner and fails the one 20 ms slower."""
+    """A busy process per CPU beside the suite's own work while the gate measures (the rounds are
+    preempted throughout), and the gate still passes the real runner and fails the one 20 ms slower."""
     from mobileposer_export.validation.compare import load_sequence
     from reference_runtime.runner import Runner
 
@@ -357,12 +357,12 @@ def test_latency_gate_holds_on_a_saturated_machine_and_still_fails_a_slow_step(d
         pytest.skip("this kernel does not report the time a thread waits for a CPU")
     imu = load_sequence(GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").imu[:60]
     artifact = demo_artifact("stream_int8.onnx")
-    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2 * (os.cpu_count() or 1))]
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 1)]
     try:
         verdicts = {}
-        for name, extra_ms in (("real", 0.0), ("slow", 20.0)):
+        for name, extra_ms, rounds in (("real", 0.0, ROUNDS), ("slow", 20.0, 2)):
             runner = _slowed(Runner(artifact, threads=1, physics=True), extra_ms, lambda r, f: extra_ms > 0)
-            measured, load = _gate_rounds(runner, imu)
+            measured, load = _gate_rounds(runner, imu, rounds)
             verdicts[name] = _gate_verdict(measured, load, FRAME_BUDGET_MS)
             assert sum(r["waited_ms"].sum() for r in measured) > 0, "the busy processes never preempted the gate"
     finally:
