@@ -357,7 +357,7 @@ def _dequantizer(producers: dict, name: str):
     return None
 
 
-def _zero_points(graph: Graph, name: str | None, dtype: str) -> tuple[int, ...] | None:
+def _zero_points(graph: Graph, name: str | None) -> tuple[int, ...] | None:
     """A zero point's values (an absent one is 0), None when they are not stored small."""
     if not name:
         return (0,)
@@ -402,15 +402,16 @@ def measure_int8_scheme(graph: Graph) -> dict | None:
         if slots is not None:
             stored = [(graph.tensors.get(node.inputs[w], ("", ()))[0], node.inputs[w],
                        node.inputs[z] if z < len(node.inputs) else None) for w, z in slots if w < len(node.inputs)]
-            leading = graph.tensors.get(stored[0][1], ("", (1,)))[1][:1] if node.op_type in RECURRENT_OPS else (1,)
+            dims = graph.tensors.get(stored[0][1], ("", ()))[1]
+            leading = dims[0] if node.op_type in RECURRENT_OPS and dims else 1  # an LSTM's weights: one per direction
             for dtype, _, zero in stored:
-                weights.add(_weights_text(dtype, _zero_points(graph, zero, dtype), leading[0] if leading else 1))
+                weights.add(_weights_text(dtype, _zero_points(graph, zero), leading))
             ops.add(FLOAT_OP[node.op_type])
             if node.op_type in INT8_STATIC_OPS:
                 formats.add("QOperator")
                 zero = node.inputs[QOPERATOR_ACTIVATION_ZERO_POINT]
                 dtype = graph.tensors.get(zero, ("uint8", ()))[0]
-                activations.add(_activations_text(dtype, _zero_points(graph, zero, dtype), _elements(graph, node.inputs[1])))
+                activations.add(_activations_text(dtype, _zero_points(graph, zero), _elements(graph, node.inputs[1])))
             else:
                 activations.add(DYNAMIC_ACTIVATIONS)
             continue
@@ -428,14 +429,14 @@ def measure_int8_scheme(graph: Graph) -> dict | None:
             dtype, dims = graph.tensors[dq.inputs[0]]
             leading = dims[0] if node.op_type in RECURRENT_OPS and dims else 1
             zero = dq.inputs[2] if len(dq.inputs) > 2 else None
-            weights.add(_weights_text(dtype, _zero_points(graph, zero, dtype), leading))
+            weights.add(_weights_text(dtype, _zero_points(graph, zero), leading))
         x = _dequantizer(producers, node.inputs[0])
         if x is None:
             activations.add("fp32")
         else:
             zero = x.inputs[2] if len(x.inputs) > 2 else None
-            dtype = graph.tensors.get(zero, (graph.tensors.get(x.inputs[0], ("int8", ()))[0], ()))[0] if zero else "uint8"
-            activations.add(_activations_text(dtype, _zero_points(graph, zero, dtype), _elements(graph, x.inputs[1])))
+            dtype = graph.tensors.get(zero, ("unstored", ()))[0] if zero else "uint8"  # ONNX: no zero point is uint8 0
+            activations.add(_activations_text(dtype, _zero_points(graph, zero), _elements(graph, x.inputs[1])))
         if node.op_type == "LSTM":
             initial_c = node.inputs[6] if len(node.inputs) > 6 else ""
             y_c = node.outputs[2] if len(node.outputs) > 2 else ""
