@@ -191,9 +191,9 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
         source = Path(source)
         if same_file(out, source):
             raise InputError(out, option, f"is also an input ({source}); refusing to overwrite it")
-        for directory in _read_with(source):
-            if out.exists() and out.resolve().is_relative_to(directory.resolve()):
-                raise InputError(out, option, f"is a file of the input {directory}; refusing to overwrite it")
+        for read_from in _read_with(source):
+            if out.exists() and out.resolve().is_relative_to(read_from.resolve()):
+                raise InputError(out, option, f"is a file of the input {read_from}; refusing to overwrite it")
     if directory:
         if out.exists() and not out.is_dir():
             raise InputError(out, option, "exists and is not a directory")
