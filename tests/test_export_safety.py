@@ -177,6 +177,50 @@ def test_out_equal_to_an_input_is_refused_before_anything_runs(exported, tmp_pat
     assert tree(exported) == exported_before
 
 
+def test_outputs_never_land_on_what_a_command_reads(exported, tmp_path):
+    """mpx evaluate --out its own --checkpoint turned the checkpoint into JSON; an artifact given through
+    a symlink escaped the export-directory guard (replay --out DIR/manifest.json, exit 0, the manifest
+    made an npz), and was not checked against that manifest either."""
+    checkpoint = tmp_path / "ck.pt"
+    checkpoint.write_bytes(DEMO_CHECKPOINT.read_bytes())
+    code, err = run_cli(["evaluate", "--checkpoint", checkpoint, "--out", checkpoint, "--modes", "stream",
+                         "--sequences", "1", "--seconds", "3"])
+    assert_input_error(code, err, checkpoint, "--out")
+    assert checkpoint.read_bytes() == DEMO_CHECKPOINT.read_bytes()
+    link = tmp_path / "elsewhere" / "model.onnx"
+    link.parent.mkdir()
+    link.symlink_to(exported / "stream_fp32.onnx")
+    before = tree(exported)
+    for entry in (mpx_main, runtime_main):
+        code, err = run_cli(["replay", SEQUENCE, "--artifact", link, "--out", exported / "manifest.json"], entry)
+        assert_input_error(code, err, exported / "manifest.json", "--out")
+    assert tree(exported) == before
+    edited = tmp_path / "edited"  # the same export with its fp32 graph changed: through the link it is caught
+    edited.mkdir()
+    for path in exported.iterdir():
+        (edited / path.name).write_bytes(path.read_bytes())
+    with open(edited / "stream_fp32.onnx", "ab") as graph:
+        graph.write(b"\0")
+    (tmp_path / "elsewhere" / "edited.onnx").symlink_to(edited / "stream_fp32.onnx")
+    code, err = run_cli(["replay", SEQUENCE, "--artifact", tmp_path / "elsewhere" / "edited.onnx", "--out",
+                         tmp_path / "o.npz"], runtime_main)
+    assert code == 2 and "sha256" in err, err
+
+
+def test_the_export_lock_is_never_followed_nor_a_directory(demo_path, tmp_path):
+    """A symlink where the lock goes had its target overwritten with a pid (and was removed); a directory
+    there raised IsADirectoryError. Both are one line, exit 2, and the target keeps its bytes."""
+    victim = tmp_path / "victim.txt"
+    victim.write_text("mine\n")
+    (tmp_path / ".y.mpx-lock").symlink_to(victim)
+    (tmp_path / ".x.mpx-lock").mkdir()
+    for name in ("y", "x"):
+        code, err = run_cli(["export", demo_path, "--out", tmp_path / name, "--mode", "stream", "--format", "onnx",
+                             "--precision", "fp32"])
+        assert_input_error(code, err, tmp_path / f".{name}.mpx-lock")
+    assert victim.read_text() == "mine\n" and (tmp_path / ".y.mpx-lock").is_symlink()
+
+
 # ----- item 4: output paths that cannot be written -----
 
 @pytest.mark.parametrize("kind", ["parent-is-a-file", "is-a-directory", "unwritable"])

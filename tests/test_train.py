@@ -290,3 +290,8 @@ def test_train_never_overwrites_a_file_it_did_not_write(mpx, tmp_path, capsys):
         victim.unlink()
     assert mpx("train", "--out", out, *tiny, "--manifest", tmp_path / "run.json") == 0
     assert mpx("train", "--out", out, *tiny, "--manifest", tmp_path / "run.json") == 0  # its own files: replaced
+    # outputs that are its input or each other: --out over --init, --manifest over --out (both exit 0 before)
+    for argv, named in ((("--out", out, "--init", out, "--finetune"), out), (("--out", out, "--manifest", out), out)):
+        before = out.read_bytes()
+        assert mpx("train", *argv, *tiny) == 2
+        assert out.read_bytes() == before and str(named) in capsys.readouterr().err

@@ -10,7 +10,7 @@ from typing import Optional
 
 from reference_runtime.constants import DEFAULT_LOOKAHEAD, INCREMENTAL, LOOKAHEADS, REFERENCE_MODES
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import atomic_write, json_text, print_json
+from reference_runtime.io.files import atomic_write, check_output_path, json_text, print_json
 
 from mobileposer_export.defaults import resolve_checkpoint
 from mobileposer_export.validation.evaluation import KIND_SETS, evaluate as run_evaluation
@@ -72,6 +72,8 @@ def evaluate(
     if kinds not in KIND_SETS:
         raise InputError(None, "--kinds", f"expected one of {', '.join(KIND_SETS)}, got {kinds!r}")
     ckpt = resolve_checkpoint(checkpoint)
+    if out is not None:  # before the work, and never over the checkpoint it reads (--out ck.pt made it JSON)
+        check_output_path(out, (ckpt.path,))
     result = run_evaluation(ckpt.build_model(), chosen, sequences, seconds, progress=frame_progress,
                             lookaheads=lookaheads, kinds=kinds)
     result["checkpoint"] = str(ckpt.path)

@@ -16,7 +16,7 @@ from typing import Optional
 
 from reference_runtime.constants import DEFAULT_LOOKAHEAD, LOOKAHEADS
 from reference_runtime.errors import InputError
-from reference_runtime.io.files import atomic_write, print_json
+from reference_runtime.io.files import atomic_write, check_output_path, print_json
 
 from mobileposer_export.model.checkpoints import OWN_FORMAT, file_sha256, save_checkpoint
 from mobileposer_export.model.networks import parameter_count
@@ -103,6 +103,10 @@ def train(
                          lookahead=DEFAULT_LOOKAHEAD if lookahead is None else lookahead, streams=streams, chunk=chunk,
                          burn_in=burn_in)
     state_path = state or out.with_name(out.name + ".state")
+    # distinct outputs, none of them the checkpoint it starts from, each writable, before any training
+    outputs = [(out, "--out"), (state_path, "--state"), *(((manifest, "--manifest"),) if manifest is not None else ())]
+    for index, (path, option) in enumerate(outputs):
+        check_output_path(path, (init, *(other for other, _ in outputs[:index])), option=option)
     _check_replaceable(out, lambda raw: raw.get("format") == OWN_FORMAT, "an mpx checkpoint")
     _check_replaceable(state_path, lambda raw: {"model", "optimizers", "step", "config"} <= set(raw), "an mpx training state")
     if manifest is not None and manifest.exists():

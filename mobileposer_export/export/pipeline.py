@@ -7,6 +7,7 @@ import fcntl
 import json
 import os
 import shutil
+import stat
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -196,7 +197,14 @@ def _output_lock(out_dir: Path):
     out_dir = out_dir.resolve()  # two paths to one directory (a symlink) must meet at one lock
     lock_path = out_dir.parent / f".{out_dir.name}.mpx-lock"
     while True:
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:  # never through a symlink (it wrote a pid into the file it named) nor onto a directory
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+        except OSError as exc:
+            raise InputError(lock_path, None, f"cannot be this export's lock file ({exc.strerror}); "
+                                              "remove it if no mpx export is running") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise InputError(lock_path, None, "is not a regular file, so it cannot be this export's lock file")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

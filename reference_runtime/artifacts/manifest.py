@@ -199,14 +199,16 @@ def load_manifest(target) -> Manifest:
 
 
 def listed_artifact(artifact) -> tuple[Manifest, ManifestEntry] | None:
-    """The manifest and entry of an artifact that sits in an export directory, or None when no
-    manifest.json lies beside it or the manifest does not list it."""
+    """The manifest and entry of an artifact that sits in an export directory (itself, or the file a
+    symlink to it names), or None when no manifest.json lies beside it or the manifest does not list it."""
     artifact = Path(artifact)
-    if not (artifact.parent / MANIFEST_NAME).is_file():
-        return None
-    manifest = load_manifest(artifact.parent)
-    entry = manifest.entry_for(artifact)
-    return None if entry is None else (manifest, entry)
+    for candidate in dict.fromkeys((artifact, artifact.resolve())):  # a symlink to a listed file is that file
+        if (candidate.parent / MANIFEST_NAME).is_file():
+            manifest = load_manifest(candidate.parent)
+            entry = manifest.entry_for(candidate)
+            if entry is not None:
+                return manifest, entry
+    return None
 
 
 def verify_listed(artifact) -> Path:

@@ -176,8 +176,9 @@ def _read_with(source: Path) -> list[Path]:
     (a manifest beside it) an artifact lies in, whose manifest and listed files check it (replay --out
     DIR/manifest.json of DIR/stream_int8.onnx overwrote that manifest)."""
     directories = [source] if source.is_dir() else []
-    if (source.parent / MANIFEST_NAME).is_file():
-        directories.append(source.parent)
+    for candidate in dict.fromkeys((source, source.resolve())):  # through a symlink too
+        if (candidate.parent / MANIFEST_NAME).is_file():
+            directories.append(candidate.parent)
     return directories
 
 
