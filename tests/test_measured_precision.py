@@ -426,3 +426,26 @@ def test_coreml_precision_is_measured_from_the_program(seeded_coreml_export, tmp
                              tmp_path / "w8_as_fp32.mlpackage", "fp32")
     with pytest.raises(InputError, match="has coreml-w8 weights"):
         CoreMLBackend(forged)
+
+
+def test_a_package_whose_root_model_is_another_is_refused(seeded_coreml_export, tmp_path):
+    """Core ML loads the model Manifest.json names as its root; this runtime reads
+    Data/com.apple.CoreML/model.mlmodel. A copy whose root named another model (its weights zeroed)
+    was verified, and inspected as fp32, on the file Core ML would not run."""
+    from reference_runtime.backends.coreml import CoreMLBackend
+
+    package = tmp_path / "swapped.mlpackage"
+    shutil.copytree(seeded_coreml_export / "stream_fp32_ios17.mlpackage", package)
+    data = package / "Data" / "com.apple.CoreML"
+    shutil.copytree(data, tmp_path / "alt")
+    shutil.move(tmp_path / "alt", data / "alt")
+    manifest = json.loads((package / "Manifest.json").read_text())
+    root = manifest["rootModelIdentifier"]
+    manifest["itemInfoEntries"][root]["path"] = "com.apple.CoreML/alt/model.mlmodel"
+    (package / "Manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError) as info:
+        CoreMLBackend(package)
+    assert info.value.field == "rootModelIdentifier" and "alt/model.mlmodel" in info.value.problem
+    result = mpx("inspect", package)
+    assert result.returncode == 2 and "rootModelIdentifier" in result.stderr and "Traceback" not in result.stderr
+

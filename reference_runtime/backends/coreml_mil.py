@@ -46,11 +46,28 @@ def _dtype_tables():
     return numpy_of, sub_byte
 
 
+def _check_root_model(package: Path) -> None:
+    """Core ML loads the model the package's Manifest.json names as its root: it must be MODEL_FILE, the
+    one read here (a package whose root named another model, with zeroed weights, passed golden verify)."""
+    from reference_runtime.io.files import read_json
+
+    manifest_path = package / "Manifest.json"
+    manifest = read_json(manifest_path, "Core ML package manifest")
+    root = manifest.get("rootModelIdentifier") if isinstance(manifest, dict) else None
+    entries = manifest.get("itemInfoEntries") if isinstance(manifest, dict) else None
+    entry = entries.get(root) if isinstance(entries, dict) and isinstance(root, str) else None
+    path = entry.get("path") if isinstance(entry, dict) else None
+    if path != str(MODEL_FILE.relative_to("Data")):
+        raise InputError(manifest_path, "rootModelIdentifier", f"names {path!r} as the model Core ML loads; expected "
+                                                               f"{MODEL_FILE.relative_to('Data')}, the one this runtime reads")
+
+
 def load_model_proto(package) -> Message:
     package = Path(package)
     model_path = package / MODEL_FILE
     if not model_path.is_file():
         raise InputError(package, None, f"not a Core ML package: {MODEL_FILE} is missing")
+    _check_root_model(package)
     model = read_model(model_path)
     if not model.HasField("mlProgram"):
         raise InputError(model_path, None, "not an ML Program (neural-network models are not supported)")
