@@ -57,6 +57,38 @@ def _player(html: str) -> dict:
     return json.loads(match.group(1))
 
 
+def test_a_report_verdict_needs_an_accuracy_budget_and_never_judges_the_reference(report_dir, tmp_path, capsys):
+    """--reference onnx made the fp32 artifact its own reference (0.000 deg, pass), and a budget file without
+    accuracy sections passed every row on latency alone: --check exited 0. Now the reference row is not
+    judged, a row without an accuracy verdict has not passed, and --check exits 1."""
+    budget = tmp_path / "latency_only.toml"
+    budget.write_text("[latency.frame]\nhz60_ms = 1000\n")
+    out = tmp_path / "report"
+    argv = ["report", "--artifacts", str(report_dir / "artifacts"), "--reference", "onnx", "--lookahead", "none",
+            "--sequences", str(SEQUENCES[0]), "--sequence-frames", "30", "--frames", "10", "--budget", str(budget),
+            "--check", "--json", "--out", str(out)]
+    capsys.readouterr()
+    assert _cli(argv) == 1
+    rows = {a["name"]: a for a in json.loads(capsys.readouterr().out)["artifacts"]}
+    data = json.loads((out / "report.json").read_text())
+    reference = next(a for a in data["artifacts"] if a["is_reference"])
+    assert reference["precision"] == "fp32" and reference["accuracy"]["budget"]["passed"] is None
+    assert "reference itself" in reference["accuracy"]["budget"]["note"]
+    assert all(row["passed"] is None for row in rows.values()), rows  # no accuracy section, no p99 of 10 frames
+
+
+def test_a_report_never_replaces_an_export_it_did_not_write(report_dir, tmp_path):
+    """Without --artifacts the report exports into OUT/artifacts with --force: an export copied there
+    (not a report's) lost every file its manifest listed that this report would not write (int8 here)."""
+    out = tmp_path / "report"
+    shutil.copytree(report_dir / "artifacts", out / "artifacts")
+    before = {p.name: p.read_bytes() for p in (out / "artifacts").iterdir()}
+    assert any(name.startswith("stream_int8") for name in before)
+    assert _cli(["report", "--out", str(out), "--precision", "fp32", "--lookahead", "none", "--sequences", str(SEQUENCES[0]),
+                 "--frames", "10"]) == 2
+    assert {p.name: p.read_bytes() for p in (out / "artifacts").iterdir()} == before
+
+
 def test_report_is_one_self_contained_file(report_dir, report_html):
     assert (report_dir / "artifacts" / "manifest.json").is_file()
     assert sorted(p.name for p in report_dir.iterdir()) == ["artifacts", "report.html", "report.json"]

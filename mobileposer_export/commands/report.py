@@ -29,7 +29,7 @@ def report_command(
     lookahead: Optional[str] = typer.Option(None, "--lookahead", help="Comma-separated lookaheads (0-4) of the incremental mode to set against stream: accuracy against ground truth next to latency; default 0,1,2,3,4 in stream mode; none to leave the table out."),
     eval_sequences: int = typer.Option(1, "--eval-sequences", help="Held-out sequences per device count for the lookahead table."),
     eval_seconds: float = typer.Option(8.0, "--eval-seconds", help="Seconds of each held-out sequence for the lookahead table."),
-    check: bool = typer.Option(False, "--check", help="Exit 1 when any artifact misses a budget."),
+    check: bool = typer.Option(False, "--check", help="Exit 1 unless every artifact but the reference meets its accuracy budget (a precision without a section fails) and no latency budget fails."),
     as_json: bool = typer.Option(False, "--json", help="Print the per-artifact summary as JSON (the full data is OUT/report.json)."),
 ):
     """Export, compare and benchmark a checkpoint and write OUT/report.html: a summary per artifact
@@ -61,7 +61,8 @@ def report_command(
                         sequence_frames=sequence_frames, precisions=tuple(precisions), plan_path=plan, mode=mode,
                         reference=reference, budgets_path=budget, skeleton_path=skeleton, threads=threads,
                         lookaheads=lookaheads, eval_sequences=eval_sequences, eval_seconds=eval_seconds)
-    failed = not all(a["passed"] for a in data["artifacts"])
+    judged = [a for a in data["artifacts"] if not a["is_reference"]]  # the reference is not judged against itself
+    failed = not judged or not all(a["passed"] for a in judged)
     if as_json:
         from reference_runtime.io.files import print_json
         print_json({"report": str(data["report_path"]), "passed": not failed, "artifacts": [

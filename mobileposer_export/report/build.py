@@ -51,6 +51,25 @@ def _latency_summary(lat: dict, name: str, frames: int, frame_budget_ms: float, 
                        "passed": all(c["passed"] for c in checks) if checks else None}}
 
 
+def _check_own_export(out_dir: Path) -> None:
+    """OUT/artifacts is replaced (only what that export wrote) when an earlier report in OUT exported it;
+    anything else there is the user's: a report once deleted an export copied to OUT/artifacts."""
+    artifacts = out_dir / "artifacts"
+    if not artifacts.exists() or (artifacts.is_dir() and not any(artifacts.iterdir())):
+        return
+    from reference_runtime.io.files import read_json
+
+    earlier = out_dir / DATA_NAME
+    try:
+        recorded = read_json(earlier, "report").get("artifacts_dir") if earlier.is_file() else None
+    except (InputError, AttributeError):
+        recorded = None
+    own = isinstance(recorded, str) and Path(recorded).resolve() == artifacts.resolve()
+    if not own:
+        raise InputError(artifacts, None, "holds files no earlier report in this --out exported; pass --artifacts "
+                                          f"{artifacts} to report on them, or choose another --out")
+
+
 def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, sequence_paths=None, frames: int = 150,
                  sequence_frames: int | None = None, precisions=DEFAULT_PRECISIONS, plan_path=None, mode: str = "stream",
                  reference: str = "torch", budgets_path=None, skeleton_path=None, threads: int = 1,
@@ -91,6 +110,8 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
     paths = list(sequence_paths) if sequence_paths else collect.default_sequence_paths(GOLDEN_DIR)
     sequences = [collect.load_report_sequence(p, sequence_frames) for p in paths]
     check_judgeable([rs.seq for rs in sequences])
+    if artifacts_dir is None:
+        _check_own_export(out_dir)
     torch.set_num_threads(threads)
     progress_fn = (lambda items, what: frame_progress(items, what)) if progress else None
 
@@ -122,7 +143,8 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
            else runners[float_name])
 
     t0 = time.perf_counter()
-    summaries, outputs = collect.accuracy(ref, artifacts, runners, sequences, skeleton, budgets, budgets_path, progress_fn)
+    summaries, outputs = collect.accuracy(ref, artifacts, runners, sequences, skeleton, budgets, budgets_path, progress_fn,
+                                          reference_name=None if reference == "torch" else float_name)
     seconds["accuracy"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     player = collect.player_data(float_name, artifacts, runners, outputs, sequences, skeleton, progress_fn)
@@ -152,14 +174,18 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
         info = inspect_artifact(a.path)
         s = summaries[a.name]
         lat_summary = _latency_summary(lat, a.name, frames, frame_budget_ms, budgets, budgets_path)
-        verdicts = [s["budget"]["passed"], lat_summary["within_frame_budget"], lat_summary["budget"]["passed"]]
+        # an artifact passes on its accuracy verdict, with no latency verdict failing: without one (no
+        # section for its precision, or it is the reference) it has not passed
+        accuracy_passed = s["budget"]["passed"]
+        latency_verdicts = [lat_summary["within_frame_budget"], lat_summary["budget"]["passed"]]
         entries.append({
             "name": a.name, "path": str(a.path), "precision": a.precision, "mode": a.mode, "bytes": a.bytes,
             "ort_bytes": a.ort_bytes, "sha256": a.sha256, "ops": info["ops"], "ops_total": int(sum(info["ops"].values())),
             "weight_precision": info["weight_precision"],
             "accuracy": {k: v for k, v in s.items() if k != "per_frame_angle_deg"},
             "latency": lat_summary,
-            "passed": all(v is not False for v in verdicts) and any(v is not None for v in verdicts)})
+            "is_reference": reference != "torch" and a.name == float_name,
+            "passed": None if accuracy_passed is None else accuracy_passed and False not in latency_verdicts})
 
     card = dict(runners[float_name].card.raw)
     seconds["total"] = time.perf_counter() - started

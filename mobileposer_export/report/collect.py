@@ -125,9 +125,11 @@ def _limits(budgets: dict, section: str, source) -> dict[str, float] | None:
 
 
 def accuracy(reference, artifacts: list[Artifact], runners: dict, sequences: list[ReportSequence],
-             skeleton: Skeleton, budgets: dict, budgets_path, progress=None) -> tuple[dict, dict]:
+             skeleton: Skeleton, budgets: dict, budgets_path, progress=None,
+             reference_name: str | None = None) -> tuple[dict, dict]:
     """Each artifact against the float reference on each sequence's own device combination, judged
-    by the budget section of the precision its graph measures (not the manifest's claim).
+    by the budget section of the precision its graph measures (not the manifest's claim); the artifact
+    named reference_name (--reference onnx) is the reference itself and is not judged.
 
     Returns the per-artifact summaries (what `mpx compare` reports, plus budget checks) and the raw
     outputs per (sequence, artifact name | "reference") for the player and the time series.
@@ -137,16 +139,19 @@ def accuracy(reference, artifacts: list[Artifact], runners: dict, sequences: lis
     for a in artifacts:
         runner = runners[a.name]
         section = budget_name("onnx", runner.precision)
-        limits = _limits(budgets, section, budgets_path)
+        limits = None if a.name == reference_name else _limits(budgets, section, budgets_path)
         result = evaluate(reference, runner, [rs.seq for rs in sequences], limits, skeleton=skeleton,
                           progress=(lambda items, name=a.name: progress(items, f"accuracy {name}")) if progress else None)
         reference = Recorded(result.outputs_a(), skeleton)  # the reference runs once for all artifacts
         for r in result.sequences:
             outputs[(r.sequence.name, "reference")] = r.outputs_a
             outputs[(r.sequence.name, a.name)] = r.outputs_b
+        if a.name == reference_name:
+            note = "the reference itself (--reference onnx): not judged against itself"
+        else:
+            note = "no such budget section"
         budget = ({"section": section, "checks": [c.to_dict() for c in result.checks], "passed": result.passed}
-                  if limits is not None else
-                  {"section": section, "checks": [], "passed": None, "note": "no such budget section"})
+                  if limits is not None else {"section": section, "checks": [], "passed": None, "note": note})
         summaries[a.name] = {
             "overall": result.summary, "tensor": result.tensor, "by_combo": result.by_combo, "budget": budget,
             "per_frame_angle_deg": {r.sequence.name: r.per_frame_angle_deg for r in result.sequences},
