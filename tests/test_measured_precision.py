@@ -449,3 +449,19 @@ def test_a_package_whose_root_model_is_another_is_refused(seeded_coreml_export, 
     result = mpx("inspect", package)
     assert result.returncode == 2 and "rootModelIdentifier" in result.stderr and "Traceback" not in result.stderr
 
+
+def test_core_ml_compression_starts_from_fp32_and_never_through_a_link(seeded_coreml_export, tmp_path):
+    """From a w8 package, quantize --precision coreml-p6 wrote a card saying p6 over w8 weights (exit 0);
+    an --out that is a symlink to a package raised rmtree's traceback. Both are exit 2, nothing written."""
+    w8 = seeded_coreml_export / "stream_coreml-w8_ios17.mlpackage"
+    result = mpx("quantize", w8, "--precision", "coreml-p6", "--out", tmp_path / "p6.mlpackage")
+    assert result.returncode == 2 and "measures coreml-w8" in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "p6.mlpackage").exists()
+    target = tmp_path / "kept.mlpackage"
+    shutil.copytree(w8, target)
+    (tmp_path / "link.mlpackage").symlink_to(target)
+    result = mpx("quantize", seeded_coreml_export / "stream_fp32_ios17.mlpackage", "--precision", "coreml-w8",
+                 "--out", tmp_path / "link.mlpackage")
+    assert result.returncode == 2 and "symlink" in result.stderr and "Traceback" not in result.stderr
+    assert (tmp_path / "link.mlpackage").is_symlink() and (target / "Manifest.json").is_file()
+

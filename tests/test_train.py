@@ -290,6 +290,9 @@ def test_train_never_overwrites_a_file_it_did_not_write(mpx, tmp_path, capsys):
         victim.unlink()
     assert mpx("train", "--out", out, *tiny, "--manifest", tmp_path / "run.json") == 0
     assert mpx("train", "--out", out, *tiny, "--manifest", tmp_path / "run.json") == 0  # its own files: replaced
+    # resuming with another setting: one line naming it (was a ValueError traceback)
+    assert mpx("train", "--out", out, *tiny, "--seed", "7", "--resume") == 2
+    assert "config.seed" in capsys.readouterr().err
     # outputs that are its input or each other: --out over --init, --manifest over --out (both exit 0 before)
     for argv, named in ((("--out", out, "--init", out, "--finetune"), out), (("--out", out, "--manifest", out), out)):
         before = out.read_bytes()

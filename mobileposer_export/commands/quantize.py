@@ -44,6 +44,8 @@ def quantize_command(
         raise InputError(source, None, "is a directory; expected an fp32 .onnx step graph or an .mlpackage")
     if not source.is_dir():
         check_onnx_source(source)
+    if out.is_symlink():  # a package is replaced whole: never through a link (rmtree refused it, a traceback)
+        raise InputError(out, "--out", "is a symlink; name the file or package itself")
     if source.is_dir() and out.exists() and not (out.suffix == ".mlpackage" and (out / "Manifest.json").is_file()):
         raise InputError(out, "--out", "exists and is not an .mlpackage; refusing to replace it")
     if auto:

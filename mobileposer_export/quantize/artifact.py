@@ -60,8 +60,13 @@ def quantize_artifact(source: Path, out: Path, precision, plan_path=None, sequen
     if precision in COREML_COMPRESSIONS:
         from mobileposer_export.quantize.coreml_quant import compress_mlpackage
 
+        from reference_runtime.backends.coreml_mil import measure_precision
+
         if source.suffix != ".mlpackage":
             raise InputError(source, None, f"{precision} needs an fp32 .mlpackage")
+        measured = measure_precision(source).precision  # from w8 it wrote a card saying p6 over w8 weights
+        if measured != "fp32":
+            raise InputError(source, None, f"measures {measured}; {precision} is made from an fp32 package")
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         return compress_mlpackage(source, out, precision)
     if source.suffix != ".onnx":

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from reference_runtime.errors import InputError
 from reference_runtime.constants import COMBOS, DEFAULT_LOOKAHEAD, N_JOINTS, REDUCED_JOINTS, SMPL_PARENTS, site_mask
 from reference_runtime.io.files import atomic_write
 from reference_runtime.body.rotations import matrix_to_r6d
@@ -415,7 +416,8 @@ def train(config: TrainConfig, state_path: Path | None = None, device: str = "au
         for key in keys:
             was = saved.get(key, TrainConfig.__dataclass_fields__[key].default)  # older states lack newer keys
             if was != getattr(config, key):
-                raise ValueError(f"cannot resume: {key} was {was} in the saved run, now {getattr(config, key)}")
+                raise InputError(state_path, f"config.{key}", f"the saved run has {was!r}, this one {getattr(config, key)!r}: "
+                                                              "resume with the same setting, or name another --state")
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
         start, history = int(state["step"]), json.loads(state["history"])
