@@ -465,3 +465,19 @@ def test_core_ml_compression_starts_from_fp32_and_never_through_a_link(seeded_co
     assert result.returncode == 2 and "symlink" in result.stderr and "Traceback" not in result.stderr
     assert (tmp_path / "link.mlpackage").is_symlink() and (target / "Manifest.json").is_file()
 
+
+def test_a_manifest_relabelling_a_package_is_refused(seeded_coreml_export, tmp_path):
+    """A manifest entry saying fp32 for a w8 package opened as the fp32 artifact (the ONNX entries were
+    checked, the packages not)."""
+    from reference_runtime.backends.coreml import CoreMLBackend
+
+    export = tmp_path / "export"
+    shutil.copytree(seeded_coreml_export, export)
+    manifest = json.loads((export / "manifest.json").read_text())
+    name = "stream_coreml-w8_ios17.mlpackage"
+    next(e for e in manifest["artifacts"] if e["path"] == name)["precision"] = "fp32"
+    (export / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError) as info:
+        CoreMLBackend(export / name)
+    assert info.value.field == f"artifacts[{name}].precision" and "coreml-w8" in info.value.problem
+

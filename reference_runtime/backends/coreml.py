@@ -59,6 +59,9 @@ class CoreMLBackend:
             check_listed_labels(ArtifactRef(self.path, entry.mode, entry.precision, manifest.path, entry.lookahead), self.card)
         self.measured = measure_precision(self.path)
         check_card_precision(self.path, self.card.raw, self.measured)
+        if listed is not None:  # a manifest relabelling a w8 package fp32 opened as fp32
+            check_card_precision(manifest.path, {"precision": entry.precision}, self.measured,
+                                 field=f"artifacts[{self.path.name}].precision")
         self.mode = self.card.mode
         self.precision = self.measured.precision
         self.skeleton = self.card.skeleton

@@ -723,8 +723,9 @@ def _outputs_reached(block) -> dict[str, set[str]]:
     return reached
 
 
-def check_card_precision(package, card: dict, measured: MeasuredProgram) -> None:
-    """The card's precision must be what the program measures; the error names an op that disagrees."""
+def check_card_precision(package, card: dict, measured: MeasuredProgram, field: str = "model_card.precision") -> None:
+    """The card's (or a manifest entry's: `field`) precision must be what the program measures; the
+    error names an op that disagrees."""
     claim = card.get("precision")
     if claim == measured.precision:
         return
@@ -736,5 +737,5 @@ def check_card_precision(package, card: dict, measured: MeasuredProgram) -> None
                                    if s.startswith("coreml-")), None)
     else:
         culprit = None
-    raise InputError(package, "model_card.precision", f"says {claim!r}, but the program measures {measured.precision!r}"
+    raise InputError(package, field, f"says {claim!r}, but the program measures {measured.precision!r}"
                                                       + (f" ({culprit})" if culprit else ""))
