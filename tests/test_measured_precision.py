@@ -464,6 +464,14 @@ def test_core_ml_compression_starts_from_fp32_and_never_through_a_link(seeded_co
                  "--out", tmp_path / "link.mlpackage")
     assert result.returncode == 2 and "symlink" in result.stderr and "Traceback" not in result.stderr
     assert (tmp_path / "link.mlpackage").is_symlink() and (target / "Manifest.json").is_file()
+    # nothing is written inside an input package, new files included (they broke its listed hash)
+    sequence = GOLDEN_DIR / "sequences" / "walk_rp.npz"
+    for module, argv in (("reference_runtime", ("replay", sequence, "--artifact", target, "--out", target / "out.npz")),
+                         ("mobileposer_export", ("quantize", target, "--precision", "coreml-w8", "--out",
+                                                 target / "Data" / "w8.mlpackage"))):
+        result = mpx(*argv, module=module)
+        assert result.returncode == 2 and "inside the input package" in result.stderr, result.stderr
+    assert not (target / "out.npz").exists() and not (target / "Data" / "w8.mlpackage").exists()
 
 
 def test_a_manifest_relabelling_a_package_is_refused(seeded_coreml_export, tmp_path):

@@ -192,6 +192,8 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
         source = Path(source)
         if same_file(out, source):
             raise InputError(out, option, f"is also an input ({source}); refusing to overwrite it")
+        if source.is_dir() and source.suffix == ".mlpackage" and out.resolve().is_relative_to(source.resolve()):
+            raise InputError(out, option, f"lies inside the input package {source}, every file of which its manifest hashes")
         for read_from in _read_with(source):
             if out.exists() and out.resolve().is_relative_to(read_from.resolve()):
                 raise InputError(out, option, f"is a file of the input {read_from}; refusing to overwrite it")
