@@ -344,6 +344,12 @@ def test_report_refuses_artifacts_of_another_checkpoint_and_bad_options(export_d
         code, err = run_cli(["report", "--artifacts", export_dir, "--out", out, "--reference", "onnx", *argv])
         assert_input_error(code, err, file, field)
     assert not out.exists()
+    # an output name taken by a directory: refused before the work (was after it, leaving report.json)
+    (out / "report.html").mkdir(parents=True)
+    code, err = run_cli(["report", "--artifacts", export_dir, "--out", out, "--reference", "onnx", "--sequences", SEQUENCE,
+                         "--frames", "2"])
+    assert_input_error(code, err, out / "report.html", "--out")
+    assert sorted(p.name for p in out.iterdir()) == ["report.html"]
 
 
 # ----- messages that must say what is wrong (issue 13, items 4 and 5) -----

@@ -89,6 +89,9 @@ def build_report(checkpoint_path=None, out_dir="report", artifacts_dir=None, seq
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(out_dir, None, "exists and is not a directory")
+    for name in (REPORT_NAME, DATA_NAME):  # checked before the work, not when it is written
+        if (out_dir / name).exists() and not (out_dir / name).is_file():
+            raise InputError(out_dir / name, "--out", "exists and is not a file; the report writes it")
     if reference not in ("torch", "onnx"):
         raise InputError(None, "--reference", f"expected torch or onnx, got {reference!r}")
     if frames < 1:
