@@ -248,6 +248,11 @@ class _RunnableWait:
             self._fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
         except OSError:
             self._fd = None
+        self.available = self._fd is not None
+
+    def __del__(self):
+        if self._fd is not None:
+            os.close(self._fd)
 
     def __call__(self) -> int:
         if self._fd is None:
@@ -353,7 +358,7 @@ def test_latency_gate_holds_on_a_saturated_machine_and_still_fails_a_slow_step(d
     from mobileposer_export.validation.compare import load_sequence
     from reference_runtime.runner import Runner
 
-    if _RunnableWait()._fd is None:
+    if not _RunnableWait().available:
         pytest.skip("this kernel does not report the time a thread waits for a CPU")
     imu = load_sequence(GOLDEN_DIR / "sequences" / "walk_lw_rp_h.npz").imu[:60]
     artifact = demo_artifact("stream_int8.onnx")

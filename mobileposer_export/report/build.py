@@ -11,7 +11,7 @@ import numpy as np
 
 from reference_runtime.comparator.budgets import budget_section, check_budgets, load_budgets
 from reference_runtime.comparator.harness import MIN_VERDICT_FRAMES, check_judgeable
-from reference_runtime.comparator.latency import P99_MIN_FRAMES, p99_within
+from reference_runtime.comparator.latency import p99_within
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write
 
@@ -38,15 +38,16 @@ def _frame_budget_ms(budgets: dict, budgets_path) -> float:
 
 
 def _latency_summary(lat: dict, name: str, frames: int, frame_budget_ms: float, budgets: dict, budgets_path) -> dict:
-    """The latency verdicts of one artifact; none on p99s of fewer than P99_MIN_FRAMES frames."""
+    """The latency verdicts of one artifact; none on p99s of too few frames (p99_within)."""
     plain = next(c for c in lat["configs"] if c["artifact"] == name and not c["physics"])
     physics = next(c for c in lat["configs"] if c["artifact"] == name and c["physics"])
     limits = budget_section(budgets, "latency.stages", budgets_path) if "stages" in budgets.get("latency", {}) else {}
     measured = {"physics_p99_ms": physics["stages"]["physics"]["p99_ms"],
                 "total_with_physics_p99_ms": physics["stages"]["total"]["p99_ms"]}
-    checks = [c.to_dict() for c in check_budgets(limits, measured)] if frames >= P99_MIN_FRAMES else []
+    within = p99_within(frames, plain["stages"]["total"]["p99_ms"], frame_budget_ms)
+    checks = [c.to_dict() for c in check_budgets(limits, measured)] if within is not None else []  # same p99 rule
     return {"total": plain["stages"]["total"], "total_physics": physics["stages"]["total"],
-            "within_frame_budget": p99_within(frames, plain["stages"]["total"]["p99_ms"], frame_budget_ms),
+            "within_frame_budget": within,
             "budget": {"section": "latency.stages", "checks": checks,
                        "passed": all(c["passed"] for c in checks) if checks else None}}
 
