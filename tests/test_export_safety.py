@@ -221,6 +221,33 @@ def test_the_export_lock_is_never_followed_nor_a_directory(demo_path, tmp_path):
     assert victim.read_text() == "mine\n" and (tmp_path / ".y.mpx-lock").is_symlink()
 
 
+def test_an_output_through_a_symlink_lands_where_it_points_and_the_link_stays(demo_path, exported, tmp_path):
+    """replay --out LINK replaced the user's symlink with a regular file (its target untouched); export
+    --out LINK to a directory not yet made exported for seconds, then said the directory "appeared, not
+    empty"; one into a missing parent failed on its lock, telling the user to remove a file that did not
+    exist. An output named through a link is written where the link points, and the link is kept."""
+    (tmp_path / "old.npz").write_text("the user's earlier file\n")
+    links = {"existing": ("old.npz", tmp_path / "old.npz"), "dangling": ("new.npz", tmp_path / "new.npz")}
+    for name, (target, lands) in links.items():
+        (tmp_path / f"{name}.npz").symlink_to(target)
+        for entry, argv in ((runtime_main, ["--artifact", exported]), (mpx_main, ["--artifact", exported])):
+            code, err = run_cli(["replay", SEQUENCE, *argv, "--out", tmp_path / f"{name}.npz"], entry)
+            assert code == 0, err
+            assert (tmp_path / f"{name}.npz").is_symlink(), name
+            with np.load(lands) as written:
+                assert written["pose"].shape[1:] == (24, 3, 3)
+    (tmp_path / "unwritable.npz").symlink_to(UNWRITABLE / "o.npz")  # refused before the work, not after
+    code, err = run_cli(["replay", SEQUENCE, "--artifact", exported, "--out", tmp_path / "unwritable.npz"], runtime_main)
+    assert_input_error(code, err, tmp_path / "unwritable.npz", "--out")
+    for name, target in (("to-new", tmp_path / "made"), ("to-new-parent", tmp_path / "missing" / "made")):
+        (tmp_path / name).symlink_to(target, target_is_directory=True)
+        code, err = run_cli(["export", demo_path, "--out", tmp_path / name, *FAST_EXPORT])
+        assert code == 0, err
+        assert (tmp_path / name).is_symlink()
+        load_manifest(target).verify_all()
+    assert not [p.name for p in tmp_path.rglob(".*")], "staging or lock files left behind"
+
+
 # ----- item 4: output paths that cannot be written -----
 
 @pytest.mark.parametrize("kind", ["parent-is-a-file", "is-a-directory", "unwritable"])

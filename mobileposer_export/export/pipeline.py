@@ -69,7 +69,8 @@ def export_artifacts(checkpoint: Checkpoint, skeleton: Skeleton, out_dir, modes=
     for ONNX `mixed` (a plan names the nodes of one graph: with incremental, of the incremental one).
     `lookahead`: the incremental graph's, 0-4 (default 4); it is refused without incremental.
     """
-    out_dir = Path(out_dir)
+    # the lock, the staging directory and the rename all act where the path, links followed, points
+    out_dir = Path(os.path.realpath(out_dir))
     if lookahead is not None and INCREMENTAL not in modes:
         raise InputError(None, "--lookahead", "applies to --mode incremental only (the window modes look 4 frames ahead)")
     if lookahead is not None and lookahead not in LOOKAHEADS:
@@ -194,7 +195,6 @@ def _output_lock(out_dir: Path):
 
     The lock file sits beside out_dir and is removed while still locked, so nothing is left behind;
     a process that opened it just before is told by the inode check to take a fresh one."""
-    out_dir = out_dir.resolve()  # two paths to one directory (a symlink) must meet at one lock
     lock_path = out_dir.parent / f".{out_dir.name}.mpx-lock"
     while True:
         try:  # never through a symlink (it wrote a pid into the file it named) nor onto a directory

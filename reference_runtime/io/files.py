@@ -184,7 +184,8 @@ def _read_with(source: Path) -> list[Path]:
 
 def check_output_path(out, inputs=(), option: str = "--out", directory: bool = False) -> Path:
     """Refuse, before any work is done, an output path that is one of the inputs, lies inside an input
-    directory over an existing file, or cannot be written (an ancestor is a file, no permission)."""
+    directory over an existing file, or cannot be written (an ancestor is a file, no permission), where
+    its symlinks point."""
     out = Path(out)
     for source in inputs:
         if source is None:
@@ -197,12 +198,13 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
         for read_from in _read_with(source):
             if out.exists() and out.resolve().is_relative_to(read_from.resolve()):
                 raise InputError(out, option, f"is a file of the input {read_from}; refusing to overwrite it")
+    lands = through_links(out)  # a link's target is what gets written: it must be writable
     if directory:
-        if out.exists() and not out.is_dir():
+        if lands.exists() and not lands.is_dir():
             raise InputError(out, option, "exists and is not a directory")
-    elif out.is_dir():
+    elif lands.is_dir():
         raise InputError(out, option, "is a directory; expected a file path")
-    ancestor = out.parent
+    ancestor = lands.parent
     while not ancestor.exists() and ancestor != ancestor.parent:
         ancestor = ancestor.parent
     if not ancestor.is_dir():
@@ -214,9 +216,18 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
     return out
 
 
+def through_links(path) -> Path:
+    """Where an output named `path` lands: what its symlinks point to (made if missing), so that the
+    output replaces the link's target, never the user's link itself; `path` as given when it has none."""
+    path = Path(path)
+    real = os.path.realpath(path)
+    return Path(real) if real != os.path.abspath(path) else path
+
+
 def atomic_write(path, write_fn) -> Path:
-    """Call write_fn(tmp_path) then rename onto path, so a failure leaves nothing half-written."""
-    path = check_output_path(path, option="output")
+    """Call write_fn(tmp_path) then rename onto path (through its links), so a failure leaves nothing
+    half-written."""
+    path = check_output_path(through_links(path), option="output")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
