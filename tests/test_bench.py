@@ -134,3 +134,46 @@ def test_the_weight_floor_knows_each_stored_size_or_refuses():
     assert weight_floor_ms({"int4": 10_000_000}, rates) == pytest.approx(0.25)   # 5 MB at the 8-bit rate
     with pytest.raises(ValueError, match="type99"):
         weight_floor_ms({"type99": 1}, rates)
+
+
+def test_weight_reads_count_each_node_and_each_recurrent_step(tmp_path):
+    """Counted by hand on a small graph: two LSTM nodes sharing their weights, run over 1 and 4 steps (as
+    the incremental graph's forward directions are), a product with an fp32 weight and one with a uint8
+    weight behind a DequantizeLinear."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from mobileposer_export.bench.graph_cost import graph_weight_reads
+
+    hidden, inputs = 3, 8
+    weights = [numpy_helper.from_array(np.zeros((1, 4 * hidden, inputs), np.float32), "W"),   # 96
+               numpy_helper.from_array(np.zeros((1, 4 * hidden, hidden), np.float32), "R"),   # 36
+               numpy_helper.from_array(np.zeros((hidden, 5), np.float32), "M"),               # 15
+               numpy_helper.from_array(np.zeros((hidden, 2), np.uint8), "Q"),                 # 6
+               numpy_helper.from_array(np.array(0.1, np.float32), "scale"),
+               numpy_helper.from_array(np.array(128, np.uint8), "zero")]
+    nodes = [helper.make_node("LSTM", ["x1", "W", "R"], ["y1", "h1"], hidden_size=hidden),
+             helper.make_node("LSTM", ["x4", "W", "R"], ["y4", "h4"], hidden_size=hidden),
+             helper.make_node("MatMul", ["h4", "M"], ["m"]),
+             helper.make_node("DequantizeLinear", ["Q", "scale", "zero"], ["q"]),
+             helper.make_node("MatMul", ["h1", "q"], ["n"])]
+    graph = helper.make_graph(
+        nodes, "reads", [helper.make_tensor_value_info("x1", TensorProto.FLOAT, [1, 1, inputs]),
+                         helper.make_tensor_value_info("x4", TensorProto.FLOAT, [4, 1, inputs])],
+        [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in ("y1", "y4", "m", "n")], weights)
+    path = tmp_path / "reads.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 14)]), path)
+    assert graph_weight_reads(path) == {"fp32": 2 * 96 + (1 + 4) * 36 + 15, "uint8": 6}
+
+
+def test_the_step_floor_reads_recurrent_weights_once_per_step(bench):
+    """A 45-frame window graph reads each recurrent weight 45 times per call, the incremental graph 1-5
+    times: a floor that reads every weight once hides what bounds the fp32 graphs."""
+    by_name = {(c["name"], c["threads"]): c for c in bench["configs"]}
+    for c in bench["configs"]:
+        if c["backend"] == "onnxruntime":
+            assert c["weight_step_floor_ms"] > c["weight_floor_ms"], c["name"]
+            assert sum(c["weight_reads"].values()) > sum(c["weights"].values()), c["name"]
+    ratio = {name: by_name[(name, 1)]["weight_step_floor_ms"] / by_name[(name, 1)]["weight_floor_ms"]
+             for name in ("onnx-fp32-stream", "onnx-fp32-incremental-L4")}
+    assert ratio["onnx-fp32-stream"] > 5 and 1 < ratio["onnx-fp32-incremental-L4"] < 3, ratio

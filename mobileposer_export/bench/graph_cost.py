@@ -1,5 +1,5 @@
-"""Multiply-adds per call counted from an ONNX step graph itself, not from its card or the model it came
-from: the bench's figure for an artifact (a card can be edited; the graph is what runs).
+"""Multiply-adds and weight reads per call counted from an ONNX step graph itself, not from its card or
+the model it came from: the bench's figures for an artifact (a card can be edited; the graph is what runs).
 
 Every recurrent node (LSTM or onnxruntime's DynamicQuantizeLSTM, either weight layout) costs its steps
 times its batch times its stored input and recurrent weights; every product with a stored weight
@@ -7,6 +7,11 @@ times its batch times its stored input and recurrent weights; every product with
 the weight is stored quantized) its rows times the weight's size. Products of two activations (the
 kinematics' 3 x 3 rotations) are not counted, as the model's own count leaves them out. The step and
 row counts are the shapes onnxruntime gives those inputs in one call on zero inputs.
+
+Weight reads: a recurrent node's steps run one after another, each multiplying the hidden state with
+the recurrent weights, so a call reads those once per step (its input weights once, for all steps in
+one product), and every node reads its own weights, shared or not: what bounds a step graph whose
+recurrent weights do not fit a core's cache.
 """
 
 from __future__ import annotations
@@ -15,56 +20,114 @@ from pathlib import Path
 
 import numpy as np
 
+from reference_runtime.artifacts.precision import DTYPES
+
 RECURRENT = {"LSTM", "DynamicQuantizeLSTM"}
 PRODUCTS = {"MatMul", "Gemm", "MatMulInteger", "DynamicQuantizeMatMul", "MatMulIntegerToFloat", "FusedMatMul"}
 WEIGHT_WRAPPERS = {"DequantizeLinear", "Cast"}
 
 
+class _GraphCounts:
+    """An ONNX graph's stored weights (elements and dtype, through a dequantization or cast) and the
+    shapes onnxruntime gives the activations that multiply them."""
+
+    def __init__(self, path):
+        import onnx
+
+        self.model = onnx.load(str(path))
+        graph = self.model.graph
+        self.stored_weights = {t.name: (int(np.prod(t.dims)), DTYPES.get(t.data_type, str(t.data_type)))
+                               for t in graph.initializer}
+        for node in graph.node:
+            if node.op_type == "Constant" and node.attribute and node.attribute[0].name == "value":
+                value = node.attribute[0].t
+                self.stored_weights[node.output[0]] = (int(np.prod(value.dims)), DTYPES.get(value.data_type, str(value.data_type)))
+        self.producer = {out: node for node in graph.node for out in node.output}
+
+    def stored(self, name: str) -> tuple[int, str] | None:
+        """(elements, stored dtype) of the weight `name` is, if it is stored (directly or dequantized)."""
+        if name in self.stored_weights:
+            return self.stored_weights[name]
+        node = self.producer.get(name)
+        return self.stored(node.input[0]) if node is not None and node.op_type in WEIGHT_WRAPPERS else None
+
+    def shapes(self, names) -> dict[str, tuple[int, ...]]:
+        import onnx
+        import onnxruntime as ort
+
+        graph = self.model.graph
+        inner = sorted(set(names) - {i.name for i in graph.input})
+        graph.output.extend(onnx.ValueInfoProto(name=name) for name in inner)
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # the graph as stored
+        options.intra_op_num_threads = 1
+        session = ort.InferenceSession(self.model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+        del graph.output[len(graph.output) - len(inner):]
+        feed = {i.name: np.zeros([d if isinstance(d, int) else 1 for d in i.shape], dtype=np.float32)
+                for i in session.get_inputs()}
+        found = {i.name: feed[i.name].shape for i in session.get_inputs()}
+        found.update(zip(inner, (v.shape for v in session.run(inner, feed))))
+        return found
+
+    def recurrent_nodes(self):
+        """(node, input weight, recurrent weight) of every recurrent node whose weights are stored."""
+        for node in self.model.graph.node:
+            if node.op_type in RECURRENT:
+                weights = [self.stored(node.input[i]) for i in (1, 2)]
+                if None not in weights:
+                    yield node, weights[0], weights[1]
+
+
+def _steps_and_batch(node, shape) -> tuple[int, int]:
+    batch_first = any(a.name == "layout" and a.i == 1 for a in node.attribute)
+    return (shape[1], shape[0]) if batch_first else (shape[0], shape[1])
+
+
 def graph_multiply_adds(path) -> int:
-    import onnx
-    import onnxruntime as ort
-
-    model = onnx.load(str(path))
-    graph = model.graph
-    sizes = {t.name: int(np.prod(t.dims)) for t in graph.initializer}
-    sizes.update({n.output[0]: int(np.prod(next(a.t.dims for a in n.attribute if a.name == "value")))
-                  for n in graph.node if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value"})
-    producer = {out: node for node in graph.node for out in node.output}
-
-    def stored(name: str) -> int | None:
-        """Elements of the weight `name` is, if it is stored (directly or through a dequantization)."""
-        if name in sizes:
-            return sizes[name]
-        node = producer.get(name)
-        return stored(node.input[0]) if node is not None and node.op_type in WEIGHT_WRAPPERS else None
-
-    counted = []  # (activation input whose shape gives the steps or rows, weight elements, shape dims used)
-    for node in graph.node:
-        if node.op_type in RECURRENT:
-            weights = [stored(node.input[i]) for i in (1, 2)]
-            if None not in weights:
-                counted.append((node.input[0], sum(weights), 2))  # steps x batch
-        elif node.op_type in PRODUCTS:
-            weight = stored(node.input[1]) if len(node.input) > 1 else None
+    counts = _GraphCounts(path)
+    counted = []  # (activation input whose shape gives the rows, weight elements, recurrent node or None)
+    for node, (w_elements, _), (r_elements, _) in counts.recurrent_nodes():
+        counted.append((node.input[0], w_elements + r_elements, node))
+    for node in counts.model.graph.node:
+        if node.op_type in PRODUCTS:
+            weight = counts.stored(node.input[1]) if len(node.input) > 1 else None
             if weight is not None:
-                counted.append((node.input[0], weight, -1))  # every dim but the last: rows
-    names = sorted({name for name, _, _ in counted} - {i.name for i in graph.input})
-    graph.output.extend(onnx.ValueInfoProto(name=name) for name in names)
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # the graph as stored
-    options.intra_op_num_threads = 1
-    session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
-    feed = {i.name: np.zeros([d if isinstance(d, int) else 1 for d in i.shape], dtype=np.float32)
-            for i in session.get_inputs()}
-    shapes = {i.name: feed[i.name].shape for i in session.get_inputs()}
-    shapes.update(zip(names, (v.shape for v in session.run(names, feed))))
+                counted.append((node.input[0], weight[0], None))
+    shapes = counts.shapes(name for name, _, _ in counted)
     total = 0
-    for name, weight, dims in counted:
+    for name, weight, recurrent in counted:
         shape = shapes[name]
-        total += int(np.prod(shape[:dims] if dims > 0 else shape[:-1])) * weight
+        rows = int(np.prod(_steps_and_batch(recurrent, shape))) if recurrent is not None else int(np.prod(shape[:-1]))
+        total += rows * weight
     return total
+
+
+def graph_weight_reads(path) -> dict[str, int]:
+    """Stored weight elements per dtype one call reads: every weight-bearing node its own weights (two
+    nodes sharing one read it twice), a recurrent node its recurrent weights once per step."""
+    counts = _GraphCounts(path)
+    nodes = list(counts.recurrent_nodes())
+    shapes = counts.shapes(node.input[0] for node, _, _ in nodes)
+    reads: dict[str, int] = {}
+
+    def add(elements: int, dtype: str) -> None:
+        reads[dtype] = reads.get(dtype, 0) + elements
+    for node, (w_elements, w_dtype), (r_elements, r_dtype) in nodes:
+        steps, _ = _steps_and_batch(node, shapes[node.input[0]])
+        add(w_elements, w_dtype)
+        add(steps * r_elements, r_dtype)
+    for node in counts.model.graph.node:
+        weight = counts.stored(node.input[1]) if node.op_type in PRODUCTS and len(node.input) > 1 else None
+        if weight is not None:
+            add(*weight)
+    return reads
 
 
 def artifact_multiply_adds(path) -> int | None:
     """graph_multiply_adds of an .onnx artifact; None for an .ort file (the ORT format is not read here)."""
     return graph_multiply_adds(path) if Path(path).suffix.lower() == ".onnx" else None
+
+
+def artifact_weight_reads(path) -> dict[str, int] | None:
+    """graph_weight_reads of an .onnx artifact; None for an .ort file."""
+    return graph_weight_reads(path) if Path(path).suffix.lower() == ".onnx" else None

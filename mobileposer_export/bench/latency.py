@@ -152,14 +152,19 @@ def thread_counts(threads) -> tuple[int, ...]:
 def _floors(entry: dict, throughput: dict) -> dict:
     """floor_ms over the fastest product rate the entry's weights allow (the int8 product's when it
     stores 8-bit weights: int8 and mixed graphs; the fp32 product's otherwise) and weight_floor_ms: its
-    weights (stored elements per dtype, every one read each frame) at the measured streaming rates.
+    weights (stored elements per dtype, every one read each frame) at the measured streaming rates;
+    for a graph read here, weight_step_floor_ms: the weights its nodes read (weight_reads: each node its
+    own, a recurrent one its recurrent weights once per step) at those rates.
     A mixed graph's fp32 nodes run slower than the int8 rate, but a floor must stay below the graph:
     on an AMD EPYC its mixed stream graph ran faster than its multiply-adds at the fp32 rate."""
     eight_bit = any(DTYPE_BYTES.get(dtype, 4) <= 1 for dtype in entry["weights"])
     rate, basis = ((max(throughput["int8_gops"], throughput["fp32_gflops"]), "int8 matmul") if eight_bit
                    else (throughput["fp32_gflops"], "fp32 matmul"))
-    return {"floor_ms": floor_ms(entry["multiply_adds"], rate), "floor_basis": basis,
-            "weight_floor_ms": weight_floor_ms(entry["weights"], throughput["streaming"])}
+    floors = {"floor_ms": floor_ms(entry["multiply_adds"], rate), "floor_basis": basis,
+              "weight_floor_ms": weight_floor_ms(entry["weights"], throughput["streaming"])}
+    if entry.get("weight_reads") is not None:
+        floors["weight_step_floor_ms"] = weight_floor_ms(entry["weight_reads"], throughput["streaming"])
+    return floors
 
 
 def _best_throughput(*measured: dict) -> dict:
@@ -182,7 +187,7 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
 
     from reference_runtime.artifacts.precision import measure_artifact
 
-    from mobileposer_export.bench.graph_cost import artifact_multiply_adds
+    from mobileposer_export.bench.graph_cost import artifact_multiply_adds, artifact_weight_reads
     from mobileposer_export.model.compute_cost import multiply_adds_per_frame
     from mobileposer_export.model.torch_backend import TorchReference
 
@@ -223,6 +228,7 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
             entry["lookahead"] = c["lookahead"]
         # what the graph computes, counted from the graph; an .ort file (not read here) as its card says
         cost, source = artifact_multiply_adds(c["artifact"]), "graph"
+        reads = artifact_weight_reads(c["artifact"])
         if cost is None:
             cost = multiply_adds_per_frame(model, c["mode"], c["lookahead"], pruned=c["pruned"])["total"]
             source = "model card (pruned) and the checkpoint's layer sizes"
@@ -230,6 +236,7 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
             "artifact": str(c["artifact"]), "stages": stages,
             "speedup_vs_baseline_p50": base["p50_ms"] / stages["total"]["p50_ms"],
             "multiply_adds": int(cost), "multiply_adds_source": source, "weights": measure_artifact(c["artifact"]).weights,
+            "weight_reads": reads,
             "budget_ms": FRAME_BUDGET_MS,
             "within_budget": p99_within(len(samples[c["name"]]["total"]), stages["total"]["p99_ms"], FRAME_BUDGET_MS),
             "physics_fallbacks": int(getattr(c["runner"].physics, "fallbacks", 0)) if c["physics"] else 0,
@@ -284,19 +291,21 @@ def format_table(report: dict) -> str:
                      f"floor {b['floor_ms']:.2f} ms, weights {b['weight_floor_ms']:.2f} ms "
                      f"(60 Hz budget {FRAME_BUDGET_MS:.2f} ms)")
     lines.append(f"{'config':38} {'thr':>3} {'net p50':>8} {'phys p99':>9} {'total p50':>10} {'total p99':>10} "
-                 f"{'speedup':>8} {'M madd':>7} {'floor':>6} {'wfloor':>6} {'RSS MB':>7}  budget")
+                 f"{'speedup':>8} {'M madd':>7} {'floor':>6} {'wfloor':>6} {'sfloor':>6} {'RSS MB':>7}  budget")
     for c in report["configs"]:
         s = c["stages"]
         net = f"{s['network']['p50_ms']:8.2f}" if "network" in s else f"{'-':>8}"
         phys = f"{s['physics']['p99_ms']:9.2f}" if "physics" in s else f"{'-':>9}"
         rss = f"{c['peak_rss_mb']:.0f}" if "peak_rss_mb" in c else "-"
+        step_floor = f"{c['weight_step_floor_ms']:6.2f}" if "weight_step_floor_ms" in c else f"{'-':>6}"
         lines.append(f"{c['name']:38} {c['threads']:3d} {net} {phys} {s['total']['p50_ms']:10.2f} "
                      f"{s['total']['p99_ms']:10.2f} {c['speedup_vs_baseline_p50']:7.2f}x {c['multiply_adds'] / 1e6:7.1f} "
-                     f"{c['floor_ms']:6.2f} {c['weight_floor_ms']:6.2f} {rss:>7}  {_verdict_word(c['within_budget'])}")
+                     f"{c['floor_ms']:6.2f} {c['weight_floor_ms']:6.2f} {step_floor} {rss:>7}  {_verdict_word(c['within_budget'])}")
     lines += [f"left out: {s}" for s in report["skipped"]]
     lines.append("speedup: p50 against the baseline of the same thread count, timed in the same run; floor (ms): "
                  "multiply-adds per frame over the measured matrix-product throughput (int8 graphs: the int8 product's); "
-                 "wfloor (ms): the stored weights read once at the rate a one-row product streams them")
+                 "wfloor (ms): the stored weights read once at the rate a one-row product streams them; sfloor (ms): the same with "
+                 "each recurrent weight read once per step, as the steps run one after another")
     return "\n".join(lines)
 
 
