@@ -130,6 +130,7 @@ class StreamRunner:
         check_physics_deadline(physics_deadline_ms, physics)
         self.backend = backend
         self.name = backend.name
+        self.path = backend.path
         self.mode = backend.mode
         self.precision = backend.precision
         self.skeleton = backend.skeleton

@@ -87,6 +87,26 @@ def _perturbed_copy(source, weight_name, out, scale):
     return out
 
 
+def test_a_card_claiming_another_skeleton_is_refused_by_verify_and_compare(demo_artifact, tmp_path):
+    """A card whose skeleton was scaled 1.3x (name kept) passed golden verify, exit 0, and compare with
+    the real graph: both sides' joints were placed with that one skeleton, so every figure agreed, while
+    a consumer of the card (the runtime's global joints, the physics) gets a body 1.3x the goldens'."""
+    fp32 = demo_artifact("stream_fp32.onnx")
+    model = onnx.load(str(fp32))
+    entry = next(p for p in model.metadata_props if p.key == "model_card")
+    card = json.loads(entry.value)
+    card["skeleton"]["rest_joints"] = [[1.3 * v for v in joint] for joint in card["skeleton"]["rest_joints"]]
+    entry.value = json.dumps(card)
+    forged = tmp_path / "forged.onnx"
+    onnx.save(model, str(forged))
+    for argv in (("golden", "verify", forged, "--sequences", ",".join(ONE_SEQUENCE)),
+                 ("compare", fp32, forged, "--sequences", GOLDEN_DIR / "sequences" / f"{ONE_SEQUENCE[0]}.npz")):
+        proc = _mpx(*argv)
+        assert proc.returncode == 2, (argv[0], proc.returncode, proc.stdout[-1500:])
+        error = proc.stderr.strip().splitlines()[-1]
+        assert str(forged) in error and "field 'model_card.skeleton'" in error and "Traceback" not in proc.stderr, error
+
+
 def test_cli_verify_passes_then_a_perturbed_artifact_fails_on_the_right_row(demo_artifact, tmp_path):
     fp32 = demo_artifact("stream_fp32.onnx")
     one = ("--sequences", ",".join(ONE_SEQUENCE))

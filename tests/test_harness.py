@@ -34,7 +34,7 @@ class Shifted:
 
     def __init__(self, runner, victim):
         self.runner, self.victim = runner, victim
-        self.mode, self.skeleton, self.precision = runner.mode, runner.skeleton, runner.precision
+        self.mode, self.skeleton, self.precision, self.path = runner.mode, runner.skeleton, runner.precision, runner.path
 
     def run(self, imu):
         out = self.runner.run(imu)
@@ -106,3 +106,22 @@ def test_the_report_judges_by_the_measured_precision_not_the_manifests(demo_expo
                                     GOLDEN_DIR / "budgets.toml")
     assert summaries[int8.name]["budget"]["section"] == "accuracy.int8"
     assert summaries[artifacts[0].name]["budget"]["section"] == "accuracy.fp32"
+
+
+def test_a_side_holding_another_skeleton_than_the_joints_are_placed_with_is_refused(demo_export, tmp_path):
+    """The report passes its reference's skeleton: an artifact whose card claims another body was judged
+    with the reference's, every figure agreeing. Either side, named or not, is checked against it."""
+    from dataclasses import replace
+
+    from reference_runtime.errors import InputError
+
+    seqs = sequences()
+    b = onnx(demo_export / "stream_fp32.onnx")
+    first = evaluate(b, b, seqs)
+    taller = replace(b.skeleton, rest_joints=b.skeleton.rest_joints * 1.1)
+    recorded = Recorded(first.outputs_a(), taller, tmp_path / "recorded.npz")
+    for a, side, skeleton in ((Recorded(first.outputs_a()), b, taller), (recorded, b, None), (b, recorded, None)):
+        with pytest.raises(InputError) as info:
+            evaluate(a, side, seqs, skeleton=skeleton)
+        assert info.value.field == "model_card.skeleton"
+    assert evaluate(Recorded(first.outputs_a(), b.skeleton), b, seqs, skeleton=b.skeleton).figures == first.figures

@@ -104,6 +104,7 @@ class TorchReference:
     """The torch reference as a step backend (reference_runtime.backends.base.StepBackend)."""
 
     name = "torch"
+    path = None  # no artifact: the weights of a checkpoint in memory
     precision = "fp32"
 
     def __init__(self, model: MobilePoserNetworks, skeleton: Skeleton, mode: str = "stream",

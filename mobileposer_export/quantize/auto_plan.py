@@ -38,7 +38,7 @@ class _NetworkTimed:
 
     def __init__(self, path: Path):
         self.runner = Runner(path, threads=1)
-        self.skeleton = self.runner.skeleton
+        self.path, self.skeleton = path, self.runner.skeleton
         self.network: list[float] = []
 
     def run(self, imu) -> dict:

@@ -21,6 +21,7 @@ from reference_runtime.constants import COMBOS, DEFAULT_LOOKAHEAD, INCREMENTAL, 
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import atomic_write, load_npz, save_npz_deterministic
 from reference_runtime.body.rotations import matrix_to_axis_angle
+from reference_runtime.body.skeleton import Skeleton, default_skeleton, skeleton_from_dict
 
 from mobileposer_export.model.checkpoints import Checkpoint, file_sha256
 from mobileposer_export.validation.compare import load_sequence
@@ -237,7 +238,7 @@ def write_manifest(out_dir: Path, checkpoint_path: Path, checkpoint: Checkpoint,
     manifest = {
         "generator": GENERATE_COMMAND,
         "checkpoint": {"path": _relative(checkpoint_path, out_dir.parent), "sha256": checkpoint.sha256},
-        "skeleton": resolve_skeleton_for(checkpoint).name,
+        "skeleton": resolve_skeleton_for(checkpoint).to_dict(),
         "versions": _versions(),
         "made_on": float_fingerprint(),
         "sequences": sequences,
@@ -271,10 +272,25 @@ def _check_manifest_fields(manifest, path: Path) -> None:
     sequences = manifest.get("sequences")
     need(isinstance(sequences, list) and all(isinstance(q, dict) and isinstance(q.get("name"), str) for q in sequences),
          "sequences", "a list of objects, each with a name")
+    skeleton = manifest.get("skeleton")
+    need(isinstance(skeleton, (str, dict)), "skeleton", "the skeleton the goldens were made with (its joints, or a built-in one's name)")
     expected = manifest.get("expected")
     need(isinstance(expected, list) and all(isinstance(e, dict) and isinstance(e.get("mode"), str)
                                             and isinstance(e.get("physics"), bool) for e in expected),
          "expected", "a list of objects, each with a mode and physics true or false")
+
+
+def golden_skeleton(manifest: dict, golden_dir: Path) -> Skeleton:
+    """The skeleton the goldens were made with: recorded whole, or (goldens written before it was)
+    named, which only the built-in one can be."""
+    path = Path(golden_dir) / MANIFEST_NAME
+    recorded = manifest["skeleton"]
+    if isinstance(recorded, dict):
+        return skeleton_from_dict(recorded, f"{path}: skeleton")
+    if recorded == default_skeleton().name:
+        return default_skeleton()
+    raise InputError(path, "skeleton", f"names {recorded!r} without its joints, and only the built-in "
+                                       f"{default_skeleton().name!r} is known by name; regenerate with `{GENERATE_COMMAND}`")
 
 
 def listed_file(manifest: dict, golden_dir: Path, rel: str) -> Path:
@@ -348,7 +364,7 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
 
     section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")  # measured, not the card's
     budgets_path = listed_file(manifest, golden_dir, "budgets.toml")
-    result = evaluate(Recorded(expected), backend, [load_sequence(p) for p in sequence_paths],
+    result = evaluate(Recorded(expected, golden_skeleton(manifest, golden_dir), Path(golden_dir) / MANIFEST_NAME), backend, [load_sequence(p) for p in sequence_paths],
                       budget_section(load_budgets(budgets_path), section, budgets_path))
     return {"artifact": str(path), "backend": backend_kind, "precision": backend.precision, "mode": backend.mode,
             "lookahead": backend.lookahead if backend.mode == INCREMENTAL else None, "physics": physics, "sequences": names, "budget_section": section,

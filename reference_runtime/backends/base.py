@@ -9,6 +9,7 @@ kinematics, contact probabilities, timings, physics) is the stream runner's, the
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -26,6 +27,7 @@ class StepBackend(Protocol):
     """One frame in, the network outputs of one frame out; the state carried between calls.
 
     name: which backend, one of BACKEND_NAMES.
+    path: the artifact it runs (None for the torch reference), for messages.
     mode: the step graph's mode (stream, compat, incremental ...).
     precision: measured from the artifact (never the card's word); "fp32" for the torch reference.
     skeleton, card: the typed ModelCard the backend runs by (its skeleton is `skeleton`).
@@ -46,6 +48,7 @@ class StepBackend(Protocol):
     """
 
     name: BackendName
+    path: Path | None
     mode: str
     precision: str
     skeleton: Skeleton

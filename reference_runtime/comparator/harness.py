@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -45,6 +46,7 @@ class ImuSequence:
 
 class Backend(Protocol):
     """What the harness needs of a backend: a whole sequence from a reset, and what it is."""
+    path: Path | None
     mode: str
     skeleton: Skeleton
     precision: str
@@ -57,9 +59,11 @@ class Recorded:
     the order evaluate is given them, or a function of the sequence (e.g. one that reads the golden
     expected file)."""
 
-    def __init__(self, outputs: Sequence[dict] | Callable[[ImuSequence], dict], skeleton: Skeleton | None = None):
+    def __init__(self, outputs: Sequence[dict] | Callable[[ImuSequence], dict], skeleton: Skeleton | None = None,
+                 path: Path | None = None):
         self._outputs = outputs
         self.skeleton = skeleton
+        self.path = path  # where the outputs were recorded, for messages
 
     def outputs(self, index: int, seq: ImuSequence) -> dict:
         return self._outputs(seq) if callable(self._outputs) else self._outputs[index]
@@ -131,17 +135,32 @@ def check_judgeable(sequences: Sequence[ImuSequence]) -> None:
                                                              f"(1 s) of every sequence, got {len(seq.imu)}")
 
 
+def placing_skeleton(a: Side, b: Side, skeleton: Skeleton | None = None) -> Skeleton | None:
+    """The skeleton both sides' joints are placed with (`skeleton`, else A's, else B's); a side holding
+    another is refused: a card claiming another body would agree on every figure while its runtime
+    places other joints."""
+    source = "the one given" if skeleton is not None else (a.path or "A") if a.skeleton is not None else b.path
+    skeleton = skeleton if skeleton is not None else a.skeleton if a.skeleton is not None else b.skeleton
+    for side in (a, b):
+        if side.skeleton is not None and not side.skeleton.same_as(skeleton):
+            apart = np.abs(side.skeleton.rest_joints - skeleton.rest_joints).max() * 100
+            raise InputError(side.path, "model_card.skeleton",
+                             f"is not the skeleton of {source} ({side.skeleton.name!r} against {skeleton.name!r}, "
+                             f"rest joints up to {apart:.1f} cm apart): their joints cannot be compared")
+    return skeleton
+
+
 def evaluate(a: Side, b: Side, sequences: list[ImuSequence], budget_section: dict[str, float] | None = None,
              skeleton: Skeleton | None = None, progress: Callable | None = None) -> Evaluation:
     """Run A and B over every sequence (each from a reset) and judge B's differences from A.
 
     budget_section: the limits (`<metric>_max` / `<metric>_min`, see budgets.budget_section);
-    skeleton: for forward kinematics, by default A's, else B's; progress wraps the sequence loop.
+    skeleton: for forward kinematics, by default A's, else B's (placing_skeleton: each side's must be
+    it); progress wraps the sequence loop.
     """
     if budget_section is not None:
         check_judgeable(sequences)
-    if skeleton is None:
-        skeleton = a.skeleton if a.skeleton is not None else b.skeleton
+    skeleton = placing_skeleton(a, b, skeleton)
     results = []
     for index, seq in enumerate(progress(sequences) if progress else sequences):
         out_a, out_b = _outputs(a, index, seq), _outputs(b, index, seq)
