@@ -62,3 +62,8 @@ def site_mask(sites) -> np.ndarray:
 
 # the file naming an export directory's artifacts with their sha256 (artifacts.manifest reads it)
 MANIFEST_NAME = "manifest.json"
+
+# Every verdict checks that both sides' poses are rotations to this (largest |R^T R - I| entry or
+# |det R - 1|): every artifact's are to 1e-5, and angles between non-rotations shrink (a matrix scaled
+# 3x made a failing int8 graph pass).
+POSE_ROTATION_TOLERANCE = 1e-4

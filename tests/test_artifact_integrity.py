@@ -175,6 +175,66 @@ def test_every_card_reader_refuses_what_the_runtime_refuses(demo_export, tmp_pat
     assert not out.exists()
 
 
+def test_a_floor_the_cards_skeleton_does_not_stand_on_is_refused(demo_export, tmp_path):
+    """floor_y edited to 0 (the skeleton's feet 0.935 m below it) opened, exit 0, and the physics
+    held the body on that floor; the exporter bakes the skeleton's own floor into the graph."""
+    import onnx
+
+    from reference_runtime.errors import InputError
+    from reference_runtime.runner import Runner
+
+    model = onnx.load(str(demo_export / "stream_fp32.onnx"))
+    prop = next(p for p in model.metadata_props if p.key == "model_card")
+    prop.value = json.dumps({**json.loads(prop.value), "floor_y": 0.0})
+    forged = tmp_path / "floor0.onnx"
+    onnx.save(model, str(forged))
+    with pytest.raises(InputError) as info:
+        Runner(forged)
+    assert info.value.field == "model_card.floor_y" and "-0.935" in info.value.problem
+
+
+@pytest.mark.parametrize("shape", [["x"], 5, [1.7], [0], [True]])
+def test_a_card_state_shape_that_is_no_shape_is_one_line(demo_export, tmp_path, shape):
+    """["x"] and 5 raised ValueError / TypeError tracebacks; [1.7] was read as 1."""
+    import onnx
+
+    from reference_runtime.errors import InputError
+    from reference_runtime.runner import Runner
+
+    model = onnx.load(str(demo_export / "stream_int8.onnx"))
+    prop = next(p for p in model.metadata_props if p.key == "model_card")
+    card = json.loads(prop.value)
+    card["states"][1]["shape"] = shape
+    prop.value = json.dumps(card)
+    forged = tmp_path / "shape.onnx"
+    onnx.save(model, str(forged))
+    with pytest.raises(InputError) as info:
+        Runner(forged)
+    assert info.value.field == "model_card.states[1].shape"
+
+
+def test_a_card_starting_a_state_elsewhere_is_refused(demo_export, tmp_path):
+    """tran_prev starting at (5, 0, 3) moved every translation 5 m, and an int8 graph so edited passed
+    golden verify and compare --budget (drift measures displacement): every state starts at zeros, the
+    feet at the skeleton's rest feet."""
+    import onnx
+
+    from reference_runtime.errors import InputError
+    from reference_runtime.runner import Runner
+
+    model = onnx.load(str(demo_export / "stream_int8.onnx"))
+    prop = next(p for p in model.metadata_props if p.key == "model_card")
+    card = json.loads(prop.value)
+    index = next(i for i, s in enumerate(card["states"]) if s["name"] == "tran_prev")
+    card["states"][index]["initial"] = [5.0, 0.0, 3.0]
+    prop.value = json.dumps(card)
+    forged = tmp_path / "moved.onnx"
+    onnx.save(model, str(forged))
+    with pytest.raises(InputError) as info:
+        Runner(forged)
+    assert info.value.field == f"model_card.states[{index}].initial"
+
+
 def test_a_manifest_that_lists_a_file_twice_or_misnames_its_mode_or_format_is_refused(demo_export, tmp_path):
     """A second entry for stream_fp32.onnx claiming int8 made `golden verify --precision int8` pass the
     fp32 graph under the int8 budgets; a mode or format no artifact can have was accepted as written."""

@@ -107,6 +107,33 @@ def test_a_card_claiming_another_skeleton_is_refused_by_verify_and_compare(demo_
         assert str(forged) in error and "field 'model_card.skeleton'" in error and "Traceback" not in proc.stderr, error
 
 
+def _pose_left_multiplied(source, matrix, out):
+    """The artifact with its pose output replaced by matrix @ pose (the states, fed back, untouched)."""
+    model = onnx.load(str(source))
+    graph = model.graph
+    for node in graph.node:
+        node.output[:] = ["pose_raw" if o == "pose" else o for o in node.output]
+        node.input[:] = ["pose_raw" if i == "pose" else i for i in node.input]
+    graph.initializer.append(onnx.numpy_helper.from_array(np.asarray(matrix, np.float32), "pose_edit"))
+    graph.node.append(onnx.helper.make_node("MatMul", ["pose_edit", "pose_raw"], ["pose"], name="pose_edit"))
+    onnx.save(model, str(out))
+    return out
+
+
+def test_pose_outputs_that_are_not_rotations_fail_the_verdict(demo_artifact, tmp_path):
+    """A failing int8 graph (pose turned 0.3 degrees) passed once its matrices were also scaled 3x: the
+    angle between non-rotations shrinks. Every verdict now checks both sides' poses are rotations."""
+    c, s = np.cos(np.radians(0.3)), np.sin(np.radians(0.3))
+    turn = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    int8 = demo_artifact("stream_int8.onnx")
+    turned = verify_artifact(_pose_left_multiplied(int8, turn, tmp_path / "turned.onnx"), sequences=ONE_SEQUENCE)
+    scaled = verify_artifact(_pose_left_multiplied(int8, 3 * turn, tmp_path / "scaled.onnx"), sequences=ONE_SEQUENCE)
+    rows = {name: {c["metric"]: c for c in report["checks"]} for name, report in (("turned", turned), ("scaled", scaled))}
+    assert rows["turned"]["pose_rotation_error"]["passed"] and not turned["passed"], report_text(turned)
+    assert rows["scaled"]["mean_angle_deg"]["measured"] < rows["turned"]["mean_angle_deg"]["measured"]
+    assert not rows["scaled"]["pose_rotation_error"]["passed"] and not scaled["passed"], report_text(scaled)
+
+
 def test_cli_verify_passes_then_a_perturbed_artifact_fails_on_the_right_row(demo_artifact, tmp_path):
     fp32 = demo_artifact("stream_fp32.onnx")
     one = ("--sequences", ",".join(ONE_SEQUENCE))
@@ -203,6 +230,8 @@ def test_a_golden_file_dropped_from_the_manifest_is_not_read(tmp_path, demo_arti
     (None, lambda m: list(m)), ("files", lambda m: dict(m, files=list(m["files"]))),
     ("checkpoint", lambda m: {k: v for k, v in m.items() if k != "checkpoint"}),
     ("sequences", lambda m: dict(m, sequences=[{"kind": "walk"}])), ("expected", lambda m: dict(m, expected="stream")),
+    ("sequences", lambda m: dict(m, sequences=[])),  # no verdict over nothing (a ValueError traceback)
+    ("skeleton", lambda m: dict(m, skeleton=[1, 2])),
     ("files.../budgets.toml", lambda m: dict(m, files={**m["files"], "../budgets.toml": "0" * 64})),
 ])
 def test_a_malformed_golden_manifest_is_one_line_exit_2(tmp_path, demo_artifact, field, edit):

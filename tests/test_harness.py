@@ -56,7 +56,7 @@ def test_a_shifted_translation_fails_exactly_the_translation_row(demo_export):
     assert result.passed is False
     rows = {c.metric: c for c in result.checks}
     assert [c.metric for c in result.checks] == ["tran_max_abs", "pose_max_abs", "mean_angle_deg",
-                                                 "contact_agreement", "joints_max_abs"]
+                                                 "contact_agreement", "joints_max_abs", "pose_rotation_error"]
     assert {m for m, c in rows.items() if not c.passed} == {"tran_max_abs"}
     tran = rows["tran_max_abs"].to_dict()
     assert tran["limit"] == 0.005 and tran["kind"] == "max"

@@ -20,6 +20,7 @@ from torch import nn
 from reference_runtime.constants import DEFAULT_LOOKAHEAD, IMU_DIM, INCREMENTAL, LOOKAHEADS, N_JOINTS, VEL_TO_METRES_PER_FRAME
 from reference_runtime.io.files import atomic_write
 from reference_runtime.body.skeleton import Skeleton
+from reference_runtime.artifacts.card import initial_state
 
 from mobileposer_export.model.kinematics import online_translation_step, reduced_r6d_to_local_pose
 from mobileposer_export.model.networks import MobilePoserNetworks
@@ -47,9 +48,7 @@ def incremental_names(lookahead: int) -> tuple[tuple[str, ...], tuple[str, ...]]
 
 
 def incremental_initial_states(skeleton: Skeleton, lookahead: int) -> dict[str, np.ndarray]:
-    values = {s.name: np.zeros(s.shape, dtype=np.float32) for s in incremental_state_specs(lookahead)}
-    values["last_feet"] = skeleton.rest_feet.astype(np.float32)
-    return values
+    return {s.name: initial_state(s.name, s.shape, skeleton) for s in incremental_state_specs(lookahead)}
 
 
 class IncrementalStepGraph(OnlineStep):

@@ -23,6 +23,7 @@ from torch import nn
 
 from reference_runtime.constants import IMU_DIM, N_JOINTS, OUTPUT_INDEX, VEL_TO_METRES_PER_FRAME, WINDOW, WINDOW_MODES
 from reference_runtime.body.skeleton import Skeleton
+from reference_runtime.artifacts.card import initial_state
 
 from mobileposer_export.model.kinematics import online_translation_step, reduced_r6d_to_local_pose
 from mobileposer_export.model.networks import MobilePoserNetworks, RNNBlock
@@ -64,9 +65,7 @@ INPUT_NAMES: tuple[str, ...] = ("imu",) + tuple(s.name for s in STATE_SPECS)
 
 def initial_states(skeleton: Skeleton) -> dict[str, np.ndarray]:
     """Initial value of every state, in STATE_SPECS order."""
-    values = {s.name: np.zeros(s.shape, dtype=np.float32) for s in STATE_SPECS}
-    values["last_feet"] = skeleton.rest_feet.astype(np.float32)
-    return values
+    return {s.name: initial_state(s.name, s.shape, skeleton) for s in STATE_SPECS}
 
 
 def example_inputs(initial: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:

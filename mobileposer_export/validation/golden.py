@@ -270,8 +270,9 @@ def _check_manifest_fields(manifest, path: Path) -> None:
     need(isinstance(checkpoint, dict) and all(isinstance(checkpoint.get(k), str) for k in ("path", "sha256")),
          "checkpoint", "an object with the checkpoint's path and sha256")
     sequences = manifest.get("sequences")
-    need(isinstance(sequences, list) and all(isinstance(q, dict) and isinstance(q.get("name"), str) for q in sequences),
-         "sequences", "a list of objects, each with a name")
+    need(isinstance(sequences, list) and sequences and all(isinstance(q, dict) and isinstance(q.get("name"), str)
+                                                           for q in sequences),
+         "sequences", "a non-empty list of objects, each with a name")
     skeleton = manifest.get("skeleton")
     need(isinstance(skeleton, (str, dict)), "skeleton", "the skeleton the goldens were made with (its joints, or a built-in one's name)")
     expected = manifest.get("expected")

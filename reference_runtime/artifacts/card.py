@@ -140,6 +140,17 @@ def _card_lookahead(card: dict, mode: str, source) -> int:
     return OUTPUT_LAG_FRAMES
 
 
+FLOOR_TOLERANCE_M = 1e-6  # the card's floor and its skeleton's, both float32 values written as JSON
+FEET_STATE = "last_feet"
+
+
+def initial_state(name: str, shape: tuple[int, ...], skeleton: Skeleton) -> np.ndarray:
+    """Where every step graph's state `name` starts: zeros, the feet at the skeleton's rest feet (the
+    graph takes its own rest feet on the first call, and Core ML zero-fills its states, so zeros are a
+    valid start as well). A card holding another start (a translation 5 m off) is refused."""
+    return skeleton.rest_feet.astype(np.float32) if name == FEET_STATE else np.zeros(shape, dtype=np.float32)
+
+
 def parse_model_card(text: str | None, source) -> ModelCard:
     """Validate the card against the facts this runtime implements."""
     if text is None:
@@ -165,6 +176,9 @@ def parse_model_card(text: str | None, source) -> ModelCard:
     floor_y = _card_field(card, "floor_y", source)
     if not isinstance(floor_y, (int, float)) or not np.isfinite(floor_y):
         raise InputError(source, "model_card.floor_y", f"expected a finite number, got {floor_y!r}")
+    if abs(floor_y - skeleton.floor_y) > FLOOR_TOLERANCE_M:  # the graph holds the skeleton's own floor
+        raise InputError(source, "model_card.floor_y", f"is {floor_y:g}, but the card's skeleton stands on "
+                                                       f"{skeleton.floor_y:g} (its lower rest foot), which its graph holds")
     raw_states = _card_field(card, "states", source)
     if not isinstance(raw_states, list) or not raw_states:
         raise InputError(source, "model_card.states", "expected a non-empty list")
@@ -175,13 +189,20 @@ def parse_model_card(text: str | None, source) -> ModelCard:
             raise InputError(source, field, "expected name, input, output, shape, dtype and initial")
         if s.get("dtype", "float32") != "float32":
             raise InputError(source, f"{field}.dtype", f"expected float32, got {s['dtype']!r}")
-        shape = tuple(int(d) for d in s["shape"])
+        if not (isinstance(s["shape"], list) and all(isinstance(d, int) and not isinstance(d, bool) and d > 0
+                                                       for d in s["shape"])):
+            raise InputError(source, f"{field}.shape", f"expected a list of positive integers, got {s['shape']!r}")
+        shape = tuple(s["shape"])
         try:
             initial = np.asarray(s["initial"], dtype=np.float32)
         except (TypeError, ValueError):
             raise InputError(source, f"{field}.initial", "expected a nested list of numbers") from None
         if initial.shape != shape:
             raise InputError(source, f"{field}.initial", f"expected shape {list(shape)}, got {list(initial.shape)}")
+        start = initial_state(str(s["name"]), shape, skeleton)
+        if start.shape != shape or np.abs(initial - start).max(initial=0.0) > FLOOR_TOLERANCE_M:
+            raise InputError(source, f"{field}.initial", "expected every step graph's start: zeros, and the "
+                                                         f"skeleton's rest feet for {FEET_STATE}")
         states.append(StateEntry(str(s["name"]), str(s["input"]), str(s["output"]), shape, initial))
         # the incremental graph keeps frames o..i: its lookahead is in this state's shape, where a card
         # edited to another lookahead cannot move it

@@ -29,6 +29,14 @@ def tensor_errors(a: dict, b: dict) -> dict[str, dict[str, float]]:
     return out
 
 
+def rotation_error(pose) -> float:
+    """How far (T, 24, 3, 3) matrices are from rotations: the largest |R^T R - I| entry or |det R - 1|.
+    Angles between matrices that are not rotations measure nothing (a scaled matrix shrinks them)."""
+    pose = np.asarray(pose, np.float64)
+    gram = np.swapaxes(pose, -1, -2) @ pose - np.eye(3)
+    return float(max(np.abs(gram).max(initial=0.0), np.abs(np.linalg.det(pose) - 1.0).max(initial=0.0)))
+
+
 def budget_figures(summary: dict, tensors: dict[str, dict[str, float]]) -> dict[str, float]:
     """The flat metric -> value map budgets are checked against: the pose-space summary (see
     summarize) plus <output>_max_abs and <output>_mean_abs of tensor_errors."""

@@ -17,8 +17,9 @@ import numpy as np
 
 from reference_runtime.body.skeleton import Skeleton
 from reference_runtime.comparator.budgets import BudgetCheck, check_budgets
-from reference_runtime.comparator.comparison import TENSOR_KEYS, budget_figures, pose_differences, summarize, tensor_errors
-from reference_runtime.constants import FPS
+from reference_runtime.comparator.comparison import (TENSOR_KEYS, budget_figures, pose_differences, rotation_error, summarize,
+                                                     tensor_errors)
+from reference_runtime.constants import FPS, POSE_ROTATION_TOLERANCE
 from reference_runtime.errors import InputError
 
 # A verdict is judged on at least a second of every sequence: under that, drift per 10 s is scaled up
@@ -120,10 +121,12 @@ def brief(summary: dict) -> dict:
 
 
 def judge(limits: dict[str, float] | None, figures: dict[str, float]) -> tuple[list[BudgetCheck], bool | None]:
-    """Every limit of a budget section against the measured figures; passed is None without a section."""
+    """Every limit of a budget section against the measured figures, and with any section the output
+    contract's own: both sides' poses are rotations; passed is None without a section."""
     if limits is None:
         return [], None
     checks = check_budgets(limits, figures)
+    checks.append(BudgetCheck("pose_rotation_error", POSE_ROTATION_TOLERANCE, "max", figures.get("pose_rotation_error")))
     return checks, all(c.passed for c in checks)
 
 
@@ -175,5 +178,6 @@ def evaluate(a: Side, b: Side, sequences: list[ImuSequence], budget_section: dic
     tensor = tensor_errors({k: np.concatenate([r.outputs_a[k] for r in results]) for k in TENSOR_KEYS},
                            {k: np.concatenate([r.outputs_b[k] for r in results]) for k in TENSOR_KEYS})
     figures = budget_figures(summary, tensor)
+    figures["pose_rotation_error"] = max(rotation_error(out["pose"]) for r in results for out in (r.outputs_a, r.outputs_b))
     checks, passed = judge(budget_section, figures)
     return Evaluation(results, summary, groups["combo"], groups["kind"], tensor, figures, checks, passed)
