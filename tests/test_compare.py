@@ -94,7 +94,9 @@ def test_budgets(tmp_path):
     # no limit, an infinite or NaN one, or a bool (an int to Python) would let anything pass
     for text in ("[accuracy.int8]\n", "[accuracy]\n[accuracy.int8]\nmean_angle_deg_max = 1.5\n",
                  "[accuracy.int8]\nmean_angle_deg_max = inf\n", "[accuracy.int8]\nmean_angle_deg_max = nan\n",
-                 "[accuracy.int8]\nmean_angle_deg_max = true\n"):
+                 "[accuracy.int8]\nmean_angle_deg_max = true\n",
+                 # limits on one side's figures judge nothing of B against A (such a section passed any B)
+                 "[accuracy.int8]\nframes_min = 30\njitter_a_max = 1e30\n", "[accuracy.int8]\njitter_b_max = 1e30\n"):
         path.write_text(text)
         section = "accuracy" if text.startswith("[accuracy]") else "accuracy.int8"
         with pytest.raises(InputError):

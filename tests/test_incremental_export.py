@@ -125,6 +125,19 @@ def test_lookahead_2_is_exported_picked_replayed_and_refused_by_golden_verify(mp
     assert "lookahead 4 only" in capsys.readouterr().err
 
 
+def test_compare_runs_the_torch_reference_at_b_s_lookahead_and_refuses_two_lookaheads(mpx, exported, tmp_path, capsys):
+    """The torch reference ran lookahead 4 against a lookahead-3 export, so an exact fp32 graph failed
+    every fp32 budget (exit 1), as did two artifacts of different lookaheads: one's rows describe other
+    frames than the other's."""
+    out = tmp_path / "l3"
+    assert mpx("export", "--out", out, "--mode", "incremental", "--lookahead", "3", "--format", "onnx") == 0
+    sequence = ("--sequences", GOLDEN_DIR / "sequences" / f"{SEQUENCE}.npz", "--budget", GOLDEN_DIR / "budgets.toml")
+    assert mpx("compare", f"torch:{DEMO_CHECKPOINT}", out / "incremental_fp32.onnx", *sequence) == 0
+    capsys.readouterr()
+    assert mpx("compare", exported / "incremental_fp32.onnx", out / "incremental_fp32.onnx", *sequence) == 2
+    assert "field 'model_card.lookahead'" in capsys.readouterr().err
+
+
 def test_replay_picks_the_incremental_artifact_in_both_clis(mpx, exported, imu, tmp_path, capsys):
     from reference_runtime.cli import main as runtime_main
 

@@ -9,7 +9,7 @@ import numpy as np
 from reference_runtime.artifacts.manifest import artifact_digest
 from reference_runtime.comparator.budgets import budget_name, budget_section
 from reference_runtime.comparator.harness import ImuSequence, evaluate
-from reference_runtime.constants import COMBOS, IMU_DIM, N_SITES
+from reference_runtime.constants import COMBOS, IMU_DIM, INCREMENTAL, N_SITES
 from reference_runtime.errors import InputError
 from reference_runtime.artifacts.manifest import load_manifest
 from reference_runtime.io.files import load_npz, require_array
@@ -92,21 +92,22 @@ def spec_artifact(spec: str, mode: str | None) -> Path:
     return resolve_artifact(target, mode, precision or None, fmt or None, tuple(ARTIFACT_FORMATS)).path
 
 
-def open_spec(spec: str, mode: str | None, skeleton_path=None):
-    """`torch:CKPT` or an artifact spec (spec_artifact) -> a backend with step()/run()."""
+def open_spec(spec: str, mode: str | None, skeleton_path=None, lookahead: int | None = None):
+    """`torch:CKPT` or an artifact spec (spec_artifact) -> a backend with step()/run(); `lookahead`:
+    the torch backend's in incremental mode (an artifact has its own)."""
     if spec.startswith("torch:"):
         checkpoint = load_checkpoint(spec[len("torch:"):])
         return make_backend("torch", mode or "stream", checkpoint=checkpoint,
-                            skeleton=resolve_skeleton_for(checkpoint, skeleton_path))
+                            skeleton=resolve_skeleton_for(checkpoint, skeleton_path),
+                            lookahead=lookahead if mode == INCREMENTAL else None)
     path = spec_artifact(spec, mode)
     return make_backend(ARTIFACT_BACKENDS[path.suffix], mode, artifact=path)
 
 
 def _identity(runner) -> str | None:
     """What a runner runs, as bytes: its artifact's digest, or (the torch backend) its checkpoint's sha256."""
-    path = getattr(runner.backend, "path", None)
-    if path is not None:
-        return "artifact " + artifact_digest(path)[0]
+    if runner.path is not None:
+        return "artifact " + artifact_digest(runner.path)[0]
     checkpoint = runner.card.raw.get("source_checkpoint_sha256")
     return None if checkpoint is None else "checkpoint " + checkpoint
 
@@ -126,10 +127,13 @@ def compare(spec_a: str, spec_b: str, sequence_paths, mode: str | None = None, s
     """Run A and B over every sequence from a reset; B's differences from A in tensors and pose space,
     judged against budgets[section] (default accuracy.<B's precision>) when budgets are given."""
     runner_b = open_spec(spec_b, mode, skeleton_path)
-    mode = mode or getattr(runner_b, "mode", None)
-    runner_a = open_spec(spec_a, mode or getattr(runner_b, "mode", None), skeleton_path)
+    mode = mode or runner_b.mode
+    runner_a = open_spec(spec_a, mode, skeleton_path, lookahead=runner_b.lookahead)  # a torch A runs B's
     if runner_b.mode != runner_a.mode:
         raise InputError(None, "--mode", f"A runs mode {runner_a.mode!r} but B runs {runner_b.mode!r}; compare like with like")
+    if runner_b.lookahead != runner_a.lookahead:  # rows of one would describe other frames than the other's
+        raise InputError(spec_b, "model_card.lookahead", f"B looks {runner_b.lookahead} frames ahead but A "
+                                                         f"{runner_a.lookahead}; compare like with like")
     sequences = [load_sequence(p) for p in sequence_paths]
     limits = None
     if budgets is not None:

@@ -14,6 +14,10 @@ else:  # pragma: no cover - Python 3.10
 
 from reference_runtime.errors import InputError
 
+# figures of one side alone (comparison.summarize): a limit on them says nothing of how far B is from A,
+# so a section of such limits passed any B
+ONE_SIDED_FIGURES = ("frames", "jitter_a", "jitter_b")
+
 
 @dataclass
 class BudgetCheck:
@@ -62,6 +66,9 @@ def budget_section(budgets: dict, dotted: str, source) -> dict[str, float]:
         if (not (key.endswith("_max") or key.endswith("_min")) or isinstance(value, bool)
                 or not isinstance(value, (int, float)) or not math.isfinite(value)):
             raise InputError(source, f"{dotted}.{key}", "expected a finite number under a name ending in _max or _min")
+        if key.rsplit("_", 1)[0] in ONE_SIDED_FIGURES:
+            raise InputError(source, f"{dotted}.{key}", "limits a figure of one side, not how far B is from A "
+                                                        "(jitter_change_pct compares the two jitters)")
     return limits
 
 
