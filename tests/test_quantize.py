@@ -227,6 +227,10 @@ def test_plan_applies_per_node_and_rejects_bad_plans(fp32_onnx, tmp_path):
     with pytest.raises(InputError, match="not quantizable"):
         onnx_quant.apply_plan(fp32_onnx, tmp_path / "x.onnx", {"nodes": {"/nope": "int8"}})
     assert not (tmp_path / "x.onnx").exists()
+    # a plan keeping every node fp32 made a card saying mixed over the fp32 graph
+    with pytest.raises(InputError, match="every weight-bearing node fp32") as info:
+        onnx_quant.apply_plan(fp32_onnx, tmp_path / "one.onnx", {"nodes": {}})
+    assert info.value.field == "nodes" and not (tmp_path / "one.onnx").exists()
 
 
 def test_plan_op_type_and_default_rules_reach_the_graph_and_its_card(fp32_onnx, tmp_path):

@@ -423,7 +423,11 @@ def apply_plan(src, dst, plan: QuantizationPlan | dict) -> Path:
             # e.g. the pose decode: fp32 from node to node, or its matrices are off orthonormal by ~3e-3
             _pass_fp32_between_blocked(staged, set(block))
     # the card records what the written graph measures; a plan entry the graph does not hold fails
-    measured = measure_graph(parse_onnx(staged.SerializeToString(), dst)).nodes
+    graph_measured = measure_graph(parse_onnx(staged.SerializeToString(), dst))
+    measured = graph_measured.nodes
+    if graph_measured.precision != "mixed":  # a card saying mixed over one precision throughout would lie
+        raise InputError(plan.source, "nodes", f"gives every weight-bearing node {graph_measured.precision}: that is the "
+                                               f"{graph_measured.precision} graph, not a mixed one")
     for name in sorted(set(nodes) | set(measured)):
         planned, got = nodes.get(name, "fp32"), measured.get(name, "removed")
         if got != planned:

@@ -530,6 +530,8 @@ def check_claim(source, field: str, claim, measured: MeasuredPrecision, plan_nod
             if planned != got:
                 raise InputError(source, field, f"mixed, planning node {name} as {planned}, but that node measures {got} "
                                                  "in the graph")
+        if measured.precision != "mixed":  # a plan of one precision throughout is that precision
+            raise InputError(source, field, f"says 'mixed', but every node of the graph measures {measured.precision}")
         return
     if claim == measured.precision:
         return
