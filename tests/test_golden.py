@@ -244,6 +244,35 @@ def test_a_malformed_golden_manifest_is_one_line_exit_2(tmp_path, demo_artifact,
     assert info.value.field == field, str(info.value)
 
 
+def test_an_edited_budgets_file_is_recorded_by_a_command_and_nothing_else_is(tmp_path, demo_artifact):
+    """budgets.toml is the one golden file a person writes: record-budgets records its hash (same bytes
+    when nothing changed) and verify then judges by it; an edited generated file, or a section verify
+    cannot judge by, is refused and the manifest left as it was."""
+    from mobileposer_export.validation.golden import record_budgets
+
+    copy = tmp_path / "golden"
+    shutil.copytree(GOLDEN_DIR, copy, ignore=shutil.ignore_patterns("checkpoints"))
+    original = (copy / "MANIFEST.json").read_bytes()
+    record_budgets(copy)
+    assert (copy / "MANIFEST.json").read_bytes() == original
+    budgets = copy / "budgets.toml"
+    budgets.write_text(budgets.read_text().replace("mean_angle_deg_max = 0.01", "mean_angle_deg_max = 1e-12"))
+    with pytest.raises(InputError, match="record-budgets"):
+        check_manifest(copy)
+    record_budgets(copy)
+    report = verify_artifact(demo_artifact("stream_fp32.onnx"), golden_dir=copy, sequences=ONE_SEQUENCE)
+    assert {c["metric"]: c["passed"] for c in report["checks"]}["mean_angle_deg"] is False
+    recorded = (copy / "MANIFEST.json").read_bytes()
+    for edit in (lambda: budgets.write_text(budgets.read_text() + "\n[accuracy.loose]\njitter_b_max = 1e30\n"),
+                 lambda: (copy / "expected" / "squat_rp_stream.npz").write_bytes(b"edited")):
+        saved = budgets.read_text()
+        edit()
+        with pytest.raises(InputError):
+            record_budgets(copy)
+        assert (copy / "MANIFEST.json").read_bytes() == recorded
+        budgets.write_text(saved)
+
+
 def test_regeneration_reproduces_the_golden_files(tmp_path, demo):
     """On the machine (CPU vector units, versions) that made the goldens: the same bytes. Anywhere else
     float kernels differ by instruction set, so the same values within budgets.toml [regeneration]."""

@@ -1,4 +1,4 @@
-"""`mpx golden generate` / `mpx golden verify`."""
+"""`mpx golden generate` / `mpx golden record-budgets` / `mpx golden verify`."""
 
 from __future__ import annotations
 
@@ -34,6 +34,22 @@ def generate_command(
     torch.set_num_threads(1)
     manifest = generate(out, checkpoint, progress=lambda work: frame_progress(work, "golden"))
     typer.echo(f"wrote {len(manifest['files'])} golden files and {out / 'MANIFEST.json'}")
+
+
+@golden_app.command("record-budgets")
+def record_budgets_command(
+    golden: Path = typer.Option(GOLDEN_DIR, "--golden", help="Golden directory."),
+):
+    """Record an edited budgets.toml in MANIFEST.json: the generated files must be unchanged (their
+    hashes are checked, not rebuilt), and every accuracy section must be one verify can judge by.
+    The mixed-precision plan keeps the budget it was searched within (mpx golden generate searches again).
+
+    Example: mpx golden record-budgets
+    """
+    from mobileposer_export.validation.golden import BUDGETS_NAME, record_budgets
+
+    record_budgets(golden)
+    typer.echo(f"recorded {golden / BUDGETS_NAME} in {golden / 'MANIFEST.json'}")
 
 
 @golden_app.command("verify")

@@ -29,6 +29,8 @@ from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, resolve_ske
 
 MANIFEST_NAME = "MANIFEST.json"
 GENERATE_COMMAND = "mpx golden generate"
+BUDGETS_NAME = "budgets.toml"  # the one golden file a person writes; record_budgets records its edits
+RECORD_BUDGETS_COMMAND = "mpx golden record-budgets"
 SECONDS = 4.0  # 120 frames a sequence keeps golden/ lean and CI fast
 
 
@@ -202,7 +204,7 @@ def write_plan(out_dir: Path, checkpoint: Checkpoint, progress=None) -> Path:
     from mobileposer_export.quantize.auto_plan import build_auto_plan
     from mobileposer_export.quantize.calibration import procedural_sequences
 
-    budgets_path = out_dir / "budgets.toml"
+    budgets_path = out_dir / BUDGETS_NAME
     limits = budget_section(load_budgets(budgets_path), "accuracy.mixed", budgets_path)
     with tempfile.TemporaryDirectory() as tmp:
         export_artifacts(checkpoint, resolve_skeleton_for(checkpoint), Path(tmp) / "x", modes=("stream",),
@@ -222,7 +224,7 @@ def generate(out_dir: Path = GOLDEN_DIR, checkpoint_path: Path = DEMO_CHECKPOINT
     out_dir = Path(out_dir)
     files = sorted(write_files(out_dir, checkpoint, progress=progress))
     files.append(write_plan(out_dir, checkpoint, progress))
-    files.append(out_dir / "budgets.toml")
+    files.append(out_dir / BUDGETS_NAME)
     return write_manifest(out_dir, checkpoint_path, checkpoint, files)
 
 
@@ -246,6 +248,22 @@ def write_manifest(out_dir: Path, checkpoint_path: Path, checkpoint: Checkpoint,
         "files": {_relative(p, out_dir): file_sha256(p) for p in files},
     }
     atomic_write(out_dir / MANIFEST_NAME, lambda tmp: tmp.write_text(json.dumps(manifest, indent=1) + "\n"))
+    return manifest
+
+
+def record_budgets(golden_dir: Path = GOLDEN_DIR) -> dict:
+    """MANIFEST.json with the hash of an edited budgets.toml, the one golden file a person writes: every
+    generated file must still match its hash (a rebuild elsewhere would move them by float rounding),
+    every accuracy section must be one verify can judge by, and the manifest keeps its provenance."""
+    path = Path(golden_dir) / MANIFEST_NAME
+    manifest = read_manifest(path)
+    budgets_path = listed_file(manifest, golden_dir, BUDGETS_NAME)
+    _check_listed_hashes(manifest, golden_dir, path, skip=BUDGETS_NAME)
+    budgets = load_budgets(budgets_path)
+    for section in budgets.get("accuracy", {}):
+        budget_section(budgets, f"accuracy.{section}", budgets_path)
+    manifest["files"][BUDGETS_NAME] = file_sha256(budgets_path)
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(manifest, indent=1) + "\n"))
     return manifest
 
 
@@ -303,9 +321,8 @@ def listed_file(manifest: dict, golden_dir: Path, rel: str) -> Path:
     return Path(golden_dir) / rel
 
 
-def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
-    """The manifest, after checking every listed file's hash; stale or edited goldens are an error."""
-    path = Path(golden_dir) / MANIFEST_NAME
+def read_manifest(path: Path) -> dict:
+    """MANIFEST.json, its fields typed (not yet its files' hashes)."""
     try:
         manifest = json.loads(path.read_text())
     except OSError:
@@ -313,19 +330,33 @@ def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
     except json.JSONDecodeError as exc:
         raise InputError(path, None, f"not valid JSON ({exc.msg})") from None
     _check_manifest_fields(manifest, path)
+    return manifest
+
+
+def _check_listed_hashes(manifest: dict, golden_dir: Path, path: Path, skip: str | None = None) -> None:
     stale = []
     root = Path(golden_dir).resolve()
     for rel, sha in manifest["files"].items():
         file = Path(golden_dir) / rel
         if not file.resolve().is_relative_to(root):
             raise InputError(path, f"files.{rel}", "leads outside the golden directory")
+        if rel == skip:
+            continue
         if not file.is_file():
             stale.append(f"{rel} (missing)")
         elif file_sha256(file) != sha:
             stale.append(f"{rel} (sha256 differs)")
     if stale:
+        edited = f" (an edit of {BUDGETS_NAME} alone: `{RECORD_BUDGETS_COMMAND}`)" if f"{BUDGETS_NAME} (sha256 differs)" in stale else ""
         raise InputError(path, "files", f"stale golden files: {', '.join(stale[:5])}"
-                                        f"{' ...' if len(stale) > 5 else ''}; regenerate with `{GENERATE_COMMAND}`")
+                                        f"{' ...' if len(stale) > 5 else ''}; regenerate with `{GENERATE_COMMAND}`{edited}")
+
+
+def check_manifest(golden_dir: Path = GOLDEN_DIR) -> dict:
+    """The manifest, after checking every listed file's hash; stale or edited goldens are an error."""
+    path = Path(golden_dir) / MANIFEST_NAME
+    manifest = read_manifest(path)
+    _check_listed_hashes(manifest, golden_dir, path)
     return manifest
 
 
@@ -364,7 +395,7 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
         return load_npz(expected_paths[seq.name])
 
     section = budget_name(backend_kind, backend.precision) + ("-physics" if physics else "")  # measured, not the card's
-    budgets_path = listed_file(manifest, golden_dir, "budgets.toml")
+    budgets_path = listed_file(manifest, golden_dir, BUDGETS_NAME)
     result = evaluate(Recorded(expected, golden_skeleton(manifest, golden_dir), Path(golden_dir) / MANIFEST_NAME), backend, [load_sequence(p) for p in sequence_paths],
                       budget_section(load_budgets(budgets_path), section, budgets_path))
     return {"artifact": str(path), "backend": backend_kind, "precision": backend.precision, "mode": backend.mode,
