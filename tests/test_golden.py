@@ -231,6 +231,9 @@ def test_a_golden_file_dropped_from_the_manifest_is_not_read(tmp_path, demo_arti
     ("checkpoint", lambda m: {k: v for k, v in m.items() if k != "checkpoint"}),
     ("sequences", lambda m: dict(m, sequences=[{"kind": "walk"}])), ("expected", lambda m: dict(m, expected="stream")),
     ("sequences", lambda m: dict(m, sequences=[])),  # no verdict over nothing (a ValueError traceback)
+    # two sequences kept, every file still hashed: verify's default narrowed to them, and passed a graph
+    # that fails on the others
+    ("sequences", lambda m: dict(m, sequences=[q for q in m["sequences"] if q["name"] in ("idle_lp", "squat_rp")])),
     ("skeleton", lambda m: dict(m, skeleton=[1, 2])),
     ("files.../budgets.toml", lambda m: dict(m, files={**m["files"], "../budgets.toml": "0" * 64})),
 ])

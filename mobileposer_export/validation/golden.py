@@ -297,6 +297,12 @@ def _check_manifest_fields(manifest, path: Path) -> None:
     need(isinstance(expected, list) and all(isinstance(e, dict) and isinstance(e.get("mode"), str)
                                             and isinstance(e.get("physics"), bool) for e in expected),
          "expected", "a list of objects, each with a mode and physics true or false")
+    # verify judges every listed sequence by default: a list shorter than the files hashed narrowed it
+    hashed = {rel[len("sequences/"):-len(".npz")] for rel in files if rel.startswith("sequences/") and rel.endswith(".npz")}
+    named = {q["name"] for q in sequences} | {Path(q["recording"]).stem for q in sequences if isinstance(q.get("recording"), str)}
+    need(hashed == named, "sequences", f"every golden sequence file listed in files, and no other (files hash "
+                                       f"{', '.join(sorted(hashed - named)) or 'none'} beyond the list; the list names "
+                                       f"{', '.join(sorted(named - hashed)) or 'none'} beyond the files)")
 
 
 def golden_skeleton(manifest: dict, golden_dir: Path) -> Skeleton:
