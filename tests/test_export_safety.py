@@ -248,6 +248,26 @@ def test_an_output_through_a_symlink_lands_where_it_points_and_the_link_stays(de
     assert not [p.name for p in tmp_path.rglob(".*")], "staging or lock files left behind"
 
 
+def test_no_output_lands_on_a_file_of_another_export(demo_path, exported, tmp_path):
+    """quantize --out OTHER/stream_int8.onnx, OTHER an export unrelated to the input, replaced a file
+    that export's manifest hashes (exit 0), so OTHER no longer verified; so could replay --out
+    OTHER/manifest.json. A new file beside them is fine."""
+    other = _earlier_export(exported, tmp_path, link=False)
+    before = tree(other)
+    graph = tmp_path / "graph.onnx"
+    graph.write_bytes((exported / "stream_fp32.onnx").read_bytes())
+    for argv, entry, named in ((["quantize", graph, "--precision", "int8", "--out", other / "stream_fp32.onnx"], mpx_main,
+                                other / "stream_fp32.onnx"),
+                               (["replay", SEQUENCE, "--artifact", graph, "--out", other / "manifest.json"], runtime_main,
+                                other / "manifest.json")):
+        code, err = run_cli(argv, entry)
+        assert_input_error(code, err, named, "--out")
+    assert tree(other) == before
+    code, err = run_cli(["replay", SEQUENCE, "--artifact", graph, "--out", other / "mine.npz"], runtime_main)
+    assert code == 0, err
+    load_manifest(other).verify_all()
+
+
 # ----- item 4: output paths that cannot be written -----
 
 @pytest.mark.parametrize("kind", ["parent-is-a-file", "is-a-directory", "unwritable"])

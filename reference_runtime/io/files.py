@@ -199,6 +199,10 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
             if out.exists() and out.resolve().is_relative_to(read_from.resolve()):
                 raise InputError(out, option, f"is a file of the input {read_from}; refusing to overwrite it")
     lands = through_links(out)  # a link's target is what gets written: it must be writable
+    export = _export_holding(lands)
+    if export is not None:
+        raise InputError(out, option, f"belongs to the export {export}, whose {MANIFEST_NAME} hashes its files; "
+                                       "write elsewhere, or re-export there with mpx export --force")
     if directory:
         if lands.exists() and not lands.is_dir():
             raise InputError(out, option, "exists and is not a directory")
@@ -214,6 +218,22 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
     except OSError as exc:
         raise InputError(out, option, f"cannot write in {ancestor} ({exc.strerror})") from None
     return out
+
+
+def _export_holding(path: Path) -> Path | None:
+    """The export directory whose manifest lists `path` (or which `path` is the manifest of), else None.
+    Read lightly: a file beside it that is no export manifest lists nothing."""
+    manifest = path.parent / MANIFEST_NAME
+    try:
+        data = json.loads(manifest.read_text())
+    except (OSError, ValueError):  # absent, unreadable, not JSON (UnicodeDecodeError is a ValueError)
+        return None
+    entries = data.get("artifacts") if isinstance(data, dict) else None
+    if not isinstance(entries, list):
+        return None
+    if path.name == MANIFEST_NAME or any(isinstance(e, dict) and e.get("path") == path.name for e in entries):
+        return path.parent
+    return None
 
 
 def through_links(path) -> Path:
