@@ -143,7 +143,7 @@ def test_weight_reads_count_each_node_and_each_recurrent_step(tmp_path):
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    from mobileposer_export.bench.graph_cost import graph_weight_reads
+    from mobileposer_export.bench.graph_cost import graph_costs
 
     hidden, inputs = 3, 8
     weights = [numpy_helper.from_array(np.zeros((1, 4 * hidden, inputs), np.float32), "W"),   # 96
@@ -163,7 +163,9 @@ def test_weight_reads_count_each_node_and_each_recurrent_step(tmp_path):
         [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in ("y1", "y4", "m", "n")], weights)
     path = tmp_path / "reads.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 14)]), path)
-    assert graph_weight_reads(path) == {"fp32": 2 * 96 + (1 + 4) * 36 + 15, "uint8": 6}
+    costs = graph_costs(path)
+    assert costs.weight_reads == {"fp32": 2 * 96 + (1 + 4) * 36 + 15, "uint8": 6}
+    assert costs.multiply_adds == (1 + 4) * (96 + 36) + 15 + 6  # each product over one row: a final hidden state
 
 
 def test_the_step_floor_reads_recurrent_weights_once_per_step(bench):

@@ -310,7 +310,7 @@ def test_pruned_graph_computes_what_the_bench_counts_and_less_than_the_reference
     """The exported graph's own multiply-adds (counted from its nodes: the bench's figure) are
     compute_cost's pruned count, whatever precision, and fewer than the unpruned graph's, which are the
     reference's count."""
-    from mobileposer_export.bench.graph_cost import graph_multiply_adds
+    from mobileposer_export.bench.graph_cost import graph_costs
     from mobileposer_export.export.card import build_model_card
     from mobileposer_export.quantize.onnx_quant import quantize_int8_dynamic
     from mobileposer_export.export.incremental_graph import (
@@ -321,15 +321,15 @@ def test_pruned_graph_computes_what_the_bench_counts_and_less_than_the_reference
 
     model, skeleton = demo_model
     pruned_path = export_incremental_onnx(model, skeleton, tmp_path / "pruned.onnx", "demo", lookahead)
-    pruned = graph_multiply_adds(pruned_path)
+    pruned = graph_costs(pruned_path).multiply_adds
     card = build_model_card(mode="incremental", precision="fp32", checkpoint_sha256="demo", skeleton=skeleton,
                             pruned=False, lookahead=lookahead)
-    full = graph_multiply_adds(export_onnx(IncrementalStepGraph(model, skeleton, lookahead, pruned=False),
-                                            incremental_initial_states(skeleton, lookahead), tmp_path / "full.onnx", card))
+    full = graph_costs(export_onnx(IncrementalStepGraph(model, skeleton, lookahead, pruned=False),
+                                            incremental_initial_states(skeleton, lookahead), tmp_path / "full.onnx", card)).multiply_adds
     assert pruned == multiply_adds_per_frame(model, "incremental", lookahead, pruned=True)["total"]
     assert full == multiply_adds_per_frame(model, "incremental", lookahead, pruned=False)["total"]
     assert pruned < full
-    assert graph_multiply_adds(quantize_int8_dynamic(pruned_path, tmp_path / "int8.onnx")) == pruned
+    assert graph_costs(quantize_int8_dynamic(pruned_path, tmp_path / "int8.onnx")).multiply_adds == pruned
 
 
 def test_runtime_numbers_rows_by_the_cards_lookahead(tmp_path, demo_model, imu):

@@ -16,6 +16,7 @@ recurrent weights do not fit a core's cache.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -83,51 +84,38 @@ def _steps_and_batch(node, shape) -> tuple[int, int]:
     return (shape[1], shape[0]) if batch_first else (shape[0], shape[1])
 
 
-def graph_multiply_adds(path) -> int:
+@dataclass(frozen=True)
+class GraphCosts:
+    multiply_adds: int  # per call
+    weight_reads: dict[str, int]  # stored weight elements per dtype one call reads
+
+
+def graph_costs(path) -> GraphCosts:
+    """A graph's multiply-adds per call, and the stored weight elements per dtype one call reads: every
+    weight-bearing node its own weights (two nodes sharing one read it twice), a recurrent node its
+    recurrent weights once per step. One onnxruntime call gives every shape both need."""
     counts = _GraphCounts(path)
-    counted = []  # (activation input whose shape gives the rows, weight elements, recurrent node or None)
-    for node, (w_elements, _), (r_elements, _) in counts.recurrent_nodes():
-        counted.append((node.input[0], w_elements + r_elements, node))
-    for node in counts.model.graph.node:
-        if node.op_type in PRODUCTS:
-            weight = counts.stored(node.input[1]) if len(node.input) > 1 else None
-            if weight is not None:
-                counted.append((node.input[0], weight[0], None))
-    shapes = counts.shapes(name for name, _, _ in counted)
-    total = 0
-    for name, weight, recurrent in counted:
-        shape = shapes[name]
-        rows = int(np.prod(_steps_and_batch(recurrent, shape))) if recurrent is not None else int(np.prod(shape[:-1]))
-        total += rows * weight
-    return total
-
-
-def graph_weight_reads(path) -> dict[str, int]:
-    """Stored weight elements per dtype one call reads: every weight-bearing node its own weights (two
-    nodes sharing one read it twice), a recurrent node its recurrent weights once per step."""
-    counts = _GraphCounts(path)
-    nodes = list(counts.recurrent_nodes())
-    shapes = counts.shapes(node.input[0] for node, _, _ in nodes)
-    reads: dict[str, int] = {}
-
-    def add(elements: int, dtype: str) -> None:
-        reads[dtype] = reads.get(dtype, 0) + elements
-    for node, (w_elements, w_dtype), (r_elements, r_dtype) in nodes:
-        steps, _ = _steps_and_batch(node, shapes[node.input[0]])
-        add(w_elements, w_dtype)
-        add(steps * r_elements, r_dtype)
+    counted = []  # (activation input whose shape gives the rows, stored input weight, recurrent weight or None, node)
+    for node, w, r in counts.recurrent_nodes():
+        counted.append((node.input[0], w, r, node))
     for node in counts.model.graph.node:
         weight = counts.stored(node.input[1]) if node.op_type in PRODUCTS and len(node.input) > 1 else None
         if weight is not None:
-            add(*weight)
-    return reads
+            counted.append((node.input[0], weight, None, None))
+    shapes = counts.shapes(name for name, _, _, _ in counted)
+    total, reads = 0, {}
+    for name, (w_elements, w_dtype), recurrent, node in counted:
+        reads[w_dtype] = reads.get(w_dtype, 0) + w_elements
+        if recurrent is None:
+            total += int(np.prod(shapes[name][:-1])) * w_elements
+            continue
+        r_elements, r_dtype = recurrent
+        steps, batch = _steps_and_batch(node, shapes[name])
+        total += steps * batch * (w_elements + r_elements)
+        reads[r_dtype] = reads.get(r_dtype, 0) + steps * r_elements
+    return GraphCosts(total, reads)
 
 
-def artifact_multiply_adds(path) -> int | None:
-    """graph_multiply_adds of an .onnx artifact; None for an .ort file (the ORT format is not read here)."""
-    return graph_multiply_adds(path) if Path(path).suffix.lower() == ".onnx" else None
-
-
-def artifact_weight_reads(path) -> dict[str, int] | None:
-    """graph_weight_reads of an .onnx artifact; None for an .ort file."""
-    return graph_weight_reads(path) if Path(path).suffix.lower() == ".onnx" else None
+def artifact_costs(path) -> GraphCosts | None:
+    """graph_costs of an .onnx artifact; None for an .ort file (the ORT format is not read here)."""
+    return graph_costs(path) if Path(path).suffix.lower() == ".onnx" else None

@@ -187,7 +187,7 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
 
     from reference_runtime.artifacts.precision import measure_artifact
 
-    from mobileposer_export.bench.graph_cost import artifact_multiply_adds, artifact_weight_reads
+    from mobileposer_export.bench.graph_cost import artifact_costs
     from mobileposer_export.model.compute_cost import multiply_adds_per_frame
     from mobileposer_export.model.torch_backend import TorchReference
 
@@ -227,8 +227,8 @@ def _run_threads(model, skeleton, artifacts, threads: int, imu: np.ndarray, look
         if c["mode"] == INCREMENTAL:
             entry["lookahead"] = c["lookahead"]
         # what the graph computes, counted from the graph; an .ort file (not read here) as its card says
-        cost, source = artifact_multiply_adds(c["artifact"]), "graph"
-        reads = artifact_weight_reads(c["artifact"])
+        costs, source = artifact_costs(c["artifact"]), "graph"
+        cost, reads = (costs.multiply_adds, costs.weight_reads) if costs is not None else (None, None)
         if cost is None:
             cost = multiply_adds_per_frame(model, c["mode"], c["lookahead"], pruned=c["pruned"])["total"]
             source = "model card (pruned) and the checkpoint's layer sizes"
