@@ -96,6 +96,9 @@ def test_a_card_claiming_another_skeleton_is_refused_by_verify_and_compare(demo_
     entry = next(p for p in model.metadata_props if p.key == "model_card")
     card = json.loads(entry.value)
     card["skeleton"]["rest_joints"] = [[1.3 * v for v in joint] for joint in card["skeleton"]["rest_joints"]]
+    card["floor_y"] *= 1.3  # consistent with itself: its floor and its feet's start are the scaled body's
+    feet = next(s for s in card["states"] if s["name"] == "last_feet")
+    feet["initial"] = [[1.3 * v for v in foot] for foot in feet["initial"]]
     entry.value = json.dumps(card)
     forged = tmp_path / "forged.onnx"
     onnx.save(model, str(forged))
@@ -107,17 +110,59 @@ def test_a_card_claiming_another_skeleton_is_refused_by_verify_and_compare(demo_
         assert str(forged) in error and "field 'model_card.skeleton'" in error and "Traceback" not in proc.stderr, error
 
 
-def _pose_left_multiplied(source, matrix, out):
-    """The artifact with its pose output replaced by matrix @ pose (the states, fed back, untouched)."""
+def _output_edited(source, output, op, constant, out):
+    """The artifact with its output `output` replaced by op(constant, output), what the graph computes
+    from it (states fed back) untouched: only what a consumer reads changes."""
     model = onnx.load(str(source))
     graph = model.graph
+    raw = f"{output}_raw"
     for node in graph.node:
-        node.output[:] = ["pose_raw" if o == "pose" else o for o in node.output]
-        node.input[:] = ["pose_raw" if i == "pose" else i for i in node.input]
-    graph.initializer.append(onnx.numpy_helper.from_array(np.asarray(matrix, np.float32), "pose_edit"))
-    graph.node.append(onnx.helper.make_node("MatMul", ["pose_edit", "pose_raw"], ["pose"], name="pose_edit"))
+        node.output[:] = [raw if o == output else o for o in node.output]
+        node.input[:] = [raw if i == output else i for i in node.input]
+    graph.initializer.append(onnx.numpy_helper.from_array(np.asarray(constant, np.float32), f"{output}_edit"))
+    graph.node.append(onnx.helper.make_node(op, [f"{output}_edit", raw], [output], name=f"{output}_edit"))
+    card_entry = next(p for p in model.metadata_props if p.key == "model_card")
+    card = json.loads(card_entry.value)
+    for state in card["states"]:  # tran doubles as the next tran_prev: the state keeps the graph's own
+        if state["output"] == output:
+            state["output"] = raw
+            copy = onnx.ValueInfoProto()
+            copy.CopyFrom(next(o for o in graph.output if o.name == output))
+            copy.name = raw
+            graph.output.append(copy)
+    card_entry.value = json.dumps(card)
     onnx.save(model, str(out))
     return out
+
+
+def _pose_left_multiplied(source, matrix, out):
+    return _output_edited(source, "pose", "MatMul", matrix, out)
+
+
+def test_every_accuracy_section_judges_every_output():
+    """Each section limits the pose (angles or tensor), the joints, the translation itself (not only its
+    drift) and the contacts: a consumer reads them all."""
+    from reference_runtime.comparator.budgets import load_budgets
+
+    sections = load_budgets(GOLDEN_DIR / "budgets.toml")["accuracy"]
+    for name, limits in sections.items():
+        metrics = {key.rsplit("_", 1)[0] for key in limits}
+        assert metrics & {"pose_max_abs", "mean_angle_deg"}, name
+        assert any(m.startswith("joints_") for m in metrics) and "tran_max_abs" in metrics, name
+        assert metrics & {"contact_logits_max_abs", "contact_agreement"}, name
+
+
+@pytest.mark.parametrize("name", ["stream_int8.onnx", "stream_int8-static.onnx"])
+def test_every_output_is_judged_at_every_precision(demo_artifact, tmp_path, name):
+    """Only the fp32 section judged joints and absolute translation: an int8 graph whose joints output
+    was all zeros, or whose translation output was 5 m off (drift measures displacement), passed."""
+    artifact = demo_artifact(name)
+    for output, op, constant, metric in (("joints", "Mul", 0.0, "joints_mean_abs"),
+                                         ("tran", "Add", [5.0, 0.0, 0.0], "tran_max_abs")):
+        report = verify_artifact(_output_edited(artifact, output, op, constant, tmp_path / f"{output}.onnx"),
+                                 sequences=ONE_SEQUENCE)
+        rows = {c["metric"]: c["passed"] for c in report["checks"]}
+        assert rows.get(metric) is False and not report["passed"], (output, report_text(report))
 
 
 def test_pose_outputs_that_are_not_rotations_fail_the_verdict(demo_artifact, tmp_path):

@@ -241,16 +241,17 @@ def test_an_int8_graph_cannot_be_made_to_measure_otherwise(fp32_onnx, tmp_path):
         assert info.value.field.startswith(field), (name, str(info.value))
 
 
-def test_runtime_info_reports_the_measured_precision(fp32_onnx, tmp_path):
-    """A "mixed" card whose plan keeps every node fp32 is consistent with its all-fp32 graph; `reference_runtime
-    info` printed the card's "mixed" as the precision (mpx inspect showed the measured fp32)."""
+def test_runtime_info_reports_the_measured_precision_and_refuses_a_mixed_card_over_one_precision(fp32_onnx, tmp_path):
+    """`reference_runtime info` printed a card's precision, not the measured one; and a "mixed" card whose
+    plan keeps every node fp32 opened: it states what was asked for, the graph is fp32 throughout."""
+    shown = mpx("info", fp32_onnx, module="reference_runtime")
+    assert shown.returncode == 0, shown.stderr
+    assert json.loads(shown.stdout)["precision"] == "fp32"
     model = onnx.load(str(fp32_onnx))
     set_card(model, dict(card_of(model), precision="mixed", precision_plan={"nodes": {}}))
     onnx.save(model, str(tmp_path / "mixed.onnx"))
     shown = mpx("info", tmp_path / "mixed.onnx", module="reference_runtime")
-    assert shown.returncode == 0, shown.stderr
-    info = json.loads(shown.stdout)
-    assert info["precision"] == "fp32" and info["card_precision"] == "mixed"
+    assert shown.returncode == 2 and "field 'model_card.precision'" in shown.stderr and "fp32" in shown.stderr, shown.stderr
 
 
 def test_a_graph_with_a_subgraph_is_refused(tmp_path):
