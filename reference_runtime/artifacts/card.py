@@ -140,7 +140,7 @@ def _card_lookahead(card: dict, mode: str, source) -> int:
     return OUTPUT_LAG_FRAMES
 
 
-FLOOR_TOLERANCE_M = 1e-6  # the card's floor and its skeleton's, both float32 values written as JSON
+CARD_FLOAT_TOLERANCE = 1e-6  # a card's float32 values, written as JSON, against what they were computed from
 FEET_STATE = "last_feet"
 
 
@@ -176,7 +176,7 @@ def parse_model_card(text: str | None, source) -> ModelCard:
     floor_y = _card_field(card, "floor_y", source)
     if not isinstance(floor_y, (int, float)) or not np.isfinite(floor_y):
         raise InputError(source, "model_card.floor_y", f"expected a finite number, got {floor_y!r}")
-    if abs(floor_y - skeleton.floor_y) > FLOOR_TOLERANCE_M:  # the graph holds the skeleton's own floor
+    if abs(floor_y - skeleton.floor_y) > CARD_FLOAT_TOLERANCE:  # the graph holds the skeleton's own floor
         raise InputError(source, "model_card.floor_y", f"is {floor_y:g}, but the card's skeleton stands on "
                                                        f"{skeleton.floor_y:g} (its lower rest foot), which its graph holds")
     raw_states = _card_field(card, "states", source)
@@ -200,7 +200,7 @@ def parse_model_card(text: str | None, source) -> ModelCard:
         if initial.shape != shape:
             raise InputError(source, f"{field}.initial", f"expected shape {list(shape)}, got {list(initial.shape)}")
         start = initial_state(str(s["name"]), shape, skeleton)
-        if start.shape != shape or np.abs(initial - start).max(initial=0.0) > FLOOR_TOLERANCE_M:
+        if start.shape != shape or np.abs(initial - start).max(initial=0.0) > CARD_FLOAT_TOLERANCE:
             raise InputError(source, f"{field}.initial", "expected every step graph's start: zeros, and the "
                                                          f"skeleton's rest feet for {FEET_STATE}")
         states.append(StateEntry(str(s["name"]), str(s["input"]), str(s["output"]), shape, initial))
