@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
+from test_measured_precision import card_of, set_card
 
 SEQUENCE = GOLDEN_DIR / "sequences" / "squat_rp.npz"
 
@@ -152,24 +153,37 @@ def test_a_directory_holding_only_a_manifest_does_not_verify(demo_export, tmp_pa
                    empty / "manifest.json", "artifacts")
 
 
-def test_every_card_reader_refuses_what_the_runtime_refuses(demo_export, tmp_path):
-    """One card reader: a card the runtime rejects (60 fps where the model runs at 30) is rejected by
-    the ONNX backend and the quantizer too, naming the same field."""
+def _card_edited(source: Path, out: Path, edit) -> Path:
+    """`source` with its model card changed by edit(card), saved at `out`."""
     import onnx
 
-    from reference_runtime.backends.onnxruntime import OnnxRuntimeBackend
+    model = onnx.load(str(source))
+    card = card_of(model)
+    edit(card)
+    set_card(model, card)
+    onnx.save(model, str(out))
+    return out
+
+
+def _refusal(artifact: Path, opener=None):
+    """The InputError opening `artifact` raises (the runtime's Runner unless told)."""
     from reference_runtime.errors import InputError
     from reference_runtime.runner import Runner
 
-    model = onnx.load(str(demo_export / "stream_fp32.onnx"))
-    prop = next(p for p in model.metadata_props if p.key == "model_card")
-    prop.value = json.dumps({**json.loads(prop.value), "fps": 60})
-    forged = tmp_path / "fps60.onnx"
-    onnx.save(model, str(forged))
+    with pytest.raises(InputError) as info:
+        (opener or Runner)(artifact)
+    return info.value
+
+
+def test_every_card_reader_refuses_what_the_runtime_refuses(demo_export, tmp_path):
+    """One card reader: a card the runtime rejects (60 fps where the model runs at 30) is rejected by
+    the ONNX backend and the quantizer too, naming the same field."""
+    from reference_runtime.backends.onnxruntime import OnnxRuntimeBackend
+    from reference_runtime.runner import Runner
+
+    forged = _card_edited(demo_export / "stream_fp32.onnx", tmp_path / "fps60.onnx", lambda card: card.update(fps=60))
     for open_artifact in (Runner, OnnxRuntimeBackend):
-        with pytest.raises(InputError) as info:
-            open_artifact(forged)
-        assert info.value.field == "model_card.fps", open_artifact
+        assert _refusal(forged, open_artifact).field == "model_card.fps", open_artifact
     out = tmp_path / "q.onnx"
     assert_refused(run("mobileposer_export", "quantize", forged, "--precision", "int8", "--out", out), forged, "model_card.fps")
     assert not out.exists()
@@ -178,61 +192,30 @@ def test_every_card_reader_refuses_what_the_runtime_refuses(demo_export, tmp_pat
 def test_a_floor_the_cards_skeleton_does_not_stand_on_is_refused(demo_export, tmp_path):
     """floor_y edited to 0 (the skeleton's feet 0.935 m below it) opened, exit 0, and the physics
     held the body on that floor; the exporter bakes the skeleton's own floor into the graph."""
-    import onnx
-
-    from reference_runtime.errors import InputError
-    from reference_runtime.runner import Runner
-
-    model = onnx.load(str(demo_export / "stream_fp32.onnx"))
-    prop = next(p for p in model.metadata_props if p.key == "model_card")
-    prop.value = json.dumps({**json.loads(prop.value), "floor_y": 0.0})
-    forged = tmp_path / "floor0.onnx"
-    onnx.save(model, str(forged))
-    with pytest.raises(InputError) as info:
-        Runner(forged)
-    assert info.value.field == "model_card.floor_y" and "-0.935" in info.value.problem
+    error = _refusal(_card_edited(demo_export / "stream_fp32.onnx", tmp_path / "floor0.onnx",
+                                  lambda card: card.update(floor_y=0.0)))
+    assert error.field == "model_card.floor_y" and "-0.935" in error.problem
 
 
 @pytest.mark.parametrize("shape", [["x"], 5, [1.7], [0], [True]])
 def test_a_card_state_shape_that_is_no_shape_is_one_line(demo_export, tmp_path, shape):
     """["x"] and 5 raised ValueError / TypeError tracebacks; [1.7] was read as 1."""
-    import onnx
-
-    from reference_runtime.errors import InputError
-    from reference_runtime.runner import Runner
-
-    model = onnx.load(str(demo_export / "stream_int8.onnx"))
-    prop = next(p for p in model.metadata_props if p.key == "model_card")
-    card = json.loads(prop.value)
-    card["states"][1]["shape"] = shape
-    prop.value = json.dumps(card)
-    forged = tmp_path / "shape.onnx"
-    onnx.save(model, str(forged))
-    with pytest.raises(InputError) as info:
-        Runner(forged)
-    assert info.value.field == "model_card.states[1].shape"
+    forged = _card_edited(demo_export / "stream_int8.onnx", tmp_path / "shape.onnx",
+                          lambda card: card["states"][1].update(shape=shape))
+    assert _refusal(forged).field == "model_card.states[1].shape"
 
 
 def test_a_card_starting_a_state_elsewhere_is_refused(demo_export, tmp_path):
     """tran_prev starting at (5, 0, 3) moved every translation 5 m, and an int8 graph so edited passed
     golden verify and compare --budget (drift measures displacement): every state starts at zeros, the
     feet at the skeleton's rest feet."""
-    import onnx
+    moved = []
 
-    from reference_runtime.errors import InputError
-    from reference_runtime.runner import Runner
-
-    model = onnx.load(str(demo_export / "stream_int8.onnx"))
-    prop = next(p for p in model.metadata_props if p.key == "model_card")
-    card = json.loads(prop.value)
-    index = next(i for i, s in enumerate(card["states"]) if s["name"] == "tran_prev")
-    card["states"][index]["initial"] = [5.0, 0.0, 3.0]
-    prop.value = json.dumps(card)
-    forged = tmp_path / "moved.onnx"
-    onnx.save(model, str(forged))
-    with pytest.raises(InputError) as info:
-        Runner(forged)
-    assert info.value.field == f"model_card.states[{index}].initial"
+    def move(card):
+        moved.append(next(i for i, s in enumerate(card["states"]) if s["name"] == "tran_prev"))
+        card["states"][moved[0]]["initial"] = [5.0, 0.0, 3.0]
+    forged = _card_edited(demo_export / "stream_int8.onnx", tmp_path / "moved.onnx", move)
+    assert _refusal(forged).field == f"model_card.states[{moved[0]}].initial"
 
 
 def test_a_manifest_that_lists_a_file_twice_or_misnames_its_mode_or_format_is_refused(demo_export, tmp_path):

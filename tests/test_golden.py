@@ -21,6 +21,7 @@ if not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file()
 
 from mobileposer_export.model.checkpoints import load_checkpoint  # noqa: E402
 from mobileposer_export.validation.golden import check_manifest, verify_artifact, write_files  # noqa: E402
+from test_measured_precision import card_of, set_card  # noqa: E402
 
 # One sequence where a check only needs a verdict to flip (a perturbed head): every sequence is judged
 # by the budget tests, and each verify over all 13 costs 10-30 s. Jumping jacks, because the velocity
@@ -93,13 +94,12 @@ def test_a_card_claiming_another_skeleton_is_refused_by_verify_and_compare(demo_
     a consumer of the card (the runtime's global joints, the physics) gets a body 1.3x the goldens'."""
     fp32 = demo_artifact("stream_fp32.onnx")
     model = onnx.load(str(fp32))
-    entry = next(p for p in model.metadata_props if p.key == "model_card")
-    card = json.loads(entry.value)
+    card = card_of(model)
     card["skeleton"]["rest_joints"] = [[1.3 * v for v in joint] for joint in card["skeleton"]["rest_joints"]]
     card["floor_y"] *= 1.3  # consistent with itself: its floor and its feet's start are the scaled body's
     feet = next(s for s in card["states"] if s["name"] == "last_feet")
     feet["initial"] = [[1.3 * v for v in foot] for foot in feet["initial"]]
-    entry.value = json.dumps(card)
+    set_card(model, card)
     forged = tmp_path / "forged.onnx"
     onnx.save(model, str(forged))
     for argv in (("golden", "verify", forged, "--sequences", ",".join(ONE_SEQUENCE)),
@@ -121,8 +121,7 @@ def _output_edited(source, output, op, constant, out):
         node.input[:] = [raw if i == output else i for i in node.input]
     graph.initializer.append(onnx.numpy_helper.from_array(np.asarray(constant, np.float32), f"{output}_edit"))
     graph.node.append(onnx.helper.make_node(op, [f"{output}_edit", raw], [output], name=f"{output}_edit"))
-    card_entry = next(p for p in model.metadata_props if p.key == "model_card")
-    card = json.loads(card_entry.value)
+    card = card_of(model)
     for state in card["states"]:  # tran doubles as the next tran_prev: the state keeps the graph's own
         if state["output"] == output:
             state["output"] = raw
@@ -130,7 +129,7 @@ def _output_edited(source, output, op, constant, out):
             copy.CopyFrom(next(o for o in graph.output if o.name == output))
             copy.name = raw
             graph.output.append(copy)
-    card_entry.value = json.dumps(card)
+    set_card(model, card)
     onnx.save(model, str(out))
     return out
 

@@ -63,7 +63,6 @@ class _GraphCounts:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # the graph as stored
         options.intra_op_num_threads = 1
         session = ort.InferenceSession(self.model.SerializeToString(), options, providers=["CPUExecutionProvider"])
-        del graph.output[len(graph.output) - len(inner):]
         feed = {i.name: np.zeros([d if isinstance(d, int) else 1 for d in i.shape], dtype=np.float32)
                 for i in session.get_inputs()}
         found = {i.name: feed[i.name].shape for i in session.get_inputs()}

@@ -142,8 +142,12 @@ def placing_skeleton(a: Side, b: Side, skeleton: Skeleton | None = None) -> Skel
     """The skeleton both sides' joints are placed with (`skeleton`, else A's, else B's); a side holding
     another is refused: a card claiming another body would agree on every figure while its runtime
     places other joints."""
-    source = "the one given" if skeleton is not None else (a.path or "A") if a.skeleton is not None else b.path
-    skeleton = skeleton if skeleton is not None else a.skeleton if a.skeleton is not None else b.skeleton
+    if skeleton is not None:
+        source = "the one given"
+    elif a.skeleton is not None:
+        skeleton, source = a.skeleton, a.path or "A"
+    else:
+        skeleton, source = b.skeleton, b.path
     for side in (a, b):
         if side.skeleton is not None and not side.skeleton.same_as(skeleton):
             apart = np.abs(side.skeleton.rest_joints - skeleton.rest_joints).max() * 100
