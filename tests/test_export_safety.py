@@ -248,6 +248,20 @@ def test_an_output_through_a_symlink_lands_where_it_points_and_the_link_stays(de
     assert not [p.name for p in tmp_path.rglob(".*")], "staging or lock files left behind"
 
 
+def test_an_output_through_a_symlink_loop_is_one_line(demo_path, exported, tmp_path):
+    """--out naming a link to itself, or one of two links to each other, raised RuntimeError ("Symlink
+    loop") from path resolution: a traceback, exit 1."""
+    (tmp_path / "self").symlink_to("self")
+    (tmp_path / "a").symlink_to("b")
+    (tmp_path / "b").symlink_to("a")
+    for name in ("self", "a"):
+        code, err = run_cli(["replay", SEQUENCE, "--artifact", exported, "--out", tmp_path / name], runtime_main)
+        assert_input_error(code, err, tmp_path / name, "--out")
+    code, err = run_cli(["export", demo_path, "--out", tmp_path / "self", *FAST_EXPORT])
+    assert_input_error(code, err, tmp_path / "self", "--out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "self"]
+
+
 def test_no_output_lands_on_a_file_of_another_export(demo_path, exported, tmp_path):
     """quantize --out OTHER/stream_int8.onnx, OTHER an export unrelated to the input, replaced a file
     that export's manifest hashes (exit 0), so OTHER no longer verified; so could replay --out

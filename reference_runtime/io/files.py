@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -187,6 +188,11 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
     directory over an existing file, or cannot be written (an ancestor is a file, no permission), where
     its symlinks point."""
     out = Path(out)
+    try:
+        os.stat(out)
+    except OSError as exc:  # a link loop: path resolution raised RuntimeError, a traceback
+        if exc.errno == errno.ELOOP:
+            raise InputError(out, option, "is a symbolic link that leads back to itself") from None
     for source in inputs:
         if source is None:
             continue
