@@ -44,7 +44,13 @@ SKATING_FLOOR_CM = 0.05
 # horizontal error rises, z 12.64 -> 12.88), and on the other sequences it costs MPJPE (box_lw_lp
 # 2.99 -> 4.17, sit_stand_lp_h 4.69 -> 5.70, run_rp_h 5.67 -> 6.10: soft legs lag); softening the
 # legs only while the floor holds the root above its target (a per-frame weight switch) oscillates
-# (mixed_rw_rp jitter 15.7 -> 79). Strict: the mark fails once a sequence passes.
+# (mixed_rw_rp jitter 15.7 -> 79). Bending a sunk leg's reference pose out of the floor (knee flexed
+# until hip-to-ankle fits an ankle raised by d^2 / (d + 2 cm), d its depth; thigh aimed at it; foot
+# orientation kept) before lifting the root by what is left fixes the squat (14.92 -> 14.89) and
+# brings the lunge to 13.52 (off 13.07; what is left is vertical, frames 80-94 and 100-118, where the
+# network's translation rises 2-5 cm above where held feet and gravity leave the root), but raises
+# mixed_rw_rp's jitter (17.2 -> 17.8) and the stage's CPU time by 11 % (mean 1.23 -> 1.37 ms):
+# not adopted. Strict: the mark fails once a sequence passes.
 TRANSLATION_STILL_WORSE = {"lunge_lw_rp", "squat_rp"}
 # jitter and skating still worse on mixed_rw_rp (15.7 -> 17.2 m/s^3, 0.84 -> 0.86 cm/frame): a foot
 # held while the network's contact probability is high jumps back to the network's pose in one
