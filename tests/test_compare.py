@@ -96,7 +96,11 @@ def test_budgets(tmp_path):
                  "[accuracy.int8]\nmean_angle_deg_max = inf\n", "[accuracy.int8]\nmean_angle_deg_max = nan\n",
                  "[accuracy.int8]\nmean_angle_deg_max = true\n",
                  # limits on one side's figures judge nothing of B against A (such a section passed any B)
-                 "[accuracy.int8]\nframes_min = 30\njitter_a_max = 1e30\n", "[accuracy.int8]\njitter_b_max = 1e30\n"):
+                 "[accuracy.int8]\nframes_min = 30\njitter_a_max = 1e30\n", "[accuracy.int8]\njitter_b_max = 1e30\n",
+                 # a lower limit on an error, or an upper one on an agreement, limits nothing (a section
+                 # of them passed a graph with NaN frames and its translation 27 cm off)
+                 "[accuracy.int8]\nmean_angle_deg_min = 0.0\ntran_max_abs_min = 0.0\n",
+                 "[accuracy.int8]\ncontact_agreement_max = 1.0\n"):
         path.write_text(text)
         section = "accuracy" if text.startswith("[accuracy]") else "accuracy.int8"
         with pytest.raises(InputError):

@@ -56,7 +56,8 @@ def test_a_shifted_translation_fails_exactly_the_translation_row(demo_export):
     assert result.passed is False
     rows = {c.metric: c for c in result.checks}
     assert [c.metric for c in result.checks] == ["tran_max_abs", "pose_max_abs", "mean_angle_deg",
-                                                 "contact_agreement", "joints_max_abs", "pose_rotation_error"]
+                                                 "contact_agreement", "joints_max_abs", "pose_rotation_error",
+                                                 "nonfinite_frames"]
     assert {m for m, c in rows.items() if not c.passed} == {"tran_max_abs"}
     tran = rows["tran_max_abs"].to_dict()
     assert tran["limit"] == 0.005 and tran["kind"] == "max"
@@ -125,3 +126,52 @@ def test_a_side_holding_another_skeleton_than_the_joints_are_placed_with_is_refu
             evaluate(a, side, seqs, skeleton=skeleton)
         assert info.value.field == "model_card.skeleton"
     assert evaluate(Recorded(first.outputs_a(), b.skeleton), b, seqs, skeleton=b.skeleton).figures == first.figures
+
+
+class FailsOnce:
+    """A real backend whose call number `at` after each reset gives a non-finite output (step -> None),
+    as a graph with a NaN on one input peak does; the stream runner repeats its last result, flagged."""
+
+    def __init__(self, backend, at):
+        self.backend, self.at = backend, at
+        for name in ("name", "path", "mode", "precision", "skeleton", "card", "lookahead"):
+            setattr(self, name, getattr(backend, name))
+
+    def reset(self):
+        self.backend.reset()
+        self.calls = 0
+
+    def step(self, frame):
+        self.calls += 1
+        result = self.backend.step(frame)
+        return None if self.calls == self.at else result
+
+
+def test_a_frame_the_graph_could_not_compute_fails_the_verdict(demo_export):
+    """One repeated (output_nonfinite) frame moved no figure past an int8 budget: verify and compare passed."""
+    from reference_runtime.stream import StreamRunner
+
+    seqs = sequences()
+    a, b = onnx(demo_export / "stream_fp32.onnx"), onnx(demo_export / "stream_fp32.onnx")
+    b = StreamRunner(FailsOnce(b.backend, at=FRAMES - 5))
+    limits = {"mean_angle_deg_max": 1.5, "tran_max_abs_max": 0.03}
+    result = evaluate(a, b, seqs, limits)
+    rows = {c.metric: c for c in result.checks}
+    assert rows["nonfinite_frames"].measured == len(seqs) and not rows["nonfinite_frames"].passed
+    assert rows["mean_angle_deg"].passed and rows["tran_max_abs"].passed  # what the budgets alone saw
+    assert result.passed is False
+    assert evaluate(a, onnx(demo_export / "stream_fp32.onnx"), seqs, limits).passed is True
+
+
+def test_a_verdict_on_frames_without_any_device_is_refused(demo_export):
+    """An all-zero recording (every frame flagged no_devices) met every budget: there is nothing to judge."""
+    from dataclasses import replace
+
+    from reference_runtime.errors import InputError
+
+    seqs = sequences()
+    seqs[1] = replace(seqs[1], imu=np.zeros_like(seqs[1].imu))
+    a = onnx(demo_export / "stream_fp32.onnx")
+    with pytest.raises(InputError, match="device"):
+        evaluate(a, a, seqs, LIMITS)
+    assert evaluate(a, a, seqs).passed is None  # without a budget, the figures are still reported

@@ -17,6 +17,9 @@ from reference_runtime.errors import InputError
 # figures of one side alone (comparison.summarize): a limit on them says nothing of how far B is from A,
 # so a section of such limits passed any B
 ONE_SIDED_FIGURES = ("frames", "jitter_a", "jitter_b")
+# the figures where more is better (B agrees with A more); every other figure is an error, which only
+# an upper limit limits (a lower limit on an error, or an upper one on an agreement, passed anything)
+AGREEMENT_FIGURES = ("contact_agreement",)
 
 
 @dataclass
@@ -69,6 +72,12 @@ def budget_section(budgets: dict, dotted: str, source) -> dict[str, float]:
         if key.rsplit("_", 1)[0] in ONE_SIDED_FIGURES:
             raise InputError(source, f"{dotted}.{key}", "limits a figure of one side, not how far B is from A "
                                                         "(jitter_change_pct compares the two jitters)")
+        figure, kind = key.rsplit("_", 1)
+        if (kind == "min") != (figure in AGREEMENT_FIGURES):
+            wanted = f"{figure}_min" if figure in AGREEMENT_FIGURES else f"{figure}_max"
+            raise InputError(source, f"{dotted}.{key}", f"limits nothing: {figure} is "
+                                                        f"{'an agreement' if figure in AGREEMENT_FIGURES else 'an error'}, "
+                                                        f"so its limit is {wanted}")
     return limits
 
 

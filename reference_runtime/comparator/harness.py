@@ -15,12 +15,14 @@ from typing import Protocol
 
 import numpy as np
 
+from reference_runtime.backends.results import FLAG_SEPARATOR
 from reference_runtime.body.skeleton import Skeleton
 from reference_runtime.comparator.budgets import BudgetCheck, check_budgets
 from reference_runtime.comparator.comparison import (TENSOR_KEYS, budget_figures, pose_differences, rotation_error, summarize,
                                                      tensor_errors)
 from reference_runtime.constants import FPS, POSE_ROTATION_TOLERANCE
 from reference_runtime.errors import InputError
+from reference_runtime.frontend.faults import present_sites
 
 # A verdict is judged on at least a second of every sequence: under that, drift per 10 s is scaled up
 # more than tenfold from a few frames' displacement, and a frame or two has no jitter at all (one frame
@@ -127,15 +129,32 @@ def judge(limits: dict[str, float] | None, figures: dict[str, float]) -> tuple[l
         return [], None
     checks = check_budgets(limits, figures)
     checks.append(BudgetCheck("pose_rotation_error", POSE_ROTATION_TOLERANCE, "max", figures.get("pose_rotation_error")))
+    # a frame the graph could not compute is repeated from the last (flagged output_nonfinite): one
+    # such frame moved no figure past a budget
+    checks.append(BudgetCheck("nonfinite_frames", 0, "max", figures.get("nonfinite_frames")))
     return checks, all(c.passed for c in checks)
 
 
+def nonfinite_rows(outputs: dict) -> int:
+    """Rows of a runner's outputs that repeat an earlier result because the call's outputs were not
+    finite (flag output_nonfinite); 0 for outputs without flags (recorded reference outputs)."""
+    flags = outputs.get("flags")
+    if flags is None:
+        return 0
+    return sum("output_nonfinite" in str(row).split(FLAG_SEPARATOR) for row in np.asarray(flags).reshape(-1))
+
+
 def check_judgeable(sequences: Sequence[ImuSequence]) -> None:
-    """Every sequence is long enough for a budget verdict (MIN_VERDICT_FRAMES), else InputError naming it."""
+    """Every sequence is long enough for a budget verdict (MIN_VERDICT_FRAMES, counting only frames where
+    a device is present: a recording without any met every budget), else InputError naming it."""
     for seq in sequences:
         if len(seq.imu) < MIN_VERDICT_FRAMES:
             raise InputError(seq.source or seq.name, "imu", f"a budget verdict needs at least {MIN_VERDICT_FRAMES} frames "
                                                              f"(1 s) of every sequence, got {len(seq.imu)}")
+        with_device = sum(bool(present_sites(frame).any()) for frame in np.asarray(seq.imu))
+        if with_device < MIN_VERDICT_FRAMES:
+            raise InputError(seq.source or seq.name, "imu", f"a budget verdict needs at least {MIN_VERDICT_FRAMES} frames "
+                                                             f"(1 s) with a device present, got {with_device}")
 
 
 def placing_skeleton(a: Side, b: Side, skeleton: Skeleton | None = None) -> Skeleton | None:
@@ -183,5 +202,6 @@ def evaluate(a: Side, b: Side, sequences: list[ImuSequence], budget_section: dic
                            {k: np.concatenate([r.outputs_b[k] for r in results]) for k in TENSOR_KEYS})
     figures = budget_figures(summary, tensor)
     figures["pose_rotation_error"] = max(rotation_error(out["pose"]) for r in results for out in (r.outputs_a, r.outputs_b))
+    figures["nonfinite_frames"] = sum(nonfinite_rows(out) for r in results for out in (r.outputs_a, r.outputs_b))
     checks, passed = judge(budget_section, figures)
     return Evaluation(results, summary, groups["combo"], groups["kind"], tensor, figures, checks, passed)
