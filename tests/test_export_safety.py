@@ -442,3 +442,65 @@ def test_a_second_export_through_a_symlink_meets_the_same_lock(demo_path, tmp_pa
     first, second = _second_export_while_the_first_runs(demo_path, tmp_path, link)
     assert second.returncode == 2 and f"pid {first.pid}" in second.stderr, second.stderr
     load_manifest(tmp_path / "export").verify_all()
+
+
+def test_no_output_lands_inside_a_listed_package_of_an_export(exported, seeded_coreml_export, tmp_path):
+    """replay --out EXPORT/x.mlpackage/Data/.../weight.bin replaced the package's weights (exit 0; the export
+    no longer verified), and a new file inside a listed package was added to it: a package is one listed
+    artifact, hashed whole."""
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(seeded_coreml_export, other)
+    package = sorted(other.glob("*.mlpackage"))[0]
+    before = tree(other)
+    for out in (package / "Data" / "com.apple.CoreML" / "weights" / "weight.bin", package / "Data" / "out.npz"):
+        code, err = run_cli(["replay", SEQUENCE, "--artifact", exported / "stream_fp32.onnx", "--out", out], runtime_main)
+        assert_input_error(code, err, out, "--out")
+    assert tree(other) == before
+    load_manifest(other).verify_all()
+
+
+def _user_package(root: Path) -> Path:
+    package = root / "mine.mlpackage"
+    (package / "Data").mkdir(parents=True)
+    (package / "Manifest.json").write_text('{"rootModelIdentifier": "x"}\n')
+    (package / "Data" / "precious.txt").write_text("hi\n")
+    return package
+
+
+def test_quantize_replaces_only_a_package_it_wrote(seeded_coreml_export, tmp_path):
+    """quantize --out PACKAGE replaced any directory named .mlpackage holding a Manifest.json, the user's files
+    in it deleted (exit 0); also a package of ours that a user had put a file into."""
+    import shutil
+
+    source = next(seeded_coreml_export.glob("stream_fp32_ios17.mlpackage"))
+    ours = tmp_path / "ours.mlpackage"
+    shutil.copytree(source, ours)
+    (ours / "Data" / "notes.txt").write_text("mine\n")
+    for out in (_user_package(tmp_path), ours):
+        before = tree(out)
+        code, err = run_cli(["quantize", source, "--precision", "coreml-w8", "--out", out], mpx_main)
+        assert_input_error(code, err, out, "--out")
+        assert tree(out) == before
+    (ours / "Data" / "notes.txt").unlink()  # now only what the exporter wrote: replaced
+    code, err = run_cli(["quantize", source, "--precision", "coreml-w8", "--out", ours], mpx_main)
+    assert code == 0, err
+    assert (ours / "Manifest.json").is_file()
+
+
+def test_golden_generate_writes_only_where_it_wrote_before(tmp_path):
+    """golden generate --out DIR overwrote a user's sequences/walk_rp.npz in a non-empty directory and, after
+    6.5 minutes, failed for want of DIR/budgets.toml, leaving 78 files behind. Both are checked first."""
+    out = tmp_path / "user"
+    (out / "sequences").mkdir(parents=True)
+    (out / "sequences" / "walk_rp.npz").write_bytes(b"not mine")
+    (out / "notes.txt").write_text("mine\n")
+    before = tree(out)
+    code, err = run_cli(["golden", "generate", "--out", out], mpx_main)
+    assert_input_error(code, err, out / "budgets.toml")
+    (out / "budgets.toml").write_bytes((GOLDEN_DIR / "budgets.toml").read_bytes())
+    before = tree(out)
+    code, err = run_cli(["golden", "generate", "--out", out], mpx_main)
+    assert_input_error(code, err, out / "sequences" / "walk_rp.npz")
+    assert tree(out) == before

@@ -34,7 +34,8 @@ def quantize_command(
       mpx quantize out/stream_fp32.onnx --precision mixed --plan plan.json --out out/stream_mixed.onnx
       mpx quantize out/stream_fp32_ios18.mlpackage --precision coreml-p6 --out out/stream_p6_ios18.mlpackage
     """
-    from mobileposer_export.quantize.artifact import check_float_source, check_onnx_source, quantize_artifact
+    from mobileposer_export.quantize.artifact import (check_float_source, check_onnx_source, check_replaceable_package,
+                                                      quantize_artifact)
     from mobileposer_export.quantize.calibration import sequences_from
 
     if not source.exists():
@@ -46,8 +47,8 @@ def quantize_command(
         check_onnx_source(source)
     if out.is_symlink():  # a package is replaced whole: never through a link (rmtree refused it, a traceback)
         raise InputError(out, "--out", "is a symlink; name the file or package itself")
-    if source.is_dir() and out.exists() and not (out.suffix == ".mlpackage" and (out / "Manifest.json").is_file()):
-        raise InputError(out, "--out", "exists and is not an .mlpackage; refusing to replace it")
+    if source.is_dir() and out.exists():
+        check_replaceable_package(out)
     if auto:
         from mobileposer_export.quantize.auto_plan import build_auto_plan
 

@@ -26,6 +26,32 @@ def check_onnx_source(source: Path) -> None:
         raise InputError(source, exc.field, exc.problem) from None
 
 
+def check_replaceable_package(out: Path) -> None:
+    """An existing --out package is replaced whole, so only one this tool wrote (its model card reads)
+    holding nothing but what its Manifest.json lists (a user's file put inside would go with it)."""
+    import json
+
+    from reference_runtime.backends.coreml import model_card
+
+    if out.suffix != ".mlpackage" or not out.is_dir():
+        raise InputError(out, "--out", "exists and is not an .mlpackage; refusing to replace it")
+    try:
+        model_card(out)
+    except InputError:
+        raise InputError(out, "--out", "is not a package this tool wrote (no model card it reads); "
+                                       "refusing to replace it") from None
+    try:
+        items = json.loads((out / "Manifest.json").read_text())["itemInfoEntries"].values()
+        listed = [out / "Manifest.json", *(out / "Data" / item["path"] for item in items)]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        raise InputError(out / "Manifest.json", "itemInfoEntries", "expected the package's items, each with a path; "
+                                                                   "refusing to replace it") from None
+    for path in sorted(out.rglob("*")):
+        if not path.is_dir() and not any(path == p or path.is_relative_to(p) for p in listed):
+            raise InputError(out, "--out", f"holds {path.relative_to(out)}, which its Manifest.json does not list; "
+                                           "refusing to replace it")
+
+
 def check_float_source(source: Path, precision: Precision | None) -> None:
     """The quantizers start from fp32 weights: another source would come out as a graph its card does
     not describe. One exception: int8 from a dynamic-int8 graph re-stores its weights (signed int8

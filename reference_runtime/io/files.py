@@ -227,18 +227,20 @@ def check_output_path(out, inputs=(), option: str = "--out", directory: bool = F
 
 
 def _export_holding(path: Path) -> Path | None:
-    """The export directory whose manifest lists `path` (or which `path` is the manifest of), else None.
-    Read lightly: a file beside it that is no export manifest lists nothing."""
-    manifest = path.parent / MANIFEST_NAME
-    try:
-        data = json.loads(manifest.read_text())
-    except (OSError, ValueError):  # absent, unreadable, not JSON (UnicodeDecodeError is a ValueError)
-        return None
-    entries = data.get("artifacts") if isinstance(data, dict) else None
-    if not isinstance(entries, list):
-        return None
-    if path.name == MANIFEST_NAME or any(isinstance(e, dict) and e.get("path") == path.name for e in entries):
-        return path.parent
+    """The export directory whose manifest lists `path` or a package holding it (or which `path` is the
+    manifest of), else None. Read lightly: a file beside it that is no export manifest lists nothing."""
+    path = Path(os.path.abspath(path))
+    for export in path.parents:
+        member = path.relative_to(export).parts[0]  # the entry of `export` that holds path
+        try:
+            data = json.loads((export / MANIFEST_NAME).read_text())
+        except (OSError, ValueError):  # absent, unreadable, not JSON (UnicodeDecodeError is a ValueError)
+            continue
+        entries = data.get("artifacts") if isinstance(data, dict) else None
+        if not isinstance(entries, list):
+            continue
+        if member == MANIFEST_NAME or any(isinstance(e, dict) and e.get("path") == member for e in entries):
+            return export
     return None
 
 
