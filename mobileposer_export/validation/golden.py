@@ -216,8 +216,41 @@ def write_plan(out_dir: Path, checkpoint: Checkpoint, progress=None) -> Path:
     return path
 
 
+def generated_files() -> list[str]:
+    """The files (relative to the golden directory) that generate writes."""
+    names = sequence_names()
+    return ([f"sequences/{name}.npz" for name in names] + [f"sequences/{RAW_RECORDING}"]
+            + [f"expected/{expected_name(name, mode, physics)}" for name in names for mode, physics in EXPECTED_CONFIGS]
+            + [PLAN_PATH, MANIFEST_NAME])
+
+
+def check_generate_out(out_dir: Path) -> None:
+    """Before any work: the hand-written budgets.toml the plan is searched within reads, and every file
+    generate would write that exists already is one its MANIFEST.json lists (an earlier generate wrote it)."""
+    out_dir = Path(out_dir)
+    check_budgets_file(out_dir / BUDGETS_NAME)
+    present = [rel for rel in generated_files() if (out_dir / rel).exists()]
+    if not present:
+        return
+    listed = read_manifest(out_dir / MANIFEST_NAME)["files"] if (out_dir / MANIFEST_NAME).exists() else {}
+    for rel in present:
+        if rel != MANIFEST_NAME and rel not in listed:
+            raise InputError(out_dir / rel, None, f"exists and is not a golden file {MANIFEST_NAME} lists; "
+                                                  "refusing to overwrite it")
+
+
+def check_budgets_file(path: Path) -> dict:
+    """budgets.toml, every accuracy section one a verdict can judge by (accuracy.mixed among them: the
+    automatic plan is searched within it)."""
+    budgets = load_budgets(path)
+    for section in ["mixed", *budgets.get("accuracy", {})]:
+        budget_section(budgets, f"accuracy.{section}", path)
+    return budgets
+
+
 def generate(out_dir: Path = GOLDEN_DIR, checkpoint_path: Path = DEMO_CHECKPOINT, progress=None) -> dict:
     """Rebuild sequences/, expected/, the mixed-precision plan and MANIFEST.json under out_dir."""
+    check_generate_out(out_dir)
     from mobileposer_export.model.checkpoints import load_checkpoint
 
     checkpoint = load_checkpoint(checkpoint_path)
@@ -259,9 +292,7 @@ def record_budgets(golden_dir: Path = GOLDEN_DIR) -> dict:
     manifest = read_manifest(path)
     budgets_path = listed_file(manifest, golden_dir, BUDGETS_NAME)
     _check_listed_hashes(manifest, golden_dir, path, skip=BUDGETS_NAME)
-    budgets = load_budgets(budgets_path)
-    for section in budgets.get("accuracy", {}):
-        budget_section(budgets, f"accuracy.{section}", budgets_path)
+    check_budgets_file(budgets_path)
     manifest["files"][BUDGETS_NAME] = file_sha256(budgets_path)
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps(manifest, indent=1) + "\n"))
     return manifest
