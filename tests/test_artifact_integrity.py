@@ -289,3 +289,15 @@ def test_unusable_manifest_paths_and_sequence_fields_are_one_line(demo_export, t
     np.savez(bad, **sequence)
     assert_refused(run("mobileposer_export", "compare", demo_export / "stream_fp32.onnx", demo_export / "stream_int8.onnx",
                        "--sequences", bad), bad, "combo")
+
+
+def test_a_card_without_its_source_checkpoint_is_not_verified_against_the_goldens(demo_export, tmp_path):
+    """With source_checkpoint_sha256 deleted from the card, golden verify skipped the check that the
+    artifact is the goldens' checkpoint's (exit 0), and mpx inspect raised KeyError, a traceback."""
+    forged = _card_edited(demo_export / "stream_fp32.onnx", tmp_path / "anonymous.onnx",
+                          lambda card: card.pop("source_checkpoint_sha256"))
+    assert_refused(run("mobileposer_export", "golden", "verify", forged, "--sequences", "walk_rp"), forged,
+                   "model_card.source_checkpoint_sha256")
+    shown = run("mobileposer_export", "inspect", forged)
+    assert shown.returncode == 0 and "Traceback" not in shown.stderr, shown.stderr
+    assert "source checkpoint sha256: not recorded" in shown.stdout

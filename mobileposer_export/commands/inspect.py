@@ -42,7 +42,7 @@ def inspect(
         lines.append(f"author: {info['author']}; version: {info['version']}; {info['short_description']}")
     lines.append(f"mode: {card['mode']}  precision: {info['precision']} (measured)  window: {card['window']} "
                  f"(output index {card['output_index']})  fps: {card['fps']}  floor_y: {card['floor_y']:.4f}")
-    lines.append(f"skeleton: {card['skeleton']['name']}  source checkpoint sha256: {card['source_checkpoint_sha256'][:16]}")
+    lines.append(f"skeleton: {card['skeleton']['name']}  source checkpoint sha256: {str(card.get('source_checkpoint_sha256') or 'not recorded')[:16]}")
     lines += ["inputs:"] + _table(info["inputs"]) + ["outputs:"] + _table(info["outputs"])
     if info.get("mlstates"):
         lines += ["Core ML states (MLState, float16 high+low parts):"] + _table(info["mlstates"])

@@ -407,9 +407,10 @@ def verify_artifact(path: Path, golden_dir: Path = GOLDEN_DIR, sequences: list[s
     backend_kind = backend_for_artifact(path)
     backend = make_backend(backend_kind, mode, artifact=path, physics=physics)
     card_sha = backend.card.raw.get("source_checkpoint_sha256")
-    if card_sha and card_sha != manifest["checkpoint"]["sha256"]:
+    if card_sha != manifest["checkpoint"]["sha256"]:  # a card without it skipped this check
+        exported = f"exported from checkpoint {card_sha[:12]}…" if isinstance(card_sha, str) and card_sha else "names no checkpoint"
         raise InputError(path, "model_card.source_checkpoint_sha256",
-                         f"exported from checkpoint {card_sha[:12]}…, but the goldens are of {manifest['checkpoint']['sha256'][:12]}… "
+                         f"{exported}, but the goldens are of {manifest['checkpoint']['sha256'][:12]}… "
                          f"({manifest['checkpoint']['path']})")
     if backend.mode == INCREMENTAL and backend.lookahead != GOLDEN_LOOKAHEAD:
         raise InputError(path, "model_card.lookahead",
