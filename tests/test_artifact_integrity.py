@@ -301,3 +301,32 @@ def test_a_card_without_its_source_checkpoint_is_not_verified_against_the_golden
     shown = run("mobileposer_export", "inspect", forged)
     assert shown.returncode == 0 and "Traceback" not in shown.stderr, shown.stderr
     assert "source checkpoint sha256: not recorded" in shown.stdout
+
+
+def test_a_manifest_or_card_that_misstates_a_packages_state_or_target_is_refused(seeded_coreml_export, tmp_path):
+    """An iOS17 package (explicit state) listed as target ios18 with MLState passed golden verify: nothing
+    read a manifest's `target` or `state`, and the runtime took the card's `mlstate` on its word."""
+    from coremltools.proto import Model_pb2
+
+    package_name = "stream_fp32_ios17.mlpackage"
+    for key, value in (("target", "ios18"), ("state", "mlstate")):
+        export = tmp_path / key
+        shutil.copytree(seeded_coreml_export, export)
+        manifest = json.loads((export / "manifest.json").read_text())
+        manifest["artifacts"][entry_index(manifest, package_name)][key] = value
+        (export / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        proc = run("reference_runtime", "replay", SEQUENCE, "--artifact", export / package_name, "--out", tmp_path / "o.npz")
+        assert_refused(proc, export / "manifest.json", f"artifacts[{package_name}].{key}")
+    assert not (tmp_path / "o.npz").exists()
+    # the card's own word: a standalone copy whose card claims MLState over explicit state inputs
+    package = tmp_path / "claims_mlstate.mlpackage"
+    shutil.copytree(seeded_coreml_export / package_name, package)
+    model_file = package / "Data" / "com.apple.CoreML" / "model.mlmodel"
+    spec = Model_pb2.Model()
+    spec.ParseFromString(model_file.read_bytes())
+    card = json.loads(spec.description.metadata.userDefined["model_card"])
+    card["mlstate"] = True
+    spec.description.metadata.userDefined["model_card"] = json.dumps(card)
+    model_file.write_bytes(spec.SerializeToString())
+    proc = run("reference_runtime", "replay", SEQUENCE, "--artifact", package, "--out", tmp_path / "o.npz")
+    assert_refused(proc, package, "model_card.mlstate")

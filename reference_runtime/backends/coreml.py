@@ -22,6 +22,10 @@ from reference_runtime.backends.results import result_from_outputs
 from reference_runtime.errors import InputError
 
 
+# Core ML specification version -> the deployment target the exporter names (coremltools' iOS17 / iOS18)
+TARGET_OF_SPECIFICATION = {8: "ios17", 9: "ios18"}
+
+
 def model_card(package) -> ModelCard:
     """The card in the package's user-defined metadata, checked by the runtime's one card reader."""
     return parse_model_card(user_metadata(load_model_proto(package)).get(CARD_KEY), package)
@@ -53,10 +57,21 @@ class CoreMLBackend:
         if not self.path.is_dir():
             raise InputError(self.path, None, "Core ML package (.mlpackage directory) not found")
         self.card = model_card(self.path)
+        proto = load_model_proto(self.path)
+        # what the package holds, not what its card or manifest says: MLState states, its Core ML target
+        measured_state = "mlstate" if len(proto.description.state) else "explicit"
+        if measured_state != ("mlstate" if self.card.raw.get("mlstate") else "explicit"):
+            raise InputError(self.path, "model_card.mlstate", f"says {self.card.raw.get('mlstate')!r}, but the package "
+                                                              f"holds {'MLState' if measured_state == 'mlstate' else 'no MLState'} states")
         listed = listed_artifact(self.path)
         if listed is not None:
             manifest, entry = listed
             check_listed_labels(ArtifactRef(self.path, entry.mode, entry.precision, manifest.path, entry.lookahead), self.card)
+            measured_target = TARGET_OF_SPECIFICATION.get(proto.specificationVersion)
+            for key, measured in (("state", measured_state), ("target", measured_target)):
+                if entry.raw.get(key) != measured:
+                    raise InputError(manifest.path, f"artifacts[{self.path.name}].{key}",
+                                     f"says {entry.raw.get(key)!r}, but the package measures {measured!r}")
         self.measured = measure_precision(self.path)
         check_card_precision(self.path, self.card.raw, self.measured)
         if listed is not None:  # a manifest relabelling a w8 package fp32 opened as fp32
