@@ -330,3 +330,19 @@ def test_a_manifest_or_card_that_misstates_a_packages_state_or_target_is_refused
     model_file.write_bytes(spec.SerializeToString())
     proc = run("reference_runtime", "replay", SEQUENCE, "--artifact", package, "--out", tmp_path / "o.npz")
     assert_refused(proc, package, "model_card.mlstate")
+
+
+def test_the_manifests_own_card_states_the_artifacts_it_lists(demo_export, tmp_path):
+    """The manifest's card listed the precisions asked for (an int8 request also writes coreml-w8
+    packages, which it missed), and an edit of it (precision fp16, mode incremental) passed verify."""
+    manifest = json.loads((demo_export / "manifest.json").read_text())
+    listed = {a["precision"] for a in manifest["artifacts"]}
+    assert set(manifest["model_card"]["precision"]) == listed
+    for key, value in (("precision", ["fp16"]), ("mode", ["incremental"])):
+        export = tmp_path / key
+        shutil.copytree(demo_export, export)
+        edited = json.loads(json.dumps(manifest))
+        edited["model_card"][key] = value
+        (export / "manifest.json").write_text(json.dumps(edited, indent=1))
+        proc = run("mobileposer_export", "golden", "verify", export, "--sequences", "walk_rp")
+        assert_refused(proc, export / "manifest.json", f"model_card.{key}")

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 from reference_runtime.artifacts.config import COREML_CONVERTED, Precision, load_plan
+from reference_runtime.artifacts.manifest import listed_modes_and_precisions
 from reference_runtime.constants import DEFAULT_LOOKAHEAD, INCREMENTAL, LOOKAHEADS, WINDOW_MODES
 from reference_runtime.errors import InputError
 from reference_runtime.io.files import check_output_path, read_json
@@ -181,7 +182,8 @@ def _export_locked(checkpoint, skeleton, out_dir: Path, modes, formats, precisio
             artifacts.extend(entries)
         shutil.rmtree(base_dir, ignore_errors=True)
         manifest = {"generator": GENERATOR, "format": MANIFEST_FORMAT, "format_version": MANIFEST_FORMAT_VERSION,
-                    "artifacts": artifacts, "model_card": _common_card(checkpoint, skeleton, list(modes), list(precisions), lookahead)}
+                    "artifacts": artifacts,
+                    "model_card": _common_card(checkpoint, skeleton, *listed_modes_and_precisions(artifacts), lookahead)}
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1) + "\n")
         _install(staging, out_dir, previous)
     finally:

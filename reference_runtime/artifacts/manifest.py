@@ -158,6 +158,25 @@ def _lookahead(manifest_path: Path, item: dict, field: str, mode: str) -> int | 
     return value
 
 
+def listed_modes_and_precisions(artifacts: list[dict]) -> tuple[list[str], list[str]]:
+    """The modes and precisions of a manifest's artifacts, in their order: what its card states (asking
+    for int8 also writes coreml-w8 packages, which a card of the asked-for list missed)."""
+    return (list(dict.fromkeys(a["mode"] for a in artifacts)), list(dict.fromkeys(a["precision"] for a in artifacts)))
+
+
+def _check_common_card(path: Path, raw: dict) -> None:
+    """The manifest's own card states the modes and precisions its entries list, no other."""
+    card = raw.get("model_card")
+    if card is None:
+        return
+    if not isinstance(card, dict):
+        raise InputError(path, "model_card", f"expected an object, got {type(card).__name__}")
+    for key, listed in zip(("mode", "precision"), listed_modes_and_precisions(raw["artifacts"])):
+        stated = card.get(key)
+        if not isinstance(stated, list) or sorted(map(str, stated)) != sorted(listed):
+            raise InputError(path, f"model_card.{key}", f"says {stated!r}, but the artifacts listed are {listed}")
+
+
 def load_manifest(target) -> Manifest:
     """An export directory's manifest (`target` is the directory or its manifest.json), every entry's
     shape and path checked; no file is hashed until an entry is used (`Manifest.verified`)."""
@@ -195,6 +214,7 @@ def load_manifest(target) -> Manifest:
                                                       f"formats: {', '.join(f'{k} ({v})' for k, v in ARTIFACT_FORMATS.items())}")
         entries.append(ManifestEntry(i, files[0].path, fmt, _string(path, item, "precision", field), mode, item,
                                      tuple(files), _lookahead(path, item, field, mode)))
+    _check_common_card(path, raw)
     return Manifest(path, path.parent, raw, tuple(entries))
 
 
