@@ -249,6 +249,7 @@ def test_a_mode_the_card_does_not_state_is_refused_by_verify_and_bench(demo_expo
     shutil.copytree(demo_export, export)
     manifest = json.loads((export / "manifest.json").read_text())
     manifest["artifacts"][entry_index(manifest, "stream_fp32.onnx")]["mode"] = "compat"
+    manifest["model_card"]["mode"] = ["compat", "stream"]  # a relabelling consistent with itself
     (export / "manifest.json").write_text(json.dumps(manifest, indent=1))
     proc = run("mobileposer_export", "golden", "verify", export, "--mode", "compat", "--sequences", "walk_rp")
     assert_refused(proc, export / "manifest.json", "artifacts[stream_fp32.onnx].mode")

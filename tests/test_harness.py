@@ -175,3 +175,49 @@ def test_a_verdict_on_frames_without_any_device_is_refused(demo_export):
     with pytest.raises(InputError, match="device"):
         evaluate(a, a, seqs, LIMITS)
     assert evaluate(a, a, seqs).passed is None  # without a budget, the figures are still reported
+
+
+class Edited:
+    """A real runner whose outputs `edit(outputs)` changes after each run, as a graph with one extra node would."""
+
+    def __init__(self, runner, edit):
+        self.runner, self.edit = runner, edit
+        self.mode, self.skeleton, self.precision, self.path = runner.mode, runner.skeleton, runner.precision, runner.path
+
+    def run(self, imu):
+        out = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.runner.run(imu).items()}
+        self.edit(out)
+        return out
+
+
+def _one_joint_30_cm_up(out):
+    out["joints"][:, 20, 1] += np.float32(0.30)
+
+
+def _contact_logits_times_5(out):
+    out["contact_logits"] *= np.float32(5.0)
+
+
+def _translation_noise_4_mm(out):
+    out["tran"][:, 0::2] += np.float32(0.004) * np.where(np.arange(len(out["tran"])) % 2, 1, -1)[:, None].astype(np.float32)
+
+
+@pytest.mark.parametrize("artifact, section, edit, metric", [
+    ("stream_int8.onnx", "accuracy.int8", _one_joint_30_cm_up, "joints_max_abs"),
+    ("stream_fp16.onnx", "accuracy.fp16", _contact_logits_times_5, "contact_logits_mean_abs"),
+    ("stream_int8.onnx", "accuracy.int8", _translation_noise_4_mm, "difference_jitter"),
+])
+def test_the_golden_budgets_fail_an_output_wrong_where_no_other_figure_looks(demo_stream_all, artifact, section,
+                                                                             edit, metric):
+    """Fourth hostile review: one joint 30 cm off (joints_mean_abs averages it over 72 numbers), contact
+    logits 5 times too large at fp16 (agreement sees only their sign) and 4 mm of translation noise a
+    frame (jitter was measured, never limited) each met every limit of their precision's section."""
+    from reference_runtime.comparator.budgets import budget_section, load_budgets
+
+    limits = budget_section(load_budgets(GOLDEN_DIR / "budgets.toml"), section, "budgets.toml")
+    seqs = sequences()
+    a, b = onnx(demo_stream_all / "stream_fp32.onnx"), onnx(demo_stream_all / artifact)
+    honest = evaluate(a, b, seqs, limits)
+    assert honest.passed, [c.to_dict() for c in honest.checks if not c.passed]
+    edited = evaluate(Recorded(honest.outputs_a()), Edited(b, edit), seqs, limits)
+    assert {c.metric for c in edited.checks if not c.passed} == {metric}

@@ -71,7 +71,7 @@ def budget_section(budgets: dict, dotted: str, source) -> dict[str, float]:
             raise InputError(source, f"{dotted}.{key}", "expected a finite number under a name ending in _max or _min")
         if key.rsplit("_", 1)[0] in ONE_SIDED_FIGURES:
             raise InputError(source, f"{dotted}.{key}", "limits a figure of one side, not how far B is from A "
-                                                        "(jitter_change_pct compares the two jitters)")
+                                                        "(difference_jitter is the jitter B adds to A)")
         figure, kind = key.rsplit("_", 1)
         if (kind == "min") != (figure in AGREEMENT_FIGURES):
             wanted = f"{figure}_min" if figure in AGREEMENT_FIGURES else f"{figure}_max"

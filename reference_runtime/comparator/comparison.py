@@ -97,6 +97,9 @@ def pose_differences(a: dict, b: dict, skeleton: Skeleton, fps: float = FPS) -> 
         "tran_drift_cm_per_10s": translation_drift_per_10s(a["tran"], b["tran"], fps),
         "jitter_a": _jitter_or_zero(world_a, fps),
         "jitter_b": _jitter_or_zero(world_b, fps),
+        # the jitter B adds: of its difference from A, so the motion's own cancels (a relative change of
+        # the two jitters moved +85 % with an honest int8 graph on 45 frames, +17 % on the goldens)
+        "difference_jitter": _jitter_or_zero(world_b - world_a, fps),
     }
 
 
@@ -122,6 +125,7 @@ def summarize(diffs: list[dict], worst: int = 5, frame_labels: list[np.ndarray] 
         "jitter_a": jitter_a,
         "jitter_b": jitter_b,
         "jitter_change_pct": float((jitter_b - jitter_a) / jitter_a * 100) if jitter_a > 0 else 0.0,
+        "difference_jitter": float(np.max([d["difference_jitter"] for d in diffs])),  # the worst sequence
         "per_joint": {
             name: {"mean_angle_deg": float(angle[:, j].mean()), "p99_angle_deg": float(np.percentile(angle[:, j], 99)),
                    "mean_position_cm": float(position[:, j].mean())}
