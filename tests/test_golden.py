@@ -149,6 +149,10 @@ def test_every_accuracy_section_judges_every_output():
         assert metrics & {"pose_max_abs", "mean_angle_deg"}, name
         assert any(m.startswith("joints_") for m in metrics) and "tran_max_abs" in metrics, name
         assert metrics & {"contact_logits_max_abs", "contact_agreement"}, name
+        if "pose_max_abs" not in metrics:  # a lossy section (the exact ones limit every tensor's largest error)
+            # one joint far off, the logits' size (agreement sees only their sign) and the jitter B adds
+            assert {"joints_max_abs", "difference_jitter"} <= metrics, name
+            assert metrics & {"contact_logits_max_abs", "contact_logits_mean_abs"}, name
 
 
 @pytest.mark.parametrize("name", ["stream_int8.onnx", "stream_int8-static.onnx"])
@@ -162,6 +166,15 @@ def test_every_output_is_judged_at_every_precision(demo_artifact, tmp_path, name
                                  sequences=ONE_SEQUENCE)
         rows = {c["metric"]: c["passed"] for c in report["checks"]}
         assert rows.get(metric) is False and not report["passed"], (output, report_text(report))
+
+
+def test_a_zeroed_velocity_output_fails_the_physics_verdict(demo_artifact, tmp_path):
+    """joint_velocity is read only by the physics: zeroed, the physics verdict moved from mean 1.8e-5 deg
+    to 0.155 deg and still met the old fp32-physics limits (0.2 / 2.0 deg)."""
+    artifact = demo_artifact("stream_fp32.onnx")
+    zeroed = _output_edited(artifact, "joint_velocity", "Mul", 0.0, tmp_path / "velocity0.onnx")
+    report = verify_artifact(zeroed, sequences=["walk_rp"], physics=True)  # there: mean 0.13, p99 0.47 deg
+    assert report["budget_section"] == "accuracy.fp32-physics" and not report["passed"], report_text(report)
 
 
 def test_pose_outputs_that_are_not_rotations_fail_the_verdict(demo_artifact, tmp_path):
