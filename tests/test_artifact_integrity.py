@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from mobileposer_export.defaults import DEMO_CHECKPOINT, GOLDEN_DIR, REPO_ROOT
-from test_measured_precision import card_of, set_card
+from test_measured_precision import card_of, consistent_card, set_card
 
 SEQUENCE = GOLDEN_DIR / "sequences" / "squat_rp.npz"
 
@@ -249,8 +249,7 @@ def test_a_mode_the_card_does_not_state_is_refused_by_verify_and_bench(demo_expo
     shutil.copytree(demo_export, export)
     manifest = json.loads((export / "manifest.json").read_text())
     manifest["artifacts"][entry_index(manifest, "stream_fp32.onnx")]["mode"] = "compat"
-    manifest["model_card"]["mode"] = ["compat", "stream"]  # a relabelling consistent with itself
-    (export / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    (export / "manifest.json").write_text(json.dumps(consistent_card(manifest), indent=1))
     proc = run("mobileposer_export", "golden", "verify", export, "--mode", "compat", "--sequences", "walk_rp")
     assert_refused(proc, export / "manifest.json", "artifacts[stream_fp32.onnx].mode")
 

@@ -79,6 +79,15 @@ def fp32_onnx(seeded_exports):
 
 @pytest.mark.skipif(not (GOLDEN_DIR / "MANIFEST.json").is_file() or not DEMO_CHECKPOINT.is_file(),
                     reason="needs golden/ and the demo checkpoint")
+def consistent_card(manifest: dict) -> dict:
+    """`manifest` with its own card's lists edited to the relabelled entries', as a forger consistent
+    with itself would (the reader refuses a card that states other precisions than its entries)."""
+    from reference_runtime.artifacts.manifest import listed_modes_and_precisions
+
+    manifest["model_card"]["mode"], manifest["model_card"]["precision"] = listed_modes_and_precisions(manifest["artifacts"])
+    return manifest
+
+
 def test_fp32_graph_relabelled_int8_is_refused_by_verify(tmp_path):
     """An fp32 graph whose card and manifest say int8 (a velocity-head weight nudged so it is not the
     fp32 file) used to pass every int8 budget. Its budget now follows what the graph measures, and the
@@ -101,7 +110,7 @@ def test_fp32_graph_relabelled_int8_is_refused_by_verify(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["artifacts"] = [e for e in manifest["artifacts"] if e["path"] == path.name]
     manifest["artifacts"][0].update(precision="int8", sha256=sha256(path), bytes=path.stat().st_size)
-    (out / "manifest.json").write_text(json.dumps(manifest))
+    (out / "manifest.json").write_text(json.dumps(consistent_card(manifest)))
 
     result = mpx("golden", "verify", out)
     assert result.returncode == 2, result.stdout + result.stderr
@@ -129,7 +138,7 @@ def test_a_manifest_claiming_another_precision_is_refused(seeded_exports, tmp_pa
             entry["precision"] = "fp32"
         elif entry["precision"] == "fp32":
             entry["precision"] = "int8"
-    (out / "manifest.json").write_text(json.dumps(manifest))
+    (out / "manifest.json").write_text(json.dumps(consistent_card(manifest)))
     with pytest.raises(InputError, match=r"artifacts\[stream_fp16.onnx\].precision.*says 'fp32'.*measures fp16"):
         Runner(out, precision="fp32")
 
