@@ -338,11 +338,15 @@ def test_the_manifests_own_card_states_the_artifacts_it_lists(demo_export, tmp_p
     manifest = json.loads((demo_export / "manifest.json").read_text())
     listed = {a["precision"] for a in manifest["artifacts"]}
     assert set(manifest["model_card"]["precision"]) == listed
+    from reference_runtime.artifacts.manifest import load_manifest
+    from reference_runtime.errors import InputError
+
     for key, value in (("precision", ["fp16"]), ("mode", ["incremental"])):
         export = tmp_path / key
-        shutil.copytree(demo_export, export)
+        export.mkdir()
         edited = json.loads(json.dumps(manifest))
         edited["model_card"][key] = value
         (export / "manifest.json").write_text(json.dumps(edited, indent=1))
-        proc = run("mobileposer_export", "golden", "verify", export, "--sequences", "walk_rp")
-        assert_refused(proc, export / "manifest.json", f"model_card.{key}")
+        with pytest.raises(InputError) as refused:  # the one manifest reader, which verify and every opener call
+            load_manifest(export)
+        assert (refused.value.file, refused.value.field) == (str(export / "manifest.json"), f"model_card.{key}")
