@@ -17,7 +17,8 @@ import time
 
 import numpy as np
 
-from reference_runtime.backends.results import FrameResult, flags_array, online_frame_index, stack_flags, stack_results
+from reference_runtime.backends.results import (NONFINITE_FLAG, FrameResult, flags_array, online_frame_index, stack_flags,
+                                              stack_results)
 from reference_runtime.body.skeleton import Skeleton
 from reference_runtime.constants import FPS, IMU_DIM, VEL_SCALE
 from reference_runtime.errors import InputError
@@ -185,7 +186,7 @@ class StreamRunner:
             if self.physics is None:  # with physics, the kinematics of the refined pose (below) only
                 result.global_joints = self._fk.positions(result.pose, result.tran)
         else:
-            flags.append("output_nonfinite")
+            flags.append(NONFINITE_FLAG)
             result = self._repeat_last(flags)
         translation_done = time.perf_counter()
         if self.physics is not None and ok:
@@ -278,7 +279,7 @@ class StreamRunner:
             return
         for filler in interpolate_frames(self._last_clean, clean, missing):
             if self.backend.step(filler) is None:
-                flags.append("output_nonfinite")
+                flags.append(NONFINITE_FLAG)
         flags.append(f"gap_filled:{missing}")
 
     def _reset_state(self, flags: list[str]) -> None:

@@ -243,7 +243,7 @@ def check_budgets_file(path: Path) -> dict:
     """budgets.toml, every accuracy section one a verdict can judge by (accuracy.mixed among them: the
     automatic plan is searched within it)."""
     budgets = load_budgets(path)
-    for section in ["mixed", *budgets.get("accuracy", {})]:
+    for section in dict.fromkeys(["mixed", *budgets.get("accuracy", {})]):
         budget_section(budgets, f"accuracy.{section}", path)
     return budgets
 

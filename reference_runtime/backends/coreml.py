@@ -26,9 +26,11 @@ from reference_runtime.errors import InputError
 TARGET_OF_SPECIFICATION = {8: "ios17", 9: "ios18"}
 
 
-def model_card(package) -> ModelCard:
-    """The card in the package's user-defined metadata, checked by the runtime's one card reader."""
-    return parse_model_card(user_metadata(load_model_proto(package)).get(CARD_KEY), package)
+def model_card(package, proto=None) -> ModelCard:
+    """The card in the package's user-defined metadata (of `proto`, its model, when already read),
+    checked by the runtime's one card reader."""
+    proto = load_model_proto(package) if proto is None else proto
+    return parse_model_card(user_metadata(proto).get(CARD_KEY), package)
 
 
 class StateLoop:
@@ -56,8 +58,8 @@ class CoreMLBackend:
         self.path = Path(package)
         if not self.path.is_dir():
             raise InputError(self.path, None, "Core ML package (.mlpackage directory) not found")
-        self.card = model_card(self.path)
         proto = load_model_proto(self.path)
+        self.card = model_card(self.path, proto)
         # what the package holds, not what its card or manifest says: MLState states, its Core ML target
         measured_state = "mlstate" if len(proto.description.state) else "explicit"
         if measured_state != ("mlstate" if self.card.raw.get("mlstate") else "explicit"):

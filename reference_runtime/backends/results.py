@@ -8,6 +8,7 @@ import numpy as np
 
 OUTPUT_KEYS = ("pose", "joints", "tran", "contact_logits", "frame_index")
 FLAG_SEPARATOR = ","
+NONFINITE_FLAG = "output_nonfinite"  # a frame repeated because the call's outputs were not finite
 
 
 @dataclass

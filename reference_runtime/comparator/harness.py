@@ -15,7 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
-from reference_runtime.backends.results import FLAG_SEPARATOR
+from reference_runtime.backends.results import FLAG_SEPARATOR, NONFINITE_FLAG
 from reference_runtime.body.skeleton import Skeleton
 from reference_runtime.comparator.budgets import BudgetCheck, check_budgets
 from reference_runtime.comparator.comparison import (TENSOR_KEYS, budget_figures, pose_differences, rotation_error, summarize,
@@ -141,7 +141,7 @@ def nonfinite_rows(outputs: dict) -> int:
     flags = outputs.get("flags")
     if flags is None:
         return 0
-    return sum("output_nonfinite" in str(row).split(FLAG_SEPARATOR) for row in np.asarray(flags).reshape(-1))
+    return sum(NONFINITE_FLAG in str(row).split(FLAG_SEPARATOR) for row in np.asarray(flags).reshape(-1))
 
 
 def check_judgeable(sequences: Sequence[ImuSequence]) -> None:
